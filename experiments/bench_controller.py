@@ -129,27 +129,27 @@ def main(argv=None) -> int:
         "cases": cases,
     }
 
-    # Policy-only cost per step (8 calls of 162 m rows) for both backends.
+    # Policy-only cost per step (one both-role call per predicted step) for both backends.
     pol_only = {}
     for b, pol in learned.items():
         c = SampledLFGC(cfg, road, pol)
         ts = []
         for obs in obs3[:60]:
             c.reset()
-            inner = pol.first_control
+            inner = pol.first_controls
             acc = [0.0]
 
-            def timed(ps, role, _inner=inner, _acc=acc):
+            def timed(lead, follow, _inner=inner, _acc=acc):
                 t0 = time.perf_counter()
-                out = _inner(ps, role)
+                out = _inner(lead, follow)
                 _acc[0] += time.perf_counter() - t0
                 return out
 
-            pol.first_control = timed
+            pol.first_controls = timed
             try:
                 c.step(obs)
             finally:
-                del pol.first_control
+                del pol.first_controls
             ts.append(acc[0])
         pol_only[b] = _pct(ts)
     report["policy_only_m3"] = pol_only

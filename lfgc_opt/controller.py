@@ -24,6 +24,7 @@ also tested on the 0.1 s grid between control samples.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 
@@ -32,11 +33,11 @@ import numpy as np
 from .config import LFGCConfig
 from .dynamics import longitudinal_step
 from .estimator import RoleEstimator
-from .game import EGO_DIM
+from .game import EGO_DIM, PAIR_DIM
 from .policies import ExactGamePolicy, Policy
 from .reward import boxes_overlap, discount_weights, overlap_interval, own_step_reward
 from .road import MergeRoad
-from .trajectories import LANE, LC_ELAPSED, EgoLibrary, build_ego_library
+from .trajectories import AX, LANE, LC_ELAPSED, EgoLibrary, build_ego_library
 from .validation import LFGCInputError, require_finite
 
 
@@ -189,33 +190,54 @@ class SampledLFGC:
 
         ``ego_states``: ``(K, N+1, 8)`` candidate plans at the control samples;
         ``others``: ``(m, 3)``. Returns ``(m, 2, K, N+1, 2)`` predicted [x, v].
+
+        Vehicle k's predicted state at step tau depends on the ego plan only through its
+        history up to tau - 1, and the candidates share histories (all start at the
+        current state; the 162 candidates have 2, 12, 45, 162 distinct histories at
+        tau = 0..3 with the defaults). The policy is therefore asked once per distinct history
+        (exact, see :func:`_history_classes`) and for both roles in one call.
         """
         lib = self.cfg.library
-        K, m = ego_states.shape[0], others.shape[0]
-        out = np.zeros((m, 2, K, lib.N + 1, 2))
-        if m == 0:
+        K, m, N = ego_states.shape[0], others.shape[0], lib.N
+        out = np.zeros((m, 2, K, N + 1, 2))
+        if m == 0 or K == 0:
             return out
-        for r in range(2):
-            x = np.broadcast_to(others[:, None, 0], (m, K)).copy()
-            v = np.broadcast_to(others[:, None, 2], (m, K)).copy()
-            y = np.broadcast_to(others[:, None, 1], (m, K))
-            out[:, r, :, 0, 0], out[:, r, :, 0, 1] = x, v
-            for tau in range(lib.N):
-                pair = np.concatenate(
-                    [np.broadcast_to(ego_states[None, :, tau], (m, K, EGO_DIM)),
-                     np.stack([x, y, v], axis=-1)], axis=-1
-                ).reshape(m * K, -1)
-                acc = self.policy.first_control(pair, r).reshape(m, K)
-                x, v = longitudinal_step(x, v, acc, lib.dT, *lib.highway_v_limits)
-                out[:, r, :, tau + 1, 0], out[:, r, :, tau + 1, 1] = x, v
+        classes = _history_classes(ego_states, N, self.policy.uses_ego_ax)
+        # Per role and vehicle, the state of each history class at the current tau.
+        x = np.broadcast_to(others[None, :, None, 0], (2, m, 1)).copy()
+        v = np.broadcast_to(others[None, :, None, 2], (2, m, 1)).copy()
+        y = others[:, 1]
+        inv_prev = np.zeros(K, dtype=np.intp)  # the single "empty history" class
+        out[:, :, :, 0, 0] = others[:, None, None, 0]
+        out[:, :, :, 0, 1] = others[:, None, None, 2]
+        for tau in range(N):
+            first, inv = classes[tau]
+            parent = inv_prev[first]  # class at tau - 1 of each class at tau
+            x, v = x[:, :, parent], v[:, :, parent]
+            C = len(first)
+            pair = np.empty((2, m, C, PAIR_DIM))
+            pair[..., :EGO_DIM] = ego_states[first, tau]
+            pair[..., EGO_DIM] = x
+            pair[..., EGO_DIM + 1] = y[None, :, None]
+            pair[..., EGO_DIM + 2] = v
+            acc_l, acc_f = self.policy.first_controls(pair[0].reshape(-1, PAIR_DIM),
+                                                      pair[1].reshape(-1, PAIR_DIM))
+            acc = np.stack([acc_l, acc_f]).reshape(2, m, C)
+            x, v = longitudinal_step(x, v, acc, lib.dT, *lib.highway_v_limits)
+            # (2, m, C) -> (m, 2, K): every candidate reads its class.
+            out[:, :, :, tau + 1, 0] = x[:, :, inv].transpose(1, 0, 2)
+            out[:, :, :, tau + 1, 1] = v[:, :, inv].transpose(1, 0, 2)
+            inv_prev = inv
         return out
 
     # --------------------------------------------------------------------- step
     def step(self, obs: Observation) -> Plan:
         t0 = time.perf_counter()
         cfg, lib_cfg, road = self.cfg, self.cfg.library, self.road
+        g, w = cfg.geometry, cfg.reward
         beliefs = self._update_beliefs(obs)
         m = len(obs.interacting)
+        N, sub = lib_cfg.N, lib_cfg.substeps
 
         # Score on the control-period samples. With the fine safety check the library is
         # built once on the 0.1 s grid and read at the control samples; without it only
@@ -223,94 +245,63 @@ class SampledLFGC:
         fine = None
         if cfg.controller.fine_safety_check:
             fine = build_ego_library(obs.ego, lib_cfg, road, dt=lib_cfg.dt_fine)
-            lib = fine.subsample(lib_cfg.substeps)
+            lib = fine.precompute("heading", "speed").subsample(sub)
         else:
             lib = build_ego_library(obs.ego, lib_cfg, road)
-        ego_ctrl = lib.plan_states()[0]  # (K, N+1, 8)
-        ex, ey = lib.x[0], lib.y[0]
-        epsi, ev = lib.heading[0], lib.speed[0]
         valid = lib.valid[0]
-        K = ex.shape[0]
-        lam = discount_weights(cfg.reward, lib_cfg.N)
+        K = valid.shape[0]
+        # Work on the valid candidates only (padded slots are copies; after the merge
+        # only 27 of 162 remain); map back to the K slots for the diagnostics.
+        vi = np.flatnonzero(valid)
+        rows = slice(None) if len(vi) == K else vi
         after = slice(1, None)
+        ex, ey = lib.x[0, rows, after], lib.y[0, rows, after]
+        epsi, ev = lib.heading[0, rows, after], lib.speed[0, rows, after]
+        lam = discount_weights(w, N)
 
-        own = own_step_reward(ex[:, after], ey[:, after], ev[:, after], epsi[:, after], cfg, road,
-                              cfg.reward.ego_desired_speed)
+        hl, hw = g.c_half
+        on_road = road.box_on_road(ex, ey, epsi, hl, hw)
+        own = own_step_reward(ex, ey, ev, epsi, cfg, road, w.ego_desired_speed, on_road=on_road)
         objective = max(m, 1) * (own @ lam)
         # S_safe's road part, plus kinematic feasibility (no sideways driving at low speed).
-        road_safe = self._on_road(ex[:, after], ey[:, after], epsi[:, after])
+        # The heading bound includes t = 0: the plan's initial heading depends on its first
+        # command through the path curvature.
+        road_safe = on_road.all(axis=1) & (
+            np.abs(lib.heading[0, rows]) <= lib_cfg.psi_max).all(axis=1)
         if fine is not None:
-            fx, fy, fpsi = fine.x[0, :, 1:], fine.y[0, :, 1:], fine.heading[0, :, 1:]
+            fx, fy = fine.x[0, rows, 1:], fine.y[0, rows, 1:]
+            fpsi = fine.heading[0, rows, 1:]
             road_safe &= (np.abs(fpsi) <= lib_cfg.psi_max).all(axis=1)
-        road_safe &= (np.abs(epsi) <= lib_cfg.psi_max).all(axis=1)
 
-        # Interacting vehicles under each role (padded candidates are copies of valid
-        # ones: predict only the valid ones and leave the rest at zero).
-        preds = np.zeros((m, 2, K, lib_cfg.N + 1, 2))
-        preds[:, :, valid] = self.predict_interacting(ego_ctrl[valid], obs.interacting)
-        g, w = cfg.geometry, cfg.reward
-        safety_prob = np.zeros(K)
-        pair_safe = np.zeros(K)  # sum_k P_k(no collision), road aside (for the fallback)
-        c_oth = _fill(obs.boxes("interacting", g.c_margin), g.c_half)
-        s_oth = _fill(obs.boxes("interacting", g.s_margin), g.s_half)
-        for k in range(m):
-            dy = obs.interacting[k, 1] - ey[:, after]
-            lo_c, hi_c = overlap_interval(dy, epsi[:, after], g.c_half, tuple(c_oth[k]))
-            lo_s, hi_s = overlap_interval(dy, epsi[:, after], g.s_half, tuple(s_oth[k]))
-            if fine is not None:
-                lo_f, hi_f = overlap_interval(obs.interacting[k, 1] - fy, fpsi, g.c_half,
-                                              tuple(c_oth[k]))
-            for r in range(2):
-                dx = preds[k, r, :, after, 0] - ex[:, after]
-                coll = (dx > lo_c) & (dx < hi_c)
-                szone = (dx > lo_s) & (dx < hi_s)
-                pen = (w.w_collision * coll + w.w_szone * szone) @ lam
-                objective -= beliefs[k, r] * pen
-                hit = coll.any(axis=1)
-                if fine is not None:
-                    pxf = _fine_positions(preds[k, r, :, :, 0], preds[k, r, :, :, 1],
-                                          lib_cfg.dT, lib_cfg.substeps)
-                    dxf = pxf[:, 1:] - fx
-                    hit |= ((dxf > lo_f) & (dxf < hi_f)).any(axis=1)
-                safety_prob += beliefs[k, r] * (~hit & road_safe)
-                pair_safe += beliefs[k, r] * ~hit
-
-        # Environment vehicles at constant speed.
-        env_safe = np.ones(K, bool)
-        tau_t = np.arange(1, lib_cfg.N + 1) * lib_cfg.dT
-        c_env = _fill(obs.boxes("environment", g.c_margin), g.c_half)
-        s_env = _fill(obs.boxes("environment", g.s_margin), g.s_half)
-        for j, (x0, y0, v0, psi0) in enumerate(obs.environment):
-            px = x0 + v0 * np.cos(psi0) * tau_t
-            py = y0 + v0 * np.sin(psi0) * tau_t
-            c = boxes_overlap(ex[:, after], ey[:, after], epsi[:, after], g.c_half,
-                              px, py, psi0, tuple(c_env[j]))
-            s = boxes_overlap(ex[:, after], ey[:, after], epsi[:, after], g.s_half,
-                              px, py, psi0, tuple(s_env[j]))
-            objective -= (w.w_collision * c + w.w_szone * s) @ lam
-            env_safe &= ~c.any(axis=1)
-            if fine is not None:
-                tf = fine.times[1:]
-                cf = boxes_overlap(fx, fy, fpsi, g.c_half, x0 + v0 * np.cos(psi0) * tf,
-                                   y0 + v0 * np.sin(psi0) * tf, psi0, tuple(c_env[j]))
-                env_safe &= ~cf.any(axis=1)
+        ego_ctrl = lib.plan_states()[0, rows]  # (Kv, N+1, 8)
+        preds = self.predict_interacting(ego_ctrl, obs.interacting)  # (m, 2, Kv, N+1, 2)
+        fine_poses = None if fine is None else (fx, fy, fpsi)
+        # pair_safe = sum_k sum_l P_k(l) 1[no collision]; the chance constraint's sum also
+        # needs the road part of S_safe, which does not depend on k or l.
+        pair_safe, pen = self._interacting_safety(obs, beliefs, preds, ex, ey, epsi,
+                                                  fine_poses)
+        safety_prob = pair_safe * road_safe
+        objective -= pen
+        env_safe, env_pen = self._environment_safety(
+            obs, ex, ey, epsi, lib.times[after],
+            None if fine is None else (fx, fy, fpsi, fine.times[1:]))
+        objective -= env_pen
 
         eps = cfg.controller.epsilon
-        feasible = valid & road_safe & env_safe & (safety_prob >= m - eps - 1e-12)
-        objective = np.where(valid, objective, -np.inf)
-        fallback = not feasible.any()
+        feasible_v = road_safe & env_safe & (safety_prob >= m - eps - 1e-12)
+        fallback = not feasible_v.any()
         if fallback:
             # Collision risk first (w_collision > w_offroad): stopping at the lane end beats
             # merging into an occupied slot; then staying on the road; then the objective.
-            order = np.lexsort((objective, road_safe & env_safe & valid,
-                                pair_safe * env_safe * valid))
-            chosen = int(order[-1])
+            order = np.lexsort((objective, road_safe & env_safe, pair_safe * env_safe))
+            cv = int(order[-1])
         else:
-            chosen = int(np.argmax(np.where(feasible, objective, -np.inf)))
+            cv = int(np.argmax(np.where(feasible_v, objective, -np.inf)))
+        chosen = int(vi[cv])
 
         # Role-conditioned one-step predictions of the chosen plan feed the next update.
         for k, vid in enumerate(obs.interacting_ids):
-            self._pending[vid] = preds[k, :, chosen, 1, :]
+            self._pending[vid] = preds[k, :, cv, 1, :]
         n_prof = lib.n_profiles
         if fine is None:  # resample only the chosen trajectory
             fine_one = build_ego_library(obs.ego, lib_cfg, road, dt=lib_cfg.dt_fine,
@@ -319,18 +310,20 @@ class SampledLFGC:
             plan_states = fine_one.plan_states()[0, chosen // n_prof]
         else:
             traj = fine.take(0, chosen)
-            plan_states = fine.plan_states()[0, chosen]
+            plan_states = np.stack([traj[name] for name in
+                                    ("x", "y", "vx", "vy", "ax", "ay", "lc_elapsed", "lane")],
+                                   axis=-1)
         names = lateral_plan_names(obs.ego, cfg, road)
         diag = Diagnostics(
             time=obs.time,
             chosen=chosen,
             lateral_plan=names[chosen // n_prof],
             beliefs={vid: float(beliefs[k, 0]) for k, vid in enumerate(obs.interacting_ids)},
-            objective=objective,
-            safety_probability=safety_prob,
-            feasible=feasible,
+            objective=_scatter(vi, objective, K, -np.inf),
+            safety_probability=_scatter(vi, safety_prob, K, 0.0),
+            feasible=_scatter(vi, feasible_v, K, False),
             fallback=fallback,
-            predictions=preds[:, :, chosen] if m else np.zeros((0, 2, lib_cfg.N + 1, 2)),
+            predictions=preds[:, :, cv],
             compute_time=0.0,
             n_interacting=m,
         )
@@ -339,10 +332,88 @@ class SampledLFGC:
         return Plan(trajectory=traj, plan_states=plan_states, first_control=first,
                     diagnostics=diag, library=lib)
 
-    def _on_road(self, x, y, psi) -> np.ndarray:
-        hl, hw = self.cfg.geometry.c_half
-        return self.road.box_on_road(x, y, psi, hl, hw).all(axis=1)
+    def _interacting_safety(self, obs, beliefs, preds, ex, ey, epsi, fine):
+        """Eq. (21)-(23) terms of the interacting vehicles for the candidates ``(Kv, N)``.
 
+        Returns ``pair_safe`` = sum_k sum_l P_k(l) 1[the c-zones never overlap] and the
+        expected discounted penalty sum_k sum_l P_k(l) sum_tau lambda^tau (w1 r1 + w5 r5).
+        ``fine``: ``(fx, fy, fpsi)`` on the 0.1 s grid (collisions also tested there) or
+        None.
+        """
+        cfg = self.cfg
+        g, w, lib_cfg = cfg.geometry, cfg.reward, cfg.library
+        m, Kv = preds.shape[0], ex.shape[0]
+        if m == 0:
+            return np.zeros(Kv), np.zeros(Kv)
+        lam = discount_weights(w, lib_cfg.N)
+        sub = lib_cfg.substeps
+        c_oth = _fill(obs.boxes("interacting", g.c_margin), g.c_half)
+        s_oth = _fill(obs.boxes("interacting", g.s_margin), g.s_half)
+        # One overlap_interval call per vehicle box gives the c-zone intervals (on the fine
+        # grid if checked there, whose every sub-th sample is a control sample) and the
+        # s-zone intervals (control samples): the samples are laid side by side with
+        # per-column box sizes.
+        N = lib_cfg.N
+        nc = N if fine is None else fine[0].shape[1]
+        ys = np.concatenate([ey if fine is None else fine[1], ey], axis=1)
+        psis = np.concatenate([epsi if fine is None else fine[2], epsi], axis=1)
+        is_c = np.arange(nc + N) < nc
+        half_self = tuple(np.where(is_c, hc, hs) for hc, hs in zip(g.c_half, g.s_half))
+        # The intervals depend on vehicle k only through its lateral position and boxes:
+        # computed once per distinct key (the target-lane vehicles usually share one).
+        keys = [tuple(row) for row in np.column_stack([obs.interacting[:, 1], c_oth, s_oth])]
+        index = {key: i for i, key in enumerate(dict.fromkeys(keys))}
+        which = np.array([index[key] for key in keys])
+        lo, hi = (np.empty((len(index), Kv, nc + N)) for _ in range(2))
+        for key, u in index.items():
+            yk, c_box, s_box = key[0], key[1:3], key[3:5]
+            half_other = tuple(np.where(is_c, hc, hs) for hc, hs in zip(c_box, s_box))
+            lo[u], hi[u] = overlap_interval(yk - ys, psis, half_self, half_other)
+        ctrl = slice(nc - N, nc) if fine is None else slice(sub - 1, nc, sub)
+        lo_c, hi_c = lo[:, :, ctrl], hi[:, :, ctrl]
+        lo_s, hi_s = lo[:, :, nc:], hi[:, :, nc:]
+        if fine is not None:
+            fx = fine[0]
+            lo_f, hi_f = lo[:, :, :nc], hi[:, :, :nc]
+        sel = (which, None)  # (m, 1, Kv, T) against (m, 2, Kv, T)
+        dx = preds[:, :, :, 1:, 0] - ex
+        coll = (dx > lo_c[sel]) & (dx < hi_c[sel])
+        szone = (dx > lo_s[sel]) & (dx < hi_s[sel])
+        pen = np.einsum("kr,kri->i", beliefs, (w.w_collision * coll + w.w_szone * szone) @ lam)
+        hit = coll.any(axis=-1)
+        if fine is not None:
+            pxf = _fine_positions(preds[..., 0], preds[..., 1], lib_cfg.dT, sub)
+            dxf = pxf[..., 1:] - fx
+            hit |= ((dxf > lo_f[sel]) & (dxf < hi_f[sel])).any(axis=-1)
+        return np.einsum("kr,kri->i", beliefs, (~hit).astype(float)), pen
+
+    def _environment_safety(self, obs, ex, ey, epsi, times, fine):
+        """Environment vehicles at constant speed and heading: (clear of every one on the
+        control samples and, with ``fine``, on the 0.1 s grid; discounted penalty)."""
+        g, w = self.cfg.geometry, self.cfg.reward
+        Kv = ex.shape[0]
+        env = obs.environment
+        if len(env) == 0:
+            return np.ones(Kv, bool), np.zeros(Kv)
+        lam = discount_weights(w, self.cfg.library.N)
+        c_env = _fill(obs.boxes("environment", g.c_margin), g.c_half)
+        s_env = _fill(obs.boxes("environment", g.s_margin), g.s_half)
+        x0, y0, v0, psi0 = (env[:, i, None, None] for i in range(4))  # (e, 1, 1)
+
+        def overlaps(x, y, psi, t, half_self, half_env):
+            px = x0 + v0 * np.cos(psi0) * t
+            py = y0 + v0 * np.sin(psi0) * t
+            return boxes_overlap(x, y, psi, half_self, px, py, psi0,
+                                 (half_env[:, 0, None, None], half_env[:, 1, None, None]))
+
+        c = overlaps(ex, ey, epsi, times, g.c_half, c_env)  # (e, Kv, N)
+        s = overlaps(ex, ey, epsi, times, g.s_half, s_env)
+        pen = ((w.w_collision * c + w.w_szone * s) @ lam).sum(axis=0)
+        clear = ~c.any(axis=(0, 2))
+        if fine is not None:
+            fx, fy, fpsi, ft = fine
+            clear &= ~overlaps(fx, fy, fpsi, ft, g.c_half, c_env).any(axis=(0, 2))
+        return clear, pen
 
 
 def _fine_positions(x, v, dT: float, sub: int) -> np.ndarray:
@@ -352,6 +423,45 @@ def _fine_positions(x, v, dT: float, sub: int) -> np.ndarray:
     s = np.arange(sub) * (dT / sub)
     xf = x[..., :-1, None] + v[..., :-1, None] * s + 0.5 * a[..., None] * s**2
     return np.concatenate([xf.reshape(*xf.shape[:-2], -1), x[..., -1:]], axis=-1)
+
+
+def _scatter(index, values, size: int, fill) -> np.ndarray:
+    """Values of the valid candidates ``index`` written into a ``size`` array of ``fill``."""
+    out = np.full(size, fill, dtype=np.asarray(values).dtype)
+    out[index] = values
+    return out
+
+
+def _history_classes(ego_states: np.ndarray, n_steps: int, use_ax: bool):
+    """For tau = 0..n_steps-1, the candidates grouped by their history ego_states[:, :tau+1]
+    (the ego's ``AX`` entries ignored unless ``use_ax``): ``(first, inverse)`` with
+    ``first`` the index of one member per class and ``inverse`` each candidate's class.
+
+    A random projection of the cumulated history groups the rows; the grouping is then
+    verified exactly, and a projection collision falls back to ``np.unique`` on the rows.
+    """
+    K = ego_states.shape[0]
+    h = ego_states[:, :n_steps]
+    if not use_ax:
+        h = h.copy()
+        h[..., AX] = 0.0
+    proj = np.einsum("ktd,td->kt", h, _hash_weights(*h.shape[1:])).cumsum(axis=1)
+    out = []
+    for tau in range(n_steps):
+        _, first, inverse = np.unique(proj[:, tau], return_index=True, return_inverse=True)
+        inverse = inverse.reshape(-1)
+        hist = h[:, : tau + 1]
+        if not np.array_equal(hist[first][inverse], hist):  # collision: exact fallback
+            _, first, inverse = np.unique(hist.reshape(K, -1), axis=0, return_index=True,
+                                          return_inverse=True)
+            inverse = inverse.reshape(-1)
+        out.append((first, inverse))
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _hash_weights(n_steps: int, dim: int) -> np.ndarray:
+    return np.random.default_rng(20240531).standard_normal((n_steps, dim))
 
 
 def _fill(halves: np.ndarray, default) -> np.ndarray:

@@ -17,6 +17,8 @@ looked impossible once recoverable.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from .config import EstimatorConfig
@@ -44,6 +46,19 @@ class RoleEstimator:
     def __init__(self, cfg: EstimatorConfig | None = None, *, mu=None, M=None, W=None):
         cfg = cfg or EstimatorConfig()
         self.cfg = cfg
+        if mu is None and M is None and W is None:
+            # The configured matrices are valid by construction of the (validated) config;
+            # their factorisations are shared (the controller creates one filter per
+            # vehicle it meets).
+            self.M, self.W, self._W_inv, self._log_norm, log_mu = _default_model(cfg)
+            self.log_mu = log_mu.copy()
+        else:
+            self._set_model(cfg, mu, M, W)
+        self.likelihood = np.ones(2)
+        self.log_likelihood = np.zeros(2)
+        self.x_pred: np.ndarray | None = None
+
+    def _set_model(self, cfg, mu, M, W) -> None:
         mu = np.array([cfg.prior_leader, 1 - cfg.prior_leader]) if mu is None else mu
         mu = require_finite("RoleEstimator.mu", mu)
         if mu.shape != (2,) or np.any(mu < 0) or not np.isclose(mu.sum(), 1.0):
@@ -63,9 +78,6 @@ class RoleEstimator:
         self._log_norm = -0.5 * (W.shape[0] * np.log(2 * np.pi) + np.linalg.slogdet(W)[1])
         with np.errstate(divide="ignore"):
             self.log_mu = np.log(mu)
-        self.likelihood = np.ones(2)
-        self.log_likelihood = np.zeros(2)
-        self.x_pred: np.ndarray | None = None
 
     @property
     def mu(self) -> np.ndarray:
@@ -110,3 +122,13 @@ class RoleEstimator:
         self.log_mu = post
         self.x_pred = None
         return self.mu
+
+
+@functools.lru_cache(maxsize=16)
+def _default_model(cfg: EstimatorConfig):
+    """(M, W, W^-1, log normaliser, log prior) of the configured filter (read-only)."""
+    est = RoleEstimator.__new__(RoleEstimator)
+    est._set_model(cfg, None, None, None)
+    for a in (est.M, est.W, est._W_inv):
+        a.setflags(write=False)
+    return est.M, est.W, est._W_inv, est._log_norm, est.log_mu

@@ -490,6 +490,55 @@ class _TorchMLP:
             return h.argmax(dim=1).numpy()
 
 
+class _NumpyRoleStack:
+    """The leader and follower networks evaluated together: weights stacked ``(2, in,
+    out)``, one batched product per layer for both roles (same rows count per role)."""
+
+    def __init__(self, nets):
+        self.W = [np.ascontiguousarray(np.stack(ws)) for ws in zip(*(n.W for n in nets))]
+        self.b = [np.ascontiguousarray(np.stack(bs)[:, None, :])
+                  for bs in zip(*(n.b for n in nets))]
+
+    def argmax(self, x: np.ndarray) -> np.ndarray:
+        """``x``: ``(2, n, features)`` float32 -> ``(2, n)`` class indices."""
+        prev = _OpenBLASThreads.enter()
+        try:
+            h = x
+            last = len(self.W) - 1
+            for i, (w, b) in enumerate(zip(self.W, self.b)):
+                h = np.matmul(h, w)
+                h += b
+                if i < last:
+                    np.maximum(h, 0.0, out=h)
+            return h.argmax(axis=2)
+        finally:
+            _OpenBLASThreads.leave(prev)
+
+
+class _TorchRoleStack:
+    """Torch counterpart of :class:`_NumpyRoleStack` (``baddbmm``, one thread)."""
+
+    def __init__(self, nets):
+        import torch
+
+        self.torch = torch
+        self.W = [torch.stack(ws).contiguous() for ws in zip(*(n.W for n in nets))]
+        self.b = [torch.stack(bs)[:, None, :].contiguous() for bs in zip(*(n.b for n in nets))]
+
+    def argmax(self, x: np.ndarray) -> np.ndarray:
+        torch = self.torch
+        if torch.get_num_threads() != 1:
+            torch.set_num_threads(1)
+        with torch.no_grad():
+            h = torch.from_numpy(x)
+            last = len(self.W) - 1
+            for i, (w, b) in enumerate(zip(self.W, self.b)):
+                h = torch.baddbmm(b, h, w)
+                if i < last:
+                    h.relu_()
+            return h.argmax(dim=2).numpy()
+
+
 def fold_normalisation(weights, biases, mean, std):
     """Fold ``(f - mean) / std`` into the first layer: returns new (weights, biases)."""
     w0 = np.asarray(weights[0], np.float64)  # (in, out)
@@ -633,6 +682,8 @@ class LearnedPolicy(Policy):
         cls = _NumpyMLP if backend == "numpy" else _TorchMLP
         self._nets = [cls(*flush_tiny(models[r]["_weights"], models[r]["_biases"]))
                       for r in ROLES]
+        stack = _NumpyRoleStack if backend == "numpy" else _TorchRoleStack
+        self._both = stack(self._nets)  # leader (0) and follower (1) in one pass
         self.paths = {r: models[r].get("_path") for r in ROLES}
         self._first = np.ascontiguousarray(self.profiles[:, 0])
         rng = np.random.default_rng(12345)
@@ -706,6 +757,17 @@ class LearnedPolicy(Policy):
 
     def first_control(self, pair_states, role) -> np.ndarray:
         return self._first[self.choose(pair_states, role)]
+
+    def first_controls(self, leader_pairs, follower_pairs):
+        """Both roles in one batched forward pass (no de-duplication: the controller
+        passes distinct rows; repeated rows are merely computed twice)."""
+        pl, pf = self._check(leader_pairs), self._check(follower_pairs)
+        n = len(pl)
+        if len(pf) != n:  # the stacked pass needs equal row counts
+            return super().first_controls(pl, pf)
+        feats = self._features(np.concatenate([pl, pf])).reshape(2, n, self._nf)
+        choice = self._both.argmax(feats)
+        return self._first[choice[0]], self._first[choice[1]]
 
     def logits(self, pair_states, role) -> np.ndarray:
         """Raw scores ``(B, 81)`` (numpy backend weights; for diagnostics)."""

@@ -23,6 +23,11 @@ class Policy(ABC):
     """Maps a batch of pair states ``(B, 11)`` to vehicle k's choice for a role."""
 
     name = "policy"
+    #: Whether the choice depends on the ego's longitudinal acceleration (pair-state entry
+    #: ``AX``, the previous command). Neither the game nor the networks read it, so the
+    #: controller may merge candidates that differ only there (see
+    #: :meth:`SampledLFGC.predict_interacting`); a policy that reads it sets this True.
+    uses_ego_ax = False
 
     def __init__(self, cfg: LFGCConfig, road: MergeRoad):
         self.cfg = cfg
@@ -42,6 +47,12 @@ class Policy(ABC):
     def first_control(self, pair_states, role) -> np.ndarray:
         """Acceleration [m/s^2] of the first step of the chosen trajectory."""
         return self.profiles[self.choose(pair_states, role), 0]
+
+    def first_controls(self, leader_pairs, follower_pairs) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`first_control` under the leader role for ``leader_pairs`` and under the
+        follower role for ``follower_pairs`` (the controller's hot path calls both at once;
+        subclasses may batch them)."""
+        return self.first_control(leader_pairs, 0), self.first_control(follower_pairs, 1)
 
 
 class ExactGamePolicy(Policy):

@@ -83,11 +83,15 @@ def discount_weights(reward: RewardConfig, n: int) -> np.ndarray:
 
 
 def own_step_reward(x, y, v, psi, cfg: LFGCConfig, road: MergeRoad,
-                    desired_speed: float) -> np.ndarray:
-    """w2 r2 + w3 r3 + w4 r4 for one vehicle at each sample (broadcasts)."""
+                    desired_speed: float, on_road=None) -> np.ndarray:
+    """w2 r2 + w3 r3 + w4 r4 for one vehicle at each sample (broadcasts).
+
+    ``on_road``: the c-zone-on-road test of these poses if the caller has it already."""
     w = cfg.reward
     hl, hw = cfg.geometry.c_half
-    off_road = ~road.box_on_road(x, y, psi, hl, hw)
+    if on_road is None:
+        on_road = road.box_on_road(x, y, psi, hl, hw)
+    off_road = ~np.asarray(on_road)
     r3 = -np.abs(np.asarray(y) - road.lane_center(road.target_lane)) / road.lane_width
     r4 = -np.abs(np.asarray(v) - desired_speed) / cfg.library.ego_v_limits[1]
     return -w.w_offroad * off_road + w.w_target * r3 + w.w_speed * r4

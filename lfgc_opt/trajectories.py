@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -160,10 +161,13 @@ class EgoLibrary:
     n_profiles: int
     bicycle: BicycleParams
 
-    @property
+    # Derived quantities are computed once per library (the controller reads each several
+    # times per step) and carried over by ``subsample``; the arrays are never mutated.
+    @cached_property
     def speed(self) -> np.ndarray:
         return np.hypot(self.vx, self.vy)
 
+    @cached_property
     def _course_and_curvature(self):
         v = self.speed
         course = np.arctan2(self.vy, self.vx)
@@ -171,22 +175,22 @@ class EgoLibrary:
             kappa = np.where(v > 0.1, (self.vx * self.ay - self.vy * self.ax) / v**3, 0.0)
         return course, kappa
 
-    @property
+    @cached_property
     def steering(self) -> np.ndarray:
         """Front steering angle delta_f realising the path curvature: the quasi-static
         inverse of eq. (1) (slip-angle rate neglected; re-integrating eq. 1 open loop with
         these inputs drifts by ~0.2 m over a lane change -- see docs/design.md)."""
-        _, kappa = self._course_and_curvature()
+        _, kappa = self._course_and_curvature
         return np.arctan(self.bicycle.wheelbase * kappa)
 
-    @property
+    @cached_property
     def heading(self) -> np.ndarray:
         """Yaw psi = course - slip angle beta (eq. 1)."""
-        course, _ = self._course_and_curvature()
+        course, _ = self._course_and_curvature
         beta = np.arctan(self.bicycle.l_r / self.bicycle.wheelbase * np.tan(self.steering))
         return course - beta
 
-    @property
+    @cached_property
     def acceleration(self) -> np.ndarray:
         """Acceleration along the velocity, the bicycle input a."""
         v = self.speed
@@ -204,25 +208,47 @@ class EgoLibrary:
         """Bicycle states [x, y, v, psi] ``(B, K, T, 4)``."""
         return np.stack([self.x, self.y, self.speed, self.heading], axis=-1)
 
+    def _view(self, index) -> EgoLibrary:
+        """The library restricted by ``index`` over (B, K, T); computed derived quantities
+        are sliced along (only those of the parent that exist already)."""
+        arrays = {name: getattr(self, name)[index] for name in _STATE_ARRAYS}
+        t_index = index[-1] if isinstance(index, tuple) else slice(None)
+        bk = index[:-1] if isinstance(index, tuple) else (index,)
+        view = EgoLibrary(times=self.times[t_index], valid=self.valid[bk],
+                          n_profiles=self.n_profiles, bicycle=self.bicycle, **arrays)
+        for name in _DERIVED:
+            if name in self.__dict__:
+                value = self.__dict__[name]
+                view.__dict__[name] = (tuple(a[index] for a in value) if isinstance(value, tuple)
+                                       else value[index])
+        return view
+
+    def precompute(self, *names: str) -> EgoLibrary:
+        """Compute the named derived quantities now (so that views made afterwards, e.g.
+        by :meth:`subsample`, slice them instead of recomputing); returns ``self``."""
+        for name in names:
+            if name not in _DERIVED:
+                raise ValueError(f"{name!r} is not a derived quantity; expected one of {_DERIVED}")
+            getattr(self, name)
+        return self
+
     def subsample(self, step: int) -> EgoLibrary:
         """The same library read every ``step``-th sample (e.g. fine grid -> control period)."""
-        sl = (Ellipsis, slice(None, None, step))
-        arrays = {name: getattr(self, name)[sl]
-                  for name in ("x", "y", "vx", "vy", "ax", "ay", "lc_elapsed", "lane")}
-        return EgoLibrary(times=self.times[::step], valid=self.valid,
-                          n_profiles=self.n_profiles, bicycle=self.bicycle, **arrays)
+        return self._view((slice(None), slice(None), slice(None, None, step)))
 
     def take(self, b: int, k: int) -> dict:
         """One trajectory as a dict of 1-D arrays (for plotting and refinement)."""
-        out = {
-            name: getattr(self, name)[b, k]
-            for name in ("x", "y", "vx", "vy", "ax", "ay", "lc_elapsed", "lane")
-        }
+        one = self._view((slice(b, b + 1), slice(k, k + 1), slice(None)))
+        out = {name: getattr(one, name)[0, 0] for name in _STATE_ARRAYS}
         out.update(
-            t=self.times, v=self.speed[b, k], psi=self.heading[b, k],
-            a=self.acceleration[b, k], delta=self.steering[b, k],
+            t=self.times, v=one.speed[0, 0], psi=one.heading[0, 0],
+            a=one.acceleration[0, 0], delta=one.steering[0, 0],
         )
         return out
+
+
+_STATE_ARRAYS = ("x", "y", "vx", "vy", "ax", "ay", "lc_elapsed", "lane")
+_DERIVED = ("speed", "_course_and_curvature", "steering", "heading", "acceleration")
 
 
 def sample_times(cfg: LibraryConfig, dt: float) -> np.ndarray:
@@ -268,74 +294,79 @@ def build_ego_library(ego_states, cfg: LibraryConfig, road: MergeRoad, dt: float
     c_lane, c_target = road.lane_center(lane0), road.lane_center(np.full(B, road.target_lane))
     full = np.full(B, 1.0)
 
-    def keep_mode(lane):
-        return np.full((B, T), KEEPING), np.broadcast_to(lane[:, None], (B, T)).astype(float)
-
     def change_mode(t_start, e_start, origin):
-        e = e_start[:, None] + (t_row - t_start)
+        """lc_elapsed and lane of lane changes started at ``t_start`` ``(S,)`` with
+        ``e_start`` ``(B,)`` elapsed: ``(B, S, T)`` each."""
+        e = e_start[:, None, None] + (t_row[:, None, :] - t_start[None, :, None])
         done = e >= cfg.T_lc - 1e-9
-        pre = t_row < t_start - 1e-9
+        pre = t_row[:, None, :] < t_start[None, :, None] - 1e-9
         el = np.where(done | pre, KEEPING, e)
-        ln = np.where(done & ~pre, float(road.target_lane), origin[:, None])
+        ln = np.where(done & ~pre, float(road.target_lane), origin[:, None, None])
         return el, ln
 
-    ys, vys, ays, els, lns, oks = [], [], [], [], [], []
+    def switch(first, then, t_switch):
+        """``first`` (B, T) before ``t_switch`` (S,), ``then`` (B, S, T) from it on."""
+        before = t_row[:, None, :] < t_switch[None, :, None] - 1e-9
+        return [np.where(before, a[:, None, :], b) for a, b in zip(first, then)], before
 
-    def add(y, vy, ay, el, ln, ok):
-        ys.append(y)
-        vys.append(vy)
-        ays.append(ay)
-        els.append(el)
-        lns.append(ln)
-        oks.append(ok)
+    def starts_at(seg, t_s):
+        """(y, vy, ay) of a segment at the sample times ``t_s`` -> (B, S, 3)."""
+        idx = np.rint(t_s / dt).astype(int)
+        return np.stack([a[:, idx] for a in seg], axis=-1)
+
+    steps = np.arange(N) * dT  # the step starts t = 0, dT, ..., (N-1) dT
+    rows = []  # per lateral slot: (y, vy, ay, lc_elapsed, lane) each (B, T), valid (B,)
+
+    def add(lat, el, ln, ok):
+        for j in range(el.shape[1]):
+            rows.append(([a[:, j] for a in lat] + [el[:, j], ln[:, j]], ok[:, j]))
 
     # Only the modes present in the batch are built (a single state needs one).
     keep_sets = change_sets = None
     if not changing.all():
         # (1) lane keeping in the merge lane (LK, LC@t, nudge) -- also serves "merged" slot 0.
         lk = _segment(y0, c_lane, full * cfg.T_abort, t_row)
-        add(*lk, *keep_mode(lane0), np.ones(B, bool))
-        for k in range(N):
-            t_s = k * dT
-            start = _state_at(lk, int(round(t_s / dt)))
-            lc = _segment(start, c_target, full * cfg.T_lc, t_row - t_s)
-            before = t_row < t_s - 1e-9
-            y, vy, ay = (np.where(before, a, b) for a, b in zip(lk, lc))
-            el, ln = change_mode(t_s, np.zeros(B), lane0)
-            add(y, vy, ay, el, ln, ~merged)
-        lc0 = _segment(y0, c_target, full * cfg.T_lc, t_row)
-        i_sw = int(round(dT / dt))
-        back = _segment(_state_at(lc0, i_sw), c_lane, full * cfg.T_abort, t_row - dT)
-        before = t_row < dT - 1e-9
-        y, vy, ay = (np.where(before, a, b) for a, b in zip(lc0, back))
-        el, ln = change_mode(0.0, np.zeros(B), lane0)
+        el = np.full((B, 1, T), KEEPING)
+        add([a[:, None] for a in lk], el, np.broadcast_to(lane0[:, None, None], (B, 1, T)),
+            np.ones((B, 1), bool))
+        # A lane change starting at each step t (from where lane keeping is at t).
+        lcs = _segment(starts_at(lk, steps), c_target[:, None] + 0 * steps,
+                       np.full((B, N), cfg.T_lc), t_row[:, None, :] - steps[None, :, None])
+        lat, _ = switch(lk, lcs, steps)
+        el, ln = change_mode(steps, np.zeros(B), lane0)
+        add(lat, el, ln, np.broadcast_to(~merged[:, None], (B, N)))
+        # Nudge: the lane change of t = 0 aborted after one step.
+        lc0 = [a[:, 0] for a in lcs]
+        one = np.array([dT])
+        back = _segment(starts_at(lc0, one), c_lane[:, None], np.full((B, 1), cfg.T_abort),
+                        t_row[:, None, :] - dT)
+        lat, before = switch(lc0, back, one)
+        el, ln = change_mode(np.zeros(1), np.zeros(B), lane0)
         el = np.where(before, el, KEEPING)
-        ln = np.where(before, ln, lane0[:, None])
-        add(y, vy, ay, el, ln, ~merged)
-        keep_sets = [np.stack(a, axis=1) for a in (ys, vys, ays, els, lns)]
-        keep_ok = np.stack(oks, axis=1)
+        ln = np.where(before, ln, lane0[:, None, None])
+        add(lat, el, ln, ~merged[:, None])
+        keep_sets = [np.stack(a, axis=1) for a in zip(*(r[0] for r in rows))]
+        keep_ok = np.stack([r[1] for r in rows], axis=1)
         keep_ok[merged, 1:] = False
 
     if changing.any():
         # (2) in the middle of a lane change: continue, abort at step t.
-        ys, vys, ays, els, lns, oks = [], [], [], [], [], []
-        remaining = np.maximum(cfg.T_lc - np.maximum(elapsed0, 0.0), 1e-6)
+        rows = []
+        e0 = np.maximum(elapsed0, 0.0)
+        remaining = np.maximum(cfg.T_lc - e0, 1e-6)
         cont = _segment(y0, c_target, remaining, t_row)
-        add(*cont, *change_mode(0.0, np.maximum(elapsed0, 0.0), lane0), np.ones(B, bool))
-        for k in range(N):
-            t_a = k * dT
-            start = _state_at(cont, int(round(t_a / dt)))
-            ab = _segment(start, c_lane, full * cfg.T_abort, t_row - t_a)
-            before = t_row < t_a - 1e-9
-            y, vy, ay = (np.where(before, a, b) for a, b in zip(cont, ab))
-            el, ln = change_mode(0.0, np.maximum(elapsed0, 0.0), lane0)
-            el = np.where(before, el, KEEPING)
-            ln = np.where(before, ln, lane0[:, None])
-            add(y, vy, ay, el, ln, t_a < remaining - 1e-9)
-        while len(ys) < L:
-            add(*cont, *change_mode(0.0, np.maximum(elapsed0, 0.0), lane0), np.zeros(B, bool))
-        change_sets = [np.stack(a, axis=1) for a in (ys, vys, ays, els, lns)]
-        change_ok = np.stack(oks, axis=1)
+        el, ln = change_mode(np.zeros(1), e0, lane0)
+        add([a[:, None] for a in cont], el, ln, np.ones((B, 1), bool))
+        aborts = _segment(starts_at(cont, steps), c_lane[:, None] + 0 * steps,
+                          np.full((B, N), cfg.T_abort), t_row[:, None, :] - steps[None, :, None])
+        lat, before = switch(cont, aborts, steps)
+        el = np.where(before, el, KEEPING)
+        ln = np.where(before, ln, lane0[:, None, None])
+        add(lat, el, ln, steps[None, :] < remaining[:, None] - 1e-9)
+        while len(rows) < L:  # unused slots: copies of "continue", invalid
+            rows.append((rows[0][0], np.zeros(B, bool)))
+        change_sets = [np.stack(a, axis=1) for a in zip(*(r[0] for r in rows))]
+        change_ok = np.stack([r[1] for r in rows], axis=1)
 
     if keep_sets is None:
         lat, lat_ok = change_sets, change_ok

@@ -353,3 +353,77 @@ def test_fine_safety_check_is_stricter_and_catches_tunnelling():
     assert np.all(fine.safety_probability <= coarse.safety_probability + 1e-12)
     assert np.all(~fine.feasible | coarse.feasible)
     assert (fine.safety_probability < coarse.safety_probability - 1e-12).any()
+
+
+# --------------------------------------------- predictions grouped by shared history
+class StateDependentPolicy(Policy):
+    """A deterministic policy whose answer depends on the whole pair state except the
+    ego's ax (as the game's and the networks' do): exercises the history grouping."""
+
+    name = "state-dependent"
+
+    def choose(self, pair_states, role):
+        ps = self._check(pair_states)
+        key = (ps[:, 0] * 0.37 + ps[:, 1] * 1.3 + ps[:, 2] * 0.11 + ps[:, 3] * 2.1
+               + ps[:, 6] * 0.7 + ps[:, 8] * 0.23 + ps[:, 10] * 0.51 + 3 * role_index_of(role))
+        return (np.floor(key * 7.0).astype(int) % 81 + 81) % 81
+
+
+def role_index_of(role):
+    return 0 if role in (0, "leader") else 1
+
+
+def brute_force_predictions(policy, ego_states, others):
+    """Reference for predict_interacting: every candidate, vehicle and role on its own."""
+    lib = CFG.library
+    Kc, m = ego_states.shape[0], others.shape[0]
+    out = np.zeros((m, 2, Kc, N + 1, 2))
+    for k in range(m):
+        for r in range(2):
+            for i in range(Kc):
+                x, y, v = others[k]
+                out[k, r, i, 0] = x, v
+                for tau in range(N):
+                    pair = np.concatenate([ego_states[i, tau], [x, y, v]])[None]
+                    a = policy.first_control(pair, r)[0]
+                    x, v = longitudinal_step(x, v, a, lib.dT, *lib.highway_v_limits)
+                    out[k, r, i, tau + 1] = float(x), float(v)
+    return out
+
+
+@pytest.mark.parametrize("ego", [
+    initial_ego_state(120.0, 0.0, 22.0),  # lane keeping: 162 candidates
+    np.array([200.0, 1.2, 24.0, 1.1, 0.0, 0.4, 1.0, 0.0]),  # mid lane change
+    initial_ego_state(50.0, W, 25.0, lane=1),  # merged: 27
+])
+def test_predict_interacting_matches_candidate_by_candidate_reference(ego):
+    policy = StateDependentPolicy(CFG, ROAD)
+    ctrl = SampledLFGC(CFG, ROAD, policy)
+    lib = build_ego_library(ego, CFG.library, ROAD)
+    states = lib.plan_states()[0][lib.valid[0]]
+    others = np.array([[ego[0] + 12.0, W, 26.0], [ego[0] - 9.0, W, 21.0],
+                       [ego[0] - 30.0, W + 0.2, 30.0]])
+    got = ctrl.predict_interacting(states, others)
+    np.testing.assert_array_equal(got, brute_force_predictions(policy, states, others))
+
+
+def test_history_classes_group_exactly_the_equal_histories():
+    from lfgc_opt.controller import _history_classes
+
+    lib = build_ego_library(initial_ego_state(0.0, 0.0, 25.0), CFG.library, ROAD)
+    states = lib.plan_states()[0]
+    classes = _history_classes(states, N, use_ax=False)
+    counts = [len(first) for first, _ in classes]
+    # Worked out by hand from the 6 lateral plans x 27 longitudinal profiles: at t = 0
+    # only "lane change started now" (lc_elapsed = 0) differs from keeping; up to t = 1
+    # keep (= change@2 = change@3), change@1, change@0 and the nudge (aborted at t = 1)
+    # differ, times 3 first commands; up to t = 2, 5 lateral x 9; up to t = 3, all 162.
+    assert counts == [2, 12, 45, K]
+    noax = states.copy()
+    noax[..., 4] = 0.0
+    for tau, (first, inverse) in enumerate(classes):
+        hist = noax[:, :tau + 1].reshape(K, -1)
+        np.testing.assert_array_equal(hist[first][inverse], hist)  # members are equal
+        assert len(np.unique(hist[first], axis=0)) == len(first)  # classes are distinct
+    # With the ego's ax counted, the first step already splits by the first command.
+    assert len(_history_classes(states, N, use_ax=True)[0][0]) == 2 * 3

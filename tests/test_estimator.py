@@ -294,3 +294,18 @@ def test_M_nan_and_mu_W_validation():
 def test_estimator_config_validation(kwargs, pattern):
     with pytest.raises(LFGCInputError, match=pattern):
         EstimatorConfig(**kwargs)
+
+
+def test_default_filters_share_the_configured_model_but_not_the_belief():
+    cfg = EstimatorConfig(sigma_x=3.0, sigma_v=0.5, prior_leader=0.3)
+    a, b = RoleEstimator(cfg), RoleEstimator(cfg)
+    explicit = RoleEstimator(cfg, W=np.diag([9.0, 0.25]), mu=[0.3, 0.7], M=np.eye(2))
+    np.testing.assert_array_equal(a.W, explicit.W)
+    np.testing.assert_allclose(a.mu, explicit.mu)
+    for est in (a, explicit):
+        est.predict(X_PRED)
+        est.update(LEADER_PRED)
+    np.testing.assert_allclose(a.mu, explicit.mu, rtol=1e-12)
+    np.testing.assert_allclose(b.mu, [0.3, 0.7])  # b's belief untouched by a's update
+    with pytest.raises(ValueError):
+        a.W[0, 0] = 1.0  # the shared matrices are read-only

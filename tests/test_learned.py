@@ -272,7 +272,7 @@ def _synthetic_expert(states, roles):
 
 
 def test_small_dagger_learns_a_known_answer(tmp_path):
-    m = train_policies(tmp_path, iterations=2, samples_per_iteration=1600, epochs=25, seed=1,
+    m = train_policies(tmp_path, iterations=2, samples_per_iteration=4800, epochs=25, seed=1,
                        cfg=CFG, road=LF_ROAD, eval_samples=400, hidden=(64, 64),
                        progress=False, expert=_synthetic_expert)
     assert [h["source"] for h in m["history"]] == ["scenario family", "learner rollouts"]
@@ -323,3 +323,17 @@ def test_paper_cases_with_learned_policy(case):
     res = run_episode(leader_follower_scenario(case), ctrl)
     assert res.outcome == "success"
     assert res.merge_slot == LF_CASES[case][1]
+
+
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_both_roles_in_one_pass_match_the_per_role_calls(states, backend):
+    pol = LearnedPolicy.from_package(CFG, LF_ROAD, backend=backend)
+    lead, follow = states[:150], states[150:300]
+    a_l, a_f = pol.first_controls(lead, follow)
+    np.testing.assert_array_equal(a_l, pol.first_control(lead, 0))
+    np.testing.assert_array_equal(a_f, pol.first_control(follow, 1))
+    # unequal row counts take the per-role path
+    a_l, a_f = pol.first_controls(lead[:7], follow)
+    np.testing.assert_array_equal(a_l, pol.first_control(lead[:7], 0))
+    with pytest.raises(LFGCInputError):
+        pol.first_controls(np.full((2, 11), np.nan), follow[:2])

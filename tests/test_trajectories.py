@@ -501,3 +501,23 @@ def test_library_config_derived_sizes():
 
 def test_ego_library_lane_index_convention():
     assert (LANE, LC_ELAPSED) == (7, 6)
+
+
+def test_derived_quantities_are_cached_and_sliced_consistently():
+    cfg = LibraryConfig()
+    ego = np.array([100.0, 0.6, 24.0, 0.8, 0.0, 0.3, 0.5, 0.0])
+    fresh = build_ego_library(ego, cfg, ROAD, dt=cfg.dt_fine)
+    lib = build_ego_library(ego, cfg, ROAD, dt=cfg.dt_fine).precompute("heading", "speed")
+    assert lib.heading is lib.heading  # computed once
+    sub = lib.subsample(cfg.substeps)
+    assert "heading" in sub.__dict__  # sliced from the parent, not recomputed
+    coarse = build_ego_library(ego, cfg, ROAD)
+    for name in ("heading", "speed", "steering", "acceleration"):  # times agree to 1 ulp
+        np.testing.assert_allclose(getattr(sub, name), getattr(coarse, name), atol=1e-9)
+    for k in (0, 30, 100):
+        a, b = lib.take(0, k), fresh.take(0, k)
+        assert a.keys() == b.keys()
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key])
+    with pytest.raises(ValueError, match="not a derived quantity"):
+        lib.precompute("bogus")
