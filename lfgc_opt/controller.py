@@ -6,9 +6,10 @@ At every control step:
 2. build the ego library Gamma^0 (162 trajectories, Sec. II-D);
 3. for every candidate, predict each interacting vehicle k under each role l in closed
    loop: the policy's first control re-applied at each predicted step (eqs. 21-22);
-   environment vehicles are predicted at constant speed;
+   environment vehicles are predicted at constant speed along their lane;
 4. score each candidate by the expected discounted reward summed over pairs (eq. 20-21):
-   max(m, 1) * own(i) - sum_k sum_l P_k(l) penalty(i, k, l) - sum_env penalty(i, env);
+   max(m, 1) * own(i) - sum_k sum_l P_k(l) penalty(i, k, l) - sum_env penalty(i, env)
+   (for environment vehicles the s-zone term only while in the ego's lane);
 5. keep the candidates meeting the chance constraint
    sum_k sum_l P_k(l) 1[pair (i, k, l) stays safe for tau = 1..N] >= m - epsilon (eq. 23),
    that stay on the road and clear of every environment vehicle, and take the best.
@@ -35,7 +36,7 @@ from .dynamics import longitudinal_step
 from .estimator import RoleEstimator
 from .game import EGO_DIM, PAIR_DIM
 from .policies import ExactGamePolicy, Policy
-from .reward import boxes_overlap, discount_weights, overlap_interval, own_step_reward
+from .reward import discount_weights, overlap_interval, own_step_reward
 from .road import MergeRoad
 from .trajectories import AX, LANE, LC_ELAPSED, EgoLibrary, build_ego_library
 from .validation import LFGCInputError, require_finite
@@ -388,7 +389,7 @@ class SampledLFGC:
         return np.einsum("kr,kri->i", beliefs, (~hit).astype(float)), pen
 
     def _environment_safety(self, obs, ex, ey, epsi, times, fine):
-        """Environment vehicles at constant speed and heading: (clear of every one on the
+        """Environment vehicles (:func:`predict_environment`): (clear of every one on the
         control samples and, with ``fine``, on the 0.1 s grid; discounted penalty)."""
         g, w = self.cfg.geometry, self.cfg.reward
         Kv = ex.shape[0]
@@ -398,22 +399,44 @@ class SampledLFGC:
         lam = discount_weights(w, self.cfg.library.N)
         c_env = _fill(obs.boxes("environment", g.c_margin), g.c_half)
         s_env = _fill(obs.boxes("environment", g.s_margin), g.s_half)
-        x0, y0, v0, psi0 = (env[:, i, None, None] for i in range(4))  # (e, 1, 1)
+        y_env = env[:, 1, None, None]  # (e, 1, 1): held (eq. 6)
 
         def overlaps(x, y, psi, t, half_self, half_env):
-            px = x0 + v0 * np.cos(psi0) * t
-            py = y0 + v0 * np.sin(psi0) * t
-            return boxes_overlap(x, y, psi, half_self, px, py, psi0,
-                                 (half_env[:, 0, None, None], half_env[:, 1, None, None]))
+            px = predict_environment(env, t)[0][:, None, :]  # (e, 1, T)
+            lo, hi = overlap_interval(y_env - y, psi, half_self,
+                                      (half_env[:, 0, None, None], half_env[:, 1, None, None]))
+            dx = px - x
+            return (dx > lo) & (dx < hi)
 
         c = overlaps(ex, ey, epsi, times, g.c_half, c_env)  # (e, Kv, N)
         s = overlaps(ex, ey, epsi, times, g.s_half, s_env)
+        # The comfort (s-zone) term counts against vehicles in the lane the ego is in at
+        # that sample; vehicles in other lanes constrain only through the hard collision
+        # test (a wide truck one lane over must not forbid the target lane).
+        lane = self.road.lane_of
+        s &= lane(ey)[None] == lane(env[:, 1])[:, None, None]
         pen = ((w.w_collision * c + w.w_szone * s) @ lam).sum(axis=0)
         clear = ~c.any(axis=(0, 2))
         if fine is not None:
             fx, fy, fpsi, ft = fine
             clear &= ~overlaps(fx, fy, fpsi, ft, g.c_half, c_env).any(axis=(0, 2))
         return clear, pen
+
+
+def predict_environment(env: np.ndarray, times) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Environment vehicles ``(e, 4)`` rows [x, y, v, psi] predicted at ``times`` ``(T,)``:
+    constant speed along their lane -- eq. (6) with zero acceleration, the highway
+    vehicles' model (psi = 0, lateral position held), moving at the observed
+    longitudinal velocity v cos(psi). Returns x, y, psi, each ``(e, T)``.
+
+    Extrapolating the observed heading instead turns heading noise in recorded traffic
+    (+-0.02 rad) into lateral drifts of ~0.3 m over a 4 s horizon (docs/us101.md).
+    """
+    env = np.reshape(env, (-1, 4))
+    t = np.asarray(times, dtype=float)
+    x = env[:, :1] + (env[:, 2] * np.cos(env[:, 3]))[:, None] * t
+    y = np.broadcast_to(env[:, 1:2], x.shape)
+    return x, y, np.zeros_like(x)
 
 
 def _fine_positions(x, v, dT: float, sub: int) -> np.ndarray:

@@ -71,7 +71,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .config import LFGCConfig
-from .controller import Diagnostics, Observation, Plan
+from .controller import Diagnostics, Observation, Plan, predict_environment
 from .dynamics import euler_step, longitudinal_step, slip_angle
 from .reward import boxes_overlap
 from .road import MergeRoad
@@ -685,9 +685,7 @@ class TrajectoryRefiner:
             ox[:2 * m] = fp[..., 0].reshape(2 * m, T)
             oy[:2 * m] = np.repeat(obs.interacting[:, 1], 2)[:, None]
         if len(env):
-            ox[2 * m:] = env[:, :1] + (env[:, 2] * np.cos(env[:, 3]))[:, None] * t
-            oy[2 * m:] = env[:, 1:2] + (env[:, 2] * np.sin(env[:, 3]))[:, None] * t
-            opsi[2 * m:] = env[:, 3:4]
+            ox[2 * m:], oy[2 * m:], opsi[2 * m:] = predict_environment(env, t)
         use = np.concatenate([included.ravel(), np.ones(len(env), bool)])
 
         # Path-row bounds from the reference.

@@ -427,3 +427,39 @@ def test_history_classes_group_exactly_the_equal_histories():
         assert len(np.unique(hist[first], axis=0)) == len(first)  # classes are distinct
     # With the ego's ax counted, the first step already splits by the first command.
     assert len(_history_classes(states, N, use_ax=True)[0][0]) == 2 * 3
+
+
+# ------------------------------------------------------------ environment vehicles
+def test_predict_environment_constant_speed_along_the_lane():
+    from lfgc_opt.controller import predict_environment
+
+    env = np.array([[10.0, 7.0, 20.0, 0.1], [0.0, 3.7, 30.0, 0.0]])
+    x, y, psi = predict_environment(env, [0.0, 1.0, 2.5])
+    np.testing.assert_allclose(x[0], 10.0 + 20.0 * np.cos(0.1) * np.array([0.0, 1.0, 2.5]))
+    np.testing.assert_allclose(x[1], [0.0, 30.0, 75.0])
+    np.testing.assert_array_equal(y, [[7.0] * 3, [3.7] * 3])  # heading noise does not drift
+    np.testing.assert_array_equal(psi, 0.0)
+
+
+def test_wide_truck_one_lane_over_does_not_penalise_the_target_lane():
+    """A 2.6 m wide truck 0.5 m off its lane centre towards the target lane (US-101
+    9:434): its s-zone reaches the target-lane centre but the comfort term counts only in
+    the ego's own lane; a same-lane vehicle at the same spacing is penalised."""
+    ego = initial_ego_state(100.0, W, 15.0, lane=1)  # merged: lane keeping in lane 1
+    truck = np.array([[100.0, 2 * W - 0.85, 15.0, 0.0]])  # lane 2, dy = 2.85 m
+    size = np.array([[9.8, 2.6]])
+    g = CFG.geometry
+    # c-zones clear laterally (1.25 + 1.55 = 2.8 < 2.85), s-zones overlap (1.35 + 1.65 = 3.0)
+    assert g.c_half[1] + 0.5 * (2.6 + g.c_margin[1]) < 2.85 < g.s_half[1] + 0.5 * (
+        2.6 + g.s_margin[1])
+    alone = fixed_controller().step(Observation(0.0, ego)).diagnostics
+    over = fixed_controller().step(
+        Observation(0.0, ego, environment=truck, environment_size=size)).diagnostics
+    np.testing.assert_array_equal(over.objective, alone.objective)
+    np.testing.assert_array_equal(over.feasible, alone.feasible)
+    same_lane = truck.copy()
+    same_lane[0, :2] = 112.0, W  # 12 m ahead in the ego's lane: s-zones overlap, c clear
+    ahead = fixed_controller().step(
+        Observation(0.0, ego, environment=same_lane, environment_size=size)).diagnostics
+    valid = np.isfinite(alone.objective)
+    assert np.all(ahead.objective[valid] < alone.objective[valid])

@@ -354,13 +354,14 @@ def test_real_merge_end_to_end_with_truncated_file(tmp_path):
 
 @pytest.mark.slow
 def test_all_recorded_merges(tmp_path):
-    """The full validation (minutes with the exact game): no collision, no error."""
+    """The full validation (learned predictor): every recorded merge succeeds (#6's
+    target; 9:434 beside a 2.6 m wide truck one lane over was the hard one)."""
     _real_data_or_skip()
     summary = run_replay_experiment(DATA_DIR, tmp_path, ("sampled",), "auto", echo=None,
                                     plots=False)
     assert summary["n_merges"] == 12 and not summary["load_errors"]
     outcomes = [r["outcome"] for r in summary["merges"]]
-    assert "collision" not in outcomes and "error" not in outcomes, summary["failures"]
+    assert outcomes == ["success"] * 12, summary["failures"]
 
 
 def test_config_is_unchanged_by_setup(cfg):
