@@ -437,11 +437,18 @@ class _OpenBLASThreads:
 
 class _NumpyMLP:
     """Float32 forward pass of the exported weights (ReLU hidden layers), with BLAS
-    limited to the calling thread."""
+    limited to the calling thread. :meth:`stacked` evaluates several networks of the same
+    shape together (weights ``(R, in, out)``, inputs ``(R, n, in)``): one batched product
+    per layer, as the controller does for the leader and the follower."""
 
     def __init__(self, weights, biases):
         self.W = [np.ascontiguousarray(w, dtype=np.float32) for w in weights]
         self.b = [np.ascontiguousarray(b, dtype=np.float32) for b in biases]
+
+    @classmethod
+    def stacked(cls, nets) -> _NumpyMLP:
+        return cls([np.stack(ws) for ws in zip(*(n.W for n in nets))],
+                   [np.stack(bs)[:, None, :] for bs in zip(*(n.b for n in nets))])
 
     def argmax(self, x: np.ndarray) -> np.ndarray:
         prev = _OpenBLASThreads.enter()
@@ -449,11 +456,11 @@ class _NumpyMLP:
             h = x
             last = len(self.W) - 1
             for i, (w, b) in enumerate(zip(self.W, self.b)):
-                h = h @ w
+                h = np.matmul(h, w)
                 h += b
                 if i < last:
                     np.maximum(h, 0.0, out=h)
-            return h.argmax(axis=1)
+            return h.argmax(axis=-1)
         finally:
             _OpenBLASThreads.leave(prev)
 
@@ -467,14 +474,21 @@ class _NumpyMLP:
 
 
 class _TorchMLP:
-    """The same weights as a torch module, run in ``no_grad`` with one thread."""
+    """The same weights as a torch module, run in ``no_grad`` with one thread (and
+    :meth:`stacked` as for :class:`_NumpyMLP`)."""
 
     def __init__(self, weights, biases):
         import torch
 
         self.torch = torch
-        self.W = [torch.from_numpy(np.ascontiguousarray(w, np.float32)) for w in weights]
-        self.b = [torch.from_numpy(np.ascontiguousarray(b, np.float32)) for b in biases]
+        self.W = [torch.as_tensor(np.ascontiguousarray(w, np.float32)) for w in weights]
+        self.b = [torch.as_tensor(np.ascontiguousarray(b, np.float32)) for b in biases]
+
+    @classmethod
+    def stacked(cls, nets) -> _TorchMLP:
+        return cls([np.stack([w.numpy() for w in ws]) for ws in zip(*(n.W for n in nets))],
+                   [np.stack([b.numpy() for b in bs])[:, None, :]
+                    for bs in zip(*(n.b for n in nets))])
 
     def argmax(self, x: np.ndarray) -> np.ndarray:
         torch = self.torch
@@ -482,61 +496,13 @@ class _TorchMLP:
             torch.set_num_threads(1)
         with torch.no_grad():
             h = torch.from_numpy(x)
+            matmul_add = torch.addmm if h.dim() == 2 else torch.baddbmm
             last = len(self.W) - 1
             for i, (w, b) in enumerate(zip(self.W, self.b)):
-                h = torch.addmm(b, h, w)
+                h = matmul_add(b, h, w)
                 if i < last:
                     h.relu_()
-            return h.argmax(dim=1).numpy()
-
-
-class _NumpyRoleStack:
-    """The leader and follower networks evaluated together: weights stacked ``(2, in,
-    out)``, one batched product per layer for both roles (same rows count per role)."""
-
-    def __init__(self, nets):
-        self.W = [np.ascontiguousarray(np.stack(ws)) for ws in zip(*(n.W for n in nets))]
-        self.b = [np.ascontiguousarray(np.stack(bs)[:, None, :])
-                  for bs in zip(*(n.b for n in nets))]
-
-    def argmax(self, x: np.ndarray) -> np.ndarray:
-        """``x``: ``(2, n, features)`` float32 -> ``(2, n)`` class indices."""
-        prev = _OpenBLASThreads.enter()
-        try:
-            h = x
-            last = len(self.W) - 1
-            for i, (w, b) in enumerate(zip(self.W, self.b)):
-                h = np.matmul(h, w)
-                h += b
-                if i < last:
-                    np.maximum(h, 0.0, out=h)
-            return h.argmax(axis=2)
-        finally:
-            _OpenBLASThreads.leave(prev)
-
-
-class _TorchRoleStack:
-    """Torch counterpart of :class:`_NumpyRoleStack` (``baddbmm``, one thread)."""
-
-    def __init__(self, nets):
-        import torch
-
-        self.torch = torch
-        self.W = [torch.stack(ws).contiguous() for ws in zip(*(n.W for n in nets))]
-        self.b = [torch.stack(bs)[:, None, :].contiguous() for bs in zip(*(n.b for n in nets))]
-
-    def argmax(self, x: np.ndarray) -> np.ndarray:
-        torch = self.torch
-        if torch.get_num_threads() != 1:
-            torch.set_num_threads(1)
-        with torch.no_grad():
-            h = torch.from_numpy(x)
-            last = len(self.W) - 1
-            for i, (w, b) in enumerate(zip(self.W, self.b)):
-                h = torch.baddbmm(b, h, w)
-                if i < last:
-                    h.relu_()
-            return h.argmax(dim=2).numpy()
+            return h.argmax(dim=-1).numpy()
 
 
 def fold_normalisation(weights, biases, mean, std):
@@ -682,8 +648,7 @@ class LearnedPolicy(Policy):
         cls = _NumpyMLP if backend == "numpy" else _TorchMLP
         self._nets = [cls(*flush_tiny(models[r]["_weights"], models[r]["_biases"]))
                       for r in ROLES]
-        stack = _NumpyRoleStack if backend == "numpy" else _TorchRoleStack
-        self._both = stack(self._nets)  # leader (0) and follower (1) in one pass
+        self._both = cls.stacked(self._nets)  # leader (0) and follower (1) in one pass
         self.paths = {r: models[r].get("_path") for r in ROLES}
         self._first = np.ascontiguousarray(self.profiles[:, 0])
         rng = np.random.default_rng(12345)
