@@ -399,6 +399,19 @@ class SampledLFGC:
         lam = discount_weights(w, self.cfg.library.N)
         c_env = _fill(obs.boxes("environment", g.c_margin), g.c_half)
         s_env = _fill(obs.boxes("environment", g.s_margin), g.s_half)
+        # Exact culling: a vehicle whose boxes cannot reach any candidate's boxes at any
+        # time of the horizon changes nothing (recorded traffic has dozens of them).
+        px, py = (ex, ey) if fine is None else fine[:2]
+        t_end = (times if fine is None else fine[3])[-1]
+        x_env = predict_environment(env, [0.0, t_end])[0]  # (e, 2), monotone in time
+        r_ego = np.hypot(*np.maximum(g.c_half, g.s_half))  # any heading
+        hx, hy = np.maximum(c_env, s_env).T
+        near = ((x_env.max(axis=1) + hx + r_ego > px.min())
+                & (x_env.min(axis=1) - hx - r_ego < px.max())
+                & (env[:, 1] + hy + r_ego > py.min()) & (env[:, 1] - hy - r_ego < py.max()))
+        if not near.any():
+            return np.ones(Kv, bool), np.zeros(Kv)
+        env, c_env, s_env = env[near], c_env[near], s_env[near]
         y_env = env[:, 1, None, None]  # (e, 1, 1): held (eq. 6)
 
         def overlaps(x, y, psi, t, half_self, half_env):

@@ -463,3 +463,47 @@ def test_wide_truck_one_lane_over_does_not_penalise_the_target_lane():
         Observation(0.0, ego, environment=same_lane, environment_size=size)).diagnostics
     valid = np.isfinite(alone.objective)
     assert np.all(ahead.objective[valid] < alone.objective[valid])
+
+
+def test_environment_check_matches_a_box_by_box_reference():
+    """The environment test (with its culling of far vehicles) against oriented-box SAT
+    on every candidate, vehicle and fine sample; vehicles far behind but fast, far ahead,
+    two lanes over, alongside, and wide."""
+    from lfgc_opt.controller import predict_environment
+
+    ctrl = fixed_controller()
+    ego = np.array([200.0, 1.2, 24.0, 1.1, 0.0, 0.4, 1.0, 0.0])  # mid lane change
+    lib = build_ego_library(ego, CFG.library, ROAD, dt=CFG.library.dt_fine)
+    valid = lib.valid[0]
+    fx, fy, fpsi = (a[0, valid, 1:] for a in (lib.x, lib.y, lib.heading))
+    sub = CFG.library.substeps
+    ex, ey, epsi = fx[:, sub - 1::sub], fy[:, sub - 1::sub], fpsi[:, sub - 1::sub]
+    env = np.array([[60.0, W, 60.0, 0.0],     # 140 m behind at 60 m/s: reaches the ego
+                    [330.0, W, 10.0, 0.0],    # far ahead, slow: reached by the ego? no
+                    [205.0, 2 * W, 24.0, 0.01],  # two lanes over
+                    [215.0, W, 20.0, -0.02],  # ahead in the target lane
+                    [178.0, W + 0.3, 27.0, 0.0],  # behind in the target lane, closing
+                    [600.0, 0.0, 25.0, 0.0]])  # far away
+    sizes = np.array([[4.5, 1.8], [5.0, 2.0], [16.0, 2.6], [4.0, 1.7], [9.8, 2.6], [5.0, 2.0]])
+    obs = Observation(0.0, ego, environment=env, environment_size=sizes)
+    clear, pen = ctrl._environment_safety(obs, ex, ey, epsi, lib.times[sub::sub],
+                                          (fx, fy, fpsi, lib.times[1:]))
+    g, w = CFG.geometry, CFG.reward
+    c_env = 0.5 * (sizes + np.asarray(g.c_margin))
+    s_env = 0.5 * (sizes + np.asarray(g.s_margin))
+    lam = discount_weights(w, N)
+    ref_clear = np.ones(len(ex), bool)
+    ref_pen = np.zeros(len(ex))
+    for j in range(len(env)):
+        for t_, xs, ys, ps, coarse in ((lib.times[1:], fx, fy, fpsi, False),
+                                       (lib.times[sub::sub], ex, ey, epsi, True)):
+            px, py, ppsi = (a[0] for a in predict_environment(env[j:j + 1], t_))
+            c = boxes_overlap(xs, ys, ps, g.c_half, px, py, ppsi, tuple(c_env[j]))
+            ref_clear &= ~c.any(axis=1)
+            if coarse:
+                s = boxes_overlap(xs, ys, ps, g.s_half, px, py, ppsi, tuple(s_env[j]))
+                s &= ROAD.lane_of(ys) == ROAD.lane_of(env[j, 1])
+                ref_pen += (w.w_collision * c + w.w_szone * s) @ lam
+    np.testing.assert_array_equal(clear, ref_clear)
+    np.testing.assert_allclose(pen, ref_pen, atol=1e-9)
+    assert (~clear).any() and clear.any() and (pen > 0).any()  # the case is not trivial
