@@ -38,7 +38,7 @@ from .game import EGO_DIM, PAIR_DIM
 from .policies import ExactGamePolicy, Policy
 from .reward import discount_weights, overlap_interval, own_step_reward
 from .road import MergeRoad
-from .trajectories import AX, LANE, LC_ELAPSED, EgoLibrary, build_ego_library
+from .trajectories import AX, LANE, LC_ELAPSED, STATE_FIELDS, EgoLibrary, build_ego_library
 from .validation import LFGCInputError, require_finite
 
 
@@ -311,9 +311,7 @@ class SampledLFGC:
             plan_states = fine_one.plan_states()[0, chosen // n_prof]
         else:
             traj = fine.take(0, chosen)
-            plan_states = np.stack([traj[name] for name in
-                                    ("x", "y", "vx", "vy", "ax", "ay", "lc_elapsed", "lane")],
-                                   axis=-1)
+            plan_states = np.stack([traj[name] for name in STATE_FIELDS], axis=-1)
         names = lateral_plan_names(obs.ego, cfg, road)
         diag = Diagnostics(
             time=obs.time,
@@ -401,14 +399,15 @@ class SampledLFGC:
         s_env = _fill(obs.boxes("environment", g.s_margin), g.s_half)
         # Exact culling: a vehicle whose boxes cannot reach any candidate's boxes at any
         # time of the horizon changes nothing (recorded traffic has dozens of them).
-        px, py = (ex, ey) if fine is None else fine[:2]
+        ego_x, ego_y = (ex, ey) if fine is None else fine[:2]
         t_end = (times if fine is None else fine[3])[-1]
         x_env = predict_environment(env, [0.0, t_end])[0]  # (e, 2), monotone in time
         r_ego = np.hypot(*np.maximum(g.c_half, g.s_half))  # any heading
         hx, hy = np.maximum(c_env, s_env).T
-        near = ((x_env.max(axis=1) + hx + r_ego > px.min())
-                & (x_env.min(axis=1) - hx - r_ego < px.max())
-                & (env[:, 1] + hy + r_ego > py.min()) & (env[:, 1] - hy - r_ego < py.max()))
+        near = ((x_env.max(axis=1) + hx + r_ego > ego_x.min())
+                & (x_env.min(axis=1) - hx - r_ego < ego_x.max())
+                & (env[:, 1] + hy + r_ego > ego_y.min())
+                & (env[:, 1] - hy - r_ego < ego_y.max()))
         if not near.any():
             return np.ones(Kv, bool), np.zeros(Kv)
         env, c_env, s_env = env[near], c_env[near], s_env[near]

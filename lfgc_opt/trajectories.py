@@ -211,7 +211,7 @@ class EgoLibrary:
     def _view(self, index) -> EgoLibrary:
         """The library restricted by ``index`` over (B, K, T); computed derived quantities
         are sliced along (only those of the parent that exist already)."""
-        arrays = {name: getattr(self, name)[index] for name in _STATE_ARRAYS}
+        arrays = {name: getattr(self, name)[index] for name in STATE_FIELDS}
         t_index = index[-1] if isinstance(index, tuple) else slice(None)
         bk = index[:-1] if isinstance(index, tuple) else (index,)
         view = EgoLibrary(times=self.times[t_index], valid=self.valid[bk],
@@ -239,7 +239,7 @@ class EgoLibrary:
     def take(self, b: int, k: int) -> dict:
         """One trajectory as a dict of 1-D arrays (for plotting and refinement)."""
         one = self._view((slice(b, b + 1), slice(k, k + 1), slice(None)))
-        out = {name: getattr(one, name)[0, 0] for name in _STATE_ARRAYS}
+        out = {name: getattr(one, name)[0, 0] for name in STATE_FIELDS}
         out.update(
             t=self.times, v=one.speed[0, 0], psi=one.heading[0, 0],
             a=one.acceleration[0, 0], delta=one.steering[0, 0],
@@ -247,7 +247,8 @@ class EgoLibrary:
         return out
 
 
-_STATE_ARRAYS = ("x", "y", "vx", "vy", "ax", "ay", "lc_elapsed", "lane")
+#: The planning-state arrays of an :class:`EgoLibrary`, in planning-state order.
+STATE_FIELDS = ("x", "y", "vx", "vy", "ax", "ay", "lc_elapsed", "lane")
 _DERIVED = ("speed", "_course_and_curvature", "steering", "heading", "acceleration")
 
 
