@@ -335,5 +335,5 @@ def test_both_roles_in_one_pass_match_the_per_role_calls(states, backend):
     # unequal row counts take the per-role path
     a_l, a_f = pol.first_controls(lead[:7], follow)
     np.testing.assert_array_equal(a_l, pol.first_control(lead[:7], 0))
-    with pytest.raises(LFGCInputError):
+    with pytest.raises(LFGCInputError, match="pair state must be finite"):
         pol.first_controls(np.full((2, 11), np.nan), follow[:2])
