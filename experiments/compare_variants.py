@@ -204,6 +204,8 @@ def plot_case(name, traces, out_dir: Path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from lfgc_opt.plotting import save_figure
+
     fig, axes = plt.subplots(3, 1, figsize=(9, 9))
     styles = {"sampled": ("k", "-"), "refined-ipopt": ("tab:blue", "--"),
               "refined-sqp": ("tab:orange", ":")}
@@ -227,11 +229,7 @@ def plot_case(name, traces, out_dir: Path):
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-    fig.tight_layout()
-    path = out_dir / f"compare_{name}.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, out_dir / f"compare_{name}.png", dpi=110)
 
 
 def main(argv=None) -> int:

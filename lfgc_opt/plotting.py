@@ -130,9 +130,14 @@ def plot_episode(result, road: MergeRoad, path, title: str | None = None) -> Pat
     plot_time_history(result, road, fig.add_subplot(gs[2]), every=2.0)
     fig.suptitle(title or f"{result.scenario}: {result.outcome}, slot {result.merge_slot}",
                  fontsize=10)
+    return save_figure(fig, path, dpi=120)
+
+
+def save_figure(fig, path, dpi: int = 110) -> Path:
+    """Lay out ``fig``, write it to ``path`` (folders created) and close it."""
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
     return path

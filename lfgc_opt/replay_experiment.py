@@ -678,7 +678,7 @@ def plot_replay(result: EpisodeResult, setup: ReplaySetup, path, row: dict | Non
     import matplotlib.pyplot as plt
     from matplotlib.patches import Polygon
 
-    from .plotting import plot_beliefs
+    from .plotting import plot_beliefs, save_figure
 
     road = setup.scenario.road
     g = setup.cfg.geometry
@@ -781,12 +781,7 @@ def plot_replay(result: EpisodeResult, setup: ReplaySetup, path, row: dict | Non
     if setup.ego_lc_elapsed is not None:
         ttl += f"; starts mid-lane-change ({setup.ego_lc_elapsed:.2f} s in)"
     fig.suptitle(ttl, fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)
 
 
 def _mark_times(ax, row, setup):
