@@ -52,6 +52,9 @@ class Observation:
     ``environment_size``: optional ``(m, 2)`` / ``(e, 2)`` [length, width] footprints
     (default: the configured footprint); the controller's boxes around each vehicle are
     its footprint plus the configured margins (a truck gets a truck-sized box).
+    ``interacting_heading``: optional ``(m,)`` course angle [rad] of each interacting
+    vehicle relative to the road's x axis (its lateral velocity is v sin(psi)); default 0,
+    i.e. moving along its lane.
     """
 
     time: float
@@ -61,6 +64,7 @@ class Observation:
     environment: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
     interacting_size: np.ndarray | None = None
     environment_size: np.ndarray | None = None
+    interacting_heading: np.ndarray | None = None
 
     def __post_init__(self):
         ego = require_finite("Observation.ego", self.ego)
@@ -87,6 +91,17 @@ class Observation:
                     f"got {size.tolist()}"
                 )
             object.__setattr__(self, name, size)
+        heading = self.interacting_heading
+        if heading is None:
+            heading = np.zeros(len(inter))
+        heading = require_finite("Observation.interacting_heading",
+                                 np.asarray(heading, dtype=float))
+        if heading.shape != (len(inter),):
+            raise LFGCInputError(
+                f"Observation.interacting_heading must hold {len(inter)} angles (one per "
+                f"interacting vehicle), got shape {heading.shape}"
+            )
+        object.__setattr__(self, "interacting_heading", heading)
 
     def boxes(self, which: str, margin) -> np.ndarray:
         """Half sizes ``(n, 2)`` of footprint + ``margin`` for 'interacting'/'environment';

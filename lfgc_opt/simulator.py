@@ -275,6 +275,7 @@ def run_episode(scenario: Scenario, controller=None, cfg: LFGCConfig | None = No
                 ego=world.ego_state.copy(),
                 interacting=world.states[inter].copy(),
                 interacting_ids=tuple(world.ids[i] for i in inter),
+                interacting_heading=world.psi[inter].copy(),
                 environment=np.column_stack([world.states[env], world.psi[env]])
                 if env else np.zeros((0, 4)),
                 interacting_size=np.column_stack([world.lengths[inter], world.widths[inter]]),
