@@ -12,10 +12,23 @@ from dataclasses import dataclass, field
 from .dynamics import BicycleParams
 from .validation import (
     LFGCInputError,
+    check_memory,
+    fmt,
+    require_bool,
     require_in_range,
+    require_int,
     require_nonnegative,
+    require_pair,
     require_positive,
+    require_sorted_unique,
 )
+
+#: Largest memory [bytes] a configuration may need per control step (see
+#: :meth:`LibraryConfig.memory_estimate`); larger ones are refused up front instead of
+#: running out of memory in the middle of a run.
+MEMORY_LIMIT = 4e9
+#: Pair states per chunk of the exact game (:func:`lfgc_opt.game.solve_pair_games`).
+_GAME_CHUNK = 64
 
 
 @dataclass(frozen=True)
@@ -40,8 +53,7 @@ class VehicleGeometry:
         require_positive("VehicleGeometry.length", self.length)
         require_positive("VehicleGeometry.width", self.width)
         for name, m in (("c_margin", self.c_margin), ("s_margin", self.s_margin)):
-            if len(m) != 2:
-                raise LFGCInputError(f"VehicleGeometry.{name} must be (long, lat), got {m!r}")
+            require_pair(f"VehicleGeometry.{name}", m, "(long, lat)")
             require_nonnegative(f"VehicleGeometry.{name}[0]", m[0])
             require_nonnegative(f"VehicleGeometry.{name}[1]", m[1])
 
@@ -97,26 +109,39 @@ class LibraryConfig:
         require_positive("LibraryConfig.T_abort", self.T_abort)
         require_positive("LibraryConfig.dt_fine", self.dt_fine)
         require_in_range("LibraryConfig.psi_max", self.psi_max, 1e-3, 1.5)
-        if not isinstance(self.N, int) or self.N < 1:
+        if not isinstance(self.bicycle, BicycleParams):
+            raise LFGCInputError(f"LibraryConfig.bicycle must be a BicycleParams, got "
+                                 f"{fmt(self.bicycle)}")
+        if isinstance(self.N, bool) or not isinstance(self.N, int) or self.N < 1:
             raise LFGCInputError(f"LibraryConfig.N must be a positive integer, got {self.N!r}")
         if self.N * self.dT < self.T_lc - 1e-9:
             raise LFGCInputError(
                 f"horizon too short for the lane change: N*dT = {self.N}*{self.dT} = "
                 f"{self.N * self.dT:g} s < T_lc = {self.T_lc:g} s (the paper needs N dT >= T_lc)"
             )
+        require_int("LibraryConfig.ego_free_steps", self.ego_free_steps)
         if not 1 <= self.ego_free_steps <= self.N:
             raise LFGCInputError(
                 f"LibraryConfig.ego_free_steps must lie in [1, N={self.N}], "
                 f"got {self.ego_free_steps!r}"
             )
+        if isinstance(self.accel_levels, (str, bytes)) or not isinstance(
+                self.accel_levels, (tuple, list)):
+            raise LFGCInputError(f"LibraryConfig.accel_levels must be a tuple of accelerations "
+                                 f"[m/s^2], got {fmt(self.accel_levels)}")
         if len(self.accel_levels) < 1:
-            raise LFGCInputError("LibraryConfig.accel_levels must hold at least one level")
+            raise LFGCInputError("LibraryConfig.accel_levels must hold at least one level, "
+                                 f"got {fmt(self.accel_levels)}")
         for i, a in enumerate(self.accel_levels):
             require_in_range(f"LibraryConfig.accel_levels[{i}]", a, -20.0, 20.0)
-        for name, (lo, hi) in (
+        # Sorted and distinct: the levels index the profiles (duplicates would double
+        # candidates and tie-breaks read "slow down / keep / speed up" in that order).
+        require_sorted_unique("LibraryConfig.accel_levels", self.accel_levels)
+        for name, pair in (
             ("ego_v_limits", self.ego_v_limits),
             ("highway_v_limits", self.highway_v_limits),
         ):
+            lo, hi = require_pair(f"LibraryConfig.{name}", pair)
             require_nonnegative(f"LibraryConfig.{name}[0]", lo)
             if not hi > lo:
                 raise LFGCInputError(f"LibraryConfig.{name} must have max > min, got {(lo, hi)}")
@@ -125,6 +150,22 @@ class LibraryConfig:
             raise LFGCInputError(
                 f"LibraryConfig.dT = {self.dT} must be a whole multiple of dt_fine = {self.dt_fine}"
             )
+        check_memory(f"LibraryConfig(N={self.N}, dT={self.dT:g}, dt_fine={self.dt_fine:g}, "
+                     f"{len(self.accel_levels)} accel_levels, ego_free_steps="
+                     f"{self.ego_free_steps})", self.memory_estimate(), MEMORY_LIMIT)
+
+    def memory_estimate(self) -> float:
+        """Bytes of the largest working arrays of one control step, a lower bound: the
+        fine ego library (K_ego x (N dT / dt_fine + 1) samples x 16 float64 fields) and a
+        chunk of the exact game (64 pair states x K_ego x K_highway x N float64, times 4
+        for its temporaries). 0.1 GB with the defaults; ``N = 20`` needs 3^20 highway
+        trajectories and ``dt_fine = 1e-5`` 400001 samples per trajectory."""
+        n_levels = len(self.accel_levels)
+        k_ego = (self.N + 2) * float(n_levels) ** self.ego_free_steps
+        k_hw = float(n_levels) ** self.N
+        fine = k_ego * (self.N * self.dT / self.dt_fine + 1) * 16 * 8
+        game = 4 * _GAME_CHUNK * k_ego * k_hw * self.N * 8
+        return max(fine, game)
 
     @property
     def substeps(self) -> int:
@@ -234,6 +275,7 @@ class ControllerConfig:
 
     def __post_init__(self):
         require_in_range("ControllerConfig.epsilon", self.epsilon, 0.0, 1.0)
+        require_bool("ControllerConfig.fine_safety_check", self.fine_safety_check)
 
 
 @dataclass(frozen=True)
@@ -245,3 +287,12 @@ class LFGCConfig:
     geometry: VehicleGeometry = field(default_factory=VehicleGeometry)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
+
+    def __post_init__(self):
+        for name, kind in (("library", LibraryConfig), ("reward", RewardConfig),
+                           ("geometry", VehicleGeometry), ("estimator", EstimatorConfig),
+                           ("controller", ControllerConfig)):
+            value = getattr(self, name)
+            if not isinstance(value, kind):
+                raise LFGCInputError(f"LFGCConfig.{name} must be a {kind.__name__}, got "
+                                     f"{fmt(value)}")

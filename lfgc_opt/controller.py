@@ -39,7 +39,12 @@ from .policies import ExactGamePolicy, Policy
 from .reward import discount_weights, overlap_interval, own_step_reward
 from .road import MergeRoad
 from .trajectories import AX, LANE, LC_ELAPSED, STATE_FIELDS, EgoLibrary, build_ego_library
-from .validation import LFGCInputError, require_finite
+from .validation import LFGCInputError, fmt, require_array, require_finite
+
+#: Tolerance [m/s] of the speed plausibility checks of :meth:`Observation.check_plausible`.
+SPEED_TOLERANCE = 1.0
+#: Other vehicles' speeds up to this factor x the highway speed limit are plausible.
+OTHER_SPEED_FACTOR = 1.5
 
 
 @dataclass(frozen=True)
@@ -67,16 +72,43 @@ class Observation:
     interacting_heading: np.ndarray | None = None
 
     def __post_init__(self):
+        """Structural checks (types, shapes, finiteness, ids): every error names the field
+        and the value. Arrays are never reshaped: a (3, m) ``interacting`` or a flat one is
+        refused, not read column-wise. Plausibility against the configuration (speeds,
+        lanes, road edges, directions) is :meth:`check_plausible`, run by the controller."""
+        t = self.time
+        if isinstance(t, (bool, np.bool_)) or not isinstance(t, (int, float, np.integer,
+                                                                 np.floating)) \
+                or not np.isfinite(t):
+            raise LFGCInputError(f"Observation.time must be a finite number [s], got {fmt(t)}")
+        object.__setattr__(self, "time", float(t))
         ego = require_finite("Observation.ego", self.ego)
         if ego.shape != (EGO_DIM,):
             raise LFGCInputError(f"Observation.ego must have {EGO_DIM} entries, got {ego.shape}")
-        inter = require_finite("Observation.interacting", np.reshape(self.interacting, (-1, 3)))
-        env = require_finite("Observation.environment", np.reshape(self.environment, (-1, 4)))
-        if len(self.interacting_ids) != len(inter):
+        inter = require_array("Observation.interacting", self.interacting, (None, 3),
+                              " (rows [x, y, v])")
+        env = require_array("Observation.environment", self.environment, (None, 4),
+                            " (rows [x, y, v, psi])")
+        ids = self.interacting_ids
+        if isinstance(ids, (str, bytes)) or not isinstance(ids, (tuple, list)):
+            raise LFGCInputError(f"Observation.interacting_ids must be a tuple of vehicle ids, "
+                                 f"got {fmt(ids)}")
+        ids = tuple(ids)
+        if len(ids) != len(inter):
             raise LFGCInputError(
                 f"Observation has {len(inter)} interacting vehicles but "
-                f"{len(self.interacting_ids)} ids"
+                f"{len(ids)} ids {fmt(ids)}"
             )
+        for vid in ids:
+            if isinstance(vid, (bool, np.bool_)) or not isinstance(vid, (int, np.integer, str)):
+                raise LFGCInputError(f"Observation.interacting_ids must hold int or str ids, "
+                                     f"got {fmt(vid)} in {fmt(ids)}")
+        if len(set(ids)) != len(ids):
+            dup = sorted({str(v) for v in ids if ids.count(v) > 1})
+            raise LFGCInputError(f"Observation.interacting_ids must be distinct (each vehicle "
+                                 f"has its own role estimate), got {fmt(ids)}: duplicate "
+                                 f"{', '.join(dup)}")
+        object.__setattr__(self, "interacting_ids", ids)
         object.__setattr__(self, "ego", ego)
         object.__setattr__(self, "interacting", inter)
         object.__setattr__(self, "environment", env)
@@ -84,7 +116,8 @@ class Observation:
             size = getattr(self, name)
             if size is None:
                 continue
-            size = require_finite(f"Observation.{name}", np.reshape(size, (-1, 2)))
+            size = require_array(f"Observation.{name}", size, (None, 2),
+                                 " (rows [length, width])")
             if len(size) != n or np.any(size <= 0):
                 raise LFGCInputError(
                     f"Observation.{name} must hold {n} positive [length, width] rows, "
@@ -94,14 +127,68 @@ class Observation:
         heading = self.interacting_heading
         if heading is None:
             heading = np.zeros(len(inter))
-        heading = require_finite("Observation.interacting_heading",
-                                 np.asarray(heading, dtype=float))
+        heading = require_finite("Observation.interacting_heading", heading)
         if heading.shape != (len(inter),):
             raise LFGCInputError(
                 f"Observation.interacting_heading must hold {len(inter)} angles (one per "
                 f"interacting vehicle), got shape {heading.shape}"
             )
         object.__setattr__(self, "interacting_heading", heading)
+
+    def check_plausible(self, cfg: LFGCConfig, road: MergeRoad) -> None:
+        """Physical plausibility against the configuration and the road; raise
+        :class:`LFGCInputError` naming the field and the value.
+
+        - ego: speed within ``cfg.library.ego_v_limits`` (+- ``SPEED_TOLERANCE``; the
+          library keeps planned speeds inside the limits, so more is a unit or sign error),
+          lateral position within the road edges, lane an integer index of the road,
+          ``lc_elapsed`` either -1 (keeping) or within [0, T_lc];
+        - other vehicles: speed within [0, OTHER_SPEED_FACTOR x the highway speed limit]
+          (-+ the tolerance; recorded traffic may exceed the simulated limit a little),
+          heading |psi| < pi/2 (a vehicle going the wrong way is outside the model: the
+          predictions move every vehicle forwards along its lane).
+
+        Cheap (a few microseconds): run once per controller step.
+        """
+        lib = cfg.library
+        x, y, vx, vy, _, _, el, lane = self.ego.tolist()
+        tol = SPEED_TOLERANCE
+        lo, hi = lib.ego_v_limits
+        speed = (vx * vx + vy * vy) ** 0.5
+        if vx < lo - tol or speed > hi + tol:
+            raise LFGCInputError(
+                f"Observation.ego speed (vx, vy) = ({vx:g}, {vy:g}) m/s is outside "
+                f"LibraryConfig.ego_v_limits = ({lo:g}, {hi:g}) m/s (+-{tol:g})")
+        if not road.y_min <= y <= road.y_max:
+            raise LFGCInputError(
+                f"Observation.ego y = {y:g} m is off the road (edges {road.y_min:g} .. "
+                f"{road.y_max:g} m)")
+        if lane != round(lane) or not 0 <= lane <= road.n_main_lanes:
+            raise LFGCInputError(
+                f"Observation.ego lane = {lane:g} must be an integer lane index 0.."
+                f"{road.n_main_lanes}")
+        if el != -1.0 and not 0.0 <= el <= lib.T_lc + 1e-6:
+            raise LFGCInputError(
+                f"Observation.ego lc_elapsed = {el:g} s must be -1 (keeping a lane) or lie "
+                f"in [0, T_lc = {lib.T_lc:g}] s")
+        v_hi = OTHER_SPEED_FACTOR * lib.highway_v_limits[1] + tol
+        for name, arr, col in (("interacting", self.interacting, 2),
+                               ("environment", self.environment, 2)):
+            if len(arr):
+                v = arr[:, col]
+                if v.min() < -tol or v.max() > v_hi:
+                    k = int(np.argmax((v < -tol) | (v > v_hi)))
+                    raise LFGCInputError(
+                        f"Observation.{name}[{k}] speed v = {v[k]:g} m/s is outside "
+                        f"[0, {v_hi:g}] m/s ({OTHER_SPEED_FACTOR:g} x "
+                        f"LibraryConfig.highway_v_limits[1] + {tol:g})")
+        for name, psi in (("environment psi", self.environment[:, 3]),
+                          ("interacting_heading", self.interacting_heading)):
+            if len(psi) and np.abs(psi).max() >= 0.5 * np.pi:
+                k = int(np.argmax(np.abs(psi)))
+                raise LFGCInputError(
+                    f"Observation.{name}[{k}] = {psi[k]:g} rad: |psi| >= pi/2 is a vehicle "
+                    f"going the wrong way (the model needs every vehicle moving forwards)")
 
     def boxes(self, which: str, margin) -> np.ndarray:
         """Half sizes ``(n, 2)`` of footprint + ``margin`` for 'interacting'/'environment';
@@ -251,6 +338,7 @@ class SampledLFGC:
         t0 = time.perf_counter()
         cfg, lib_cfg, road = self.cfg, self.cfg.library, self.road
         g, w = cfg.geometry, cfg.reward
+        obs.check_plausible(cfg, road)
         beliefs = self._update_beliefs(obs)
         m = len(obs.interacting)
         N, sub = lib_cfg.N, lib_cfg.substeps

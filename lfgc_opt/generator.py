@@ -206,6 +206,9 @@ def _as_rng(seed) -> np.random.Generator:
         return seed
     if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)):
         raise LFGCInputError(f"seed must be an int or a numpy Generator, got {seed!r}")
+    if seed < 0:
+        raise LFGCInputError(f"seed must be a non-negative integer (numpy's SeedSequence), "
+                             f"got {int(seed)}")
     return np.random.default_rng(int(seed))
 
 

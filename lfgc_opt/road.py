@@ -12,7 +12,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .validation import LFGCInputError, require_positive
+from .validation import (
+    LFGCInputError,
+    is_number,
+    require_int,
+    require_number,
+    require_positive,
+)
+
+#: |accel_lane_end| beyond this [m] is refused: a merge road is not 1000 km long, and
+#: 1e308 overflows every distance computed from it.
+MAX_ROAD_EXTENT = 1e6
 
 
 @dataclass(frozen=True)
@@ -29,14 +39,23 @@ class MergeRoad:
 
     def __post_init__(self):
         require_positive("MergeRoad.lane_width", self.lane_width)
-        if not isinstance(self.n_main_lanes, int) or self.n_main_lanes < 1:
+        if self.lane_width > 10.0:
+            raise LFGCInputError(f"MergeRoad.lane_width must be <= 10 m (a lane), got "
+                                 f"{self.lane_width!r}")
+        if isinstance(self.n_main_lanes, bool) or not isinstance(self.n_main_lanes, int) \
+                or self.n_main_lanes < 1:
             raise LFGCInputError(
                 f"MergeRoad.n_main_lanes must be an integer >= 1, got {self.n_main_lanes!r}"
             )
-        if not np.isfinite(self.accel_lane_end):
+        require_int("MergeRoad.n_main_lanes", self.n_main_lanes, 1, 20)
+        if is_number(self.accel_lane_end) and not np.isfinite(self.accel_lane_end):
             raise LFGCInputError(
                 f"MergeRoad.accel_lane_end must be finite, got {self.accel_lane_end!r}"
             )
+        require_number("MergeRoad.accel_lane_end", self.accel_lane_end)
+        if abs(self.accel_lane_end) > MAX_ROAD_EXTENT:
+            raise LFGCInputError(f"MergeRoad.accel_lane_end must lie in [-{MAX_ROAD_EXTENT:g}, "
+                                 f"{MAX_ROAD_EXTENT:g}] m, got {self.accel_lane_end!r}")
 
     @property
     def merge_lane(self) -> int:

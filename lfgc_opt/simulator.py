@@ -18,15 +18,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .config import LFGCConfig
+from .config import LFGCConfig, VehicleGeometry
 from .controller import Observation, SampledLFGC
 from .drivers import DRIVER_KINDS, ConstantSpeedDriver, Driver, GameDriver, IDMDriver
 from .dynamics import longitudinal_step
 from .policies import ExactGamePolicy
 from .reward import boxes_overlap
-from .road import MergeRoad
+from .road import MAX_ROAD_EXTENT, MergeRoad
 from .trajectories import LANE, LC_ELAPSED, X, Y, initial_ego_state
-from .validation import LFGCInputError, require_choice, require_finite
+from .validation import LFGCInputError, fmt, is_number, require_choice, require_finite
 
 
 @dataclass(frozen=True)
@@ -53,23 +53,91 @@ class VehicleSpec:
     track: object | None = None
 
     def __post_init__(self):
-        require_finite(f"vehicle {self.vehicle_id} x", self.x)
-        require_finite(f"vehicle {self.vehicle_id} v", self.v)
+        vid = self.vehicle_id
+        if isinstance(vid, (bool, np.bool_)) or not isinstance(vid, (int, np.integer, str)):
+            raise LFGCInputError(f"VehicleSpec.vehicle_id must be an int or a str, got {fmt(vid)}")
+        for name in ("x", "v", "T"):
+            val = getattr(self, name)
+            if not is_number(val):
+                raise LFGCInputError(f"vehicle {vid} {name} must be a number, got {fmt(val)}")
+        require_finite(f"vehicle {vid} x", self.x)
+        require_finite(f"vehicle {vid} v", self.v)
         require_choice("driver type", self.driver, DRIVER_KINDS)
         if self.v < 0:
-            raise LFGCInputError(f"vehicle {self.vehicle_id} speed must be >= 0, got {self.v}")
+            raise LFGCInputError(f"vehicle {vid} speed must be >= 0, got {fmt(self.v)}")
+        if self.v > MAX_SPEED:
+            raise LFGCInputError(f"vehicle {vid} speed must be <= {MAX_SPEED:g} m/s, got "
+                                 f"{fmt(self.v)}")
+        if abs(self.x) > MAX_ROAD_EXTENT:
+            raise LFGCInputError(f"vehicle {vid} x must lie within +-{MAX_ROAD_EXTENT:g} m, got "
+                                 f"{fmt(self.x)}")
         if not (np.isfinite(self.T) and self.T > 0):
-            raise LFGCInputError(f"vehicle {self.vehicle_id} IDM headway T must be > 0, "
-                                 f"got {self.T!r}")
-        if isinstance(self.lane, bool) or not float(self.lane).is_integer():
-            raise LFGCInputError(f"vehicle {self.vehicle_id} lane {self.lane!r} is not an "
+            raise LFGCInputError(f"vehicle {vid} IDM headway T must be > 0, "
+                                 f"got {fmt(self.T)}")
+        if isinstance(self.lane, (bool, np.bool_)) or not is_number(self.lane) \
+                or not float(self.lane).is_integer():
+            raise LFGCInputError(f"vehicle {vid} lane {self.lane!r} is not an "
                                  f"integer lane index")
+        if not isinstance(self.interacting, (bool, np.bool_)):
+            raise LFGCInputError(f"vehicle {vid} interacting must be True or False, got "
+                                 f"{fmt(self.interacting)}")
+        if self.y is not None and not (is_number(self.y) and np.isfinite(self.y)):
+            raise LFGCInputError(f"vehicle {vid} y must be a finite number, got {fmt(self.y)}")
         for name in ("length", "width"):
             val = getattr(self, name)
-            if val is not None and not (np.isfinite(val) and val > 0):
-                raise LFGCInputError(f"vehicle {self.vehicle_id} {name} must be > 0, got {val!r}")
+            if val is not None and not (is_number(val) and np.isfinite(val) and val > 0):
+                raise LFGCInputError(f"vehicle {vid} {name} must be > 0, got {fmt(val)}")
         if self.driver == "replay" and self.track is None:
-            raise LFGCInputError(f"vehicle {self.vehicle_id} has driver 'replay' but no track")
+            raise LFGCInputError(f"vehicle {vid} has driver 'replay' but no track")
+        if self.track is not None:
+            _check_track(vid, self.track)
+
+
+#: Largest plausible speed [m/s] of a scenario's vehicles (360 km/h): more is a unit error.
+MAX_SPEED = 100.0
+#: Shortest scenario duration [s]: one control period of the default configuration.
+MIN_DURATION = 1.0
+#: Largest |initial heading| of the ego [rad] (``LibraryConfig.psi_max`` by default): the
+#: ego starts driving along its lane, not across or against it.
+MAX_EGO_PSI = 0.5
+
+
+def _check_track(vid, track) -> None:
+    """A replay track: 1-D finite arrays t, x, y, v, psi of one length >= 1, t strictly
+    increasing (``np.interp`` would silently mis-interpolate unsorted or NaN times)."""
+    arrays = {}
+    for name in ("t", "x", "y", "v", "psi"):
+        if not hasattr(track, name):
+            raise LFGCInputError(f"vehicle {vid} track has no field {name!r}")
+        try:
+            arr = np.asarray(getattr(track, name), dtype=float)
+        except (TypeError, ValueError):
+            raise LFGCInputError(f"vehicle {vid} track.{name} must be numeric, got "
+                                 f"{fmt(getattr(track, name))}") from None
+        if arr.ndim != 1 or len(arr) == 0:
+            raise LFGCInputError(f"vehicle {vid} track.{name} must be a non-empty 1-D array, "
+                                 f"got shape {arr.shape}")
+        if not np.isfinite(arr).all():
+            k = int(np.flatnonzero(~np.isfinite(arr))[0])
+            raise LFGCInputError(f"vehicle {vid} track.{name}[{k}] must be finite, got "
+                                 f"{arr[k]!r}")
+        arrays[name] = arr
+    n = len(arrays["t"])
+    for name, arr in arrays.items():
+        if len(arr) != n:
+            raise LFGCInputError(f"vehicle {vid} track.{name} has {len(arr)} samples but "
+                                 f"track.t has {n}")
+    dt = np.diff(arrays["t"])
+    if (dt <= 0).any():
+        k = int(np.flatnonzero(dt <= 0)[0])
+        raise LFGCInputError(f"vehicle {vid} track.t must be strictly increasing, got "
+                             f"t[{k}] = {arrays['t'][k]:g} then t[{k + 1}] = "
+                             f"{arrays['t'][k + 1]:g}")
+    v = arrays["v"]
+    if v.min() < 0 or v.max() > MAX_SPEED:
+        k = int(np.argmax((v < 0) | (v > MAX_SPEED)))
+        raise LFGCInputError(f"vehicle {vid} track.v[{k}] = {v[k]:g} m/s is outside "
+                             f"[0, {MAX_SPEED:g}] m/s")
 
 
 @dataclass(frozen=True)
@@ -86,6 +154,14 @@ class Scenario:
     ego_psi: float = 0.0
 
     def __post_init__(self):
+        if not isinstance(self.road, MergeRoad):
+            raise LFGCInputError(f"scenario {self.name!r} road must be a MergeRoad, got "
+                                 f"{fmt(self.road)}")
+        for field_name in ("ego_x", "ego_v", "ego_y", "ego_psi", "duration"):
+            val = getattr(self, field_name)
+            if not is_number(val):
+                raise LFGCInputError(f"scenario {self.name!r} {field_name} must be a number, "
+                                     f"got {fmt(val)}")
         require_finite("ego x", self.ego_x)
         require_finite("ego v", self.ego_v)
         require_finite("ego y", self.ego_y)
@@ -93,22 +169,54 @@ class Scenario:
         if not (np.isfinite(self.duration) and self.duration > 0):
             raise LFGCInputError(f"scenario {self.name!r} duration must be a finite number > 0 "
                                  f"s, got {self.duration!r}")
+        if self.duration < MIN_DURATION:
+            raise LFGCInputError(f"scenario {self.name!r} duration must be >= {MIN_DURATION:g} "
+                                 f"s (one control period), got {self.duration!r}")
         if self.ego_v < 0:
-            raise LFGCInputError(f"ego speed must be >= 0, got {self.ego_v}")
+            raise LFGCInputError(f"ego speed must be >= 0, got {fmt(self.ego_v)}")
+        if self.ego_v > MAX_SPEED:
+            raise LFGCInputError(f"scenario {self.name!r} ego_v must be <= {MAX_SPEED:g} m/s, "
+                                 f"got {fmt(self.ego_v)}")
+        if abs(self.ego_psi) > MAX_EGO_PSI:
+            raise LFGCInputError(f"scenario {self.name!r} ego_psi must lie in "
+                                 f"[-{MAX_EGO_PSI:g}, {MAX_EGO_PSI:g}] rad (driving along the "
+                                 f"acceleration lane), got {fmt(self.ego_psi)}")
+        half = 0.5 * self.road.lane_width
+        if abs(self.ego_y) > half:
+            raise LFGCInputError(f"scenario {self.name!r} ego_y must lie in the acceleration "
+                                 f"lane [-{half:g}, {half:g}] m, got {fmt(self.ego_y)}")
         if self.ego_x >= self.road.accel_lane_end:
             raise LFGCInputError(
                 f"impossible scenario {self.name!r}: the ego starts at x = {self.ego_x} m, "
                 f"at or past the end of the acceleration lane ({self.road.accel_lane_end} m)"
             )
+        if isinstance(self.vehicles, (str, bytes)) or not isinstance(self.vehicles,
+                                                                     (tuple, list)):
+            raise LFGCInputError(f"scenario {self.name!r} vehicles must be a tuple of "
+                                 f"VehicleSpec, got {fmt(self.vehicles)}")
+        for v in self.vehicles:
+            if not isinstance(v, VehicleSpec):
+                raise LFGCInputError(f"scenario {self.name!r} vehicles must be VehicleSpec "
+                                     f"objects, got {fmt(v)}")
         ids = [v.vehicle_id for v in self.vehicles]
         if len(set(ids)) != len(ids):
             raise LFGCInputError(f"scenario {self.name!r} has duplicate vehicle ids {ids}")
+        geo = VehicleGeometry()
         for v in self.vehicles:
             if v.y is None and not 1 <= v.lane <= self.road.n_main_lanes:
                 raise LFGCInputError(
                     f"vehicle {v.vehicle_id} lane {v.lane} is not a main lane "
                     f"(1..{self.road.n_main_lanes})"
                 )
+            # Footprints (default size when not given) overlapping the ego at t = 0: the
+            # episode would start in a collision.
+            y = self.road.lane_center(v.lane) if v.y is None else v.y
+            if (abs(v.x - self.ego_x) < 0.5 * ((v.length or geo.length) + geo.length)
+                    and abs(y - self.ego_y) < 0.5 * ((v.width or geo.width) + geo.width)):
+                raise LFGCInputError(
+                    f"scenario {self.name!r}: vehicle {v.vehicle_id} at (x, y) = "
+                    f"({v.x:g}, {float(y):g}) m overlaps the ego at ({self.ego_x:g}, "
+                    f"{self.ego_y:g}) m at t = 0")
 
 
 @dataclass
