@@ -3,15 +3,35 @@
     lfgc-opt run                 one merge on the built-in default scenario (summary + figure)
     lfgc-opt experiment lf       the paper's leader/follower experiment (Sec. V-A)
     lfgc-opt train-policies      DAgger training of the leader/follower networks (Sec. III-B)
+
+A bad argument prints one line ``error: ...`` and exits with status 2 (``--debug`` or
+``LFGC_DEBUG=1`` shows the traceback instead).
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 import numpy as np
+
+from .validation import ArgumentParser, CLIError, run_cli, writable_dir
+
+#: Controller variants of ``--controller`` (lfgc_opt.variants.VARIANTS).
+CONTROLLERS = ("sampled", "refined-ipopt", "refined-sqp")
+
+
+def parse_cases(text: str, valid) -> str:
+    """``--cases``: a non-empty string of case letters, each one of ``valid``."""
+    cases = "".join(text.split()).replace(",", "")
+    if not cases:
+        raise CLIError(f"--cases {text!r} selects no case; expected letters from "
+                       f"{''.join(valid)}")
+    bad = sorted({c for c in cases if c not in valid})
+    if bad:
+        raise CLIError(f"--cases {text!r}: unknown case(s) {', '.join(bad)}; expected letters "
+                       f"from {''.join(valid)}")
+    return cases
 
 
 def _cmd_run(args) -> int:
@@ -22,6 +42,7 @@ def _cmd_run(args) -> int:
     from .scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
     from .simulator import run_episode
 
+    out = writable_dir("--out", args.out)  # before the episode, not after it
     cfg = LFGCConfig()
     roles, expected = LF_CASES[args.case]
     scenario = leader_follower_scenario(args.case)
@@ -44,7 +65,6 @@ def _cmd_run(args) -> int:
           f"minimum gap {s['min_gap']:.1f} m")
     print(f"compute time per step: median {s['step_time_median'] * 1e3:.1f} ms, "
           f"p90 {s['step_time_p90'] * 1e3:.1f} ms over {s['steps']} steps")
-    out = Path(args.out)
     fig = plot_episode(result, LF_ROAD, out / f"{scenario.name}.png")
     write_json(out / f"{scenario.name}.json", s)
     print(f"figure: {fig}\nsummary: {out / (scenario.name + '.json')}")
@@ -65,8 +85,11 @@ def _make_controller(name, cfg, road, policy):
 
 def _cmd_experiment(args) -> int:
     from .experiments import run_leader_follower_experiment
+    from .scenarios import LF_CASES
 
     if args.which == "lf":
+        args.cases = parse_cases(args.cases, LF_CASES)
+        writable_dir("--out", args.out)
         factory = None
         if args.controller != "sampled":
             def factory(cfg, road, pol):
@@ -86,25 +109,26 @@ def _cmd_train(argv) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="lfgc-opt", description=__doc__,
+    p = ArgumentParser(prog="lfgc-opt", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="command", required=True)
+    p.add_argument("--debug", action="store_true", help="show tracebacks of errors")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=ArgumentParser)
 
     r = sub.add_parser("run", help="one merge on the built-in default scenario")
     r.add_argument("--case", default="b", choices=list("abcd"),
                    help="leader/follower case of the paper's Sec. V-A (default b)")
     r.add_argument("--policy", default="auto", choices=["auto", "learned", "exact"],
                    help="predictor of the interacting vehicles (auto: learned if shipped)")
-    r.add_argument("--controller", default="sampled",
+    r.add_argument("--controller", default="sampled", choices=CONTROLLERS,
                    help="controller variant: sampled, refined-ipopt, refined-sqp")
     r.add_argument("--out", default="results/run", help="output folder")
     r.set_defaults(func=_cmd_run)
 
     e = sub.add_parser("experiment", help="reproduce a paper experiment")
     e.add_argument("which", choices=["lf"], help="lf: leader/follower drivers (Sec. V-A)")
-    e.add_argument("--cases", default="abcd")
+    e.add_argument("--cases", default="abcd", help="case letters (default abcd)")
     e.add_argument("--policy", default="auto", choices=["auto", "learned", "exact"])
-    e.add_argument("--controller", default="sampled")
+    e.add_argument("--controller", default="sampled", choices=CONTROLLERS)
     e.add_argument("--out", default="results/lf")
     e.set_defaults(func=_cmd_experiment)
 
@@ -113,13 +137,17 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv=None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
+def _main(argv) -> int:
     if argv and argv[0] == "train-policies":
         return _cmd_train(argv[1:])
     args = build_parser().parse_args(argv)
     np.set_printoptions(precision=3, suppress=True)
     return int(args.func(args) or 0)
+
+
+def main(argv=None) -> int:
+    """Entry point ``lfgc-opt``: errors are one line ``error: ...`` (exit status 2)."""
+    return run_cli(_main, argv)
 
 
 if __name__ == "__main__":

@@ -61,6 +61,16 @@ from .policies import Policy
 from .road import MergeRoad
 from .simulator import Scenario, VehicleSpec, run_episode
 from .trajectories import build_ego_library, highway_profiles, initial_ego_state
+from .validation import (
+    ArgumentParser,
+    CLIError,
+    nonnegative_int,
+    positive_float,
+    positive_int,
+    run_cli,
+    writable_dir,
+    writable_file,
+)
 
 TIE_TOL = 1e-9
 
@@ -699,37 +709,66 @@ def model_card_markdown(m: dict) -> str:
 
 # --------------------------------------------------------------------------------- CLI
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="lfgc-opt train-policies",
         description="Train the leader/follower policy networks by DAgger on the exact game "
                     "(default configuration LFGCConfig() and the lane geometry of the LF "
                     "scenarios) and write leader.pt, follower.pt and the model card.")
     p.add_argument("--out-dir", type=Path, default=None,
                    help="output folder (default: the shipped models folder, lfgc_opt.models)")
-    p.add_argument("--iterations", type=int, default=5, help="DAgger iterations (default 5)")
-    p.add_argument("--samples", type=int, default=90000,
+    p.add_argument("--iterations", type=positive_int, default=5,
+                   help="DAgger iterations (default 5)")
+    p.add_argument("--samples", type=positive_int, default=90000,
                    help="new states per iteration, each labelled for both roles "
                         "(default 90000)")
-    p.add_argument("--epochs", type=int, default=6,
+    p.add_argument("--epochs", type=positive_int, default=6,
                    help="training epochs per iteration, warm-started (default 6)")
-    p.add_argument("--final-epochs", type=int, default=None,
+    p.add_argument("--final-epochs", type=positive_int, default=None,
                    help="epochs in the last iteration (default 4 x --epochs)")
-    p.add_argument("--eval-samples", type=int, default=None,
+    p.add_argument("--eval-samples", type=positive_int, default=None,
                    help="held-out states per role (default samples / 3)")
     p.add_argument("--hidden", type=str, default=",".join(map(str, DEFAULT_HIDDEN)),
                    help="hidden layer widths, comma separated (default 96,96,96,96,96)")
-    p.add_argument("--batch-size", type=int, default=1024, help="minibatch size (default 1024)")
-    p.add_argument("--lr", type=float, default=3e-3, help="peak learning rate (default 3e-3)")
+    p.add_argument("--batch-size", type=positive_int, default=1024,
+                   help="minibatch size (default 1024)")
+    p.add_argument("--lr", type=positive_float, default=3e-3,
+                   help="peak learning rate (default 3e-3)")
     p.add_argument("--save-data", type=Path, default=None,
                    help="also write the aggregated data set to this .npz file")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="random seed (default 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     return p
 
 
+def parse_hidden(text: str) -> tuple[int, ...]:
+    """``--hidden``: comma-separated layer widths, each an integer >= 1, at least one."""
+    parts = [h.strip() for h in text.split(",")]
+    try:
+        hidden = tuple(int(h) for h in parts)
+    except ValueError:
+        raise CLIError(f"--hidden {text!r} must be comma-separated integers >= 1, e.g. "
+                       f"96,96") from None
+    if not hidden or any(h < 1 for h in hidden):
+        raise CLIError(f"--hidden {text!r}: every layer width must be an integer >= 1")
+    if any(h > 100_000 for h in hidden):
+        raise CLIError(f"--hidden {text!r}: layer widths above 100000 are not plausible")
+    return hidden
+
+
 def main(argv=None) -> int:
+    """``lfgc-opt train-policies`` / ``python -m lfgc_opt.training``: errors are one line
+    ``error: ...`` (exit status 2), ``--debug`` shows the traceback."""
+    return run_cli(_main, argv)
+
+
+def _main(argv) -> int:
     args = build_parser().parse_args(argv)
-    hidden = tuple(int(h) for h in args.hidden.split(",") if h.strip())
+    hidden = parse_hidden(args.hidden)
+    if args.out_dir is not None:
+        writable_dir("--out-dir", args.out_dir)
+    if args.save_data is not None:
+        writable_file("--save-data", args.save_data)
     m = train_policies(args.out_dir, iterations=args.iterations,
                        samples_per_iteration=args.samples, epochs=args.epochs, seed=args.seed,
                        eval_samples=args.eval_samples, hidden=hidden,

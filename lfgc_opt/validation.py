@@ -193,6 +193,7 @@ def run_cli(main: Callable[[list], int], argv=None) -> int:
     debug = debug_requested(argv)
     argv = [a for a in argv if a != "--debug"]
     if debug:
+        os.environ[DEBUG_ENV] = "1"  # nested entry points (lfgc-opt train-policies) too
         return int(main(argv) or 0)
     try:
         return int(main(argv) or 0)
