@@ -24,9 +24,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import socket
 import sys
 import time
 from pathlib import Path
+from urllib.parse import urlparse
 
 from lfgc_opt.campaign import load_results, load_spec, make_specs, run_campaign, summarize
 from lfgc_opt.campaign_episode import (
@@ -39,20 +42,80 @@ from lfgc_opt.campaign_episode import (
     split_params,
 )
 from lfgc_opt.reporting import format_table, write_json
+from lfgc_opt.validation import (
+    ArgumentParser,
+    CLIError,
+    LFGCInputError,
+    existing_dir,
+    nonnegative_int,
+    positive_int,
+    run_cli,
+    writable_dir,
+)
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "default.json"
 
 
+CONFIG_KEYS = ("scenario", "policy", "driver_policy", "policy_dir")
+
+
 def load_config(path) -> dict:
-    """Spec params from a config file: the 'scenario' ranges plus the options."""
-    with open(path) as f:
-        raw = json.load(f)
-    params = dict(raw.get("scenario", {}))
+    """Spec params from a config file: the 'scenario' ranges plus the options. A missing,
+    malformed or misshapen file raises :class:`CLIError` naming the file."""
+    try:
+        with open(path) as f:
+            raw = json.load(f)
+    except FileNotFoundError:
+        raise CLIError(f"--config {str(path)!r} does not exist") from None
+    except json.JSONDecodeError as exc:
+        raise CLIError(f"--config {str(path)!r} is not valid JSON ({exc})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CLIError(f"--config {str(path)!r} cannot be read ({exc})") from None
+    if not isinstance(raw, dict):
+        raise CLIError(f"--config {str(path)!r} must hold a JSON object with keys "
+                       f"{', '.join(CONFIG_KEYS)}, got a {type(raw).__name__}")
+    unknown = sorted(set(raw) - set(CONFIG_KEYS))
+    if unknown:
+        raise CLIError(f"--config {str(path)!r}: unknown key(s) {unknown}; expected "
+                       f"{', '.join(CONFIG_KEYS)}")
+    scenario = raw.get("scenario", {})
+    if not isinstance(scenario, dict):
+        raise CLIError(f"--config {str(path)!r}: 'scenario' must be an object of ranges, got "
+                       f"{scenario!r}")
+    params = dict(scenario)
     for key in ("policy", "driver_policy", "policy_dir"):
         if key in raw:
             params[key] = raw[key]
-    split_params(params)  # validate now, not in 1000 workers
+    try:
+        split_params(params)  # validate now, not in 1000 workers
+    except (LFGCInputError, TypeError, ValueError) as exc:
+        raise CLIError(f"--config {str(path)!r}: {exc}") from None
     return params
+
+
+def check_policy_dir(path) -> str:
+    """``--policy-dir``: a folder whose leader.pt / follower.pt load for LFGCConfig()
+    (checked once here, not per episode)."""
+    from lfgc_opt.config import LFGCConfig
+    from lfgc_opt.learned import LearnedPolicy
+    from lfgc_opt.road import MergeRoad
+
+    folder = existing_dir("--policy-dir", path).resolve()
+    LearnedPolicy.load(folder, LFGCConfig(), MergeRoad())
+    return str(folder)
+
+
+def check_dask_address(address: str, timeout: float = 5.0) -> None:
+    """A ``tcp://host:port`` scheduler must accept a connection within ``timeout`` s."""
+    url = urlparse(address if "://" in address else f"tcp://{address}")
+    if not url.hostname or not url.port:
+        raise CLIError(f"--address {address!r} must look like tcp://HOST:PORT")
+    try:
+        with socket.create_connection((url.hostname, url.port), timeout=timeout):
+            pass
+    except OSError as exc:
+        raise CLIError(f"--address {address!r}: no dask scheduler reachable "
+                       f"({exc.strerror or exc})") from None
 
 
 def print_table(out: Path, echo=print) -> dict:
@@ -74,7 +137,10 @@ def cmd_compare(out: Path, other: Path) -> int:
 def cmd_replay(out: Path, episode_id: str) -> int:
     from lfgc_opt.plotting import plot_episode
 
-    spec = load_spec(out, episode_id)
+    try:
+        spec = load_spec(out, episode_id)
+    except KeyError as exc:
+        raise CLIError(str(exc).strip("'\"")) from None
     scenario, controller, r = run_spec(spec, keep_diagnostics=True)
     print(f"{episode_id}: variant {spec.variant}, seed {spec.seed}")
     for s in scenario.vehicles:
@@ -94,38 +160,65 @@ def cmd_replay(out: Path, episode_id: str) -> int:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--n", type=int, default=1000, help="episodes per variant (default 1000)")
+    """Errors are one line ``error: ...`` (exit status 2); ``--debug`` or ``LFGC_DEBUG=1``
+    shows the traceback."""
+    return run_cli(_main, argv)
+
+
+def _main(argv) -> int:
+    p = ArgumentParser(prog="campaign.py", description=__doc__,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--n", type=positive_int, default=1000,
+                   help="episodes per variant (default 1000)")
     p.add_argument("--variants", default="lfgc,cv-prediction,frozen-belief,rule-based",
                    help=f"comma-separated, from {', '.join(VARIANTS)}")
-    p.add_argument("--seed", type=int, default=0, help="master seed (default 0)")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="master seed (default 0)")
     p.add_argument("--out", default="results/campaign", help="campaign folder")
     p.add_argument("--backend", default="processes", choices=["processes", "serial", "dask"])
     p.add_argument("--address", default=None, help="dask scheduler, e.g. tcp://host:8786 "
                    "(default: a local cluster with --workers workers)")
-    p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    p.add_argument("--workers", type=positive_int, default=2,
+                   help="worker processes (default 2)")
     p.add_argument("--config", default=str(DEFAULT_CONFIG), help="scenario family (JSON)")
     p.add_argument("--policy-dir", default=None,
                    help="folder with leader.pt/follower.pt to use instead of the shipped models")
+    p.add_argument("--trust-models", action="store_true",
+                   help="load --policy-dir files without checking their sha256 against the "
+                        "folder's model_card.json (own files; sets LFGC_TRUST_MODEL_FILES=1 "
+                        "for the worker processes)")
     p.add_argument("--retry-errors", action="store_true", help="re-run episodes that raised")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--compare", metavar="OTHER_OUT", help="compare --out with another campaign")
     p.add_argument("--replay", metavar="EPISODE_ID", help="re-run one episode of --out")
+    p.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     args = p.parse_args(argv)
     out = Path(args.out)
     if args.compare:
-        return cmd_compare(out, Path(args.compare))
+        existing_dir("--out", out)
+        return cmd_compare(out, existing_dir("--compare", args.compare))
     if args.replay:
+        existing_dir("--out", out)
         return cmd_replay(out, args.replay)
 
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    if not variants:
+        p.error(f"--variants {args.variants!r} names no variant; expected some of "
+                f"{', '.join(VARIANTS)}")
     bad = [v for v in variants if v not in VARIANTS]
     if bad:
         p.error(f"unknown variant(s) {bad}; expected some of {', '.join(VARIANTS)}")
+    if args.address and args.backend != "dask":
+        p.error(f"--address {args.address!r} needs --backend dask")
     params = load_config(args.config)
+    if args.trust_models:
+        os.environ["LFGC_TRUST_MODEL_FILES"] = "1"
     if args.policy_dir:
-        params["policy_dir"] = str(Path(args.policy_dir).resolve())
+        params["policy_dir"] = check_policy_dir(args.policy_dir)
+    elif params.get("policy_dir"):
+        params["policy_dir"] = check_policy_dir(params["policy_dir"])
+    if args.address:
+        check_dask_address(args.address)
+    writable_dir("--out", out)
     specs = make_specs(variants, args.n, seed=args.seed, params=params)
     t0 = time.perf_counter()
     res = run_campaign(specs, episode_fn, out, backend=args.backend, workers=args.workers,

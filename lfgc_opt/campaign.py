@@ -72,6 +72,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .stats import DEFAULT_CATEGORIES, bootstrap_ci, quantiles, rate_summary
+from .validation import LFGCInputError
 
 try:  # POSIX only; without it (Windows) concurrent runs on one out_dir are not detected.
     import fcntl
@@ -287,14 +288,17 @@ def make_specs(
         per_variant = {str(k): dict(v) for k, v in variants.items()}
     else:
         if isinstance(variants, str):
-            raise ValueError(f"variants must be a sequence of names, got the str {variants!r}")
+            raise LFGCInputError(f"variants must be a sequence of names, got the str {variants!r}")
         per_variant = {str(v): {} for v in variants}
     if not per_variant:
-        raise ValueError("variants must name at least one variant")
+        raise LFGCInputError("variants must name at least one variant")
     if isinstance(n_per_variant, bool) or not isinstance(n_per_variant, numbers.Integral):
-        raise ValueError(f"n_per_variant must be a non-negative int, got {n_per_variant!r}")
+        raise LFGCInputError(f"n_per_variant must be a non-negative int, got {n_per_variant!r}")
     if n_per_variant < 0:
-        raise ValueError(f"n_per_variant must be a non-negative int, got {n_per_variant!r}")
+        raise LFGCInputError(f"n_per_variant must be a non-negative int, got {n_per_variant!r}")
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
+        raise LFGCInputError(f"seed must be a non-negative int (numpy's SeedSequence), "
+                             f"got {seed!r}")
     # 63-bit seeds: distinct in practice, and they fit int64 columns (pandas, Arrow).
     seeds = np.random.SeedSequence(seed).generate_state(int(n_per_variant), dtype=np.uint64) >> 1
     shared = dict(params or {})
@@ -906,11 +910,11 @@ def run_campaign(
     """
     t0 = time.perf_counter()
     if backend not in _BACKEND_ITERS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        raise LFGCInputError(f"backend must be one of {BACKENDS}, got {backend!r}")
     if workers is not None and (
         isinstance(workers, bool) or not isinstance(workers, numbers.Integral) or workers < 1
     ):
-        raise ValueError(f"workers must be a positive int or None, got {workers!r}")
+        raise LFGCInputError(f"workers must be a positive int or None, got {workers!r}")
     if not callable(episode_fn):
         raise TypeError(f"episode_fn must be callable, got {type(episode_fn).__name__}")
     spec_list = list(specs)

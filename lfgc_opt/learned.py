@@ -69,6 +69,14 @@ files holding the weights, the architecture, the feature scaling and the *finger
 the configuration they were trained for (:func:`config_fingerprint`). Loading a missing,
 corrupted or mismatched file raises :class:`ModelFileError` naming the file, the problem
 and the command that regenerates it (``lfgc-opt train-policies``).
+
+Checksums: the model card (``model_card.json`` next to the files) records the sha256 of
+each file (``"sha256": {"leader.pt": ..., "follower.pt": ...}``, written by training).
+Loading verifies it (a file whose bytes changed -- weights scaled, zeroed or overwritten
+-- is refused). Users who load files of their own without such a card pass
+``verify_checksum=False`` (or set ``LFGC_TRUST_MODEL_FILES=1``); every other check still
+runs. A card written before checksums were recorded (no ``"sha256"`` key at all) loads
+with a warning.
 """
 
 from __future__ import annotations
@@ -76,6 +84,8 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
+import warnings
 from importlib import resources
 from pathlib import Path
 
@@ -104,6 +114,74 @@ class ModelFileError(LFGCInputError):
 def _regen_hint() -> str:
     return (f"regenerate the models with `{REGENERATE}` "
             "(equivalently `python -m lfgc_opt.training`)")
+
+
+# ------------------------------------------------------------------------- checksums
+CARD_FILE = "model_card.json"
+#: Environment variable: "1" skips the sha256 verification of model files (own files).
+TRUST_ENV = "LFGC_TRUST_MODEL_FILES"
+
+
+def file_sha256(path) -> str:
+    """Hex sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def card_checksums(card_path) -> dict | None:
+    """The ``"sha256"`` entries of a model card ``{file name: hex}``; ``None`` for a card
+    written before checksums were recorded. Raises :class:`ModelFileError` if the card is
+    missing, unreadable or its entries are not hex strings."""
+    card_path = Path(card_path)
+    hint = (f"retrain with `{REGENERATE} --out-dir {card_path.parent}` (writes it), or pass "
+            f"verify_checksum=False / set {TRUST_ENV}=1 to load your own files unverified")
+    if not card_path.is_file():
+        raise ModelFileError(f"model card {card_path} is missing: the policy model files "
+                             f"cannot be verified; {hint}")
+    try:
+        card = json.loads(card_path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ModelFileError(f"model card {card_path} is unreadable ({exc}); {hint}") from None
+    if not isinstance(card, dict):
+        raise ModelFileError(f"model card {card_path} is not a JSON object; {hint}")
+    sums = card.get("sha256")
+    if sums is None:
+        return None
+    if not isinstance(sums, dict) or not all(
+            isinstance(v, str) and len(v) == 64 and all(c in "0123456789abcdef" for c in v)
+            for v in sums.values()):
+        raise ModelFileError(f"model card {card_path} field 'sha256' must map file names to "
+                             f"64-digit hex strings, got {sums!r}; {hint}")
+    return sums
+
+
+def _trust_env() -> bool:
+    return os.environ.get(TRUST_ENV, "") not in ("", "0")
+
+
+def check_file_checksum(path, card_path) -> None:
+    """Compare ``path``'s sha256 with its entry in the model card ``card_path``."""
+    path = Path(path)
+    sums = card_checksums(card_path)
+    if sums is None:
+        warnings.warn(f"model card {card_path} records no sha256 checksums (written before "
+                      f"lfgc-opt recorded them): {path.name} is loaded unverified",
+                      stacklevel=3)
+        return
+    expected = sums.get(path.name)
+    if expected is None:
+        raise ModelFileError(f"policy model file {path} has no sha256 entry in {card_path}; "
+                             f"{_regen_hint()}")
+    actual = file_sha256(path)
+    if actual != expected:
+        raise ModelFileError(
+            f"policy model file {path} does not match its checksum in {card_path} (sha256 "
+            f"{actual[:16]}..., expected {expected[:16]}...): the file was modified or "
+            f"damaged; {_regen_hint()} (or pass verify_checksum=False / set {TRUST_ENV}=1 "
+            f"to load your own retrained files)")
 
 
 # ----------------------------------------------------------------------- fingerprint
@@ -558,8 +636,15 @@ def save_model(path, *, role: str, state_dict: dict, hidden, feature_mean, featu
     return path
 
 
-def read_model(path, cfg: LFGCConfig, road: MergeRoad, role: str | None = None) -> dict:
-    """Load and check one model file; raise :class:`ModelFileError` if unusable."""
+def read_model(path, cfg: LFGCConfig, road: MergeRoad, role: str | None = None,
+               card=None) -> dict:
+    """Load and check one model file; raise :class:`ModelFileError` if unusable.
+
+    ``card``: the model card whose ``"sha256"`` entry the file must match (see
+    :func:`check_file_checksum`); ``None``: no checksum verification. The checksum is compared
+    last, so a damaged file is reported by its most specific problem (not a torch file,
+    wrong role, mismatched configuration, ...) and the checksum catches what remains
+    (weights scaled, zeroed or overwritten in a well-formed file)."""
     import torch
 
     path = Path(path)
@@ -588,7 +673,21 @@ def read_model(path, cfg: LFGCConfig, road: MergeRoad, role: str | None = None) 
             f"policy model file {path} holds the {payload.get('role')!r} policy, expected "
             f"{role!r}; {_regen_hint()}"
         )
-    diff = fingerprint_mismatch(payload.get("fingerprint") or {}, config_fingerprint(cfg, road))
+    fp = payload.get("fingerprint")
+    if fp is None:
+        fp = {}
+    if not isinstance(fp, dict):
+        raise ModelFileError(
+            f"policy model file {path} is corrupted: field 'fingerprint' must be a dict of "
+            f"configuration values, got a {type(fp).__name__} ({str(fp)[:60]!r}); "
+            f"{_regen_hint()}")
+    digest = payload.get("fingerprint_digest")
+    if digest is not None and fp and (not isinstance(digest, str)
+                                      or digest != fingerprint_digest(fp)):
+        raise ModelFileError(
+            f"policy model file {path} is corrupted: its fingerprint does not hash to its "
+            f"fingerprint_digest {digest!r}; {_regen_hint()}")
+    diff = fingerprint_mismatch(fp, config_fingerprint(cfg, road))
     if diff:
         trained = ", ".join(f"{k}={_fmt(a)}" for k, a, _ in diff)
         current = ", ".join(f"{k}={_fmt(b)}" for k, _, b in diff)
@@ -614,11 +713,22 @@ def read_model(path, cfg: LFGCConfig, road: MergeRoad, role: str | None = None) 
             raise ValueError("bad feature scaling")
         if not all(np.all(np.isfinite(a)) for a in (*weights, *biases, mean, std)):
             raise ValueError("non-finite weights")
+        # Inference runs in float32: a weight finite in float64 may overflow there.
+        for a in (*weights, *biases, mean, std):
+            if not np.all(np.isfinite(np.asarray(a, dtype=np.float32))):
+                raise ValueError("weights overflow float32 (|w| > 3.4e38)")
     except (KeyError, ValueError, AttributeError, TypeError) as exc:
         raise ModelFileError(
             f"policy model file {path} is corrupted (bad weights: {exc}); {_regen_hint()}"
         ) from exc
     payload["_weights"], payload["_biases"] = fold_normalisation(weights, biases, mean, std)
+    if not all(np.all(np.isfinite(np.asarray(a, dtype=np.float32)))
+               for a in (*payload["_weights"], *payload["_biases"])):
+        raise ModelFileError(
+            f"policy model file {path} is corrupted (the weights folded with the feature "
+            f"scaling overflow float32); {_regen_hint()}")
+    if card is not None:
+        check_file_checksum(path, card)
     payload["_path"] = str(path)
     return payload
 
@@ -660,12 +770,22 @@ class LearnedPolicy(Policy):
 
     # ------------------------------------------------------------------ loading
     @classmethod
-    def load(cls, path, cfg: LFGCConfig, road: MergeRoad, backend: str = "numpy"):
+    def load(cls, path, cfg: LFGCConfig, road: MergeRoad, backend: str = "numpy",
+             verify_checksum: bool | None = None):
         """Load from a folder holding ``leader.pt`` and ``follower.pt`` (or from a path to
-        either file; its sibling is taken from the same folder)."""
+        either file; its sibling is taken from the same folder).
+
+        ``verify_checksum``: compare each file with the sha256 of the folder's
+        ``model_card.json`` (written by ``lfgc-opt train-policies``); ``False`` loads files
+        of your own without a card; ``None`` (default): verify unless the environment
+        variable ``LFGC_TRUST_MODEL_FILES=1`` is set."""
         path = Path(path)
         folder = path.parent if path.suffix == ".pt" else path
-        models = {r: read_model(folder / MODEL_FILES[r], cfg, road, role=r) for r in ROLES}
+        if verify_checksum is None:
+            verify_checksum = not _trust_env()
+        card = folder / CARD_FILE if verify_checksum else None
+        models = {r: read_model(folder / MODEL_FILES[r], cfg, road, role=r, card=card)
+                  for r in ROLES}
         return cls(cfg, road, models, backend=backend)
 
     @classmethod
@@ -682,10 +802,11 @@ class LearnedPolicy(Policy):
         road = road or MergeRoad()
         base = package_model_dir()
         models = {}
-        for r in ROLES:
-            res = base / MODEL_FILES[r]
-            with resources.as_file(res) as p:
-                models[r] = read_model(p, cfg, road, role=r)
+        with resources.as_file(base / CARD_FILE) as card:
+            for r in ROLES:
+                res = base / MODEL_FILES[r]
+                with resources.as_file(res) as p:
+                    models[r] = read_model(p, cfg, road, role=r, card=card)
         return cls(cfg, road, models, backend=backend)
 
     # ---------------------------------------------------------------- inference

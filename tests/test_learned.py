@@ -174,7 +174,7 @@ def test_lf_case_first_decision_learned_vs_exact(shipped, case):
 # --------------------------------------------------------------------- model files
 def _copy_models(tmp_path):
     base = package_model_dir()
-    for name in MODEL_FILES.values():
+    for name in (*MODEL_FILES.values(), "model_card.json"):  # the card holds the checksums
         shutil.copyfile(str(base / name), tmp_path / name)
     return tmp_path
 
