@@ -19,7 +19,6 @@ Prints a table and writes JSON (``--out``, default ``results/bench_controller.js
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -28,6 +27,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from lfgc_opt.validation import (
+    ArgumentParser,
+    nonnegative_int,
+    positive_int,
+    run_cli,
+    writable_file,
+)
 
 
 def _pct(ts) -> dict:
@@ -72,17 +79,26 @@ def time_steps(controller, observations, warmup: int = 3):
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--steps", type=int, default=240,
+    """Errors are one line ``error: ...`` (exit status 2); ``--debug`` or ``LFGC_DEBUG=1``
+    shows the traceback."""
+    return run_cli(_main, argv)
+
+
+def _main(argv) -> int:
+    p = ArgumentParser(prog="bench_controller.py", description=__doc__.splitlines()[0])
+    p.add_argument("--steps", type=positive_int, default=240,
                    help="randomised m=3 observations (in addition to the episode steps)")
-    p.add_argument("--episodes", type=int, default=12,
+    p.add_argument("--episodes", type=positive_int, default=12,
                    help="randomised closed-loop 3-vehicle merges")
-    p.add_argument("--per-m", type=int, default=60, help="observations per m in the m=1..8 sweep")
-    p.add_argument("--exact-steps", type=int, default=20,
+    p.add_argument("--per-m", type=positive_int, default=60,
+                   help="observations per m in the m=1..8 sweep")
+    p.add_argument("--exact-steps", type=positive_int, default=20,
                    help="m=3 observations for the exact-game predictor")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=nonnegative_int, default=0)
     p.add_argument("--out", type=Path, default=Path("results/bench_controller.json"))
+    p.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     args = p.parse_args(argv)
+    writable_file("--out", args.out)
 
     import torch
 

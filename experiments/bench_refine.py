@@ -21,7 +21,6 @@ Prints a table and writes JSON (``--out``, default ``results/bench_refine.json``
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
@@ -30,6 +29,15 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from lfgc_opt.validation import (
+    ArgumentParser,
+    nonnegative_int,
+    parse_cases,
+    positive_int,
+    run_cli,
+    writable_file,
+)
 
 SOLVERS = ("ipopt", "sqpmethod")
 TARGET_MS = {"ipopt": 10.0, "sqpmethod": 3.0}
@@ -114,15 +122,27 @@ def summarise(records) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    """Errors are one line ``error: ...`` (exit status 2); ``--debug`` or ``LFGC_DEBUG=1``
+    shows the traceback."""
+    return run_cli(_main, argv)
+
+
+def _main(argv) -> int:
+    ap = ArgumentParser(prog="bench_refine.py", description=__doc__.splitlines()[0])
     ap.add_argument("--policy", default="auto", choices=("auto", "learned", "exact"))
     ap.add_argument("--cases", default="abcd", help="LF cases to run (default abcd)")
-    ap.add_argument("--random", type=int, default=4, help="random scenarios (default 4)")
-    ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--random", type=nonnegative_int, default=4,
+                    help="random scenarios (default 4)")
+    ap.add_argument("--seed", type=nonnegative_int, default=1)
+    ap.add_argument("--repeats", type=positive_int, default=5)
     ap.add_argument("--execute", default="ipopt", choices=SOLVERS)
     ap.add_argument("--out", default="results/bench_refine.json")
+    ap.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     args = ap.parse_args(argv)
+    from lfgc_opt.scenarios import LF_CASES
+
+    args.cases = parse_cases(args.cases, LF_CASES)
+    writable_file("--out", args.out)
 
     from lfgc_opt.config import LFGCConfig
     from lfgc_opt.scenarios import LF_ROAD, leader_follower_scenario

@@ -26,7 +26,6 @@ exact game (~2 s per step; the output says which).
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import os
@@ -35,6 +34,15 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from lfgc_opt.validation import (
+    ArgumentParser,
+    nonnegative_int,
+    parse_cases,
+    parse_names,
+    run_cli,
+    writable_dir,
+)
 
 EPISODE_FIELDS = (
     "scenario", "group", "variant", "outcome", "merge_slot", "expected_slot", "slot_ok",
@@ -233,25 +241,32 @@ def plot_case(name, traces, out_dir: Path):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    """Errors are one line ``error: ...`` (exit status 2); ``--debug`` or ``LFGC_DEBUG=1``
+    shows the traceback."""
+    return run_cli(_main, argv)
+
+
+def _main(argv) -> int:
+    ap = ArgumentParser(prog="compare_variants.py", description=__doc__.splitlines()[0])
     ap.add_argument("--variants", default="sampled,refined-ipopt,refined-sqp")
     ap.add_argument("--cases", default="abcd")
-    ap.add_argument("--random", type=int, default=20)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--random", type=nonnegative_int, default=20)
+    ap.add_argument("--seed", type=nonnegative_int, default=0)
     ap.add_argument("--policy", default="auto", choices=("auto", "learned", "exact"))
     ap.add_argument("--out-dir", default="results/compare")
     ap.add_argument("--no-plots", action="store_true")
-    ap.add_argument("--plot-random", type=int, default=4, help="random scenarios to plot")
+    ap.add_argument("--plot-random", type=nonnegative_int, default=4,
+                    help="random scenarios to plot")
+    ap.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     args = ap.parse_args(argv)
 
     from lfgc_opt.config import LFGCConfig
     from lfgc_opt.scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
     from lfgc_opt.variants import VARIANTS, default_policy, random_scenarios
 
-    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
-    for v in variants:
-        if v not in VARIANTS:
-            ap.error(f"unknown variant {v!r}; expected from {', '.join(VARIANTS)}")
+    variants = parse_names(args.variants, VARIANTS, "--variants")
+    args.cases = parse_cases(args.cases, LF_CASES)
+    writable_dir("--out-dir", args.out_dir)
     cfg = LFGCConfig()
     policy, policy_desc = default_policy(cfg, LF_ROAD, args.policy)
     print(f"controller policy: {policy_desc}")

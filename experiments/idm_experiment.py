@@ -13,10 +13,17 @@ import argparse
 import sys
 
 from lfgc_opt.idm_scenarios import IDM_CASES, run_idm_experiment
+from lfgc_opt.validation import ArgumentParser, parse_cases, run_cli, writable_dir
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__,
+    """Errors are one line ``error: ...`` (exit status 2); ``--debug`` or ``LFGC_DEBUG=1``
+    shows the traceback."""
+    return run_cli(_main, argv)
+
+
+def _main(argv) -> int:
+    p = ArgumentParser(prog="idm_experiment.py", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--cases", default="abcd",
                    help=f"cases to run, a subset of {''.join(sorted(IDM_CASES))} (default all)")
@@ -24,10 +31,10 @@ def main(argv=None) -> int:
                    help="predictor of the interacting vehicles (auto: learned if shipped)")
     p.add_argument("--out", default="results/idm", help="output folder")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
+    p.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     args = p.parse_args(argv)
-    bad = sorted(set(args.cases) - set(IDM_CASES))
-    if bad:
-        p.error(f"unknown case(s) {''.join(bad)}; expected a subset of abcd")
+    args.cases = parse_cases(args.cases, IDM_CASES)
+    writable_dir("--out", args.out)
     summary = run_idm_experiment(args.out, cases=args.cases, policy=args.policy,
                                  plots=not args.no_plots)
     return 0 if summary["all_expected"] else 1

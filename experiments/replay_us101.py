@@ -11,6 +11,11 @@ follow their recorded tracks (non-reactive). Writes per-merge figures, ``summary
 
 Data: ``--data-dir`` (default ``$LFGC_US101_DIR``, else ``../shared/data/us101-commonroad``
 next to the repository), see docs/us101.md for where to get it.
+
+Exit status: 0 every input file loaded, at least one merge ran and none ended in a
+collision or an error; 1 some file failed to load, or a merge ended in a collision or an
+error; 2 a bad argument, or nothing ran (no merge found, every file failed to load, or
+``--only`` matched nothing).
 """
 
 from __future__ import annotations
@@ -21,6 +26,9 @@ import sys
 from pathlib import Path
 
 from lfgc_opt.replay_experiment import run_replay_experiment
+from lfgc_opt.validation import ArgumentParser, CLIError, parse_names, run_cli, writable_dir
+
+CONTROLLERS = ("sampled", "refined-ipopt", "refined-sqp")
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -31,7 +39,7 @@ def default_data_dir() -> Path:
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+    p = ArgumentParser(prog="replay_us101.py", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data-dir", type=Path, default=default_data_dir(),
                    help="directory of CommonRoad US-101 XML files (default: %(default)s)")
@@ -50,26 +58,45 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="comma-separated substrings: run only the merges whose name contains "
                         "one, e.g. 'US101-22_1_T-1:668'")
     p.add_argument("--no-plots", action="store_true", help="skip the per-merge figures")
+    p.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     return p.parse_args(argv)
 
 
+def exit_status(summary: dict) -> int:
+    """The exit status rule of the module docstring."""
+    if not summary["merges"]:
+        return 2
+    bad = [r for r in summary["merges"] if r["outcome"] in ("collision", "error")]
+    return 1 if bad or summary["load_errors"] else 0
+
+
 def main(argv=None) -> int:
+    """Errors are one line ``error: ...`` (exit status 2); ``--debug`` or ``LFGC_DEBUG=1``
+    shows the traceback."""
+    return run_cli(_main, argv)
+
+
+def _main(argv) -> int:
     args = parse_args(argv)
     data_dir = None if args.no_commonroad else args.data_dir
     if data_dir is not None and not data_dir.is_dir():
-        print(f"error: CommonRoad directory {data_dir} not found; pass --data-dir, set "
-              "LFGC_US101_DIR, or use --ngsim FILE --no-commonroad (see docs/us101.md)",
-              file=sys.stderr)
-        return 2
+        raise CLIError(f"CommonRoad directory {data_dir} not found; pass --data-dir, set "
+                       "LFGC_US101_DIR, or use --ngsim FILE --no-commonroad (see docs/us101.md)")
     if data_dir is None and not args.ngsim:
-        print("error: nothing to replay (--no-commonroad and no --ngsim)", file=sys.stderr)
-        return 2
-    controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
+        raise CLIError("nothing to replay (--no-commonroad and no --ngsim)")
+    for path in args.ngsim:
+        if not path.is_file():
+            raise CLIError(f"--ngsim {str(path)!r} is not an existing file")
+    controllers = parse_names(args.controllers, CONTROLLERS, "--controllers")
     only = [o.strip() for o in args.only.split(",") if o.strip()] or None
+    writable_dir("--out", args.out)
     summary = run_replay_experiment(data_dir, args.out, controllers, args.policy,
                                     ngsim=args.ngsim, only=only, plots=not args.no_plots)
-    bad = [r for r in summary["merges"] if r["outcome"] in ("collision", "error")]
-    return 1 if bad else 0
+    status = exit_status(summary)
+    if status == 2:
+        print(f"error: nothing ran: {len(summary['load_errors'])} file(s) failed to load, "
+              f"{summary['n_merges']} merge(s) selected", file=sys.stderr)
+    return status
 
 
 if __name__ == "__main__":

@@ -15,23 +15,10 @@ import sys
 
 import numpy as np
 
-from .validation import ArgumentParser, CLIError, run_cli, writable_dir
+from .validation import ArgumentParser, parse_cases, run_cli, writable_dir
 
 #: Controller variants of ``--controller`` (lfgc_opt.variants.VARIANTS).
 CONTROLLERS = ("sampled", "refined-ipopt", "refined-sqp")
-
-
-def parse_cases(text: str, valid) -> str:
-    """``--cases``: a non-empty string of case letters, each one of ``valid``."""
-    cases = "".join(text.split()).replace(",", "")
-    if not cases:
-        raise CLIError(f"--cases {text!r} selects no case; expected letters from "
-                       f"{''.join(valid)}")
-    bad = sorted({c for c in cases if c not in valid})
-    if bad:
-        raise CLIError(f"--cases {text!r}: unknown case(s) {', '.join(bad)}; expected letters "
-                       f"from {''.join(valid)}")
-    return cases
 
 
 def _cmd_run(args) -> int:

@@ -1012,6 +1012,8 @@ def run_replay_experiment(data_dir=None, out_dir="results/us101",
     summary["complete"] = True
     flush()
     if echo:
-        echo((out / "table.txt").read_text())
+        # table.txt also lists the load errors and unavailable controllers, printed above
+        # already: echo the table without them (each printed once).
+        echo(_table_text(rows, summary["statistics"], [], {}))
         echo(f"summary: {out / 'summary.json'}")
     return summary

@@ -273,3 +273,28 @@ def existing_dir(name: str, path) -> Path:
     if not p.is_dir():
         raise CLIError(f"{name} {str(path)!r} is not an existing folder")
     return p
+
+
+def parse_cases(text: str, valid, flag: str = "--cases") -> str:
+    """A non-empty string of case letters (commas and spaces ignored), each in ``valid``."""
+    cases = "".join(text.split()).replace(",", "")
+    if not cases:
+        raise CLIError(f"{flag} {text!r} selects no case; expected letters from "
+                       f"{''.join(sorted(valid))}")
+    bad = sorted({c for c in cases if c not in valid})
+    if bad:
+        raise CLIError(f"{flag} {text!r}: unknown case(s) {', '.join(bad)}; expected letters "
+                       f"from {''.join(sorted(valid))}")
+    return cases
+
+
+def parse_names(text: str, valid, flag: str) -> list[str]:
+    """A non-empty comma-separated list of names, each in ``valid``."""
+    names = [v.strip() for v in text.split(",") if v.strip()]
+    if not names:
+        raise CLIError(f"{flag} {text!r} names nothing; expected some of {', '.join(valid)}")
+    bad = [v for v in names if v not in valid]
+    if bad:
+        raise CLIError(f"{flag} {text!r}: unknown name(s) {', '.join(bad)}; expected some of "
+                       f"{', '.join(valid)}")
+    return names

@@ -304,7 +304,8 @@ def test_script_on_raw_ngsim_with_a_broken_file(tmp_path):
     rc = script.main(["--no-commonroad", "--ngsim", str(good), "--ngsim", str(bad),
                       "--out", str(out), "--policy", "exact", "--no-plots"])
     summary = json.loads((out / "summary.json").read_text())
-    assert rc == 0 and summary["complete"]
+    # issue #14: a file that failed to load makes the exit status 1 (the rest still runs)
+    assert rc == 1 and summary["complete"]
     assert [Path(e["file"]).name for e in summary["load_errors"]] == [bad.name]
     assert len(summary["merges"]) == 1
     row = summary["merges"][0]
