@@ -42,8 +42,33 @@ from pathlib import Path
 
 import numpy as np
 
+from ..validation import LFGCInputError
 from .replay import build_replay_scenarios, find_merges, select_interacting
 from .tracks import ReplayRoad, ReplayScenario, Track
+
+
+class CommonRoadDataError(LFGCInputError):
+    """A CommonRoad file parses but holds implausible values (the message names the file,
+    the element and the value)."""
+
+
+def _check_values(path, what: str, arr, lo: float, hi: float) -> None:
+    """Every entry of ``arr`` finite and within [lo, hi]; else name the first bad one."""
+    a = np.asarray(arr, dtype=float)
+    bad = ~(np.isfinite(a) & (a >= lo) & (a <= hi))
+    if bad.any():
+        idx = np.unravel_index(int(np.flatnonzero(bad.ravel())[0]), a.shape)
+        val = float(a[idx])
+        raise CommonRoadDataError(f"{Path(path).name}: {what} has the value {val:g} at index "
+                                  f"{tuple(int(i) for i in idx)}, outside the plausible range "
+                                  f"[{lo:g}, {hi:g}] ({int(bad.sum())} bad entries)")
+
+
+def _check_network(path, net) -> None:
+    for ll in net.lanelets:
+        for side in ("left_vertices", "center_vertices", "right_vertices"):
+            _check_values(path, f"lanelet {ll.lanelet_id} {side}", getattr(ll, side),
+                          -MAX_COORDINATE, MAX_COORDINATE)
 
 __all__ = [
     "CommonRoadRecording",
@@ -58,6 +83,14 @@ __all__ = [
     "scenarios_from_recording",
     "select_interacting",
 ]
+
+#: Largest plausible |coordinate| [m] of a lanelet vertex or an obstacle position (the
+#: US-101 cuts span ~600 m; 1e308 overflows the frame transform).
+MAX_COORDINATE = 1e7
+#: Plausible speeds [m/s] of a recorded vehicle.
+SPEED_RANGE = (-0.5, 100.0)
+#: Plausible time step [s] of a recording (``timeStepSize``; 0.1 s on US-101).
+DT_RANGE = (1e-3, 10.0)
 
 N_MAIN_LANES_US101 = 5
 AUX_LANE, ON_RAMP, OFF_RAMP = 6, 7, 8
@@ -262,7 +295,15 @@ def read_commonroad(path: str | os.PathLike) -> CommonRoadRecording:
     path = Path(path)
     scenario, pps = _open(path)
     net = scenario.lanelet_network
-    dt = float(scenario.dt)
+    try:
+        dt = float(scenario.dt)
+    except (TypeError, ValueError):
+        raise CommonRoadDataError(f"{path.name}: timeStepSize {scenario.dt!r} is not a "
+                                  f"number") from None
+    if not (np.isfinite(dt) and DT_RANGE[0] <= dt <= DT_RANGE[1]):
+        raise CommonRoadDataError(f"{path.name}: timeStepSize = {dt:g} s is outside the "
+                                  f"plausible range [{DT_RANGE[0]:g}, {DT_RANGE[1]:g}] s")
+    _check_network(path, net)
     lane = lanelet_lane_ids(net)
     frame, road = _road_frame(net, lane)
 
@@ -278,14 +319,19 @@ def read_commonroad(path: str | os.PathLike) -> CommonRoadRecording:
         steps = np.array([s.time_step for s in st], dtype=np.int64)
         if np.any(np.diff(steps) != 1):
             raise ValueError(f"obstacle {ob.obstacle_id}: time steps are not consecutive")
-        per_obs.append(
-            (
-                steps,
-                np.array([s.position for s in st], dtype=float).reshape(-1, 2),
-                np.array([float(s.velocity) for s in st]),
-                np.array([float(s.orientation) for s in st]),
-            )
-        )
+        pos = np.array([s.position for s in st], dtype=float).reshape(-1, 2)
+        vel = np.array([float(s.velocity) for s in st])
+        ori = np.array([float(s.orientation) for s in st])
+        oid = ob.obstacle_id
+        _check_values(path, f"obstacle {oid} position", pos, -MAX_COORDINATE, MAX_COORDINATE)
+        _check_values(path, f"obstacle {oid} velocity", vel, *SPEED_RANGE)
+        _check_values(path, f"obstacle {oid} orientation", ori, -100.0, 100.0)
+        shape = ob.obstacle_shape
+        for dim in ("length", "width"):
+            val = getattr(shape, dim, None)
+            if val is not None:
+                _check_values(path, f"obstacle {oid} shape {dim}", [float(val)], 1e-3, 100.0)
+        per_obs.append((steps, pos, vel, ori))
     tracks: dict[int, Track] = {}
     if per_obs:
         allp = np.vstack([p for _, p, _, _ in per_obs])

@@ -109,15 +109,67 @@ _INTEGER_COLUMNS = ("Vehicle_ID", "Frame_ID", "Lane_ID")
 US101_PERIODS = ("7:50 to 8:05 am", "8:05 to 8:20 am", "8:20 to 8:35 am")
 
 
-class NGSIMFormatError(ValueError):
-    """A raw NGSIM file is malformed; the message names the file, line and problem."""
+#: Bad lines listed in one :class:`NGSIMFormatError` (the first is ``err.line``).
+MAX_REPORTED_LINES = 20
 
-    def __init__(self, path: str | os.PathLike, line: int | None, problem: str):
+#: Plausible ranges of the columns the loader uses (NGSIM units: ft, ids). US-101's
+#: section is ~2100 ft long and ~80 ft wide; lanes 1-8 (module docstring). Anything
+#: outside is a corrupted or foreign file, not traffic.
+PLAUSIBLE = {
+    "Vehicle_ID": (0, 1e9),
+    "Frame_ID": (0, 1e9),
+    "Local_X": (-1000.0, 1000.0),
+    "Local_Y": (-1e5, 1e5),
+    "v_Length": (0.0, 200.0),
+    "v_Width": (0.0, 50.0),
+    "Lane_ID": (1, 8),
+}
+#: Largest plausible smoothed speed [m/s] of a recorded vehicle.
+MAX_SPEED = 100.0
+
+
+class NGSIMFormatError(ValueError):
+    """A raw NGSIM file is malformed; the message names the file, line and problem.
+
+    ``line`` / ``problem``: the first bad line; ``others``: further ``(line, problem)``
+    (up to :data:`MAX_REPORTED_LINES` in all), listed in the message too; ``n_bad``: the
+    number of bad lines found."""
+
+    def __init__(self, path: str | os.PathLike, line: int | None, problem: str,
+                 others=(), n_bad: int | None = None):
         self.path = str(path)
         self.line = line
         self.problem = problem
+        self.others = list(others)
+        self.n_bad = n_bad if n_bad is not None else 1 + len(self.others)
         where = f"{self.path}, line {line}" if line is not None else self.path
-        super().__init__(f"{where}: {problem}")
+        msg = f"{where}: {problem}"
+        if self.others:
+            groups: dict[str, list[int]] = {}
+            for ln, pr in self.others:
+                groups.setdefault(pr, []).append(ln)
+            listed = "; ".join(
+                f"line{'s' if len(lns) > 1 else ''} {', '.join(map(str, lns))}: "
+                f"{'the same' if pr == problem else pr}" for pr, lns in groups.items())
+            more = self.n_bad - 1 - len(self.others)
+            msg += (f" [{self.n_bad} bad lines in all; also {listed}"
+                    + (f"; and {more} more" if more > 0 else "") + "]")
+        super().__init__(msg)
+
+
+def _fmt_num(v) -> str:
+    """A number as ``5.5`` (not ``np.float64(5.5)``); integral values without ``.0``."""
+    v = float(v)
+    return str(int(v)) if v.is_integer() and abs(v) < 1e15 else f"{v:g}"
+
+
+def _raise_problems(path: Path, problems: list[tuple[int, str]]) -> None:
+    """Raise one error for all ``(line, problem)`` found (sorted by line)."""
+    if not problems:
+        return
+    problems = sorted(problems, key=lambda p: p[0])
+    first, rest = problems[0], problems[1:MAX_REPORTED_LINES]
+    raise NGSIMFormatError(path, first[0], first[1], rest, n_bad=len(problems))
 
 
 # --------------------------------------------------------------------------------------
@@ -127,34 +179,64 @@ def _is_header(fields: list[str]) -> bool:
     return bool(fields) and fields[0].lower().strip('"') == "vehicle_id"
 
 
+def _line_problem(line: str) -> str | None:
+    """What is wrong with one data line (column count, non-numeric / non-finite value)."""
+    fields = line.split()
+    if len(fields) != len(COLUMNS):
+        hint = ""
+        for sep in (",", ";", "|"):
+            if sep in line:
+                hint = (f" (the line holds {sep!r}: raw NGSIM files are whitespace-separated; "
+                        f"convert the delimiter first, e.g. tr '{sep}' ' ')")
+                break
+        return f"expected {len(COLUMNS)} columns, found {len(fields)}{hint}"
+    for k, tok in enumerate(fields):
+        try:
+            val = float(tok)
+        except ValueError:
+            return f"non-numeric value {tok!r} in column {k + 1} ({COLUMNS[k]})"
+        if not math.isfinite(val):
+            return f"non-finite value {tok!r} in column {k + 1} ({COLUMNS[k]})"
+    return None
+
+
 def _diagnose(path: Path, lines: list[str], line_numbers: np.ndarray) -> NGSIMFormatError:
-    """Find the first offending line the slow way (only called when the fast path failed)."""
+    """All offending lines, the slow way (only called when the fast path failed)."""
+    problems = []
     for ln in line_numbers:
-        fields = lines[ln - 1].split()
-        if len(fields) != len(COLUMNS):
-            return NGSIMFormatError(
-                path, int(ln), f"expected {len(COLUMNS)} columns, found {len(fields)}"
-            )
-        for k, tok in enumerate(fields):
-            try:
-                val = float(tok)
-            except ValueError:
-                return NGSIMFormatError(
-                    path, int(ln), f"non-numeric value {tok!r} in column {k + 1} ({COLUMNS[k]})"
-                )
-            if not math.isfinite(val):
-                return NGSIMFormatError(
-                    path, int(ln), f"non-finite value {tok!r} in column {k + 1} ({COLUMNS[k]})"
-                )
+        pr = _line_problem(lines[ln - 1])
+        if pr is not None:
+            problems.append((int(ln), pr))
+    try:
+        _raise_problems(path, problems)
+    except NGSIMFormatError as err:
+        return err
     return NGSIMFormatError(path, None, "could not parse the file")
 
 
+def _non_ascii_error(path: Path) -> NGSIMFormatError:
+    """Name the lines holding non-ASCII bytes."""
+    raw = path.read_bytes()
+    problems = []
+    for k, line in enumerate(raw.split(b"\n")):
+        bad = next((j for j, c in enumerate(line) if c > 127), None)
+        if bad is not None:
+            problems.append((k + 1, f"not an ASCII text file (byte 0x{line[bad]:02x} in column "
+                                    f"{bad + 1} of the line)"))
+    try:
+        _raise_problems(path, problems)
+    except NGSIMFormatError as err:
+        return err
+    return NGSIMFormatError(path, None, "not an ASCII text file")
+
+
 def _parse(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """All rows as a float array (n, 18) and their 1-based line numbers; validates values."""
+    """All rows as a float array (n, 18) and their 1-based line numbers; validates values.
+    Every bad line is reported (up to :data:`MAX_REPORTED_LINES` listed)."""
     try:
         text = path.read_text(encoding="ascii", errors="strict")
-    except UnicodeDecodeError as exc:
-        raise NGSIMFormatError(path, None, f"not an ASCII text file ({exc.reason})") from None
+    except UnicodeDecodeError:
+        raise _non_ascii_error(path) from None
     lines = text.splitlines()
     line_numbers = np.array([k + 1 for k, ln in enumerate(lines) if ln.strip()], dtype=np.int64)
     if len(line_numbers) and _is_header(lines[line_numbers[0] - 1].split()):
@@ -169,29 +251,38 @@ def _parse(path: Path) -> tuple[np.ndarray, np.ndarray]:
         raise _diagnose(path, lines, line_numbers) from None
     if data.shape[1] != len(COLUMNS):
         raise _diagnose(path, lines, line_numbers)
+    problems: dict[int, str] = {}  # line -> its first problem
+
+    def add(rows, problem_of):
+        for r in rows:
+            ln = int(line_numbers[r])
+            if ln not in problems:
+                problems[ln] = problem_of(r)
+
     bad = ~np.isfinite(data)
     if bad.any():
-        row, col = np.argwhere(bad)[0]
-        raise NGSIMFormatError(
-            path,
-            int(line_numbers[row]),
-            f"non-finite value {lines[line_numbers[row] - 1].split()[col]!r} "
-            f"in column {col + 1} ({COLUMNS[col]})",
-        )
-    for name in _INTEGER_COLUMNS:
-        col = data[:, _C[name]]
-        frac = np.flatnonzero(col != np.round(col))
-        if len(frac):
-            raise NGSIMFormatError(
-                path, int(line_numbers[frac[0]]), f"{name} must be an integer, got {col[frac[0]]!r}"
-            )
-    for name in ("v_Length", "v_Width"):
-        col = data[:, _C[name]]
-        bad_dim = np.flatnonzero(col <= 0)
-        if len(bad_dim):
-            raise NGSIMFormatError(
-                path, int(line_numbers[bad_dim[0]]), f"{name} must be > 0, got {col[bad_dim[0]]!r}"
-            )
+        for row, col in np.argwhere(bad):
+            ln = int(line_numbers[row])
+            if ln not in problems:
+                problems[ln] = (f"non-finite value {lines[ln - 1].split()[col]!r} "
+                                f"in column {col + 1} ({COLUMNS[col]})")
+    with np.errstate(invalid="ignore"):
+        for name in _INTEGER_COLUMNS:
+            col = data[:, _C[name]]
+            add(np.flatnonzero(np.isfinite(col) & (col != np.round(col))),
+                lambda r, col=col, name=name: f"{name} must be an integer, got "
+                                              f"{_fmt_num(col[r])}")
+        for name in ("v_Length", "v_Width"):
+            col = data[:, _C[name]]
+            add(np.flatnonzero(col <= 0),
+                lambda r, col=col, name=name: f"{name} must be > 0, got {_fmt_num(col[r])}")
+        for name, (lo, hi) in PLAUSIBLE.items():
+            col = data[:, _C[name]]
+            add(np.flatnonzero((col < lo) | (col > hi)),
+                lambda r, col=col, name=name, lo=lo, hi=hi:
+                f"{name} = {_fmt_num(col[r])} is outside the plausible range "
+                f"[{_fmt_num(lo)}, {_fmt_num(hi)}]")
+    _raise_problems(path, list(problems.items()))
     return data, line_numbers
 
 
@@ -331,6 +422,12 @@ def read_ngsim(
         else:
             xs, ys, vx, vy = smooth_track_xy(x_all[s], y_all[s], DT, window=1, polyorder=polyorder)
         speed = np.hypot(vx, vy)
+        if not np.all(speed <= MAX_SPEED):
+            k = int(np.argmax(~(speed <= MAX_SPEED)))
+            raise NGSIMFormatError(
+                path, None, f"vehicle {int(vid[a])} reaches an implausible speed of "
+                f"{float(speed[k]):.4g} m/s (> {MAX_SPEED:g}) at frame {int(frame[a + k])}: its "
+                f"positions jump")
         fr = frame[s].copy()
         tracks[int(vid[a])] = Track(
             vehicle_id=int(vid[a]),
