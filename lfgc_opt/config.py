@@ -113,7 +113,7 @@ class LibraryConfig:
             raise LFGCInputError(f"LibraryConfig.bicycle must be a BicycleParams, got "
                                  f"{fmt(self.bicycle)}")
         if isinstance(self.N, bool) or not isinstance(self.N, int) or self.N < 1:
-            raise LFGCInputError(f"LibraryConfig.N must be a positive integer, got {self.N!r}")
+            raise LFGCInputError(f"LibraryConfig.N must be a positive integer, got {fmt(self.N)}")
         if self.N * self.dT < self.T_lc - 1e-9:
             raise LFGCInputError(
                 f"horizon too short for the lane change: N*dT = {self.N}*{self.dT} = "
@@ -123,7 +123,7 @@ class LibraryConfig:
         if not 1 <= self.ego_free_steps <= self.N:
             raise LFGCInputError(
                 f"LibraryConfig.ego_free_steps must lie in [1, N={self.N}], "
-                f"got {self.ego_free_steps!r}"
+                f"got {fmt(self.ego_free_steps)}"
             )
         if isinstance(self.accel_levels, (str, bytes)) or not isinstance(
                 self.accel_levels, (tuple, list)):

@@ -14,6 +14,7 @@ import numpy as np
 
 from .validation import (
     LFGCInputError,
+    fmt,
     is_number,
     require_int,
     require_number,
@@ -41,21 +42,21 @@ class MergeRoad:
         require_positive("MergeRoad.lane_width", self.lane_width)
         if self.lane_width > 10.0:
             raise LFGCInputError(f"MergeRoad.lane_width must be <= 10 m (a lane), got "
-                                 f"{self.lane_width!r}")
+                                 f"{fmt(self.lane_width)}")
         if isinstance(self.n_main_lanes, bool) or not isinstance(self.n_main_lanes, int) \
                 or self.n_main_lanes < 1:
             raise LFGCInputError(
-                f"MergeRoad.n_main_lanes must be an integer >= 1, got {self.n_main_lanes!r}"
+                f"MergeRoad.n_main_lanes must be an integer >= 1, got {fmt(self.n_main_lanes)}"
             )
         require_int("MergeRoad.n_main_lanes", self.n_main_lanes, 1, 20)
         if is_number(self.accel_lane_end) and not np.isfinite(self.accel_lane_end):
             raise LFGCInputError(
-                f"MergeRoad.accel_lane_end must be finite, got {self.accel_lane_end!r}"
+                f"MergeRoad.accel_lane_end must be finite, got {fmt(self.accel_lane_end)}"
             )
         require_number("MergeRoad.accel_lane_end", self.accel_lane_end)
         if abs(self.accel_lane_end) > MAX_ROAD_EXTENT:
             raise LFGCInputError(f"MergeRoad.accel_lane_end must lie in [-{MAX_ROAD_EXTENT:g}, "
-                                 f"{MAX_ROAD_EXTENT:g}] m, got {self.accel_lane_end!r}")
+                                 f"{MAX_ROAD_EXTENT:g}] m, got {fmt(self.accel_lane_end)}")
 
     @property
     def merge_lane(self) -> int:

@@ -76,7 +76,7 @@ class VehicleSpec:
                                  f"got {fmt(self.T)}")
         if isinstance(self.lane, (bool, np.bool_)) or not is_number(self.lane) \
                 or not float(self.lane).is_integer():
-            raise LFGCInputError(f"vehicle {vid} lane {self.lane!r} is not an "
+            raise LFGCInputError(f"vehicle {vid} lane {fmt(self.lane)} is not an "
                                  f"integer lane index")
         if not isinstance(self.interacting, (bool, np.bool_)):
             raise LFGCInputError(f"vehicle {vid} interacting must be True or False, got "
@@ -120,7 +120,7 @@ def _check_track(vid, track) -> None:
         if not np.isfinite(arr).all():
             k = int(np.flatnonzero(~np.isfinite(arr))[0])
             raise LFGCInputError(f"vehicle {vid} track.{name}[{k}] must be finite, got "
-                                 f"{arr[k]!r}")
+                                 f"{fmt(arr[k])}")
         arrays[name] = arr
     n = len(arrays["t"])
     for name, arr in arrays.items():
@@ -168,10 +168,10 @@ class Scenario:
         require_finite("ego psi", self.ego_psi)
         if not (np.isfinite(self.duration) and self.duration > 0):
             raise LFGCInputError(f"scenario {self.name!r} duration must be a finite number > 0 "
-                                 f"s, got {self.duration!r}")
+                                 f"s, got {fmt(self.duration)}")
         if self.duration < MIN_DURATION:
             raise LFGCInputError(f"scenario {self.name!r} duration must be >= {MIN_DURATION:g} "
-                                 f"s (one control period), got {self.duration!r}")
+                                 f"s (one control period), got {fmt(self.duration)}")
         if self.ego_v < 0:
             raise LFGCInputError(f"ego speed must be >= 0, got {fmt(self.ego_v)}")
         if self.ego_v > MAX_SPEED:
