@@ -74,10 +74,10 @@ def load_config(path) -> dict:
     if not isinstance(raw, dict):
         raise CLIError(f"--config {str(path)!r} must hold a JSON object with keys "
                        f"{', '.join(CONFIG_KEYS)}, got a {type(raw).__name__}")
-    unknown = sorted(set(raw) - set(CONFIG_KEYS))
+    unknown = sorted(k for k in set(raw) - set(CONFIG_KEYS) if not k.startswith("_"))
     if unknown:
         raise CLIError(f"--config {str(path)!r}: unknown key(s) {unknown}; expected "
-                       f"{', '.join(CONFIG_KEYS)}")
+                       f"{', '.join(CONFIG_KEYS)} (keys starting with '_' are comments)")
     scenario = raw.get("scenario", {})
     if not isinstance(scenario, dict):
         raise CLIError(f"--config {str(path)!r}: 'scenario' must be an object of ranges, got "

@@ -181,10 +181,13 @@ class Scenario:
             raise LFGCInputError(f"scenario {self.name!r} ego_psi must lie in "
                                  f"[-{MAX_EGO_PSI:g}, {MAX_EGO_PSI:g}] rad (driving along the "
                                  f"acceleration lane), got {fmt(self.ego_psi)}")
-        half = 0.5 * self.road.lane_width
-        if abs(self.ego_y) > half:
-            raise LFGCInputError(f"scenario {self.name!r} ego_y must lie in the acceleration "
-                                 f"lane [-{half:g}, {half:g}] m, got {fmt(self.ego_y)}")
+        # From the acceleration lane's right edge to the target-lane centre: a replayed
+        # ego may start part-way through its lane change (replay_experiment).
+        y_lo, y_hi = self.road.y_min, float(self.road.lane_center(self.road.target_lane))
+        if not y_lo <= self.ego_y <= y_hi:
+            raise LFGCInputError(f"scenario {self.name!r} ego_y must lie between the "
+                                 f"acceleration lane's right edge and the target-lane centre "
+                                 f"[{y_lo:g}, {y_hi:g}] m, got {fmt(self.ego_y)}")
         if self.ego_x >= self.road.accel_lane_end:
             raise LFGCInputError(
                 f"impossible scenario {self.name!r}: the ego starts at x = {self.ego_x} m, "
