@@ -158,6 +158,9 @@ def card_checksums(card_path) -> dict | None:
     return sums
 
 
+_WARNED_CARDS: set[str] = set()  # legacy cards already warned about (once per process)
+
+
 def _trust_env() -> bool:
     return os.environ.get(TRUST_ENV, "") not in ("", "0")
 
@@ -167,8 +170,11 @@ def check_file_checksum(path, card_path) -> None:
     path = Path(path)
     sums = card_checksums(card_path)
     if sums is None:
+        if str(card_path) in _WARNED_CARDS:
+            return
+        _WARNED_CARDS.add(str(card_path))
         warnings.warn(f"model card {card_path} records no sha256 checksums (written before "
-                      f"lfgc-opt recorded them): {path.name} is loaded unverified",
+                      f"lfgc-opt recorded them): its model files load unverified",
                       stacklevel=3)
         return
     expected = sums.get(path.name)

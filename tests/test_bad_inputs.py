@@ -647,3 +647,22 @@ def test_documented_accepted_inputs():
     _plausible(environment=[[10.0, 40.0, 25.0, 0.0]])
     # a replayed ego part-way through its lane change
     _scenario(ego_y=3.0)
+
+
+def test_legacy_card_without_checksums_loads_with_a_warning(tmp_path):
+    """Documented: a card written before checksums were recorded warns (once per card)."""
+    from lfgc_opt.learned import LearnedPolicy
+
+    d = _model_dir_with_checksums(tmp_path)
+    (d / "model_card.json").write_text(json.dumps({"seed": 0}))
+    with pytest.warns(UserWarning, match="records no sha256 checksums"):
+        LearnedPolicy.load(d, CFG, MergeRoad(accel_lane_end=350.0))
+
+
+def test_campaign_replay_of_an_unknown_episode(tmp_path, capsys):
+    from lfgc_opt.campaign import EPISODES_FILE
+
+    (tmp_path / EPISODES_FILE).write_text("")
+    rc = _script("campaign").main(["--out", str(tmp_path), "--replay", "lfgc-99999"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("error: ") and "lfgc-99999" in err, err
