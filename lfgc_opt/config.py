@@ -18,6 +18,7 @@ from .validation import (
     require_in_range,
     require_int,
     require_nonnegative,
+    require_number,
     require_pair,
     require_positive,
     require_sorted_unique,
@@ -52,10 +53,15 @@ class VehicleGeometry:
     def __post_init__(self):
         require_positive("VehicleGeometry.length", self.length)
         require_positive("VehicleGeometry.width", self.width)
+        # Plausible road vehicles (a 30 m road train, 5 m wide): more is a unit error.
+        require_in_range("VehicleGeometry.length", self.length, 0.1, 30.0)
+        require_in_range("VehicleGeometry.width", self.width, 0.1, 5.0)
         for name, m in (("c_margin", self.c_margin), ("s_margin", self.s_margin)):
             require_pair(f"VehicleGeometry.{name}", m, "(long, lat)")
             require_nonnegative(f"VehicleGeometry.{name}[0]", m[0])
             require_nonnegative(f"VehicleGeometry.{name}[1]", m[1])
+            require_in_range(f"VehicleGeometry.{name}[0]", m[0], 0.0, 100.0)
+            require_in_range(f"VehicleGeometry.{name}[1]", m[1], 0.0, 10.0)
 
     @property
     def c_half(self) -> tuple[float, float]:
@@ -108,10 +114,19 @@ class LibraryConfig:
         require_positive("LibraryConfig.T_lc", self.T_lc)
         require_positive("LibraryConfig.T_abort", self.T_abort)
         require_positive("LibraryConfig.dt_fine", self.dt_fine)
+        # Seconds, not hours: upper bounds that catch unit errors and overflow.
+        require_in_range("LibraryConfig.dT", self.dT, 1e-3, 10.0)
+        require_in_range("LibraryConfig.T_lc", self.T_lc, 0.1, 60.0)
+        require_in_range("LibraryConfig.T_abort", self.T_abort, 0.1, 60.0)
+        if not self.dt_fine <= self.dT * (1 + 1e-9):
+            raise LFGCInputError(f"LibraryConfig.dt_fine = {fmt(self.dt_fine)} must not exceed "
+                                 f"dT = {fmt(self.dT)} (the fine grid subdivides a period)")
         require_in_range("LibraryConfig.psi_max", self.psi_max, 1e-3, 1.5)
         if not isinstance(self.bicycle, BicycleParams):
             raise LFGCInputError(f"LibraryConfig.bicycle must be a BicycleParams, got "
                                  f"{fmt(self.bicycle)}")
+        require_in_range("LibraryConfig.bicycle.l_f", self.bicycle.l_f, 0.1, 10.0)
+        require_in_range("LibraryConfig.bicycle.l_r", self.bicycle.l_r, 0.1, 10.0)
         if isinstance(self.N, bool) or not isinstance(self.N, int) or self.N < 1:
             raise LFGCInputError(f"LibraryConfig.N must be a positive integer, got {fmt(self.N)}")
         if self.N * self.dT < self.T_lc - 1e-9:
@@ -143,6 +158,7 @@ class LibraryConfig:
         ):
             lo, hi = require_pair(f"LibraryConfig.{name}", pair)
             require_nonnegative(f"LibraryConfig.{name}[0]", lo)
+            require_in_range(f"LibraryConfig.{name}[1]", hi, 0.0, 100.0)
             if not hi > lo:
                 raise LFGCInputError(f"LibraryConfig.{name} must have max > min, got {(lo, hi)}")
         ratio = self.dT / self.dt_fine
@@ -220,12 +236,15 @@ class RewardConfig:
     def __post_init__(self):
         for name in ("w_collision", "w_offroad", "w_target", "w_speed", "w_szone"):
             require_nonnegative(f"RewardConfig.{name}", getattr(self, name))
+            require_in_range(f"RewardConfig.{name}", getattr(self, name), 0.0, 1e9)
+        require_number("RewardConfig.discount", self.discount)
         if not self.w_collision > self.w_offroad:
             raise LFGCInputError(
                 "RewardConfig needs w_collision > w_offroad (the paper's ordering), got "
                 f"{self.w_collision} <= {self.w_offroad}"
             )
         require_nonnegative("RewardConfig.ego_desired_speed", self.ego_desired_speed)
+        require_in_range("RewardConfig.ego_desired_speed", self.ego_desired_speed, 0.0, 100.0)
         if not 0.0 < self.discount < 1.0:
             raise LFGCInputError(f"RewardConfig.discount must lie in (0, 1), got {self.discount}")
 
@@ -254,6 +273,8 @@ class EstimatorConfig:
     def __post_init__(self):
         require_positive("EstimatorConfig.sigma_x", self.sigma_x)
         require_positive("EstimatorConfig.sigma_v", self.sigma_v)
+        require_in_range("EstimatorConfig.sigma_x", self.sigma_x, 1e-6, 1e4)
+        require_in_range("EstimatorConfig.sigma_v", self.sigma_v, 1e-6, 1e4)
         require_in_range("EstimatorConfig.prior_leader", self.prior_leader, 0.0, 1.0)
         require_in_range("EstimatorConfig.switch_probability", self.switch_probability, 0.0, 1.0)
         require_in_range("EstimatorConfig.min_probability", self.min_probability, 0.0, 0.25)
