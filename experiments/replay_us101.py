@@ -78,6 +78,7 @@ def main(argv=None) -> int:
 
 def _main(argv) -> int:
     args = parse_args(argv)
+    controllers = parse_names(args.controllers, CONTROLLERS, "--controllers")
     data_dir = None if args.no_commonroad else args.data_dir
     if data_dir is not None and not data_dir.is_dir():
         raise CLIError(f"CommonRoad directory {data_dir} not found; pass --data-dir, set "
@@ -87,7 +88,6 @@ def _main(argv) -> int:
     for path in args.ngsim:
         if not path.is_file():
             raise CLIError(f"--ngsim {str(path)!r} is not an existing file")
-    controllers = parse_names(args.controllers, CONTROLLERS, "--controllers")
     only = [o.strip() for o in args.only.split(",") if o.strip()] or None
     writable_dir("--out", args.out)
     summary = run_replay_experiment(data_dir, args.out, controllers, args.policy,

@@ -37,7 +37,7 @@ from .estimator import RoleEstimator
 from .game import EGO_DIM, PAIR_DIM
 from .policies import ExactGamePolicy, Policy
 from .reward import discount_weights, overlap_interval, own_step_reward
-from .road import MergeRoad
+from .road import MAX_ROAD_EXTENT, MergeRoad
 from .trajectories import AX, LANE, LC_ELAPSED, STATE_FIELDS, EgoLibrary, build_ego_library
 from .validation import LFGCInputError, fmt, require_array, require_finite
 
@@ -45,6 +45,8 @@ from .validation import LFGCInputError, fmt, require_array, require_finite
 SPEED_TOLERANCE = 1.0
 #: Other vehicles' speeds up to this factor x the highway speed limit are plausible.
 OTHER_SPEED_FACTOR = 1.5
+#: Largest plausible |acceleration| [m/s^2] of the ego's planning state (2 g).
+ACCEL_LIMIT = 20.0
 
 
 @dataclass(frozen=True)
@@ -142,17 +144,26 @@ class Observation:
         - ego: speed within ``cfg.library.ego_v_limits`` (+- ``SPEED_TOLERANCE``; the
           library keeps planned speeds inside the limits, so more is a unit or sign error),
           lateral position within the road edges, lane an integer index of the road,
-          ``lc_elapsed`` either -1 (keeping) or within [0, T_lc];
+          ``lc_elapsed`` either -1 (keeping) or within [0, T_lc], |x| <= 1e6 m,
+          |acceleration| <= ``ACCEL_LIMIT``;
         - other vehicles: speed within [0, OTHER_SPEED_FACTOR x the highway speed limit]
           (-+ the tolerance; recorded traffic may exceed the simulated limit a little),
           heading |psi| < pi/2 (a vehicle going the wrong way is outside the model: the
-          predictions move every vehicle forwards along its lane).
+          predictions move every vehicle forwards along its lane), |x| <= 1e6 m;
+          interacting vehicles at most a lane off the road edges, environment vehicles
+          |y| <= 1e6 m (recorded traffic may drive on lanes the model does not include).
 
-        Cheap (a few microseconds): run once per controller step.
+        Cheap (a few microseconds: one bounds test per array, the slow search for the
+        offending entry only on failure): run once per controller step.
         """
         lib = cfg.library
-        x, y, vx, vy, _, _, el, lane = self.ego.tolist()
+        x, y, vx, vy, ax, ay, el, lane = self.ego.tolist()
         tol = SPEED_TOLERANCE
+        if abs(x) > MAX_ROAD_EXTENT:
+            raise LFGCInputError(f"Observation.ego x = {x:g} m is outside +-{MAX_ROAD_EXTENT:g} m")
+        if abs(ax) > ACCEL_LIMIT or abs(ay) > ACCEL_LIMIT:
+            raise LFGCInputError(f"Observation.ego acceleration (ax, ay) = ({ax:g}, {ay:g}) "
+                                 f"m/s^2 exceeds +-{ACCEL_LIMIT:g} m/s^2")
         lo, hi = lib.ego_v_limits
         speed = (vx * vx + vy * vy) ** 0.5
         if vx < lo - tol or speed > hi + tol:
@@ -171,24 +182,35 @@ class Observation:
             raise LFGCInputError(
                 f"Observation.ego lc_elapsed = {el:g} s must be -1 (keeping a lane) or lie "
                 f"in [0, T_lc = {lib.T_lc:g}] s")
-        v_hi = OTHER_SPEED_FACTOR * lib.highway_v_limits[1] + tol
-        for name, arr, col in (("interacting", self.interacting, 2),
-                               ("environment", self.environment, 2)):
-            if len(arr):
-                v = arr[:, col]
-                if v.min() < -tol or v.max() > v_hi:
-                    k = int(np.argmax((v < -tol) | (v > v_hi)))
-                    raise LFGCInputError(
-                        f"Observation.{name}[{k}] speed v = {v[k]:g} m/s is outside "
-                        f"[0, {v_hi:g}] m/s ({OTHER_SPEED_FACTOR:g} x "
-                        f"LibraryConfig.highway_v_limits[1] + {tol:g})")
-        for name, psi in (("environment psi", self.environment[:, 3]),
-                          ("interacting_heading", self.interacting_heading)):
-            if len(psi) and np.abs(psi).max() >= 0.5 * np.pi:
-                k = int(np.argmax(np.abs(psi)))
-                raise LFGCInputError(
-                    f"Observation.{name}[{k}] = {psi[k]:g} rad: |psi| >= pi/2 is a vehicle "
-                    f"going the wrong way (the model needs every vehicle moving forwards)")
+        inter, env, heading = self.interacting, self.environment, self.interacting_heading
+        b_int, b_env, psi_max = _plausible_bounds(cfg, road)
+        if ((not len(inter) or ((inter >= b_int[0]) & (inter <= b_int[1])).all())
+                and (not len(env) or ((env >= b_env[0]) & (env <= b_env[1])).all())
+                and (not len(heading) or np.abs(heading).max() < psi_max)):
+            return
+        # Slow path: name the first offending entry.
+        names = (("interacting", ("x", "y", "speed v"), inter, b_int),
+                 ("environment", ("x", "y", "speed v", "psi"), env, b_env))
+        for name, cols, arr, (blo, bhi) in names:
+            for j, col in enumerate(cols):
+                bad = np.flatnonzero((arr[:, j] < blo[j]) | (arr[:, j] > bhi[j]))
+                if len(bad):
+                    k = int(bad[0])
+                    label = (f"Observation.{name} psi[{k}]" if col == "psi"
+                             else f"Observation.{name}[{k}] {col}")
+                    why = {"x": "outside +-1e6 m",
+                           "y": ("more than a lane off the road" if name == "interacting"
+                                 else "outside +-1e6 m"),
+                           "speed v": f"outside [0, {bhi[j]:g}] m/s ({OTHER_SPEED_FACTOR:g} x "
+                                      f"LibraryConfig.highway_v_limits[1] + {tol:g})",
+                           "psi": "|psi| >= pi/2: a vehicle going the wrong way (the model "
+                                  "needs every vehicle moving forwards)"}[col]
+                    raise LFGCInputError(f"{label} = {arr[k, j]:g} is {why} "
+                                         f"(plausible: {blo[j]:g} .. {bhi[j]:g})")
+        k = int(np.argmax(np.abs(heading)))
+        raise LFGCInputError(
+            f"Observation.interacting_heading[{k}] = {heading[k]:g} rad: |psi| >= pi/2 is a "
+            f"vehicle going the wrong way (the model needs every vehicle moving forwards)")
 
     def boxes(self, which: str, margin) -> np.ndarray:
         """Half sizes ``(n, 2)`` of footprint + ``margin`` for 'interacting'/'environment';
@@ -536,6 +558,31 @@ class SampledLFGC:
             fx, fy, fpsi, ft = fine
             clear &= ~overlaps(fx, fy, fpsi, ft, g.c_half, c_env).any(axis=(0, 2))
         return clear, pen
+
+
+_BOUNDS_CACHE: dict = {}
+
+
+def _plausible_bounds(cfg: LFGCConfig, road: MergeRoad):
+    """Per-column [low, high] of the interacting ``(m, 3)`` and environment ``(e, 4)`` rows
+    accepted by :meth:`Observation.check_plausible`, and the heading bound; cached per
+    (cfg, road) object pair."""
+    key = (id(cfg), id(road))
+    hit = _BOUNDS_CACHE.get(key)
+    if hit is not None and hit[0] is cfg and hit[1] is road:
+        return hit[2]
+    tol = SPEED_TOLERANCE
+    v_hi = OTHER_SPEED_FACTOR * cfg.library.highway_v_limits[1] + tol
+    y_lo, y_hi = road.y_min - road.lane_width, road.y_max + road.lane_width
+    psi = 0.5 * np.pi * (1 - 1e-12)
+    b_int = (np.array([-MAX_ROAD_EXTENT, y_lo, -tol]), np.array([MAX_ROAD_EXTENT, y_hi, v_hi]))
+    b_env = (np.array([-MAX_ROAD_EXTENT, -MAX_ROAD_EXTENT, -tol, -psi]),
+             np.array([MAX_ROAD_EXTENT, MAX_ROAD_EXTENT, v_hi, psi]))
+    out = (b_int, b_env, psi)
+    if len(_BOUNDS_CACHE) > 64:
+        _BOUNDS_CACHE.clear()
+    _BOUNDS_CACHE[key] = (cfg, road, out)
+    return out
 
 
 def predict_environment(env: np.ndarray, times) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

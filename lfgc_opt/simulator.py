@@ -74,6 +74,9 @@ class VehicleSpec:
         if not (np.isfinite(self.T) and self.T > 0):
             raise LFGCInputError(f"vehicle {vid} IDM headway T must be > 0, "
                                  f"got {fmt(self.T)}")
+        if self.T > 10.0:
+            raise LFGCInputError(f"vehicle {vid} IDM headway T must be <= 10 s, "
+                                 f"got {fmt(self.T)}")
         if isinstance(self.lane, (bool, np.bool_)) or not is_number(self.lane) \
                 or not float(self.lane).is_integer():
             raise LFGCInputError(f"vehicle {vid} lane {fmt(self.lane)} is not an "
@@ -83,10 +86,15 @@ class VehicleSpec:
                                  f"{fmt(self.interacting)}")
         if self.y is not None and not (is_number(self.y) and np.isfinite(self.y)):
             raise LFGCInputError(f"vehicle {vid} y must be a finite number, got {fmt(self.y)}")
-        for name in ("length", "width"):
+        if self.y is not None and abs(self.y) > MAX_ROAD_EXTENT:
+            raise LFGCInputError(f"vehicle {vid} y must lie within +-{MAX_ROAD_EXTENT:g} m, got "
+                                 f"{fmt(self.y)}")
+        for name, top in (("length", 30.0), ("width", 5.0)):
             val = getattr(self, name)
             if val is not None and not (is_number(val) and np.isfinite(val) and val > 0):
                 raise LFGCInputError(f"vehicle {vid} {name} must be > 0, got {fmt(val)}")
+            if val is not None and val > top:
+                raise LFGCInputError(f"vehicle {vid} {name} must be <= {top:g} m, got {fmt(val)}")
         if self.driver == "replay" and self.track is None:
             raise LFGCInputError(f"vehicle {vid} has driver 'replay' but no track")
         if self.track is not None:
@@ -97,6 +105,8 @@ class VehicleSpec:
 MAX_SPEED = 100.0
 #: Shortest scenario duration [s]: one control period of the default configuration.
 MIN_DURATION = 1.0
+#: Longest scenario duration [s] (a merge is decided in seconds; 1e308 would loop forever).
+MAX_DURATION = 3600.0
 #: Largest |initial heading| of the ego [rad] (``LibraryConfig.psi_max`` by default): the
 #: ego starts driving along its lane, not across or against it.
 MAX_EGO_PSI = 0.5
@@ -154,6 +164,8 @@ class Scenario:
     ego_psi: float = 0.0
 
     def __post_init__(self):
+        if not isinstance(self.name, str):
+            raise LFGCInputError(f"Scenario.name must be a str, got {fmt(self.name)}")
         if not isinstance(self.road, MergeRoad):
             raise LFGCInputError(f"scenario {self.name!r} road must be a MergeRoad, got "
                                  f"{fmt(self.road)}")
@@ -169,6 +181,12 @@ class Scenario:
         if not (np.isfinite(self.duration) and self.duration > 0):
             raise LFGCInputError(f"scenario {self.name!r} duration must be a finite number > 0 "
                                  f"s, got {fmt(self.duration)}")
+        if self.duration > MAX_DURATION:
+            raise LFGCInputError(f"scenario {self.name!r} duration must be <= {MAX_DURATION:g} "
+                                 f"s, got {fmt(self.duration)}")
+        if abs(self.ego_x) > MAX_ROAD_EXTENT:
+            raise LFGCInputError(f"scenario {self.name!r} ego_x must lie within "
+                                 f"+-{MAX_ROAD_EXTENT:g} m, got {fmt(self.ego_x)}")
         if self.duration < MIN_DURATION:
             raise LFGCInputError(f"scenario {self.name!r} duration must be >= {MIN_DURATION:g} "
                                  f"s (one control period), got {fmt(self.duration)}")

@@ -24,7 +24,7 @@ def require_finite(name: str, value) -> np.ndarray:
         raise LFGCInputError(f"{name} must be numeric, got {fmt(value)} ({exc})") from None
     if not np.all(np.isfinite(arr)):
         bad = arr[~np.isfinite(arr)].ravel()[0]
-        raise LFGCInputError(f"{name} must be finite, got {bad!r} in {np.array2string(arr)}")
+        raise LFGCInputError(f"{name} must be finite, got {fmt(bad)} in {np.array2string(arr)}")
     return arr
 
 
@@ -133,7 +133,7 @@ def require_array(name: str, value, shape: tuple, what: str = "") -> np.ndarray:
                              f"{arr.shape}: {fmt(arr)}")
     if not np.isfinite(arr).all():
         bad = arr[~np.isfinite(arr)].ravel()[0]
-        raise LFGCInputError(f"{name} must be finite, got {bad!r} in {np.array2string(arr)}")
+        raise LFGCInputError(f"{name} must be finite, got {fmt(bad)} in {np.array2string(arr)}")
     return arr
 
 
