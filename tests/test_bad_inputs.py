@@ -25,8 +25,10 @@ import pytest
 from lfgc_opt.campaign import make_specs
 from lfgc_opt.config import (
     ControllerConfig,
+    EstimatorConfig,
     LFGCConfig,
     LibraryConfig,
+    RewardConfig,
     VehicleGeometry,
 )
 from lfgc_opt.controller import Observation, SampledLFGC
@@ -48,6 +50,12 @@ def _ego(**changes) -> np.ndarray:
     e = EGO.copy()
     for idx, val in changes.items():
         e[{"vx": VX, "y": Y, "lane": LANE, "el": LC_ELAPSED}[idx]] = val
+    return e
+
+
+def _ego_at(index: int, value: float) -> np.ndarray:
+    e = EGO.copy()
+    e[index] = value
     return e
 
 
@@ -141,7 +149,22 @@ LIBRARY_CASES = [
     ("inter-heading-pi", lambda: _plausible(interacting=[[0.0, W, 25.0]], interacting_ids=(1,),
                                             interacting_heading=[-math.pi]),
      ["Observation.interacting_heading[0]", "-3.14159"]),
+    ("ego-x-huge", lambda: _plausible(ego=_ego_at(0, 1e308)), ["Observation.ego x", "1e+308"]),
+    ("ego-accel", lambda: _plausible(ego=_ego_at(4, 1e308)),
+     ["Observation.ego acceleration", "1e+308"]),
+    ("inter-y-far", lambda: _plausible(interacting=[[0.0, 1e308, 25.0]], interacting_ids=(1,)),
+     ["Observation.interacting[0] y", "1e+308"]),
+    ("env-x-far", lambda: _plausible(environment=[[-1e308, 2 * W, 25.0, 0.0]]),
+     ["Observation.environment[0] x", "-1e+308"]),
     # --- scenarios
+    ("scn-name", lambda: _scenario(name=None), ["Scenario.name", "None"]),
+    ("scn-duration-huge", lambda: _scenario(duration=1e308), ["duration", "1e+308"]),
+    ("scn-ego-x-huge", lambda: _scenario(ego_x=-1e308), ["ego_x", "-1e+308"]),
+    ("spec-T-huge", lambda: VehicleSpec(1, x=0.0, v=25.0, driver="idm", T=1e308),
+     ["vehicle 1 IDM headway T", "1e+308"]),
+    ("spec-length-huge", lambda: VehicleSpec(1, x=0.0, v=25.0, length=1e308),
+     ["vehicle 1 length", "1e+308"]),
+    ("spec-y-huge", lambda: VehicleSpec(1, x=0.0, v=25.0, y=-1e308), ["vehicle 1 y", "-1e+308"]),
     ("scn-psi", lambda: _scenario(ego_psi=3.1), ["ego_psi", "3.1"]),
     ("scn-y", lambda: _scenario(ego_y=100.0), ["ego_y", "100"]),
     ("scn-overlap", lambda: _scenario(vehicles=(VehicleSpec(1, x=2.0, v=25.0, y=0.5),)),
@@ -179,6 +202,12 @@ LIBRARY_CASES = [
      ["MergeRoad.accel_lane_end", "-1e+308"]),
     ("road-end-str", lambda: MergeRoad(accel_lane_end="300"),
      ["MergeRoad.accel_lane_end", "'300'"]),
+    ("dt-fine-above-dT", lambda: LibraryConfig(dt_fine=1e308), ["dt_fine", "1e+308"]),
+    ("dT-huge", lambda: LibraryConfig(dT=1e308), ["LibraryConfig.dT", "1e+308"]),
+    ("length-huge", lambda: VehicleGeometry(length=1e308), ["VehicleGeometry.length", "1e+308"]),
+    ("discount-str", lambda: LFGCConfig(reward=RewardConfig(discount="x")),
+     ["RewardConfig.discount", "'x'"]),
+    ("sigma-huge", lambda: EstimatorConfig(sigma_x=1e308), ["EstimatorConfig.sigma_x", "1e+308"]),
     # --- memory guards: the size is named
     ("mem-N20", lambda: LibraryConfig(N=20), ["N=20", "GB", "limit 4 GB"]),
     ("mem-dt-fine", lambda: LibraryConfig(dt_fine=1e-5), ["dt_fine=1e-05", "8.29 GB"]),
