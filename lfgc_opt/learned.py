@@ -785,6 +785,9 @@ class LearnedPolicy(Policy):
         ``model_card.json`` (written by ``lfgc-opt train-policies``); ``False`` loads files
         of your own without a card; ``None`` (default): verify unless the environment
         variable ``LFGC_TRUST_MODEL_FILES=1`` is set."""
+        if not isinstance(path, (str, os.PathLike)):
+            raise ModelFileError(f"LearnedPolicy.load path must be a folder (str or path), "
+                                 f"got {path!r}")
         path = Path(path)
         folder = path.parent if path.suffix == ".pt" else path
         if verify_checksum is None:

@@ -394,6 +394,9 @@ def read_ngsim(
     vehicles', as in time-sorted exports, but must be in increasing frame order). Returns
     ``{Vehicle_ID: Track}``.
     """
+    if not isinstance(path, (str, os.PathLike)):
+        raise NGSIMFormatError(str(path), None, f"the path must be a str or a path, got "
+                                                f"{type(path).__name__}")
     path = Path(path)
     try:
         data, line_numbers = _parse(path)
