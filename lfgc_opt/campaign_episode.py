@@ -35,9 +35,9 @@ import numpy as np
 from .baselines import BASELINES, make_baseline
 from .config import LFGCConfig
 from .generator import DRIVERS, NoisyObservations, ScenarioRanges, generate_scenario
-from .reward import boxes_overlap
 from .road import MergeRoad
 from .simulator import run_episode
+from .stats import wilson_interval
 from .validation import LFGCInputError
 
 REFINED_VARIANTS = ("refined-ipopt", "refined-sqp")
@@ -113,16 +113,6 @@ def _finite_or_none(x):
     return x if math.isfinite(x) else None
 
 
-def _ego_hit(result, cfg: LFGCConfig) -> bool:
-    """Whether the ego's footprint overlaps a vehicle at the last simulated instant."""
-    if result.others.shape[1] == 0:
-        return False
-    x, y, _, psi = result.ego[-1]
-    o = result.others[-1]
-    h = cfg.geometry.footprint_half
-    return bool(boxes_overlap(x, y, psi, h, o[:, 0], o[:, 1], 0.0, h).any())
-
-
 def scenario_features(scenario) -> dict:
     """Flat description of a scenario for a result row (the family's drawn values)."""
     inter = [s for s in scenario.vehicles if s.interacting]
@@ -169,17 +159,20 @@ def run_spec(spec, keep_diagnostics: bool = False):
 def episode_fn(spec) -> dict:
     """Run one campaign episode and return its flat result row (see the module docstring).
 
-    Keys: ``outcome``, ``end_reason`` (the simulator's: 'lane_end' / 'time_limit' for a
-    fail-to-merge), ``merge_time`` [s] (None unless success), ``merge_slot``,
-    ``min_gap`` [m], ``min_ttc`` [s] (None if never closing), ``steps``,
-    ``fallback_steps``, ``jerk_rms`` [m/s^3], ``collision_with`` (ids), ``ego_collision``
-    (the ego's footprint overlaps a vehicle; False for a collision between highway
-    vehicles), ``final_x`` [m], the scenario's features (:func:`scenario_features`),
+    Keys: ``outcome`` (the simulator's physical classes: success, fail_to_merge,
+    collision, road_departure, infeasible_motion), ``end_reason`` (its detail, e.g.
+    'barrier' for a strike of the lane end, 'vehicle', 'off_road', 'sideways',
+    'stopped_at_lane_end', 'time_limit'), ``merge_time`` [s] (None unless success),
+    ``merge_slot``, ``min_gap`` [m] (oriented footprints, <= 0 on a collision with a
+    vehicle), ``min_ttc`` [s] (None if never closing), ``steps``,
+    ``fallback_steps``, ``jerk_rms`` [m/s^3], ``collision_with`` (ids, or 'barrier'),
+    ``ego_collision`` (the ego struck a vehicle or the barrier; False for a collision
+    between highway vehicles), ``final_x`` [m], the scenario's features
+    (:func:`scenario_features`),
     ``policy`` / ``driver_policy`` names and the timing keys :data:`TIMING_KEYS`
     (compute time per control step [s]: median, p90, max, mean; episode wall time [s]).
     """
     t0 = time.perf_counter()
-    cfg = LFGCConfig()
     scenario, controller, r = run_spec(spec)
     st = r.step_times
     row = {
@@ -193,7 +186,8 @@ def episode_fn(spec) -> dict:
         "fallback_steps": int(r.fallback_steps),
         "jerk_rms": _finite_or_none(r.jerk_rms),
         "collision_with": ",".join(str(i) for i in r.info.get("collided_with", [])),
-        "ego_collision": r.outcome == "collision" and _ego_hit(r, cfg),
+        "ego_collision": bool(r.info.get("ego_collision", False)),
+        "barrier_strike": int(r.info.get("end_reason") == "barrier"),
         "final_x": float(r.ego[-1, 0]),
         **scenario_features(scenario),
         "controller": getattr(controller, "name", type(controller).__name__),
@@ -220,6 +214,9 @@ TABLE_COLUMNS = [
     ("success", "success [95% CI]"),
     ("fail_to_merge", "fail-to-merge [95% CI]"),
     ("collision", "collision [95% CI]"),
+    ("barrier", "of which barrier"),
+    ("road_departure", "road departure [95% CI]"),
+    ("infeasible_motion", "infeasible motion [95% CI]"),
     ("merge_time_p50", "t_merge p50 [s]"),
     ("merge_time_p90", "p90 [s]"),
     ("step_ms_p50", "step p50 [ms]"),
@@ -235,10 +232,34 @@ def _rate_cell(entry: dict) -> str:
             f"{100 * entry['ci_high']:.1f}] ({entry['count']})")
 
 
+def _outcome_entry(o: dict, key: str) -> dict:
+    """Rate entry of outcome ``key``; a class never observed gets count 0 with its Wilson
+    interval (the summary lists only the classes it saw beyond the default three)."""
+    if key in o:
+        return o[key]
+    n = o.get("n") or 0
+    if not n:
+        return {}
+    low, high = wilson_interval(0, n)
+    return {"count": 0, "rate": 0.0, "ci_low": low, "ci_high": high}
+
+
+def _barrier_cell(v: dict) -> str:
+    m = v.get("metrics", {}).get("barrier_strike", {})
+    mean, n = m.get("mean"), v.get("outcomes", {}).get("n")
+    if mean is None or not n or not math.isfinite(mean):
+        return "-"
+    return str(int(round(mean * m.get("n", n))))
+
+
 def campaign_table(summary: dict) -> list[dict]:
     """Rows of the campaign table from :func:`lfgc_opt.campaign.summarize` output.
 
-    Rates with 95 % Wilson intervals; merge time quantiles over the successful episodes;
+    Outcome classes: the simulator's five (success, fail_to_merge, collision,
+    road_departure, infeasible_motion) and, of the collisions, the barrier strikes
+    (``end_reason`` 'barrier', counted when the summary holds the metric
+    ``barrier_strike``). Rates with 95 % Wilson intervals; merge time quantiles over
+    the successful episodes;
     compute time per control step: ``step p50`` is the median over episodes of each
     episode's median step time, ``step p90`` the 90th percentile over episodes of each
     episode's 90th-percentile step time (a conservative pooled p90).
@@ -257,6 +278,9 @@ def campaign_table(summary: dict) -> list[dict]:
             "success": _rate_cell(o.get("success", {})),
             "fail_to_merge": _rate_cell(o.get("fail_to_merge", {})),
             "collision": _rate_cell(o.get("collision", {})),
+            "barrier": _barrier_cell(v),
+            "road_departure": _rate_cell(_outcome_entry(o, "road_departure")),
+            "infeasible_motion": _rate_cell(_outcome_entry(o, "infeasible_motion")),
             "merge_time_p50": q("merge_time", "p50"),
             "merge_time_p90": q("merge_time", "p90"),
             "step_ms_p50": q("step_time_median", "p50", 1e3),

@@ -423,10 +423,13 @@ def _learned_policy(cfg: LFGCConfig, road: MergeRoad):
 # one replay
 # --------------------------------------------------------------------------------------
 def classify_outcome(result: EpisodeResult, road: MergeRoad, ego_length: float) -> str:
-    """success / collision / fail_to_merge (front at the merge-lane end) / unresolved
-    (the simulator's time-limit ``fail_to_merge``: the data ended first)."""
-    if result.outcome in ("success", "collision"):
+    """success / collision / road_departure / infeasible_motion (the simulator's physical
+    outcomes) / fail_to_merge (stopped at, or front at, the merge-lane end) / unresolved
+    (the simulator's time-limit ``fail_to_merge`` elsewhere: the data ended first)."""
+    if result.outcome != "fail_to_merge":
         return result.outcome
+    if result.info.get("end_reason") == "stopped_at_lane_end":
+        return "fail_to_merge"
     x, y = result.ego[-1, 0], result.ego[-1, 1]
     at_end = x + 0.5 * ego_length >= road.accel_lane_end - 1e-6 and y < road.merge_boundary_y
     return "fail_to_merge" if at_end else "unresolved"
@@ -544,7 +547,7 @@ def _cause(row: dict, result: EpisodeResult | None, setup: ReplaySetup | None) -
                 f"x = {result.ego[-1, 0]:.1f}, y = {result.ego[-1, 1]:.2f} m, "
                 f"v = {result.ego[-1, 2]:.1f} m/s; {fb}; {bel_s}")
     if o == "fail_to_merge" and result is not None:
-        return (f"front reached the merge-lane end at t = {result.t[-1]:.1f} s unmerged "
+        return (f"stopped at the merge-lane end at t = {result.t[-1]:.1f} s unmerged "
                 f"(y = {result.ego[-1, 1]:.2f} m, v = {result.ego[-1, 2]:.1f} m/s); {fb}; "
                 f"last plan {row.get('last_lateral_plan')}; {bel_s}")
     if o == "unresolved" and result is not None and setup is not None:
@@ -623,7 +626,8 @@ def run_replay(rs: ReplayScenario, controller: str = "sampled", policy="auto",
         refine_fallback_steps=sum(bool(r["refine"].get("fallback")) for r in steps
                                   if "refine" in r) if any("refine" in r for r in steps)
         else None,
-        collided_with=[int(v) for v in result.info.get("collided_with", [])],
+        collided_with=[v if isinstance(v, str) else int(v)
+                       for v in result.info.get("collided_with", [])],
         final_beliefs={str(k): float(v[-1]) for k, v in result.beliefs.items() if len(v)},
         last_lateral_plan=steps[-1]["lateral_plan"] if steps else None,
         desired_speed=setup.desired_speed,

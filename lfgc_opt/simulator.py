@@ -4,12 +4,41 @@
   the plan "is accurately realized" by a lower-level controller);
 - highway vehicles move by the longitudinal model (eq. 6) integrated exactly per fine
   step under their driver's acceleration (see :mod:`lfgc_opt.drivers`);
-- after each fine step: footprint collisions (any pair), gaps and outcome.
+- after each fine step the outcome is classified from the footprints just integrated
+  (:func:`classify_step`), never from the plan's lane bookkeeping.
 
-Outcomes: ``success`` (lane change completed into the target lane, no collision),
-``fail_to_merge`` (the ego's front reached the end of the acceleration lane unmerged --
-it stops there, it does not leave the road -- or the time limit passed;
-``info["end_reason"]`` says which: 'lane_end' or 'time_limit'), ``collision``.
+Outcomes (physical, checked at every fine step, in this order; a motion no car can
+make is named as such even where it also takes the footprint off the road):
+
+- ``collision``: the ego's footprint overlaps another vehicle's (oriented rectangles,
+  separating axes), two simulated vehicles overlap, or the ego's footprint touches the
+  end of the acceleration lane (a wall: the region x > ``road.accel_lane_end`` within
+  lane 0's lateral band) -- then ``info["collided_with"] == ["barrier"]``;
+- ``infeasible_motion``: a motion no car can make: reverse motion (x decreasing by more
+  than 1 mm in a fine step), a course |psi| > ``psi_max`` + :data:`PSI_TOLERANCE`
+  (the library's bound, Sec. II-D), or a lateral displacement over a fine step larger
+  than ``tan(psi_max + PSI_TOLERANCE)`` times the forward one plus 1 mm (sideways motion
+  at low speed, where the course angle is not defined);
+- ``road_departure``: the ego's footprint leaves the drivable area
+  (:meth:`~lfgc_opt.road.MergeRoad.box_on_road` false) other than at the barrier;
+- ``success``: the ego's footprint lies wholly in the target lane (lane 1) with
+  |psi| <= :data:`MERGED_HEADING`, after a physically possible motion and no collision;
+  ``merge_time`` is the first such instant and ``merge_slot`` the number of interacting
+  vehicles ahead of the ego then; the episode runs :data:`POST_MERGE_HOLD` s more and is a
+  success only if nothing of the above happens in that time;
+- ``fail_to_merge``: the time limit passed; ``info["end_reason"]`` is
+  ``'stopped_at_lane_end'`` if the ego then stands (< 0.5 m/s) in the acceleration lane
+  within :data:`LANE_END_ZONE` of the end, else ``'time_limit'``.
+
+``info["end_reason"]`` names the detail of every outcome ('vehicle', 'vehicles' (two
+simulated vehicles), 'barrier', 'off_road', 'reverse', 'heading', 'sideways',
+'merged', ...). ``min_gap`` is the smallest distance between the ego's and another
+vehicle's oriented footprints over the episode, counted for vehicles whose footprints
+overlap the ego's laterally (their y-extents overlap; a car in the next lane does not
+count), negative (minus the penetration depth) when they overlap: a collision with a
+vehicle always has ``min_gap <= 0``. ``jerk_rms``: RMS over the fine steps of
+d a_x / dt, a_x the executed longitudinal (road-x) acceleration of the ego (planning
+state ``ax`` at every fine step, re-plan switches included).
 """
 
 from __future__ import annotations
@@ -25,8 +54,20 @@ from .dynamics import longitudinal_step
 from .policies import ExactGamePolicy
 from .reward import boxes_overlap
 from .road import MergeRoad
-from .trajectories import LANE, LC_ELAPSED, X, Y, initial_ego_state
+from .trajectories import AX, X, Y, initial_ego_state
 from .validation import LFGCInputError, require_choice, require_finite
+
+#: Tolerance [rad] on the library's heading bound ``psi_max`` before a motion counts as
+#: infeasible (the sampled course of a quintic lane change at psi_max, plus rounding).
+PSI_TOLERANCE = 0.05
+#: Largest |course angle| [rad] of a merged ego: a footprint in the target lane still
+#: turning harder than this is mid-manoeuvre, not merged.
+MERGED_HEADING = 0.1
+#: Distance [m] before the lane end within which an ego standing at the time limit
+#: counts as stopped at the lane end (``end_reason`` 'stopped_at_lane_end').
+LANE_END_ZONE = 30.0
+#: Simulated time [s] after the merge instant before an episode ends as a success.
+POST_MERGE_HOLD = 2.0
 
 
 @dataclass(frozen=True)
@@ -233,8 +274,16 @@ def make_driver(spec: VehicleSpec, policy) -> Driver:
 
 
 def run_episode(scenario: Scenario, controller=None, cfg: LFGCConfig | None = None,
-                driver_policy=None, keep_diagnostics: bool = False) -> EpisodeResult:
-    """Simulate one merge and classify its outcome.
+                driver_policy=None, keep_diagnostics: bool = False,
+                post_merge: float = POST_MERGE_HOLD) -> EpisodeResult:
+    """Simulate one merge and classify its outcome from the integrated footprints.
+
+    The merge instant is the first fine step with the ego's footprint wholly in the
+    target lane (see the module docstring); the episode then runs ``post_merge`` s more
+    (default :data:`POST_MERGE_HOLD`) so that a collision right after the merge (a
+    follower that cannot brake in time, the lane change still settling) is a collision,
+    not a success. A collision, road departure or infeasible motion in that hold wins;
+    ``info["merged_at"]`` keeps the merge instant even then.
 
     ``controller``: anything with ``step(Observation) -> Plan`` and ``reset()``
     (default: :class:`SampledLFGC` with the exact game). ``driver_policy`` is the game the
@@ -264,7 +313,8 @@ def run_episode(scenario: Scenario, controller=None, cfg: LFGCConfig | None = No
     plan_states = None
     outcome, merge_time, merge_slot = None, None, None
     min_gap, min_ttc = np.inf, np.inf
-    ego_acc = []
+    ego_ax = []
+    psi_hist = [world.psi.copy()]
     collided_with = []
     end_reason = None
 
@@ -291,7 +341,6 @@ def run_episode(scenario: Scenario, controller=None, cfg: LFGCConfig | None = No
             if keep_diagnostics:
                 diags.append(d)
             plan_states = plan.plan_states
-            ego_acc.extend(plan.trajectory["a"][:sub])
             for i, drv in enumerate(drivers):
                 commanded[i] = drv.plan(world, i)
         # Advance one fine step.
@@ -308,54 +357,47 @@ def run_episode(scenario: Scenario, controller=None, cfg: LFGCConfig | None = No
         ts.append(world.t)
         ego_hist.append(pose)
         oth_hist.append(world.states.copy())
+        psi_hist.append(world.psi.copy())
 
-        # Collisions: ego vs others, and simulated vehicles among themselves (recorded
-        # vehicles are not checked against each other: the data are what they are).
+        prev_pose = ego_hist[-2]
+        ego_ax.append(float(world.ego_state[AX]))
+        verdict = classify_step(prev_pose, pose, world, road, cfg)
         if n:
-            hit = boxes_overlap(pose[0], pose[1], pose[3], g.footprint_half,
-                                world.states[:, 0], world.states[:, 1], world.psi,
-                                (0.5 * world.lengths, 0.5 * world.widths))
-            xs, ys = world.states[:, 0], world.states[:, 1]
-            same = np.abs(ys[:, None] - ys[None, :]) < 0.5 * (world.widths[:, None]
-                                                              + world.widths[None, :])
-            close = np.abs(xs[:, None] - xs[None, :]) < 0.5 * (world.lengths[:, None]
-                                                               + world.lengths[None, :])
-            np.fill_diagonal(close, False)
-            both_replayed = world.replayed[:, None] & world.replayed[None, :]
-            if hit.any():
-                outcome = "collision"
-                collided_with = [world.ids[i] for i in np.flatnonzero(hit)]
-            elif (same & close & ~both_replayed).any():
-                outcome = "collision"
-                i, j = np.argwhere(same & close & ~both_replayed)[0]
-                collided_with = [world.ids[i], world.ids[j]]
-            lat = np.abs(ys - pose[1]) < 0.5 * (world.widths + g.width)
+            lat, gaps = ego_gaps(pose, world, g.footprint_half)
             if lat.any():
-                gaps = np.abs(xs[lat] - pose[0]) - 0.5 * (world.lengths[lat] + g.length)
-                min_gap = min(min_gap, float(gaps.min()))
-                rel_v = np.where(xs[lat] > pose[0], pose[2] - world.states[lat, 2],
+                min_gap = min(min_gap, float(gaps[lat].min()))
+                xs = world.states[lat, 0]
+                rel_v = np.where(xs > pose[0], pose[2] - world.states[lat, 2],
                                  world.states[lat, 2] - pose[2])
                 with np.errstate(divide="ignore", invalid="ignore"):
-                    ttc = np.where(rel_v > 1e-6, np.maximum(gaps, 0) / rel_v, np.inf)
+                    ttc = np.where(rel_v > 1e-6, np.maximum(gaps[lat], 0) / rel_v, np.inf)
                 min_ttc = min(min_ttc, float(ttc.min()))
-        if outcome == "collision":
+        if verdict is not None and verdict[0] == "success":
+            if merge_time is None:
+                merge_time = world.t
+                merge_slot = int(sum(world.states[i, 0] > pose[0] for i in inter))
+            verdict = None
+        if verdict is not None:
+            outcome, end_reason, collided_with = verdict
             break
-        merged = (world.ego_state[LC_ELAPSED] < 0
-                  and round(world.ego_state[LANE]) == road.target_lane)
-        if merged:
-            outcome, merge_time = "success", world.t
-            ahead = [world.states[i, 0] > world.ego_state[X] for i in inter]
-            merge_slot = int(np.sum(ahead))
+        if merge_time is not None and world.t >= merge_time + post_merge - 1e-9:
+            outcome, end_reason = "success", "merged"
             break
-        front = world.ego_state[X] + 0.5 * g.length
-        in_merge_lane = world.ego_state[Y] < road.merge_boundary_y
-        if front >= road.accel_lane_end and in_merge_lane:
-            outcome, end_reason = "fail_to_merge", "lane_end"
-            break
+    if outcome is None and merge_time is not None:
+        outcome, end_reason = "success", "merged"  # the time limit fell in the hold
+    if outcome != "success" and merge_time is not None:
+        info_merged_at = merge_time
+        merge_time = merge_slot = None
+    else:
+        info_merged_at = merge_time
     if outcome is None:
-        outcome, end_reason = "fail_to_merge", "time_limit"
+        outcome = "fail_to_merge"
+        front = ego_hist[-1][0] + 0.5 * g.length
+        stopped = (ego_hist[-1][2] < 0.5 and ego_hist[-1][1] < road.merge_boundary_y
+                   and road.accel_lane_end - front <= LANE_END_ZONE)
+        end_reason = "stopped_at_lane_end" if stopped else "time_limit"
 
-    acc = np.asarray(ego_acc)
+    acc = np.asarray(ego_ax)
     jerk = np.diff(acc) / dt if len(acc) > 1 else np.zeros(1)
     return EpisodeResult(
         scenario=scenario.name,
@@ -376,9 +418,157 @@ def run_episode(scenario: Scenario, controller=None, cfg: LFGCConfig | None = No
         beliefs={k: np.asarray(v) for k, v in beliefs.items()},
         diagnostics=diags,
         jerk_rms=float(np.sqrt(np.mean(jerk**2))),
-        info={"collided_with": collided_with,
-              "end_reason": end_reason or outcome},
+        info={"collided_with": collided_with, "end_reason": end_reason,
+              "ego_collision": outcome == "collision" and end_reason in ("vehicle", "barrier"),
+              "merged_at": info_merged_at,
+              "other_psi": np.asarray(psi_hist).reshape(len(ts), n)},
     )
+
+
+# ------------------------------------------------------------------ classification
+def box_corners(x, y, psi, half) -> np.ndarray:
+    """Corners (..., 4, 2) of oriented rectangles, counter-clockwise (broadcasts)."""
+    x, y, psi = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (x, y, psi)))
+    hl, hw = (np.asarray(h, dtype=float) for h in half)
+    hl, hw = np.broadcast_to(hl, x.shape), np.broadcast_to(hw, x.shape)
+    c, s = np.cos(psi), np.sin(psi)
+    sl = np.array([1.0, -1.0, -1.0, 1.0])
+    sw = np.array([1.0, 1.0, -1.0, -1.0])
+    lx = sl * hl[..., None]
+    wy = sw * hw[..., None]
+    cx = x[..., None] + lx * c[..., None] - wy * s[..., None]
+    cy = y[..., None] + lx * s[..., None] + wy * c[..., None]
+    return np.stack([cx, cy], axis=-1)
+
+
+def _point_segment_distance(p, a, b) -> np.ndarray:
+    """Distance of points p (..., P, 1, 2) to segments a-b (..., 1, E, 2)."""
+    ab = b - a
+    t = np.clip(np.sum((p - a) * ab, axis=-1) / np.maximum(np.sum(ab * ab, axis=-1), 1e-12),
+                0.0, 1.0)
+    d = p - (a + t[..., None] * ab)
+    return np.hypot(d[..., 0], d[..., 1])
+
+
+def box_distance(x1, y1, psi1, half1, x2, y2, psi2, half2) -> np.ndarray:
+    """Signed distance between oriented rectangles [m] (broadcasts over poses).
+
+    Disjoint: the Euclidean distance (the smallest corner-to-edge distance of either box
+    to the other, exact for convex polygons). Overlapping: minus the penetration depth
+    (the smallest overlap of the projections over the four separating axes of
+    :func:`~lfgc_opt.reward.boxes_overlap`), so the sign agrees with that test.
+    """
+    x1, y1, psi1, x2, y2, psi2 = np.broadcast_arrays(
+        *(np.asarray(a, dtype=float) for a in (x1, y1, psi1, x2, y2, psi2)))
+    a1, b1 = half1
+    a2, b2 = half2
+    dx, dy = x2 - x1, y2 - y1
+    c1, s1, c2, s2 = np.cos(psi1), np.sin(psi1), np.cos(psi2), np.sin(psi2)
+    depth = np.full(x1.shape, np.inf)
+    for ux, uy in ((c1, s1), (-s1, c1), (c2, s2), (-s2, c2)):
+        r1 = a1 * np.abs(ux * c1 + uy * s1) + b1 * np.abs(-ux * s1 + uy * c1)
+        r2 = a2 * np.abs(ux * c2 + uy * s2) + b2 * np.abs(-ux * s2 + uy * c2)
+        depth = np.minimum(depth, r1 + r2 - np.abs(dx * ux + dy * uy))
+    k1 = box_corners(x1, y1, psi1, half1)
+    k2 = box_corners(x2, y2, psi2, half2)
+    e1, e2 = np.roll(k1, -1, axis=-2), np.roll(k2, -1, axis=-2)
+    d12 = _point_segment_distance(k1[..., :, None, :], k2[..., None, :, :], e2[..., None, :, :])
+    d21 = _point_segment_distance(k2[..., :, None, :], k1[..., None, :, :], e1[..., None, :, :])
+    dist = np.minimum(d12.min(axis=(-2, -1)), d21.min(axis=(-2, -1)))
+    return np.where(depth > 0, -depth, dist)
+
+
+def _y_extent(psi, half):
+    hl, hw = half
+    return np.asarray(hl) * np.abs(np.sin(psi)) + np.asarray(hw) * np.abs(np.cos(psi))
+
+
+def ego_gaps(pose, world: World, ego_half) -> tuple[np.ndarray, np.ndarray]:
+    """(lateral overlap mask, signed oriented-box distance) of the ego to every vehicle.
+
+    Laterally overlapping: the y-extents of the two rotated footprints overlap (the
+    min-gap rule: a vehicle in the next lane is not a gap). Overlapping footprints
+    always overlap laterally, so a collision has a gap <= 0.
+    """
+    xs, ys, psis = world.states[:, 0], world.states[:, 1], world.psi
+    halves = (0.5 * world.lengths, 0.5 * world.widths)
+    lat = np.abs(ys - pose[1]) < _y_extent(pose[3], ego_half) + _y_extent(psis, halves)
+    gaps = box_distance(pose[0], pose[1], pose[3], ego_half, xs, ys, psis, halves)
+    return lat, gaps
+
+
+def barrier_contact(road: MergeRoad, x, y, psi, half) -> np.ndarray:
+    """True where an oriented box touches the end of the acceleration lane: the region
+    x > ``accel_lane_end``, y < ``merge_boundary_y`` (the closed quadrant of
+    :meth:`~lfgc_opt.road.MergeRoad.box_on_road`; a wall, not an open field). The
+    quadrant is represented by a 10 km square with its corner at the lane end."""
+    big = 1e4
+    return boxes_overlap(x, y, psi, half, road.accel_lane_end + big,
+                         road.merge_boundary_y - big, 0.0, (big, big))
+
+
+def footprint_in_lane(road: MergeRoad, lane: int, y, psi, half) -> np.ndarray:
+    """True where an oriented box lies wholly within the lateral band of ``lane``."""
+    yc = float(road.lane_center(lane))
+    ey = _y_extent(psi, half)
+    hw = 0.5 * road.lane_width
+    return (np.asarray(y) - ey >= yc - hw - 1e-9) & (np.asarray(y) + ey <= yc + hw + 1e-9)
+
+
+def classify_step(prev_pose, pose, world: World, road: MergeRoad, cfg: LFGCConfig):
+    """Physical verdict after one fine step: ``None`` (go on) or
+    ``(outcome, end_reason, collided_with)`` (see the module docstring).
+
+    ``prev_pose``/``pose``: the ego's [x, y, v, psi] before and after the step.
+    """
+    g, lib = cfg.geometry, cfg.library
+    half = g.footprint_half
+    x, y, _, psi = pose
+    n = len(world.ids)
+    if n:
+        hit = boxes_overlap(x, y, psi, half, world.states[:, 0], world.states[:, 1],
+                            world.psi, (0.5 * world.lengths, 0.5 * world.widths))
+        if hit.any():
+            return "collision", "vehicle", [world.ids[i] for i in np.flatnonzero(hit)]
+        pair = vehicle_overlaps(world)
+        if pair is not None:
+            return "collision", "vehicles", [world.ids[pair[0]], world.ids[pair[1]]]
+    if bool(barrier_contact(road, x, y, psi, half)):
+        return "collision", "barrier", ["barrier"]
+    dx, dy = x - prev_pose[0], y - prev_pose[1]
+    bound = lib.psi_max + PSI_TOLERANCE
+    if dx < -1e-3:
+        return "infeasible_motion", "reverse", []
+    if abs(psi) > bound:
+        return "infeasible_motion", "heading", []
+    if abs(dy) > np.tan(bound) * max(dx, 0.0) + 1e-3:
+        return "infeasible_motion", "sideways", []
+    if not bool(road.box_on_road(x, y, psi, *half)):
+        return "road_departure", "off_road", []
+    if abs(psi) <= MERGED_HEADING and bool(footprint_in_lane(road, road.target_lane, y, psi,
+                                                              half)):
+        return "success", "merged", []
+    return None
+
+
+def vehicle_overlaps(world: World):
+    """First pair (i, j) of simulated vehicles whose oriented footprints overlap (pairs
+    of two replayed vehicles are not checked: the data are what they are), or None."""
+    n = len(world.ids)
+    if n < 2:
+        return None
+    xs, ys, psis = world.states[:, 0], world.states[:, 1], world.psi
+    hl, hw = 0.5 * world.lengths, 0.5 * world.widths
+    near = (np.abs(xs[:, None] - xs[None, :]) < hl[:, None] + hl[None, :] + hw[:, None]
+            + hw[None, :]) & (np.abs(ys[:, None] - ys[None, :]) < hl[:, None] + hl[None, :]
+                              + hw[:, None] + hw[None, :])
+    near &= ~(world.replayed[:, None] & world.replayed[None, :])
+    near = np.triu(near, 1)
+    for i, j in np.argwhere(near):
+        if bool(boxes_overlap(xs[i], ys[i], psis[i], (hl[i], hw[i]),
+                              xs[j], ys[j], psis[j], (hl[j], hw[j]))):
+            return int(i), int(j)
+    return None
 
 
 def _ego_pose(world: World) -> np.ndarray:

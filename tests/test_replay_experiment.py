@@ -210,11 +210,16 @@ def test_unresolved_and_fail_to_merge_are_not_success(cfg):
     row, _ = run_replay(synthetic_replay(n=21, others=((), ())), "sampled", "exact", cfg)
     assert row["sim_outcome"] == "fail_to_merge" and row["outcome"] == "unresolved"
     assert "data window" in row["cause"]
-    # target lane blocked by a dense platoon, merge lane ends 12 m ahead -> fail_to_merge
-    platoon = tuple(straight_track(10 + k, 20.0 + 7.0 * k, W, 15.0, 61, 5) for k in range(12))
-    rs = synthetic_replay(n=61, lane_end=67.0, others=((), platoon))
+    # target lane blocked by a dense platoon for the whole window, merge lane ends 57.5 m
+    # ahead of the ego's front (room to stop from 15 m/s) -> it stops there: fail_to_merge.
+    # (A lane end 14.5 m ahead cannot be stopped for at 15 m/s: the ego strikes the end,
+    # a collision since the simulator classifies from physics, tests/test_simulator.py.)
+    platoon = tuple(straight_track(10 + k, 20.0 + 7.0 * (k - 18), W, 15.0, 101, 5)
+                    for k in range(30))
+    rs = synthetic_replay(n=101, lane_end=110.0, others=((), platoon))
     row, result = run_replay(rs, "sampled", "exact", cfg)
     assert row["outcome"] == "fail_to_merge", row.get("cause")
+    assert result.info["end_reason"] == "stopped_at_lane_end"
     assert "merge-lane end" in row["cause"]
     assert classify_outcome(result, replay_setup(rs, cfg).scenario.road, 5.0) == row["outcome"]
 

@@ -1,0 +1,188 @@
+"""The simulator's physical outcome classifier on hand-made episodes.
+
+A scripted controller replays a given ego motion (a function of time sampled on the fine
+grid) so that every outcome can be produced on purpose and its expected numbers computed
+by hand: the classifier must judge the footprints, never the plan's lane bookkeeping
+(the scripted plans never say 'merged').
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from lfgc_opt.config import LFGCConfig
+from lfgc_opt.road import MergeRoad
+from lfgc_opt.simulator import (
+    MERGED_HEADING,
+    POST_MERGE_HOLD,
+    Scenario,
+    VehicleSpec,
+    box_distance,
+    run_episode,
+)
+
+CFG = LFGCConfig()
+DT = CFG.library.dt_fine
+SUB = CFG.library.substeps
+HL, HW = CFG.geometry.footprint_half
+
+
+class Scripted:
+    """Drives the ego along ``motion(t) -> (x, y, vx, vy, ax)``; the planning state's
+    lane bookkeeping is left at 'lane keeping in lane 0' whatever the motion does."""
+
+    name = "scripted"
+
+    def __init__(self, motion):
+        self.motion, self.cfg = motion, CFG
+
+    def reset(self):
+        pass
+
+    def step(self, obs):
+        ts = obs.time + DT * np.arange(SUB + 1)
+        rows = [list(self.motion(t)) + [0.0, -1.0, 0.0] for t in ts]
+        ps = np.array(rows, dtype=float)
+        diag = SimpleNamespace(compute_time=0.0, fallback=False, beliefs={})
+        return SimpleNamespace(plan_states=ps, diagnostics=diag, trajectory={})
+
+
+def straight(x0, v, a=0.0, y=0.0):
+    def motion(t):
+        vt = max(v + a * t, 0.0)
+        tt = t if a >= 0 or v + a * t > 0 else v / -a
+        return x0 + v * tt + 0.5 * a * tt * tt, y, vt, 0.0, a if vt > 0 else 0.0
+    return motion
+
+
+def quintic_lane_change(x0, v, T=3.0, width=3.7):
+    def motion(t):
+        s = min(t / T, 1.0)
+        y = width * (10 * s**3 - 15 * s**4 + 6 * s**5)
+        vy = width / T * (30 * s**2 - 60 * s**3 + 30 * s**4) if t < T else 0.0
+        return x0 + v * t, y, v, vy, 0.0
+    return motion
+
+
+def scenario(motion, vehicles=(), lane_end=300.0, duration=10.0):
+    x0, y0, vx, vy, _ = motion(0.0)
+    return Scenario(name="hand", ego_x=x0, ego_v=float(np.hypot(vx, vy)), ego_y=y0,
+                    ego_psi=float(np.arctan2(vy, vx)) if np.hypot(vx, vy) > 0 else 0.0,
+                    vehicles=tuple(vehicles), road=MergeRoad(accel_lane_end=lane_end),
+                    duration=duration)
+
+
+def test_sideways_lane_change_at_walking_pace_is_not_success():
+    # the rule-based bug of issue 10: 3.5 m sideways while moving 0.3 m forward
+    def motion(t):
+        s = min(t / 3.0, 1.0)
+        y = 3.5 * (10 * s**3 - 15 * s**4 + 6 * s**5)
+        vy = 3.5 / 3.0 * (30 * s**2 - 60 * s**3 + 30 * s**4) if t < 3.0 else 0.0
+        return 100.0 + 0.1 * min(t, 3.0), y, 0.1 if t < 3.0 else 0.0, vy, 0.0
+
+    r = run_episode(scenario(motion), Scripted(motion), CFG)
+    assert r.outcome == "infeasible_motion", r.info
+    assert r.info["end_reason"] in ("heading", "sideways")
+    assert r.merge_time is None and r.merge_slot is None
+    # it is caught in its first tenth of a second of sideways motion with |psi| > psi_max
+    assert r.t[-1] <= 1.0
+
+
+def test_barrier_strike_is_a_collision_not_a_fail_to_merge():
+    # 20 m/s towards a lane end 50 m ahead, never braking: the front touches the wall
+    end = 50.0
+    motion = straight(0.0, 20.0)
+    r = run_episode(scenario(motion, lane_end=end), Scripted(motion), CFG)
+    assert r.outcome == "collision"
+    assert r.info["collided_with"] == ["barrier"] and r.info["end_reason"] == "barrier"
+    assert r.info["ego_collision"]
+    # first fine step with the front past the end: x = 2.4 s * 20 m/s = 48 m > 47.5 m
+    assert r.t[-1] == pytest.approx(2.4)
+    assert r.ego[-1, 0] + HL > end >= r.ego[-2, 0] + HL
+
+
+def test_stopping_before_the_lane_end_is_a_fail_to_merge():
+    # 20 m/s, brake at -4 m/s^2 from x = 0: stops at 50 m, front at 52.5 m < 60 m
+    motion = straight(0.0, 20.0, a=-4.0)
+    r = run_episode(scenario(motion, lane_end=60.0, duration=8.0), Scripted(motion), CFG)
+    assert r.outcome == "fail_to_merge"
+    assert r.info["end_reason"] == "stopped_at_lane_end"
+    assert r.ego[-1, 0] == pytest.approx(50.0)
+
+
+def test_clean_merge_is_success_at_the_footprint_instant():
+    v, width = 20.0, 3.7
+    motion = quintic_lane_change(0.0, v)
+    ahead = VehicleSpec(1, x=80.0, v=v, lane=1, driver="constant")
+    behind = VehicleSpec(2, x=-100.0, v=v, lane=1, driver="constant")
+    r = run_episode(scenario(motion, (ahead, behind)), Scripted(motion), CFG)
+    assert r.outcome == "success", r.info
+    assert r.merge_slot == 1  # vehicle 1 ahead, vehicle 2 behind
+    # hand computation on the 0.1 s grid: first t with the footprint above the marking
+    # (y - ey >= 1.85, ey = HL |sin psi| + HW |cos psi|) and |psi| <= MERGED_HEADING
+    for k in range(1, 31):
+        x, y, vx, vy, _ = motion(k * DT)
+        psi = np.arctan2(vy, vx)
+        ey = HL * abs(np.sin(psi)) + HW * abs(np.cos(psi))
+        if y - ey >= 0.5 * width and y + ey <= 1.5 * width and abs(psi) <= MERGED_HEADING:
+            break
+    assert r.merge_time == pytest.approx(k * DT)
+    assert 2.0 < r.merge_time < 3.0  # before the bookkeeping's end of the lane change
+    # the episode went on for the post-merge hold
+    assert r.t[-1] == pytest.approx(r.merge_time + POST_MERGE_HOLD)
+    # min gap: vehicle 1's rear edge is 77.5 m ahead of the ego's centre (same speeds);
+    # the ego's turned front reaches HL cos psi + HW |sin psi| forward, so the oriented
+    # distance lies between 77.5 - max of that over the lane change and 75 m (psi = 0);
+    # vehicle 2 is 95 m behind, farther
+    reach = max(HL * np.cos(p) + HW * abs(np.sin(p)) for p in
+                (np.arctan2(motion(k * DT)[3], v) for k in range(31)))
+    assert 77.5 - reach - 1e-9 <= r.min_gap < 75.0
+
+
+def test_collision_with_a_vehicle_has_a_nonpositive_min_gap():
+    motion = straight(0.0, 20.0)
+    slow = VehicleSpec(7, x=40.0, v=10.0, y=0.0, driver="constant")  # ahead in lane 0
+    r = run_episode(scenario(motion, (slow,)), Scripted(motion), CFG)
+    assert r.outcome == "collision" and r.info["collided_with"] == [7]
+    assert r.info["end_reason"] == "vehicle" and r.info["ego_collision"]
+    assert r.min_gap <= 0.0
+    # closing at 10 m/s over a 35 m bumper gap: contact in the step after t = 3.5 s
+    assert r.t[-1] == pytest.approx(3.6)
+
+
+def test_drifting_off_the_right_edge_is_a_road_departure():
+    def motion(t):  # 0.5 m/s to the right at 20 m/s: course -0.025 rad, feasible
+        return 20.0 * t, -0.5 * t, 20.0, -0.5, 0.0
+
+    r = run_episode(scenario(motion), Scripted(motion), CFG)
+    assert r.outcome == "road_departure" and r.info["end_reason"] == "off_road"
+    # the right corner crosses y = -1.85 once 0.5 t + HW cos + HL sin > 1.85
+    psi = np.arctan2(-0.5, 20.0)
+    t_off = (1.85 - HW * np.cos(psi) - HL * abs(np.sin(psi))) / 0.5
+    assert r.t[-1] == pytest.approx(np.ceil(t_off / DT - 1e-9) * DT)
+
+
+def test_reverse_motion_is_infeasible():
+    def motion(t):
+        return 100.0 - 1.0 * t, 0.0, -1.0, 0.0, 0.0
+
+    r = run_episode(scenario(lambda t: (100.0, 0.0, 0.0, 0.0, 0.0)), Scripted(motion), CFG)
+    assert r.outcome == "infeasible_motion" and r.info["end_reason"] == "reverse"
+
+
+def test_box_distance_hand_values():
+    h = (1.0, 1.0)
+    # axis aligned: centres 10 m apart, 2 m of body -> 8 m; overlap by 1 m -> -1 m
+    assert box_distance(0.0, 0.0, 0.0, h, 10.0, 0.0, 0.0, h) == pytest.approx(8.0)
+    assert box_distance(0.0, 0.0, 0.0, h, 1.0, 0.0, 0.0, h) == pytest.approx(-1.0)
+    # diagonal offset: corner to corner, sqrt(2^2 + 3^2)
+    assert box_distance(0.0, 0.0, 0.0, h, 4.0, 5.0, 0.0, h) == pytest.approx(np.hypot(2, 3))
+    # a unit square turned 45 deg: its corner at x = sqrt 2 faces an edge at sqrt 2 + 1
+    r2 = np.sqrt(2.0)
+    assert box_distance(0.0, 0.0, np.pi / 4, h, r2 + 2.0, 0.0, 0.0, h) == pytest.approx(1.0)
+    # broadcasting over poses
+    d = box_distance(0.0, 0.0, 0.0, h, np.array([3.0, 5.0]), 0.0, 0.0, h)
+    np.testing.assert_allclose(d, [1.0, 3.0])
