@@ -93,6 +93,13 @@ class RuleBasedConfig:
       and both bumper gaps >= ``min_gap``. The lane change takes T_lc, so the criterion
       must hold now and at every ``check_dt`` up to T_lc with all vehicles extrapolated
       at constant speed (the ego with its commanded acceleration);
+    - like a car, not a crab: no lane change starts below ``min_lc_speed`` (8 m/s) or
+      when the course angle of the lane change (the library's quintic over T_lc, eq. (5),
+      at the current speed) would exceed the library's ``psi_max``; during a lane change
+      the ego does not slow below ``lc_speed_floor`` (5 m/s: the quintic's peak lateral
+      speed 1.875 * 3.7 m / 3 s = 2.3 m/s then keeps the course below 0.43 rad < psi_max)
+      -- its IDM braking is floored for the rest of the change (the gap test made the
+      new leader safe at constant speeds);
     - once a lane change has started it is completed (no abort); after the merge the
       ego follows its new leader with the IDM.
     """
@@ -103,8 +110,12 @@ class RuleBasedConfig:
     follower_T: float = 1.0
     min_gap: float = 2.0
     check_dt: float = 0.5
+    min_lc_speed: float = 8.0
+    lc_speed_floor: float = 5.0
 
     def __post_init__(self):
+        require_positive("RuleBasedConfig.min_lc_speed", self.min_lc_speed)
+        require_positive("RuleBasedConfig.lc_speed_floor", self.lc_speed_floor)
         require_positive("RuleBasedConfig.b_safe", self.b_safe)
         require_positive("RuleBasedConfig.follower_T", self.follower_T)
         require_nonnegative("RuleBasedConfig.min_gap", self.min_gap)
@@ -225,6 +236,16 @@ class RuleBasedMerger:
                         None if foll is None else ids[foll], float(g_l), float(g_f),
                         float(a_f), float(a_e))
 
+    @staticmethod
+    def _max_course(plan_states) -> float:
+        """Largest |course angle| [rad] along planning states (velocity direction; the
+        simulator's outcome classifier judges the same angle)."""
+        vx, vy = plan_states[:, VX], plan_states[:, VY]
+        moving = np.hypot(vx, vy) > 0.1
+        if not moving.any():
+            return 0.0 if np.ptp(plan_states[:, Y]) < 1e-6 else np.pi / 2
+        return float(np.abs(np.arctan2(vy[moving], vx[moving])).max())
+
     # --------------------------------------------------------------------- step
     def step(self, obs: Observation) -> Plan:
         t0 = time.perf_counter()
@@ -242,16 +263,32 @@ class RuleBasedMerger:
                 probe = replace(obs, ego=np.concatenate([obs.ego[:LC_ELAPSED], [0.0],
                                                          obs.ego[LANE:]]))
                 a, target = self.ego_acceleration(probe, in_target_lane=False)
+        v = self._ego_speed(obs)
+        if slot == 1 and v < self.rule_cfg.min_lc_speed:
+            slot, refused = 0, "speed"  # too slow to change lanes like a car
+            a, target = self.ego_acceleration(obs, in_target_lane=False)
+        else:
+            refused = None
+        if changing or slot == 1:  # keep a car's course during the lane change
+            a = max(a, (self.rule_cfg.lc_speed_floor - v) / lib_cfg.dT)
         self.last_check = check
         a = float(np.clip(a, -20.0, 20.0))
         one = replace(lib_cfg, accel_levels=(a,), ego_free_steps=1)
         fine = build_ego_library(obs.ego, one, road, dt=lib_cfg.dt_fine)
+        if slot == 1 and self._max_course(fine.plan_states()[0, 1]) > lib_cfg.psi_max:
+            slot, refused = 0, "heading"
+            a, target = self.ego_acceleration(obs, in_target_lane=False)
+            a = float(np.clip(a, -20.0, 20.0))
+            one = replace(lib_cfg, accel_levels=(a,), ego_free_steps=1)
+            fine = build_ego_library(obs.ego, one, road, dt=lib_cfg.dt_fine)
         traj = fine.take(0, slot)
         plan_states = fine.plan_states()[0, slot]
         m = len(obs.interacting)
         K = fine.valid.shape[1]
         names = lateral_plan_names(obs.ego, self.cfg, road)
         info = {"a_cmd": a, "follows": target}
+        if refused:
+            info["lane_change_refused"] = refused
         if check is not None:
             info["gap_check"] = check
         diag = Diagnostics(

@@ -151,3 +151,46 @@ def test_rule_based_stops_before_lane_end_when_blocked():
     rb = RuleBasedMerger(cfg, ROAD)
     a, target = rb.ego_acceleration(_obs(ROAD.accel_lane_end - 20.0, 20.0, []), False)
     assert target == "lane-end" and a < -3.0
+
+
+def test_rule_based_never_changes_lanes_below_its_minimum_speed(cfg):
+    # empty target lane, 3 m/s: a car cannot move 3.7 m sideways in 3 s at that pace
+    rb = RuleBasedMerger(cfg, ROAD)
+    assert rb.check_gap(_obs(100.0, 3.0, [])).accepted
+    plan = rb.step(_obs(100.0, 3.0, []))
+    assert plan.diagnostics.lateral_plan == "keep"
+    assert plan.diagnostics.info["lane_change_refused"] == "speed"
+    assert np.allclose(plan.plan_states[:, 1], 0.0)
+
+
+def test_rule_based_lane_change_keeps_a_cars_course(cfg):
+    # at the minimum speed, the quintic's peak lateral speed 1.875 * 3.7 / 3 = 2.31 m/s
+    # (at t = 1.5 s) with the IDM's free-road acceleration a held: course
+    # atan(2.31 / (8 + 1.5 a)) <= atan(2.31 / 8) = 0.28 rad <= psi_max
+    rb = RuleBasedMerger(cfg, ROAD)
+    v = rb.rule_cfg.min_lc_speed
+    plan = rb.step(_obs(100.0, v, []))
+    assert plan.diagnostics.lateral_plan == "change@0"
+    a = plan.diagnostics.info["a_cmd"]
+    ps = plan.plan_states
+    course = np.abs(np.arctan2(ps[:, 3], ps[:, 2]))
+    assert course.max() <= np.arctan(1.875 * 3.7 / 3.0 / v) <= cfg.library.psi_max
+    assert course[15] == pytest.approx(np.arctan(1.875 * 3.7 / 3.0 / (v + 1.5 * a)), abs=1e-6)
+
+
+def test_rule_based_blocked_until_the_lane_end_stops_there_unmerged(cfg):
+    # a 20-car constant-speed platoon (4 m bumper gaps) passes the ego while it brakes
+    # for the lane end; once the lane is clear the ego stands 2 m before the end. The
+    # former rule-based ego then slid 3.5 m sideways at a crawl (issue 10; now
+    # 'infeasible_motion'); a car that cannot move stays put: fail_to_merge.
+    road = MergeRoad(accel_lane_end=150.0)
+    platoon = tuple(VehicleSpec(k + 1, x=60.0 - 9.0 * k, v=20.0, lane=1, driver="constant")
+                    for k in range(20))
+    sc = Scenario("blocked", ego_x=0.0, ego_v=20.0, vehicles=platoon, road=road, duration=25.0)
+    r = run_episode(sc, RuleBasedMerger(cfg, road), cfg, keep_diagnostics=True)
+    assert r.outcome == "fail_to_merge", r.info
+    assert r.info["end_reason"] == "stopped_at_lane_end"
+    assert np.all(r.ego[:, 1] == 0.0)
+    assert r.ego[-1, 0] + 2.5 < road.accel_lane_end
+    refused = {d.info.get("lane_change_refused") for d in r.diagnostics}
+    assert refused & {"speed", "heading"}
