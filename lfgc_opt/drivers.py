@@ -11,9 +11,15 @@ into the vehicle ahead of it. At every fine step the applied acceleration is
 ``min(game acceleration, IDM acceleration towards the vehicle ahead)`` whenever the gap
 is below the IDM's desired gap (eqs. 21-23 with time headway 0.5 s, s0 = 2 m, no
 desired-speed term), i.e. whenever the IDM would brake. "Ahead in its lane" means ahead and
-laterally overlapping its lane (the ego counts once its body enters the lane). The guard
-never increases the game's acceleration, so on an open road the driver is exactly the
-game's leader or follower.
+laterally overlapping its *current* lane (a lane width around its y; the ego counts once
+its body enters it; a vehicle with a scripted lane change also watches the lane it changes
+into, from 1 s before the change) -- :meth:`lfgc_opt.simulator.World.front_gap`. For a
+vehicle in the acceleration lane the lane end is a standing obstacle at
+``road.accel_lane_end``: an IDM driver there stops before it. The guard never increases
+the game's acceleration, so on an open road the driver is exactly the game's leader or
+follower.
+
+IDM equations: (27)-(29) of the paper (older code comments call them 21-23).
 """
 
 from __future__ import annotations

@@ -2,8 +2,11 @@
 
 - the ego follows its planned trajectory exactly between re-plans (the paper assumes
   the plan "is accurately realized" by a lower-level controller);
-- highway vehicles move by the longitudinal model (eq. 6) integrated exactly per fine
-  step under their driver's acceleration (see :mod:`lfgc_opt.drivers`);
+- highway vehicles move by the longitudinal model (eq. 2) integrated exactly per fine
+  step under their driver's acceleration (see :mod:`lfgc_opt.drivers`), speeds within
+  [0, v_max] (the library's lower limit of 8 m/s is a prediction bound; a simulated car
+  can stop, behind a jam or before the lane end); a vehicle with a scripted lane change
+  (``VehicleSpec.lane_change_to``) moves laterally along the quintic of eq. (5);
 - after each fine step the outcome is classified from the footprints just integrated
   (:func:`classify_step`), never from the plan's lane bookkeeping.
 
@@ -47,7 +50,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .config import LFGCConfig
+from .config import LFGCConfig, VehicleGeometry
 from .controller import Observation, SampledLFGC
 from .drivers import DRIVER_KINDS, ConstantSpeedDriver, Driver, GameDriver, IDMDriver
 from .dynamics import longitudinal_step
@@ -79,6 +82,16 @@ class VehicleSpec:
     1-D arrays ``t`` (s, from the episode start), ``x``, ``y``, ``v``, ``psi``: recorded
     traffic, non-reactive); ``T`` is the IDM time headway [s]. ``y`` defaults to the
     centre of ``lane``; ``length``/``width`` default to the configured footprint.
+    ``lane`` may be 0 (the acceleration lane: the vehicle must start before its end, and
+    IDM-driven ones stop before it).
+
+    Scripted lane change: with ``lane_change_to`` set, the vehicle moves laterally from
+    its initial y to the centre of that lane along the quintic of eq. (5) (zero lateral
+    speed and acceleration at both ends), starting at ``lane_change_at`` s and lasting
+    ``lane_change_duration`` s; its course angle is atan(v_y / v) (what
+    ``Observation.interacting_heading`` and the environment psi column report). The
+    longitudinal motion stays its driver's; an IDM driver follows the vehicle ahead in
+    its current lane and, from 1 s before the change on, in the lane it changes into.
     """
 
     vehicle_id: int
@@ -92,9 +105,26 @@ class VehicleSpec:
     length: float | None = None
     width: float | None = None
     track: object | None = None
+    lane_change_to: int | None = None
+    lane_change_at: float = 0.0
+    lane_change_duration: float = 3.0
 
     def __post_init__(self):
         require_finite(f"vehicle {self.vehicle_id} x", self.x)
+        if self.lane_change_to is not None:
+            lc = self.lane_change_to
+            if isinstance(lc, bool) or not float(lc).is_integer():
+                raise LFGCInputError(f"vehicle {self.vehicle_id} lane_change_to {lc!r} is not "
+                                     f"an integer lane index")
+            if not (np.isfinite(self.lane_change_at) and self.lane_change_at >= 0):
+                raise LFGCInputError(f"vehicle {self.vehicle_id} lane_change_at must be a "
+                                     f"time >= 0 s, got {self.lane_change_at!r}")
+            if not (np.isfinite(self.lane_change_duration) and self.lane_change_duration > 0):
+                raise LFGCInputError(f"vehicle {self.vehicle_id} lane_change_duration must be "
+                                     f"> 0 s, got {self.lane_change_duration!r}")
+            if self.driver == "replay":
+                raise LFGCInputError(f"vehicle {self.vehicle_id} replays a recording; it "
+                                     f"cannot have a scripted lane change")
         require_finite(f"vehicle {self.vehicle_id} v", self.v)
         require_choice("driver type", self.driver, DRIVER_KINDS)
         if self.v < 0:
@@ -145,11 +175,32 @@ class Scenario:
         if len(set(ids)) != len(ids):
             raise LFGCInputError(f"scenario {self.name!r} has duplicate vehicle ids {ids}")
         for v in self.vehicles:
-            if v.y is None and not 1 <= v.lane <= self.road.n_main_lanes:
+            if v.y is None and not 0 <= v.lane <= self.road.n_main_lanes:
                 raise LFGCInputError(
-                    f"vehicle {v.vehicle_id} lane {v.lane} is not a main lane "
-                    f"(1..{self.road.n_main_lanes})"
+                    f"vehicle {v.vehicle_id} lane {v.lane} is not a lane of the road "
+                    f"(0 = acceleration lane, 1..{self.road.n_main_lanes} main lanes)"
                 )
+            if v.lane_change_to is not None and not (
+                    0 <= v.lane_change_to <= self.road.n_main_lanes
+                    and v.lane_change_to != v.lane):
+                raise LFGCInputError(
+                    f"vehicle {v.vehicle_id} lane_change_to {v.lane_change_to} must be another "
+                    f"lane of the road (0..{self.road.n_main_lanes}, not its lane {v.lane})")
+            geo = VehicleGeometry()
+            vy = self.road.lane_center(v.lane) if v.y is None else v.y
+            if v.driver != "replay" and bool(boxes_overlap(
+                    self.ego_x, self.ego_y, self.ego_psi, geo.footprint_half, v.x, vy, 0.0,
+                    (0.5 * (v.length or geo.length), 0.5 * (v.width or geo.width)))):
+                raise LFGCInputError(
+                    f"vehicle {v.vehicle_id} (lane {v.lane}, x = {v.x} m) overlaps the ego "
+                    f"at the start")
+            in_lane0 = (v.y is None and v.lane == 0) or (
+                v.y is not None and v.y < self.road.merge_boundary_y)
+            half = 0.5 * (v.length or 0.0)
+            if in_lane0 and v.driver != "replay" and v.x + half >= self.road.accel_lane_end:
+                raise LFGCInputError(
+                    f"vehicle {v.vehicle_id} starts in the acceleration lane at x = {v.x} m, "
+                    f"at or past its end ({self.road.accel_lane_end} m)")
 
 
 @dataclass
@@ -211,12 +262,56 @@ class World:
         self.lengths = np.array([v.length or g.length for v in scenario.vehicles])
         self.widths = np.array([v.width or g.width for v in scenario.vehicles])
         self.replayed = np.array([v.driver == "replay" for v in scenario.vehicles], dtype=bool)
+        # scripted lane changes: start y, end y, start time, duration (NaN: none)
+        self.lc = np.array([[self.states[i, 1],
+                             self.road.lane_center(v.lane_change_to)
+                             if v.lane_change_to is not None else np.nan,
+                             v.lane_change_at, v.lane_change_duration]
+                            for i, v in enumerate(scenario.vehicles)], dtype=float).reshape(-1, 4)
+        self.scripted = np.isfinite(self.lc[:, 1])
         self.ego_state = initial_ego_state(scenario.ego_x, scenario.ego_y, scenario.ego_v, lane=0)
         self.ego_state[2] = scenario.ego_v * np.cos(scenario.ego_psi)
         self.ego_state[3] = scenario.ego_v * np.sin(scenario.ego_psi)
         self.ego_psi = scenario.ego_psi
         self.t = 0.0
         self.apply_replay()
+        self.apply_lane_changes()
+
+    def apply_lane_changes(self) -> None:
+        """Lateral position and course of the vehicles with a scripted lane change at the
+        current time: quintic (eq. 5) from the start y to the target lane centre,
+        psi = atan(v_y / v)."""
+        if not self.scripted.any():
+            return
+        i = np.flatnonzero(self.scripted)
+        y0, y1, t0, T = self.lc[i].T
+        s = np.clip((self.t - t0) / T, 0.0, 1.0)
+        self.states[i, 1] = y0 + (y1 - y0) * (10 * s**3 - 15 * s**4 + 6 * s**5)
+        vy = (y1 - y0) / T * (30 * s**2 - 60 * s**3 + 30 * s**4)
+        self.psi[i] = np.arctan2(vy, np.maximum(self.states[i, 2], 1e-3))
+
+    def lane_bands(self, idx: int) -> list[tuple[float, float]]:
+        """Lateral bands [y_lo, y_hi] a vehicle watches for the vehicle ahead: the lane
+        width around its current y and, from 1 s before a scripted change until it ends,
+        the lane it changes into."""
+        w = self.road.lane_width
+        y = self.states[idx, 1]
+        bands = [(y - 0.5 * w, y + 0.5 * w)]
+        if self.scripted[idx]:
+            _, y1, t0, T = self.lc[idx]
+            if t0 - 1.0 <= self.t <= t0 + T:
+                bands.append((y1 - 0.5 * w, y1 + 0.5 * w))
+        return bands
+
+    def in_accel_lane(self, idx: int) -> bool:
+        """Whether the lane end is an obstacle for vehicle idx: it is before the end and
+        its footprint overlaps the acceleration lane, or it is about to change into it."""
+        if self.states[idx, 0] >= self.road.accel_lane_end:
+            return False
+        b = self.road.merge_boundary_y
+        if self.states[idx, 1] - 0.5 * self.widths[idx] < b:
+            return True
+        return any(lo < b - 1e-9 for lo, _ in self.lane_bands(idx)[1:])
 
     def apply_replay(self) -> None:
         """Set the replayed vehicles to their recorded state at the current time (held at
@@ -235,21 +330,31 @@ class World:
                 self.psi[i] = tr.psi[-1]
 
     def front_gap(self, idx: int):
-        """Bumper gap and closing speed to the nearest vehicle ahead in vehicle idx's lane
-        (the ego included once its body enters that lane); (inf, 0) if none."""
+        """Bumper gap and closing speed to the nearest obstacle ahead in vehicle idx's
+        lane: a vehicle whose footprint overlaps one of its :meth:`lane_bands` (the ego
+        included once its body enters that band) or, for a vehicle in the acceleration
+        lane, the lane end (a standing obstacle at ``accel_lane_end``); (inf, 0) if none."""
         g = self.cfg.geometry
-        x, y, v = self.states[idx]
+        x, _, v = self.states[idx]
         xs = np.append(self.states[:, 0], self.ego_state[X])
         ys = np.append(self.states[:, 1], self.ego_state[Y])
         vs = np.append(self.states[:, 2], np.hypot(self.ego_state[2], self.ego_state[3]))
         lengths = np.append(self.lengths, g.length)
         widths = np.append(self.widths, g.width)
-        ahead = (xs > x) & (np.abs(ys - y) < 0.5 * self.road.lane_width + 0.5 * widths)
+        lateral = np.zeros(len(xs), dtype=bool)
+        for lo, hi in self.lane_bands(idx):
+            lateral |= (ys + 0.5 * widths > lo) & (ys - 0.5 * widths < hi)
+        ahead = (xs > x) & lateral
         ahead[idx] = False
-        if not ahead.any():
-            return np.inf, 0.0
-        j = np.argmin(np.where(ahead, xs, np.inf))
-        return xs[j] - x - 0.5 * (lengths[j] + self.lengths[idx]), v - vs[j]
+        gap, dv = np.inf, 0.0
+        if ahead.any():
+            j = np.argmin(np.where(ahead, xs, np.inf))
+            gap, dv = xs[j] - x - 0.5 * (lengths[j] + self.lengths[idx]), v - vs[j]
+        if self.in_accel_lane(idx):
+            g_end = self.road.accel_lane_end - x - 0.5 * self.lengths[idx]
+            if g_end < gap:
+                gap, dv = g_end, v
+        return gap, dv
 
     def gap_to_ego(self, idx: int):
         """Bumper gap and closing speed to the ego if it is ahead, else (inf, 0)."""
@@ -347,10 +452,11 @@ def run_episode(scenario: Scenario, controller=None, cfg: LFGCConfig | None = No
         acc = np.array([drivers[i].acceleration(world, i, commanded[i]) for i in range(n)])
         if n:
             x, v = longitudinal_step(world.states[:, 0], world.states[:, 2], acc, dt,
-                                     *lib.highway_v_limits)
+                                     0.0, lib.highway_v_limits[1])
             world.states[:, 0], world.states[:, 2] = x, v
         world.t = (step + 1) * dt
         world.apply_replay()
+        world.apply_lane_changes()
         world.ego_state = plan_states[step % sub + 1].copy()
         pose = _ego_pose(world)
         world.ego_psi = pose[3]

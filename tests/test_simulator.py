@@ -186,3 +186,89 @@ def test_box_distance_hand_values():
     # broadcasting over poses
     d = box_distance(0.0, 0.0, 0.0, h, np.array([3.0, 5.0]), 0.0, 0.0, h)
     np.testing.assert_allclose(d, [1.0, 3.0])
+
+
+# ------------------------------------------------------ laterally moving vehicles
+class Recording(Scripted):
+    """A scripted ego that keeps the observations it was given."""
+
+    def __init__(self, motion):
+        super().__init__(motion)
+        self.seen = []
+
+    def step(self, obs):
+        self.seen.append(obs)
+        return super().step(obs)
+
+
+def test_scripted_lane_change_moves_along_the_quintic_and_reports_its_heading():
+    # a target-lane car at 20 m/s changes into the acceleration lane from t = 1 s over 3 s
+    car = VehicleSpec(3, x=60.0, v=20.0, lane=1, driver="constant", lane_change_to=0,
+                      lane_change_at=1.0, lane_change_duration=3.0)
+    env = VehicleSpec(101, x=-80.0, v=20.0, lane=2, driver="constant", interacting=False,
+                      lane_change_to=1, lane_change_at=0.0, lane_change_duration=4.0)
+    motion = straight(0.0, 20.0)
+    ctrl = Recording(motion)
+    r = run_episode(scenario(motion, (car, env), lane_end=1000.0, duration=6.0), ctrl, CFG)
+    assert r.outcome == "fail_to_merge"  # the ego never changed lanes
+    t, y, psi = r.t, r.others[:, 0, 1], r.info["other_psi"][:, 0]
+    k = int(round(2.5 / DT))  # mid-change: y on the marking, peak lateral speed
+    assert y[k] == pytest.approx(1.85)
+    vy = -3.7 / 3.0 * 1.875
+    assert psi[k] == pytest.approx(np.arctan2(vy, 20.0))
+    assert np.all(y[t <= 1.0] == 3.7) and np.allclose(y[t >= 4.0], 0.0)
+    assert np.all(psi[t <= 1.0] == 0.0) and np.allclose(psi[t >= 4.0], 0.0)
+    # observations carry the course: the interacting heading at t = 2 s and the
+    # environment psi column at t = 2 s (s = 0.5 of a 4 s change to the right, 2 -> 1)
+    obs = ctrl.seen[2]
+    assert obs.time == pytest.approx(2.0)
+    s = 1.0 / 3.0
+    vy2 = -3.7 / 3.0 * (30 * s**2 - 60 * s**3 + 30 * s**4)
+    assert obs.interacting_heading[0] == pytest.approx(np.arctan2(vy2, 20.0))
+    assert obs.environment[0, 3] == pytest.approx(np.arctan2(-3.7 / 4.0 * 1.875, 20.0))
+    assert obs.environment[0, 1] == pytest.approx(7.4 - 1.85)
+
+
+def test_idm_car_in_the_acceleration_lane_stops_before_its_end():
+    ego = lambda t: (-200.0, 0.0, 0.0, 0.0, 0.0)  # noqa: E731 - parked far behind
+    car = VehicleSpec(5, x=0.0, v=15.0, lane=0, driver="idm", interacting=False)
+    r = run_episode(scenario(ego, (car,), lane_end=150.0, duration=30.0), Scripted(ego), CFG)
+    assert r.outcome == "fail_to_merge"
+    x_end, v_end = r.others[-1, 0, 0], r.others[-1, 0, 2]
+    assert v_end < 0.1
+    # the IDM's minimum spacing s0 = 2 m to the standing obstacle at the lane end
+    assert 150.0 - 2.0 - 0.5 <= x_end + 2.5 < 150.0
+
+
+def test_idm_follows_whatever_is_ahead_in_its_current_lane():
+    # ego at 10 m/s in the acceleration lane; an IDM car 40 m behind it at 20 m/s, and
+    # a target-lane car changing in between ahead of a second IDM car: nobody collides
+    motion = straight(0.0, 10.0)
+    behind = VehicleSpec(1, x=-40.0, v=20.0, lane=0, driver="idm", T=1.0)
+    weaver = VehicleSpec(2, x=60.0, v=12.0, lane=1, driver="constant", lane_change_to=0,
+                         lane_change_at=0.5, lane_change_duration=3.0)
+    follower = VehicleSpec(3, x=20.0, v=14.0, lane=1, driver="idm", T=1.0)
+    # a faster IDM car in the acceleration lane, 25 m behind where the weaver cuts in
+    fast = VehicleSpec(4, x=30.0, v=16.0, lane=0, driver="idm", T=1.0)
+    r = run_episode(scenario(motion, (behind, weaver, follower, fast), lane_end=1000.0,
+                             duration=20.0), Scripted(motion), CFG)
+    assert r.outcome == "fail_to_merge", r.info  # no collision of any kind
+    # the fast car ends behind the weaver at the weaver's speed
+    assert r.others[-1, 3, 0] < r.others[-1, 1, 0]
+    assert r.others[-1, 3, 2] == pytest.approx(12.0, abs=0.3)
+    # the car behind the ego settled at the ego's speed, at least s0 behind it
+    assert r.others[-1, 0, 2] == pytest.approx(10.0, abs=0.3)
+    assert r.min_gap > 0.0
+
+
+def test_lane_change_and_lane_zero_validation():
+    with pytest.raises(Exception, match="lane_change_to 1 must be another lane"):
+        scenario(straight(0.0, 20.0), (VehicleSpec(1, x=50.0, v=20.0, lane=1,
+                                                   lane_change_to=1),))
+    with pytest.raises(Exception, match="lane_change_to 5 must be another lane"):
+        scenario(straight(0.0, 20.0), (VehicleSpec(1, x=50.0, v=20.0, lane=1,
+                                                   lane_change_to=5),))
+    with pytest.raises(Exception, match="at or past its end"):
+        scenario(straight(0.0, 20.0), (VehicleSpec(1, x=400.0, v=20.0, lane=0),))
+    with pytest.raises(Exception, match="lane_change_duration must be > 0"):
+        VehicleSpec(1, x=50.0, v=20.0, lane=1, lane_change_to=0, lane_change_duration=0.0)

@@ -155,9 +155,13 @@ def test_scenario_validation():
     with pytest.raises(LFGCInputError, match=r"scenario 'dup' has duplicate vehicle ids \[1, 1\]"):
         Scenario(name="dup", ego_x=0.0, ego_v=25.0,
                  vehicles=(VehicleSpec(1, -10.0, 25.0), VehicleSpec(1, -30.0, 25.0)))
-    with pytest.raises(LFGCInputError, match=r"vehicle 2 lane 0 is not a main lane \(1\.\.2\)"):
+    # lane 0 (the acceleration lane) holds vehicles too, but not on top of the ego
+    with pytest.raises(LFGCInputError, match=r"vehicle 2 \(lane 0, x = 0\.0 m\) overlaps the ego"):
         Scenario(name="s", ego_x=0.0, ego_v=25.0, vehicles=(VehicleSpec(2, 0.0, 25.0, lane=0),))
-    with pytest.raises(LFGCInputError, match=r"vehicle 2 lane 3 is not a main lane \(1\.\.2\)"):
+    assert Scenario(name="s", ego_x=0.0, ego_v=25.0,
+                    vehicles=(VehicleSpec(2, 30.0, 20.0, lane=0),)).vehicles[0].lane == 0
+    with pytest.raises(LFGCInputError, match=r"vehicle 2 lane 3 is not a lane of the road "
+                                             r"\(0 = acceleration lane, 1\.\.2 main lanes\)"):
         Scenario(name="s", ego_x=0.0, ego_v=25.0, vehicles=(VehicleSpec(2, 0.0, 25.0, lane=3),))
 
 
