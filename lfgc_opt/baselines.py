@@ -172,15 +172,35 @@ class RuleBasedMerger:
         self.last_check = None
 
     # ------------------------------------------------------------------ helpers
+    def _rows(self, obs: Observation):
+        """(id, x, y, v, half length, half width) of every observed vehicle (the
+        configured footprint where the observation carries no sizes)."""
+        g = self.cfg.geometry
+        out = []
+        for arr, ids, size in ((obs.interacting, obs.interacting_ids, obs.interacting_size),
+                               (obs.environment, [f"env{j}" for j in range(len(obs.environment))],
+                                obs.environment_size)):
+            for k, (vid, r) in enumerate(zip(ids, arr)):
+                lw = size[k] if size is not None and len(size) > k else (g.length, g.width)
+                out.append((vid, r[0], r[1], r[2], 0.5 * lw[0], 0.5 * lw[1]))
+        return out
+
+    @staticmethod
+    def _pack(rows):
+        return ([r[0] for r in rows], np.array([r[1] for r in rows], float),
+                np.array([r[3] for r in rows], float), np.array([r[4] for r in rows], float))
+
     def _target_lane_vehicles(self, obs: Observation):
-        """(ids, x, v) of the vehicles whose centre lies in the target lane."""
+        """(ids, x, v, half lengths) of the vehicles whose centre lies in the target lane."""
         yt = self.road.lane_center(self.road.target_lane)
         half = 0.5 * self.road.lane_width
-        rows = [(vid, r[0], r[1], r[2]) for vid, r in zip(obs.interacting_ids, obs.interacting)]
-        rows += [(f"env{j}", r[0], r[1], r[2]) for j, r in enumerate(obs.environment)]
-        rows = [r for r in rows if abs(r[2] - yt) < half]
-        return ([r[0] for r in rows], np.array([r[1] for r in rows], float),
-                np.array([r[3] for r in rows], float))
+        return self._pack([r for r in self._rows(obs) if abs(r[2] - yt) < half])
+
+    def _own_lane_vehicles(self, obs: Observation):
+        """(ids, x, v, half lengths) of the vehicles whose footprint reaches into the
+        acceleration lane (a car changing into it counts from its first overlap)."""
+        b = self.road.merge_boundary_y
+        return self._pack([r for r in self._rows(obs) if r[2] - r[5] < b])
 
     def _ego_speed(self, obs: Observation) -> float:
         return float(np.hypot(obs.ego[VX], obs.ego[VY]))
@@ -192,14 +212,23 @@ class RuleBasedMerger:
         """IDM command of the ego and the id of the vehicle it follows (None: free/lane end)."""
         L = self.cfg.geometry.length
         xe, ve = obs.ego[X], self._ego_speed(obs)
-        ids, xs, vs = self._target_lane_vehicles(obs)
+        ids, xs, vs, hl = self._target_lane_vehicles(obs)
         ahead = xs > xe
         a, target = self._idm(ve, np.inf, 0.0, self.ego_idm), None
         if ahead.any():
             j = int(np.argmin(np.where(ahead, xs, np.inf)))
-            a_l = self._idm(ve, xs[j] - xe - L, ve - vs[j], self.ego_idm)
+            a_l = self._idm(ve, xs[j] - xe - 0.5 * L - hl[j], ve - vs[j], self.ego_idm)
             if in_target_lane or obs.ego[LC_ELAPSED] >= 0:
                 a, target = min(a, a_l), ids[j]
+        if not in_target_lane:
+            # the vehicle ahead in the acceleration lane (a slower car, a weaver)
+            ids0, xs0, vs0, hl0 = self._own_lane_vehicles(obs)
+            ahead0 = xs0 > xe
+            if ahead0.any():
+                j = int(np.argmin(np.where(ahead0, xs0, np.inf)))
+                a_0 = self._idm(ve, xs0[j] - xe - 0.5 * L - hl0[j], ve - vs0[j], self.ego_idm)
+                if a_0 < a:
+                    a, target = a_0, ids0[j]
         if not in_target_lane and obs.ego[Y] < self.road.merge_boundary_y:
             # the end of the acceleration lane: a standing obstacle at accel_lane_end
             a_end = self._idm(ve, self.road.accel_lane_end - (xe + 0.5 * L), ve, self.ego_idm)
@@ -212,7 +241,7 @@ class RuleBasedMerger:
         rc, L = self.rule_cfg, self.cfg.geometry.length
         T_lc = self.cfg.library.T_lc
         xe, ve = float(obs.ego[X]), self._ego_speed(obs)
-        ids, xs, vs = self._target_lane_vehicles(obs)
+        ids, xs, vs, hl = self._target_lane_vehicles(obs)
         ahead, behind = xs > xe, xs <= xe
         lead = int(np.argmin(np.where(ahead, xs, np.inf))) if ahead.any() else None
         foll = int(np.argmax(np.where(behind, xs, -np.inf))) if behind.any() else None
@@ -223,12 +252,12 @@ class RuleBasedMerger:
             v_e = max(ve + a_ego * t, 0.0)
             x_e = xe + 0.5 * (ve + v_e) * t
             if lead is not None:
-                gap = xs[lead] + vs[lead] * t - x_e - L
+                gap = xs[lead] + vs[lead] * t - x_e - 0.5 * L - hl[lead]
                 acc = self._idm(v_e, max(gap, 0.0), v_e - vs[lead], self.ego_interaction_idm)
                 g_l, a_e = min(g_l, gap), min(a_e, acc)
                 ok &= gap >= rc.min_gap and acc >= -rc.b_safe
             if foll is not None:
-                gap = x_e - (xs[foll] + vs[foll] * t) - L
+                gap = x_e - (xs[foll] + vs[foll] * t) - 0.5 * L - hl[foll]
                 acc = self._idm(vs[foll], max(gap, 0.0), vs[foll] - v_e, self.follower_idm)
                 g_f, a_f = min(g_f, gap), min(a_f, acc)
                 ok &= gap >= rc.min_gap and acc >= -rc.b_safe

@@ -127,6 +127,9 @@ def scenario_features(scenario) -> dict:
         "traffic_speed": float(np.mean([s.v for s in inter])) if inter else None,
         "accel_lane_length": float(scenario.road.accel_lane_end - scenario.ego_x),
         "lead_offset": float(inter[0].x - scenario.ego_x) if inter else None,
+        "n_weavers": sum(s.lane_change_to is not None and s.lane != 0 for s in scenario.vehicles),
+        "n_lane0": sum(s.lane == 0 and s.y is None for s in scenario.vehicles),
+        "n_trucks": sum((s.length or 0.0) >= 10.0 for s in scenario.vehicles),
     }
     for d in DRIVERS:
         row[f"n_{d}"] = sum(s.driver == d for s in inter)

@@ -64,8 +64,20 @@ from .simulator import Scenario, VehicleSpec
 from .validation import LFGCInputError
 
 DRIVERS = ("leader", "follower", "idm", "idm_yield", "constant")
+FAMILIES = ("default", "weaving", "dense_slow", "trucks", "noise")
+#: Ranges of the named families that differ from the defaults (module docstring).
+FAMILY_PRESETS: dict = {
+    "default": {},
+    "weaving": {"n_interacting": (2, 5), "n_weavers": (1, 2), "n_lane0_ahead": (0, 1)},
+    "dense_slow": {"traffic_speed": (10.0, 16.0), "ego_speed": (12.0, 22.0),
+                   "accel_lane_length": (120.0, 220.0), "n_interacting": (3, 5),
+                   "gap": (15.0, 40.0), "n_environment": (1, 3), "env_gap": (15.0, 40.0)},
+    "trucks": {"truck_fraction": 0.35},
+    "noise": {"measurement_noise": (0.3, 0.3)},
+}
 ENVIRONMENT_KINDS = ("ahead", "behind", "adjacent")
 ENV_ID_BASE = 100  # environment vehicles get ids 101, 102, ...
+EGO_BRAKE = 4.0  # m/s^2: the ego library's strongest deceleration (feasibility checks)
 
 
 def _pair(name, value, low=-math.inf, high=math.inf, integer=False):
@@ -130,6 +142,17 @@ class ScenarioRanges:
     min_initial_gap: float = 2.0
     duration: float = 40.0
     max_tries: int = 100
+    family: str = "default"
+    n_weavers: tuple[int, int] = (0, 0)
+    weaver_time: tuple[float, float] = (0.5, 4.0)
+    weaver_duration: tuple[float, float] = (3.0, 5.0)
+    n_lane0_ahead: tuple[int, int] = (0, 0)
+    lane0_offset: tuple[float, float] = (30.0, 90.0)
+    lane0_slower: tuple[float, float] = (2.0, 8.0)
+    lane0_merge_prob: float = 0.5
+    truck_fraction: float = 0.0
+    truck_length: tuple[float, float] = (10.0, 18.0)
+    truck_width: float = 2.5
 
     def __post_init__(self):
         s = object.__setattr__
@@ -169,6 +192,25 @@ class ScenarioRanges:
                 and self.n_environment[1] > 0:
             raise LFGCInputError("ScenarioRanges: environment kind 'adjacent' needs "
                                  "n_main_lanes >= 2 (or give it weight 0)")
+        if self.family not in FAMILIES:
+            raise LFGCInputError(f"ScenarioRanges.family must be one of {', '.join(FAMILIES)}, "
+                                 f"got {self.family!r}")
+        s(self, "n_weavers", _pair("n_weavers", self.n_weavers, 0, 5, True))
+        s(self, "weaver_time", _pair("weaver_time", self.weaver_time, 0.0))
+        s(self, "weaver_duration", _pair("weaver_duration", self.weaver_duration, 0.5, 20.0))
+        s(self, "n_lane0_ahead", _pair("n_lane0_ahead", self.n_lane0_ahead, 0, 5, True))
+        s(self, "lane0_offset", _pair("lane0_offset", self.lane0_offset, 0.0))
+        s(self, "lane0_slower", _pair("lane0_slower", self.lane0_slower, 0.0))
+        s(self, "truck_length", _pair("truck_length", self.truck_length, 1.0, 30.0))
+        for name in ("lane0_merge_prob", "truck_fraction"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
+                raise LFGCInputError(f"ScenarioRanges.{name} must be a probability in [0, 1], "
+                                     f"got {v!r}")
+        if not (isinstance(self.truck_width, (int, float)) and 0 < self.truck_width
+                < self.lane_width):
+            raise LFGCInputError(f"ScenarioRanges.truck_width must be > 0 and narrower than "
+                                 f"the lane ({self.lane_width} m), got {self.truck_width!r}")
         if not (isinstance(self.max_tries, int) and self.max_tries >= 1):
             raise LFGCInputError(f"ScenarioRanges.max_tries must be an int >= 1, "
                                  f"got {self.max_tries!r}")
@@ -184,14 +226,29 @@ class ScenarioRanges:
 
     @classmethod
     def from_params(cls, params: dict | None = None) -> ScenarioRanges:
-        """Inverse of :meth:`to_params`; unknown keys raise, naming the valid ones."""
+        """Inverse of :meth:`to_params`; unknown keys raise, naming the valid ones.
+
+        With ``family`` given, the family's preset (:meth:`preset`) is the base and the
+        other keys override it (a config file that lists every field gives exactly
+        those values)."""
         params = dict(params or {})
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(params) - names)
         if unknown:
             raise LFGCInputError(f"unknown scenario range(s) {unknown}; valid: "
                                  f"{', '.join(sorted(names))}")
-        return cls(**params)
+        family = params.pop("family", "default")
+        if family == "default":
+            return cls(**params)
+        return replace(cls.preset(family), **params)
+
+    @classmethod
+    def preset(cls, name: str) -> ScenarioRanges:
+        """The ranges of a named family, one of :data:`FAMILIES` (module docstring)."""
+        if name not in FAMILIES:
+            raise LFGCInputError(f"unknown scenario family {name!r}; expected one of "
+                                 f"{', '.join(FAMILIES)}")
+        return cls(family=name, **FAMILY_PRESETS[name])
 
 
 def min_merge_distance(ego_speed: float, cfg: LFGCConfig | None = None) -> float:
@@ -217,6 +274,14 @@ def _choice(rng, weights: dict, exclude=()) -> str:
     return keys[int(rng.choice(len(keys), p=p / p.sum()))]
 
 
+def _size(rng, r: ScenarioRanges, length: float):
+    """(length, width) of a new vehicle: a truck with probability ``truck_fraction``
+    (no draw at all when it is 0, so the default family's draws are unchanged)."""
+    if r.truck_fraction > 0 and rng.random() < r.truck_fraction:
+        return float(rng.uniform(*r.truck_length)), float(r.truck_width)
+    return length, None
+
+
 def _draw(rng: np.random.Generator, r: ScenarioRanges, name: str, cfg: LFGCConfig) -> Scenario:
     length = cfg.geometry.length
     ego_v = float(rng.uniform(*r.ego_speed))
@@ -225,40 +290,102 @@ def _draw(rng: np.random.Generator, r: ScenarioRanges, name: str, cfg: LFGCConfi
     v_traffic = float(rng.uniform(*r.traffic_speed))
     x = float(rng.uniform(*r.lead_offset))
     vehicles = []
+    prev_len = length
     for k in range(n):
+        L, W = _size(rng, r, length)
         if k:
-            x -= length + float(rng.uniform(*r.gap))
+            x -= 0.5 * (prev_len + L) + float(rng.uniform(*r.gap))
+        prev_len = L
         v = float(np.clip(v_traffic + rng.uniform(-r.speed_spread, r.speed_spread),
                           *r.traffic_speed))
         driver = _choice(rng, r.driver_weights, exclude=() if k == 0 else ("constant",))
         T = float(rng.uniform(*r.idm_T)) if driver.startswith("idm") else 1.0
-        vehicles.append(VehicleSpec(vehicle_id=k + 1, x=x, v=v, lane=1, driver=driver, T=T))
+        vehicles.append(VehicleSpec(vehicle_id=k + 1, x=x, v=v, lane=1, driver=driver, T=T,
+                                    length=None if W is None else L, width=W))
     n_env = int(rng.integers(r.n_environment[0], r.n_environment[1] + 1))
+
+    def vlen(spec):
+        return spec.length or length
+
     for j in range(n_env):
         kind = _choice(rng, r.environment_kinds)
         v = float(np.clip(v_traffic + rng.uniform(-r.speed_spread, r.speed_spread),
                           *r.traffic_speed))
         vid = ENV_ID_BASE + j + 1
+        L, W = _size(rng, r, length)
+        size = {"length": None if W is None else L, "width": W}
         lane1 = [s for s in vehicles if s.lane == 1]
         if kind == "ahead":
-            front = max((s.x for s in lane1), default=0.0)
+            front = max(lane1, key=lambda s: s.x, default=None)
+            fx, fl = (front.x, vlen(front)) if front else (0.0, length)
             # never slower than a constant-speed vehicle behind it (it would be rear-ended)
             v = max([v] + [s.v for s in lane1 if s.driver == "constant"])
-            vehicles.append(VehicleSpec(vid, x=front + length + float(rng.uniform(*r.env_gap)),
-                                        v=v, lane=1, driver="constant", interacting=False))
+            vehicles.append(VehicleSpec(vid, x=fx + 0.5 * (fl + L)
+                                        + float(rng.uniform(*r.env_gap)),
+                                        v=v, lane=1, driver="constant", interacting=False,
+                                        **size))
         elif kind == "behind":
-            back = min((s.x for s in lane1), default=0.0)
-            vehicles.append(VehicleSpec(vid, x=back - length - float(rng.uniform(*r.env_gap)),
+            back = min(lane1, key=lambda s: s.x, default=None)
+            bx, bl = (back.x, vlen(back)) if back else (0.0, length)
+            vehicles.append(VehicleSpec(vid, x=bx - 0.5 * (bl + L)
+                                        - float(rng.uniform(*r.env_gap)),
                                         v=v, lane=1, driver="idm",
-                                        T=float(rng.uniform(*r.idm_T)), interacting=False))
+                                        T=float(rng.uniform(*r.idm_T)), interacting=False,
+                                        **size))
         else:
             vehicles.append(VehicleSpec(vid, x=float(rng.uniform(-60.0, 60.0)), v=v, lane=2,
                                         driver="idm", T=float(rng.uniform(*r.idm_T)),
-                                        interacting=False))
+                                        interacting=False, **size))
+    if r.n_weavers[1] > 0:
+        vehicles = _add_weavers(rng, r, vehicles)
+    if r.n_lane0_ahead[1] > 0:
+        vehicles += _lane0_ahead(rng, r, ego_v, n_env)
     road = MergeRoad(lane_width=r.lane_width, n_main_lanes=r.n_main_lanes,
                      accel_lane_end=round(lane_len, 6))
     return Scenario(name=name, ego_x=0.0, ego_v=ego_v, vehicles=tuple(vehicles),
                     road=road, duration=r.duration)
+
+
+def _add_weavers(rng, r: ScenarioRanges, vehicles: list) -> list:
+    """Turn interacting target-lane vehicles into weavers: an IDM driver (its headway
+    drawn from ``idm_T``) with a scripted lane change into the acceleration lane at
+    ``weaver_time`` over ``weaver_duration`` s (the simulator postpones it while the
+    acceleration lane beside it is occupied). The first weaver is the nearest vehicle
+    ahead of the ego, the second the nearest behind it (either may be missing)."""
+    n_w = int(rng.integers(r.n_weavers[0], r.n_weavers[1] + 1))
+    inter = [s for s in vehicles if s.interacting and s.lane == 1]
+    ahead = sorted((s for s in inter if s.x > 0.0), key=lambda s: s.x)
+    behind = sorted((s for s in inter if s.x <= 0.0), key=lambda s: -s.x)
+    picks = [grp[0] for grp in (ahead, behind) if grp][:n_w]
+    out = []
+    for s in vehicles:
+        if any(s is p for p in picks):
+            s = replace(s, driver="idm", T=float(rng.uniform(*r.idm_T)), lane_change_to=0,
+                        lane_change_at=float(rng.uniform(*r.weaver_time)),
+                        lane_change_duration=float(rng.uniform(*r.weaver_duration)))
+        out.append(s)
+    return out
+
+
+def _lane0_ahead(rng, r: ScenarioRanges, ego_v: float, n_env: int) -> list:
+    """Slower environment cars ahead of the ego in the acceleration lane: IDM drivers
+    with desired speed = their initial speed (``lane0_slower`` below the ego's, at least
+    5 m/s), ``lane0_offset`` m ahead (centre to centre, the next one behind the previous
+    one by at least 10 m more); each changes into the target lane with probability
+    ``lane0_merge_prob`` at ``weaver_time`` (postponed while the lane is occupied),
+    else it stops before the lane end."""
+    n0 = int(rng.integers(r.n_lane0_ahead[0], r.n_lane0_ahead[1] + 1))
+    out, x = [], 0.0
+    for k in range(n0):
+        x = max(x + 10.0 + 5.0, float(rng.uniform(*r.lane0_offset)))
+        v = max(ego_v - float(rng.uniform(*r.lane0_slower)), 5.0)
+        merge = bool(rng.random() < r.lane0_merge_prob)
+        lc = ({"lane_change_to": 1, "lane_change_at": float(rng.uniform(*r.weaver_time)),
+               "lane_change_duration": float(rng.uniform(*r.weaver_duration))}
+              if merge else {})
+        out.append(VehicleSpec(ENV_ID_BASE + n_env + k + 1, x=x, v=v, lane=0, driver="idm",
+                               T=float(rng.uniform(*r.idm_T)), interacting=False, v0=v, **lc))
+    return out
 
 
 def feasibility_problems(scenario: Scenario, cfg: LFGCConfig | None = None,
@@ -293,6 +420,30 @@ def feasibility_problems(scenario: Scenario, cfg: LFGCConfig | None = None,
     if room < need:
         problems.append(f"the ego starts {room:.1f} m before the lane end, less than the "
                         f"{need:.1f} m needed to merge at {scenario.ego_v:.1f} m/s")
+    # The ego can always stay in its lane and stop: behind the lane end, and behind the
+    # cars ahead of it in the acceleration lane once they have stopped there (each IDM
+    # car keeps s0 = 2 m), braking at the library's -4 m/s^2 after one control period.
+    lane0 = sorted((s for s in scenario.vehicles if s.lane == 0 and s.y is None),
+                   key=lambda s: s.x)
+    v_e = scenario.ego_v
+    queue = sum((s.length or g.length) + min_initial_gap for s in lane0)
+    stop = v_e * cfg.library.dT + v_e**2 / (2 * EGO_BRAKE) + min_initial_gap
+    if room - queue < stop:
+        problems.append(f"the ego cannot stop before the lane end (behind {len(lane0)} "
+                        f"car(s) queued there): {room - queue:.1f} m < {stop:.1f} m")
+    # ... and behind the first of them right away (it may be slower)
+    ahead = [s for s in lane0 if s.x > scenario.ego_x]
+    if ahead:
+        first = ahead[0]
+        gap0 = first.x - scenario.ego_x - 0.5 * ((first.length or g.length) + g.length)
+        need0 = max(v_e - first.v, 0.0) ** 2 / (2 * EGO_BRAKE) + min_initial_gap
+        if gap0 < need0:
+            problems.append(f"car {first.vehicle_id} ahead in the acceleration lane is "
+                            f"{gap0:.1f} m ahead, the ego needs {need0:.1f} m to brake for it")
+    behind = [s for s in lane0 if s.x <= scenario.ego_x]
+    if behind:
+        problems.append(f"car {behind[-1].vehicle_id} starts behind the ego in the "
+                        f"acceleration lane (families put lane-0 cars ahead only)")
     return problems
 
 
@@ -312,6 +463,7 @@ def generate_scenario(seed=0, ranges: ScenarioRanges | None = None, *,
         raise LFGCInputError("pass either ranges=ScenarioRanges(...) or keyword ranges, "
                              "not both")
     r = ranges if ranges is not None else ScenarioRanges.from_params(range_kwargs)
+    # (keyword ``family="weaving"``: the family's preset, other keywords override it)
     cfg = cfg or LFGCConfig()
     rng = _as_rng(seed)
     if name is None:
@@ -330,7 +482,7 @@ def generate_scenario(seed=0, ranges: ScenarioRanges | None = None, *,
 
 # ----------------------------------------------------------------- JSON round trip
 _VEHICLE_KEYS = ("vehicle_id", "x", "v", "lane", "driver", "T", "interacting", "y", "length",
-                 "width")
+                 "width", "lane_change_to", "lane_change_at", "lane_change_duration", "v0")
 
 
 def scenario_to_params(scenario: Scenario) -> dict:

@@ -52,7 +52,14 @@ import numpy as np
 
 from .config import LFGCConfig, VehicleGeometry
 from .controller import Observation, SampledLFGC
-from .drivers import DRIVER_KINDS, ConstantSpeedDriver, Driver, GameDriver, IDMDriver
+from .drivers import (
+    DRIVER_KINDS,
+    ConstantSpeedDriver,
+    Driver,
+    GameDriver,
+    IDMDriver,
+    IDMParams,
+)
 from .dynamics import longitudinal_step
 from .policies import ExactGamePolicy
 from .reward import boxes_overlap
@@ -92,6 +99,11 @@ class VehicleSpec:
     ``Observation.interacting_heading`` and the environment psi column report). The
     longitudinal motion stays its driver's; an IDM driver follows the vehicle ahead in
     its current lane and, from 1 s before the change on, in the lane it changes into.
+    The change is a driver's, not a teleport: it starts at ``lane_change_at`` or, while
+    the lane beside it is occupied, as soon as it is clear (gap acceptance, see
+    :meth:`World.start_lane_changes`), and it is dropped if it could no longer end
+    before the end of the acceleration lane. ``v0``: the IDM's desired speed [m/s]
+    (None: Table I's 32 m/s).
     """
 
     vehicle_id: int
@@ -108,9 +120,13 @@ class VehicleSpec:
     lane_change_to: int | None = None
     lane_change_at: float = 0.0
     lane_change_duration: float = 3.0
+    v0: float | None = None
 
     def __post_init__(self):
         require_finite(f"vehicle {self.vehicle_id} x", self.x)
+        if self.v0 is not None and not (np.isfinite(self.v0) and self.v0 > 0):
+            raise LFGCInputError(f"vehicle {self.vehicle_id} IDM desired speed v0 must be "
+                                 f"> 0, got {self.v0!r}")
         if self.lane_change_to is not None:
             lc = self.lane_change_to
             if isinstance(lc, bool) or not float(lc).is_integer():
@@ -269,6 +285,7 @@ class World:
                              v.lane_change_at, v.lane_change_duration]
                             for i, v in enumerate(scenario.vehicles)], dtype=float).reshape(-1, 4)
         self.scripted = np.isfinite(self.lc[:, 1])
+        self.lc_started = np.zeros(len(self.ids), dtype=bool)
         self.ego_state = initial_ego_state(scenario.ego_x, scenario.ego_y, scenario.ego_v, lane=0)
         self.ego_state[2] = scenario.ego_v * np.cos(scenario.ego_psi)
         self.ego_state[3] = scenario.ego_v * np.sin(scenario.ego_psi)
@@ -283,12 +300,58 @@ class World:
         psi = atan(v_y / v)."""
         if not self.scripted.any():
             return
-        i = np.flatnonzero(self.scripted)
+        self.start_lane_changes()
+        i = np.flatnonzero(self.scripted & self.lc_started)
         y0, y1, t0, T = self.lc[i].T
         s = np.clip((self.t - t0) / T, 0.0, 1.0)
         self.states[i, 1] = y0 + (y1 - y0) * (10 * s**3 - 15 * s**4 + 6 * s**5)
         vy = (y1 - y0) / T * (30 * s**2 - 60 * s**3 + 30 * s**4)
         self.psi[i] = np.arctan2(vy, np.maximum(self.states[i, 2], 1e-3))
+
+    def start_lane_changes(self) -> None:
+        """Start the scripted lane changes that are due and whose target lane is clear.
+
+        Gap acceptance of a driver: no footprint (vehicle or ego) overlapping the target
+        lane within a bumper gap of max(5 m, 0.5 s * v_own + 2 s * closing speed) ahead
+        of it or max(5 m, 1 s * v_other + 2 s * closing speed) behind it, and no faster
+        non-reactive (constant-speed or replayed) vehicle behind it at all. A due change
+        that is not clear waits (re-tested every fine step). A change into the
+        acceleration lane that could no longer end, and its IDM stop (v^2 / 6 m/s^2
+        + 10 m), before the lane end is dropped: the vehicle stays in its lane.
+        """
+        due = np.flatnonzero(self.scripted & ~self.lc_started
+                             & (self.lc[:, 2] <= self.t + 1e-9))
+        if not len(due):
+            return
+        g = self.cfg.geometry
+        w = self.road.lane_width
+        xs = np.append(self.states[:, 0], self.ego_state[X])
+        ys = np.append(self.states[:, 1], self.ego_state[Y])
+        vs = np.append(self.states[:, 2], np.hypot(self.ego_state[2], self.ego_state[3]))
+        lengths = np.append(self.lengths, g.length)
+        widths = np.append(self.widths, g.width)
+        reactive = np.append([sp.driver not in ("constant", "replay") for sp in self.specs],
+                             True)
+        for i in due:
+            x, v = self.states[i, 0], self.states[i, 2]
+            y1, T = self.lc[i, 1], self.lc[i, 3]
+            if y1 < self.road.merge_boundary_y and (
+                    x + v * T + v * v / 6.0 + 0.5 * self.lengths[i] + 10.0
+                    >= self.road.accel_lane_end):
+                self.scripted[i] = False  # too late for the acceleration lane: stay
+                continue
+            band = (ys + 0.5 * widths > y1 - 0.5 * w) & (ys - 0.5 * widths < y1 + 0.5 * w)
+            band[i] = False
+            gap = np.abs(xs - x) - 0.5 * (lengths + self.lengths[i])
+            ahead = xs >= x
+            need = np.where(ahead, np.maximum(5.0, 0.5 * v + 2.0 * np.maximum(v - vs, 0.0)),
+                            np.maximum(5.0, 1.0 * vs + 2.0 * np.maximum(vs - v, 0.0)))
+            # a non-reactive vehicle closing from behind would never brake for it
+            need = np.where(~ahead & ~reactive & (vs > v), np.inf, need)
+            if not (band & (gap < need)).any():
+                self.lc_started[i] = True
+                self.lc[i, 0] = self.states[i, 1]
+                self.lc[i, 2] = self.t
 
     def lane_bands(self, idx: int) -> list[tuple[float, float]]:
         """Lateral bands [y_lo, y_hi] a vehicle watches for the vehicle ahead: the lane
@@ -299,7 +362,7 @@ class World:
         bands = [(y - 0.5 * w, y + 0.5 * w)]
         if self.scripted[idx]:
             _, y1, t0, T = self.lc[idx]
-            if t0 - 1.0 <= self.t <= t0 + T:
+            if t0 - 1.0 <= self.t and (not self.lc_started[idx] or self.t <= t0 + T):
                 bands.append((y1 - 0.5 * w, y1 + 0.5 * w))
         return bands
 
@@ -372,7 +435,8 @@ def make_driver(spec: VehicleSpec, policy) -> Driver:
     if spec.driver == "constant":
         return ConstantSpeedDriver()
     if spec.driver in ("idm", "idm_yield"):
-        return IDMDriver(T=spec.T, yield_to_ego=spec.driver == "idm_yield")
+        params = IDMParams(v0=spec.v0) if spec.v0 is not None else None
+        return IDMDriver(T=spec.T, yield_to_ego=spec.driver == "idm_yield", params=params)
     if spec.driver == "replay":
         return ConstantSpeedDriver()  # states are overwritten from the recording
     raise LFGCInputError(f"unknown driver type {spec.driver!r}")

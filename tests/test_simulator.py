@@ -248,12 +248,16 @@ def test_idm_follows_whatever_is_ahead_in_its_current_lane():
     weaver = VehicleSpec(2, x=60.0, v=12.0, lane=1, driver="constant", lane_change_to=0,
                          lane_change_at=0.5, lane_change_duration=3.0)
     follower = VehicleSpec(3, x=20.0, v=14.0, lane=1, driver="idm", T=1.0)
-    # a faster IDM car in the acceleration lane, 25 m behind where the weaver cuts in
-    fast = VehicleSpec(4, x=30.0, v=16.0, lane=0, driver="idm", T=1.0)
+    # a faster IDM car in the acceleration lane, 35 m behind where the weaver cuts in:
+    # at t = 0.5 s the bumper gap 33 m exceeds the weaver's gap acceptance 16 + 2 * 4 = 24 m
+    fast = VehicleSpec(4, x=20.0, v=16.0, lane=0, driver="idm", T=1.0)
     r = run_episode(scenario(motion, (behind, weaver, follower, fast), lane_end=1000.0,
                              duration=20.0), Scripted(motion), CFG)
     assert r.outcome == "fail_to_merge", r.info  # no collision of any kind
-    # the fast car ends behind the weaver at the weaver's speed
+    # the weaver changed on time; the fast car ends behind it at the weaver's speed
+    k = int(round(2.0 / DT))
+    assert r.others[k, 1, 1] == pytest.approx(3.7 * (1 - (10 * 0.5**3 - 15 * 0.5**4
+                                                          + 6 * 0.5**5)))
     assert r.others[-1, 3, 0] < r.others[-1, 1, 0]
     assert r.others[-1, 3, 2] == pytest.approx(12.0, abs=0.3)
     # the car behind the ego settled at the ego's speed, at least s0 behind it
