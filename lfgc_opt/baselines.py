@@ -93,6 +93,13 @@ class RuleBasedConfig:
       and both bumper gaps >= ``min_gap``. The lane change takes T_lc, so the criterion
       must hold now and at every ``check_dt`` up to T_lc with all vehicles extrapolated
       at constant speed (the ego with its commanded acceleration);
+    - like a car, not a crab: no lane change starts below ``min_lc_speed`` (8 m/s) or
+      when the course angle of the lane change (the library's quintic over T_lc, eq. (5),
+      at the current speed) would exceed the library's ``psi_max``; during a lane change
+      the ego does not slow below ``lc_speed_floor`` (5 m/s: the quintic's peak lateral
+      speed 1.875 * 3.7 m / 3 s = 2.3 m/s then keeps the course below 0.43 rad < psi_max)
+      -- its IDM braking is floored for the rest of the change (the gap test made the
+      new leader safe at constant speeds);
     - once a lane change has started it is completed (no abort); after the merge the
       ego follows its new leader with the IDM.
     """
@@ -103,8 +110,12 @@ class RuleBasedConfig:
     follower_T: float = 1.0
     min_gap: float = 2.0
     check_dt: float = 0.5
+    min_lc_speed: float = 8.0
+    lc_speed_floor: float = 5.0
 
     def __post_init__(self):
+        require_positive("RuleBasedConfig.min_lc_speed", self.min_lc_speed)
+        require_positive("RuleBasedConfig.lc_speed_floor", self.lc_speed_floor)
         require_positive("RuleBasedConfig.b_safe", self.b_safe)
         require_positive("RuleBasedConfig.follower_T", self.follower_T)
         require_nonnegative("RuleBasedConfig.min_gap", self.min_gap)
@@ -161,15 +172,35 @@ class RuleBasedMerger:
         self.last_check = None
 
     # ------------------------------------------------------------------ helpers
+    def _rows(self, obs: Observation):
+        """(id, x, y, v, half length, half width) of every observed vehicle (the
+        configured footprint where the observation carries no sizes)."""
+        g = self.cfg.geometry
+        out = []
+        for arr, ids, size in ((obs.interacting, obs.interacting_ids, obs.interacting_size),
+                               (obs.environment, [f"env{j}" for j in range(len(obs.environment))],
+                                obs.environment_size)):
+            for k, (vid, r) in enumerate(zip(ids, arr)):
+                lw = size[k] if size is not None and len(size) > k else (g.length, g.width)
+                out.append((vid, r[0], r[1], r[2], 0.5 * lw[0], 0.5 * lw[1]))
+        return out
+
+    @staticmethod
+    def _pack(rows):
+        return ([r[0] for r in rows], np.array([r[1] for r in rows], float),
+                np.array([r[3] for r in rows], float), np.array([r[4] for r in rows], float))
+
     def _target_lane_vehicles(self, obs: Observation):
-        """(ids, x, v) of the vehicles whose centre lies in the target lane."""
+        """(ids, x, v, half lengths) of the vehicles whose centre lies in the target lane."""
         yt = self.road.lane_center(self.road.target_lane)
         half = 0.5 * self.road.lane_width
-        rows = [(vid, r[0], r[1], r[2]) for vid, r in zip(obs.interacting_ids, obs.interacting)]
-        rows += [(f"env{j}", r[0], r[1], r[2]) for j, r in enumerate(obs.environment)]
-        rows = [r for r in rows if abs(r[2] - yt) < half]
-        return ([r[0] for r in rows], np.array([r[1] for r in rows], float),
-                np.array([r[3] for r in rows], float))
+        return self._pack([r for r in self._rows(obs) if abs(r[2] - yt) < half])
+
+    def _own_lane_vehicles(self, obs: Observation):
+        """(ids, x, v, half lengths) of the vehicles whose footprint reaches into the
+        acceleration lane (a car changing into it counts from its first overlap)."""
+        b = self.road.merge_boundary_y
+        return self._pack([r for r in self._rows(obs) if r[2] - r[5] < b])
 
     def _ego_speed(self, obs: Observation) -> float:
         return float(np.hypot(obs.ego[VX], obs.ego[VY]))
@@ -181,14 +212,23 @@ class RuleBasedMerger:
         """IDM command of the ego and the id of the vehicle it follows (None: free/lane end)."""
         L = self.cfg.geometry.length
         xe, ve = obs.ego[X], self._ego_speed(obs)
-        ids, xs, vs = self._target_lane_vehicles(obs)
+        ids, xs, vs, hl = self._target_lane_vehicles(obs)
         ahead = xs > xe
         a, target = self._idm(ve, np.inf, 0.0, self.ego_idm), None
         if ahead.any():
             j = int(np.argmin(np.where(ahead, xs, np.inf)))
-            a_l = self._idm(ve, xs[j] - xe - L, ve - vs[j], self.ego_idm)
+            a_l = self._idm(ve, xs[j] - xe - 0.5 * L - hl[j], ve - vs[j], self.ego_idm)
             if in_target_lane or obs.ego[LC_ELAPSED] >= 0:
                 a, target = min(a, a_l), ids[j]
+        if not in_target_lane:
+            # the vehicle ahead in the acceleration lane (a slower car, a weaver)
+            ids0, xs0, vs0, hl0 = self._own_lane_vehicles(obs)
+            ahead0 = xs0 > xe
+            if ahead0.any():
+                j = int(np.argmin(np.where(ahead0, xs0, np.inf)))
+                a_0 = self._idm(ve, xs0[j] - xe - 0.5 * L - hl0[j], ve - vs0[j], self.ego_idm)
+                if a_0 < a:
+                    a, target = a_0, ids0[j]
         if not in_target_lane and obs.ego[Y] < self.road.merge_boundary_y:
             # the end of the acceleration lane: a standing obstacle at accel_lane_end
             a_end = self._idm(ve, self.road.accel_lane_end - (xe + 0.5 * L), ve, self.ego_idm)
@@ -201,7 +241,7 @@ class RuleBasedMerger:
         rc, L = self.rule_cfg, self.cfg.geometry.length
         T_lc = self.cfg.library.T_lc
         xe, ve = float(obs.ego[X]), self._ego_speed(obs)
-        ids, xs, vs = self._target_lane_vehicles(obs)
+        ids, xs, vs, hl = self._target_lane_vehicles(obs)
         ahead, behind = xs > xe, xs <= xe
         lead = int(np.argmin(np.where(ahead, xs, np.inf))) if ahead.any() else None
         foll = int(np.argmax(np.where(behind, xs, -np.inf))) if behind.any() else None
@@ -212,18 +252,28 @@ class RuleBasedMerger:
             v_e = max(ve + a_ego * t, 0.0)
             x_e = xe + 0.5 * (ve + v_e) * t
             if lead is not None:
-                gap = xs[lead] + vs[lead] * t - x_e - L
+                gap = xs[lead] + vs[lead] * t - x_e - 0.5 * L - hl[lead]
                 acc = self._idm(v_e, max(gap, 0.0), v_e - vs[lead], self.ego_interaction_idm)
                 g_l, a_e = min(g_l, gap), min(a_e, acc)
                 ok &= gap >= rc.min_gap and acc >= -rc.b_safe
             if foll is not None:
-                gap = x_e - (xs[foll] + vs[foll] * t) - L
+                gap = x_e - (xs[foll] + vs[foll] * t) - 0.5 * L - hl[foll]
                 acc = self._idm(vs[foll], max(gap, 0.0), vs[foll] - v_e, self.follower_idm)
                 g_f, a_f = min(g_f, gap), min(a_f, acc)
                 ok &= gap >= rc.min_gap and acc >= -rc.b_safe
         return GapCheck(bool(ok), None if lead is None else ids[lead],
                         None if foll is None else ids[foll], float(g_l), float(g_f),
                         float(a_f), float(a_e))
+
+    @staticmethod
+    def _max_course(plan_states) -> float:
+        """Largest |course angle| [rad] along planning states (velocity direction; the
+        simulator's outcome classifier judges the same angle)."""
+        vx, vy = plan_states[:, VX], plan_states[:, VY]
+        moving = np.hypot(vx, vy) > 0.1
+        if not moving.any():
+            return 0.0 if np.ptp(plan_states[:, Y]) < 1e-6 else np.pi / 2
+        return float(np.abs(np.arctan2(vy[moving], vx[moving])).max())
 
     # --------------------------------------------------------------------- step
     def step(self, obs: Observation) -> Plan:
@@ -242,16 +292,32 @@ class RuleBasedMerger:
                 probe = replace(obs, ego=np.concatenate([obs.ego[:LC_ELAPSED], [0.0],
                                                          obs.ego[LANE:]]))
                 a, target = self.ego_acceleration(probe, in_target_lane=False)
+        v = self._ego_speed(obs)
+        if slot == 1 and v < self.rule_cfg.min_lc_speed:
+            slot, refused = 0, "speed"  # too slow to change lanes like a car
+            a, target = self.ego_acceleration(obs, in_target_lane=False)
+        else:
+            refused = None
+        if changing or slot == 1:  # keep a car's course during the lane change
+            a = max(a, (self.rule_cfg.lc_speed_floor - v) / lib_cfg.dT)
         self.last_check = check
         a = float(np.clip(a, -20.0, 20.0))
         one = replace(lib_cfg, accel_levels=(a,), ego_free_steps=1)
         fine = build_ego_library(obs.ego, one, road, dt=lib_cfg.dt_fine)
+        if slot == 1 and self._max_course(fine.plan_states()[0, 1]) > lib_cfg.psi_max:
+            slot, refused = 0, "heading"
+            a, target = self.ego_acceleration(obs, in_target_lane=False)
+            a = float(np.clip(a, -20.0, 20.0))
+            one = replace(lib_cfg, accel_levels=(a,), ego_free_steps=1)
+            fine = build_ego_library(obs.ego, one, road, dt=lib_cfg.dt_fine)
         traj = fine.take(0, slot)
         plan_states = fine.plan_states()[0, slot]
         m = len(obs.interacting)
         K = fine.valid.shape[1]
         names = lateral_plan_names(obs.ego, self.cfg, road)
         info = {"a_cmd": a, "follows": target}
+        if refused:
+            info["lane_change_refused"] = refused
         if check is not None:
             info["gap_check"] = check
         diag = Diagnostics(
