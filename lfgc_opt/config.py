@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from .dynamics import BicycleParams
 from .validation import (
     LFGCInputError,
+    require_choice,
     require_in_range,
     require_nonnegative,
     require_positive,
@@ -226,14 +227,45 @@ class ControllerConfig:
     (0.1 s) between the control samples, the predictions interpolated with each step's
     constant acceleration. At 9 m/s closing speed a car moves more than its 8 m box in
     one 1 s control period, so checks at the control samples alone can miss a collision
-    (measured: 5 of 1000 randomised episodes). Costs ~2 ms per step.
+    (measured: 5 of 1000 randomised episodes). Costs ~2 ms per step. With it the road,
+    heading and lane-end parts of S_safe are tested on the same grid.
+
+    ``stop_before_end``: the end of the acceleration lane is a wall. A candidate is
+    feasible only if, from every one of its states whose footprint still reaches into
+    the acceleration lane, the ego could still stop before the end by braking at
+    ``emergency_decel`` (:meth:`MergeRoad.stop_overshoot`, resting point = front of the
+    c-zone); otherwise a blocked merge would leave it no way but into the barrier.
+    ``lane_end_commit`` says which states count as "still in the acceleration lane":
+    ``"centre"`` (default) -- the ego's centre is on the acceleration-lane side of the
+    marking (the lane it is in, as :meth:`MergeRoad.lane_of` assigns it); past that point
+    the ego is committed to the target lane and the plan itself must clear the barrier
+    (its c-zone is tested against it on the same grid). ``"footprint"`` -- any corner of
+    the footprint is still in the acceleration lane (stricter: at low speed the turned
+    footprint reaches back into the acceleration lane until the lane change is nearly
+    complete, and the IDM case (c) then stops 6 m before the end and cannot merge).
+    When no candidate is feasible, the fallback also considers emergency-stop candidates
+    (the lateral plans with ``emergency_decel`` held over the horizon), see
+    docs/design.md "Fallback".
+
+    ``emergency_decel`` [m/s^2, > 0] (*choose*: 6.0): the braking the vehicle can be
+    relied on to deliver, not the library's -4 m/s^2 level (that level is locked by the
+    policy networks' fingerprint). Full ABS braking of a passenger car reaches ~8-9 m/s^2
+    on dry asphalt and ~5-6 m/s^2 on wet asphalt; 6.0 is the wet-road value, and it
+    equals the refiner's strongest commanded deceleration (``RefineConfig.a_bounds``), so
+    a refined plan can realise the emergency stops the check assumes.
     """
 
     epsilon: float = 0.1
     fine_safety_check: bool = True
+    stop_before_end: bool = True
+    emergency_decel: float = 6.0
+    lane_end_commit: str = "centre"
 
     def __post_init__(self):
         require_in_range("ControllerConfig.epsilon", self.epsilon, 0.0, 1.0)
+        require_in_range("ControllerConfig.emergency_decel", self.emergency_decel, 0.5, 15.0)
+        require_choice("ControllerConfig.lane_end_commit", self.lane_end_commit,
+                       ("centre", "footprint"))
 
 
 @dataclass(frozen=True)

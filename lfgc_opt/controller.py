@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import functools
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -152,6 +152,44 @@ def lateral_plan_names(ego_state, cfg: LFGCConfig, road: MergeRoad) -> list[str]
     return ["keep"] + [f"change@{t}" for t in range(N)] + ["nudge"]
 
 
+@dataclass
+class _Scores:
+    """Scores of the valid candidates ``vi`` of one library (arrays over ``vi``)."""
+
+    lib: EgoLibrary
+    fine: EgoLibrary | None
+    vi: np.ndarray
+    K: int
+    objective: np.ndarray
+    pair_safe: np.ndarray  # sum_k sum_l P_k(l) 1[no collision with k]
+    env_safe: np.ndarray  # clear of every environment vehicle
+    edges_ok: np.ndarray  # c-zone within the road edges, |psi| <= psi_max
+    barrier_clear: np.ndarray  # c-zone never touches the end barrier
+    overshoot: np.ndarray  # stop-before-the-end violation [m] (0: can always stop)
+    safety_prob: np.ndarray
+    feasible: np.ndarray
+    preds: np.ndarray
+
+    def fallback_keys(self):
+        """Lexicographic fallback keys, most important first (docs/design.md): the
+        probability of no collision, the end barrier counted as an obstacle like a
+        vehicle; the stop-before-the-end violation (smaller is better: stopping in the
+        lane beats driving on towards the end); road edges and heading; the objective."""
+        return (self.pair_safe * self.env_safe * self.barrier_clear, -self.overshoot,
+                self.edges_ok.astype(float), self.objective)
+
+    def diagnostics_arrays(self):
+        """``objective``, ``safety_probability``, ``feasible`` over the K slots."""
+        return (_scatter(self.vi, self.objective, self.K, -np.inf),
+                _scatter(self.vi, self.safety_prob, self.K, 0.0),
+                _scatter(self.vi, self.feasible, self.K, False))
+
+
+def _merged(ego, road: MergeRoad) -> bool:
+    """The ego's planning state says it is lane keeping in the target lane."""
+    return bool(ego[LC_ELAPSED] < 0 and round(ego[LANE]) == road.target_lane)
+
+
 class SampledLFGC:
     """The paper's controller: pick the best of the sampled ego trajectories (eq. 20).
 
@@ -250,20 +288,106 @@ class SampledLFGC:
     def step(self, obs: Observation) -> Plan:
         t0 = time.perf_counter()
         cfg, lib_cfg, road = self.cfg, self.cfg.library, self.road
-        g, w = cfg.geometry, cfg.reward
         beliefs = self._update_beliefs(obs)
         m = len(obs.interacting)
-        N, sub = lib_cfg.N, lib_cfg.substeps
 
         # Score on the control-period samples. With the fine safety check the library is
         # built once on the 0.1 s grid and read at the control samples; without it only
         # the chosen plan is resampled finely.
-        fine = None
         if cfg.controller.fine_safety_check:
             fine = build_ego_library(obs.ego, lib_cfg, road, dt=lib_cfg.dt_fine)
-            lib = fine.precompute("heading", "speed").subsample(sub)
+            lib = fine.precompute("heading", "speed").subsample(lib_cfg.substeps)
         else:
-            lib = build_ego_library(obs.ego, lib_cfg, road)
+            fine, lib = None, build_ego_library(obs.ego, lib_cfg, road)
+        sc = self._score(obs, beliefs, lib, fine)
+        fallback = not sc.feasible.any()
+        info = {}
+        if not fallback:
+            cv = int(np.argmax(np.where(sc.feasible, sc.objective, -np.inf)))
+        else:
+            # Fallback (docs/design.md): the library's candidates and, before the merge,
+            # the emergency-stop candidates, ranked lexicographically.
+            cands = [sc]
+            if not _merged(obs.ego, road):
+                cands.append(self._score(obs, beliefs, *self._emergency_library(obs.ego)))
+            best = None
+            for j, c in enumerate(cands):
+                if c.feasible.any():  # an emergency stop that meets every constraint
+                    key = (1, 0.0, 0.0, 1, float(np.max(np.where(c.feasible, c.objective,
+                                                                 -np.inf))))
+                    i = int(np.argmax(np.where(c.feasible, c.objective, -np.inf)))
+                else:
+                    keys = c.fallback_keys()
+                    i = int(np.lexsort(keys[::-1])[-1])
+                    key = (0,) + tuple(float(k[i]) for k in keys)
+                if best is None or key > best[0]:
+                    best = (key, j, i)
+            _, j, cv = best
+            if j == 1:
+                info["emergency"] = True
+                info["library_scores"] = sc.diagnostics_arrays()
+                sc = cands[1]
+        lib, fine = sc.lib, sc.fine
+        chosen = int(sc.vi[cv])
+
+        # Role-conditioned one-step predictions of the chosen plan feed the next update.
+        for k, vid in enumerate(obs.interacting_ids):
+            self._pending[vid] = sc.preds[k, :, cv, 1, :]
+        n_prof = lib.n_profiles
+        if fine is None:  # resample only the chosen trajectory
+            fine_one = build_ego_library(obs.ego, lib_cfg, road, dt=lib_cfg.dt_fine,
+                                         profile=chosen % n_prof)
+            traj = fine_one.take(0, chosen // n_prof)
+            plan_states = fine_one.plan_states()[0, chosen // n_prof]
+        else:
+            traj = fine.take(0, chosen)
+            plan_states = np.stack([traj[name] for name in STATE_FIELDS], axis=-1)
+        names = lateral_plan_names(obs.ego, cfg, road)
+        objective, safety_prob, feasible = sc.diagnostics_arrays()
+        diag = Diagnostics(
+            time=obs.time,
+            chosen=chosen,
+            lateral_plan=names[chosen // n_prof],
+            beliefs={vid: float(beliefs[k, 0]) for k, vid in enumerate(obs.interacting_ids)},
+            objective=objective,
+            safety_probability=safety_prob,
+            feasible=feasible,
+            fallback=fallback,
+            predictions=sc.preds[:, :, cv],
+            compute_time=0.0,
+            n_interacting=m,
+            info=info,
+        )
+        first = np.array([traj["a"][0], traj["delta"][0]])
+        diag.compute_time = time.perf_counter() - t0
+        return Plan(trajectory=traj, plan_states=plan_states, first_control=first,
+                    diagnostics=diag, library=lib)
+
+    def _emergency_library(self, ego):
+        """Emergency-stop candidates: every lateral plan of ``ego``'s library with the
+        constant deceleration ``ControllerConfig.emergency_decel`` held over the horizon
+        (to a standstill). Laid out like the main library (lateral slot x profile) so
+        that indices and lateral-plan names carry over; only profile 0 of each slot is
+        valid (the others are copies). Returns ``(control-sample library, fine library
+        or None)``."""
+        lib_cfg = self.cfg.library
+        a_e = -self.cfg.controller.emergency_decel
+        em_cfg = replace(lib_cfg, accel_levels=(a_e,) * len(lib_cfg.accel_levels))
+        if self.cfg.controller.fine_safety_check:
+            fine = build_ego_library(ego, em_cfg, self.road, dt=lib_cfg.dt_fine)
+            fine.valid[:, np.arange(fine.valid.shape[1]) % fine.n_profiles != 0] = False
+            return fine.precompute("heading", "speed").subsample(lib_cfg.substeps), fine
+        lib = build_ego_library(ego, em_cfg, self.road)
+        lib.valid[:, np.arange(lib.valid.shape[1]) % lib.n_profiles != 0] = False
+        return lib, None
+
+    def _score(self, obs: Observation, beliefs, lib: EgoLibrary, fine) -> _Scores:
+        """Objective, S_safe parts and feasibility of the valid candidates of ``lib``
+        (control samples) and ``fine`` (the same library on the 0.1 s grid, or None)."""
+        cfg, lib_cfg, road = self.cfg, self.cfg.library, self.road
+        g, w = cfg.geometry, cfg.reward
+        m = len(obs.interacting)
+        N = lib_cfg.N
         valid = lib.valid[0]
         K = valid.shape[0]
         # Work on the valid candidates only (padded slots are copies; after the merge
@@ -279,15 +403,31 @@ class SampledLFGC:
         on_road = road.box_on_road(ex, ey, epsi, hl, hw)
         own = own_step_reward(ex, ey, ev, epsi, cfg, road, w.ego_desired_speed, on_road=on_road)
         objective = max(m, 1) * (own @ lam)
-        # S_safe's road part, plus kinematic feasibility (no sideways driving at low speed).
-        # The heading bound includes t = 0: the plan's initial heading depends on its first
-        # command through the path curvature.
-        road_safe = on_road.all(axis=1) & (
-            np.abs(lib.heading[0, rows]) <= lib_cfg.psi_max).all(axis=1)
-        if fine is not None:
+        # S_safe's road part on the grid that is checked (the fine grid with the fine
+        # safety check: between two control samples a lane change can swing the c-zone
+        # past the lane end): the c-zone within the road edges and clear of the end
+        # barrier; kinematic feasibility |psi| <= psi_max (no sideways driving at low
+        # speed; the bound includes t = 0, where the plan's heading depends on its first
+        # command through the path curvature); the stop-before-the-end rule.
+        if fine is None:
+            gx, gy, gpsi, gv = ex, ey, epsi, ev
+        else:
             fx, fy = fine.x[0, rows, 1:], fine.y[0, rows, 1:]
-            fpsi = fine.heading[0, rows, 1:]
-            road_safe &= (np.abs(fpsi) <= lib_cfg.psi_max).all(axis=1)
+            fpsi, fv = fine.heading[0, rows, 1:], fine.speed[0, rows, 1:]
+            gx, gy, gpsi, gv = fx, fy, fpsi, fv
+        edges, end_hit = road.box_road_status(gx, gy, gpsi, hl, hw)
+        heading_ok = (np.abs(lib.heading[0, rows]) <= lib_cfg.psi_max).all(axis=1)
+        if fine is not None:
+            heading_ok &= (np.abs(fpsi) <= lib_cfg.psi_max).all(axis=1)
+        edges_ok = edges.all(axis=1) & heading_ok
+        barrier_clear = ~end_hit.any(axis=1)
+        if cfg.controller.stop_before_end:
+            body = (0.0, 0.0) if cfg.controller.lane_end_commit == "centre" else g.footprint_half
+            overshoot = road.stop_overshoot(gx, gy, gpsi, gv, cfg.controller.emergency_decel,
+                                            body, g.c_half).max(axis=1)
+        else:
+            overshoot = np.zeros(len(edges_ok))
+        road_safe = edges_ok & barrier_clear & (overshoot <= 0.0)
 
         ego_ctrl = lib.plan_states()[0, rows]  # (Kv, N+1, 8)
         preds = self.predict_interacting(ego_ctrl, obs.interacting)  # (m, 2, Kv, N+1, 2)
@@ -304,47 +444,11 @@ class SampledLFGC:
         objective -= env_pen
 
         eps = cfg.controller.epsilon
-        feasible_v = road_safe & env_safe & (safety_prob >= m - eps - 1e-12)
-        fallback = not feasible_v.any()
-        if fallback:
-            # Collision risk first (w_collision > w_offroad): stopping at the lane end beats
-            # merging into an occupied slot; then staying on the road; then the objective.
-            order = np.lexsort((objective, road_safe & env_safe, pair_safe * env_safe))
-            cv = int(order[-1])
-        else:
-            cv = int(np.argmax(np.where(feasible_v, objective, -np.inf)))
-        chosen = int(vi[cv])
-
-        # Role-conditioned one-step predictions of the chosen plan feed the next update.
-        for k, vid in enumerate(obs.interacting_ids):
-            self._pending[vid] = preds[k, :, cv, 1, :]
-        n_prof = lib.n_profiles
-        if fine is None:  # resample only the chosen trajectory
-            fine_one = build_ego_library(obs.ego, lib_cfg, road, dt=lib_cfg.dt_fine,
-                                         profile=chosen % n_prof)
-            traj = fine_one.take(0, chosen // n_prof)
-            plan_states = fine_one.plan_states()[0, chosen // n_prof]
-        else:
-            traj = fine.take(0, chosen)
-            plan_states = np.stack([traj[name] for name in STATE_FIELDS], axis=-1)
-        names = lateral_plan_names(obs.ego, cfg, road)
-        diag = Diagnostics(
-            time=obs.time,
-            chosen=chosen,
-            lateral_plan=names[chosen // n_prof],
-            beliefs={vid: float(beliefs[k, 0]) for k, vid in enumerate(obs.interacting_ids)},
-            objective=_scatter(vi, objective, K, -np.inf),
-            safety_probability=_scatter(vi, safety_prob, K, 0.0),
-            feasible=_scatter(vi, feasible_v, K, False),
-            fallback=fallback,
-            predictions=preds[:, :, cv],
-            compute_time=0.0,
-            n_interacting=m,
-        )
-        first = np.array([traj["a"][0], traj["delta"][0]])
-        diag.compute_time = time.perf_counter() - t0
-        return Plan(trajectory=traj, plan_states=plan_states, first_control=first,
-                    diagnostics=diag, library=lib)
+        feasible = road_safe & env_safe & (safety_prob >= m - eps - 1e-12)
+        return _Scores(lib=lib, fine=fine, vi=vi, K=K, objective=objective,
+                       pair_safe=pair_safe, env_safe=env_safe, edges_ok=edges_ok,
+                       barrier_clear=barrier_clear, overshoot=overshoot,
+                       safety_prob=safety_prob, feasible=feasible, preds=preds)
 
     def _interacting_safety(self, obs, beliefs, preds, ex, ey, epsi, fine):
         """Eq. (21)-(23) terms of the interacting vehicles for the candidates ``(Kv, N)``.

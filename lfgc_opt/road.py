@@ -77,14 +77,43 @@ class MergeRoad:
         x > accel_lane_end, y < merge_boundary_y), tested with separating axes.
         Broadcasts over arrays of poses.
         """
+        inside_edges, hits_end = self.box_road_status(x, y, psi, half_length, half_width)
+        return inside_edges & ~hits_end
+
+    def box_road_status(self, x, y, psi, half_length, half_width):
+        """The two parts of :meth:`box_on_road`: ``(inside_edges, hits_lane_end)``.
+
+        ``inside_edges``: every corner within the lateral road edges; ``hits_lane_end``:
+        the box touches the closed part of the acceleration lane past its end (x >
+        accel_lane_end, y < merge_boundary_y). The controller treats the latter as an
+        obstacle -- the end barrier -- like a vehicle, not as a mere road departure.
+        """
         x, y, psi = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (x, y, psi)))
         c, s = np.cos(psi), np.sin(psi)
         # Extents of the box along the world axes.
         ex = half_length * np.abs(c) + half_width * np.abs(s)
         ey = half_length * np.abs(s) + half_width * np.abs(c)
         inside_edges = (y - ey >= self.y_min - 1e-9) & (y + ey <= self.y_max + 1e-9)
-        return inside_edges & ~self._touches_closed_quadrant(x, y, c, s, ex, ey,
-                                                             half_length, half_width)
+        return inside_edges, self._touches_closed_quadrant(x, y, c, s, ex, ey,
+                                                           half_length, half_width)
+
+    def stop_overshoot(self, x, y, psi, v, decel: float, body_half, front_half):
+        """How far [m] past the end of the acceleration lane the ego would come to rest
+        from each pose if it braked now at ``decel`` [m/s^2] (> 0) along its path; 0 where
+        it stops before the end, and 0 for poses whose ``body_half`` box (the footprint)
+        no longer reaches into the acceleration lane (merged, or far enough across the
+        marking). The resting point is the front of the ``front_half`` box (the c-zone):
+        x + its world x extent + v^2 / (2 decel); the speed v >= vx makes it conservative.
+        Broadcasts over arrays of poses.
+
+        The lane end is a wall: a pose with a positive overshoot has no way left to stop
+        in the lane, so a plan through it depends on merging in time.
+        """
+        x, y, psi, v = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (x, y, psi, v)))
+        c, s = np.abs(np.cos(psi)), np.abs(np.sin(psi))
+        in_lane = y - (body_half[0] * s + body_half[1] * c) < self.merge_boundary_y
+        rest = x + front_half[0] * c + front_half[1] * s + v * v / (2.0 * decel)
+        return np.where(in_lane, np.maximum(rest - self.accel_lane_end, 0.0), 0.0)
 
     def _touches_closed_quadrant(self, x, y, c, s, ex, ey, hl, hw) -> np.ndarray:
         qx, qy = self.accel_lane_end, self.merge_boundary_y

@@ -1,0 +1,242 @@
+"""S_safe on the fine grid and the lane end as a wall (issue 10, items 4 and 5).
+
+- the road, heading and lane-end parts of S_safe are tested every 0.1 s, not only at the
+  control samples (the reproducer of issue 10 and a property test over random states);
+- a candidate is feasible only if the ego could still stop before the end of the
+  acceleration lane, from every state of it, by braking at
+  ``ControllerConfig.emergency_decel``; the fallback prefers the emergency stop;
+- closed loop against a wall of vehicles in the target lane: the ego never passes the
+  lane end and never collides, judged from the executed poses.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lfgc_opt.config import ControllerConfig, LFGCConfig
+from lfgc_opt.controller import Observation, SampledLFGC
+from lfgc_opt.policies import Policy
+from lfgc_opt.reward import boxes_overlap
+from lfgc_opt.road import MergeRoad
+from lfgc_opt.simulator import Scenario, VehicleSpec, run_episode
+from lfgc_opt.training import sample_scenario_states
+from lfgc_opt.trajectories import build_ego_library, initial_ego_state
+from lfgc_opt.validation import LFGCInputError
+
+CFG = LFGCConfig()
+G = CFG.geometry
+PSI_MAX = CFG.library.psi_max
+A_E = CFG.controller.emergency_decel
+#: the reproducer of issue 10: empty road, lane end 221.704 m
+REPRO_ROAD = MergeRoad(accel_lane_end=221.704)
+REPRO_EGO = np.array([189.414, 1.409, 28.643, 0.669, 1.492, -0.947, -1.0, 0.0])
+
+
+class FixedPolicy(Policy):
+    """Leader: always the +2 profile; follower: always the -4 profile (fast, closed form)."""
+
+    name = "fixed"
+
+    def choose(self, pair_states, role):
+        ps = self._check(pair_states)
+        return np.full(len(ps), len(self.profiles) - 1 if role in (0, "leader") else 0)
+
+
+def _controller(road, cfg=CFG):
+    return SampledLFGC(cfg, road, policy=FixedPolicy(cfg, road))
+
+
+def _fine_poses(plan):
+    tr = plan.trajectory
+    return tr["x"][1:], tr["y"][1:], tr["psi"][1:], tr["v"][1:]
+
+
+def _overshoot(road, x, y, psi, v, decel=A_E):
+    """Independent stop-before-the-end test: for the poses whose centre is still in the
+    acceleration lane, how far the front of the c-zone would come to rest past the end."""
+    hl, hw = G.c_half
+    front = x + hl * np.abs(np.cos(psi)) + hw * np.abs(np.sin(psi))
+    rest = front + v**2 / (2 * decel)
+    in_lane = y < road.merge_boundary_y
+    return np.where(in_lane, np.maximum(rest - road.accel_lane_end, 0.0), 0.0)
+
+
+# ------------------------------------------------------------------ road helpers
+def test_stop_overshoot_hand_computed():
+    road = MergeRoad(accel_lane_end=100.0)
+    hl, hw = G.c_half  # 4.0, 1.25
+    # 20 m/s at 6 m/s^2 stops in 400 / 12 = 33.33 m; front of the c-zone at x + 4.
+    x = np.array([50.0, 64.0, 64.0, 64.0])
+    y = np.array([0.0, 0.0, 1.9, -0.3])  # the third pose's centre is past the marking
+    out = road.stop_overshoot(x, y, 0.0, 20.0, 6.0, (0.0, 0.0), (hl, hw))
+    over = 64 + 4 + 400 / 12 - 100  # 1.333 m
+    np.testing.assert_allclose(out, [0.0, over, 0.0, over])
+    # With the footprint as the body the third pose (lowest corner at 0.9 m) still counts.
+    out = road.stop_overshoot(x, y, 0.0, 20.0, 6.0, G.footprint_half, (hl, hw))
+    assert out[2] == pytest.approx(over)
+
+
+def test_box_road_status_splits_edges_and_lane_end():
+    road = MergeRoad(accel_lane_end=100.0)
+    hl, hw = G.c_half
+    inside, end = road.box_road_status([90.0, 97.0, 97.0, 50.0], [0.0, 0.0, 3.7, -1.0], 0.0,
+                                       hl, hw)
+    np.testing.assert_array_equal(inside, [True, True, True, False])
+    np.testing.assert_array_equal(end, [False, True, False, False])
+    np.testing.assert_array_equal(road.box_on_road([90.0, 97.0, 97.0, 50.0],
+                                                   [0.0, 0.0, 3.7, -1.0], 0.0, hl, hw),
+                                  inside & ~end)
+
+
+@pytest.mark.parametrize("field,value", [("emergency_decel", 0.0), ("emergency_decel", np.nan),
+                                         ("lane_end_commit", "rear")])
+def test_controller_config_rejects_bad_wall_settings(field, value):
+    with pytest.raises(LFGCInputError, match=field):
+        ControllerConfig(**{field: value})
+
+
+# ------------------------------------------------------------- fine-grid S_safe
+def test_issue_reproducer_stays_on_road_or_is_flagged_fallback():
+    """Issue 10: the plan ``change@0`` took the footprint off the road at t = 1.2-1.6 s
+    (between control samples) and was not flagged. Now it stays on the road at every
+    0.1 s or is a fallback."""
+    ctrl = SampledLFGC(CFG, REPRO_ROAD)  # the exact game; the road is empty anyway
+    plan = ctrl.step(Observation(0.0, REPRO_EGO))
+    x, y, psi, v = _fine_poses(plan)
+    on_road = REPRO_ROAD.box_on_road(x, y, psi, *G.c_half)
+    d = plan.diagnostics
+    assert d.fallback or on_road.all(), (d.lateral_plan, plan.trajectory["t"][1:][~on_road])
+    # This state is doomed within the library (28.6 m/s, 32 m before the end, the
+    # footprint over the marking): it must be flagged, and no candidate is feasible.
+    assert d.fallback and not d.feasible.any()
+
+
+def test_issue_reproducer_earlier_state_plans_a_feasible_merge():
+    """The same merge 1 s earlier (~29 m further back) is feasible, and the plan then
+    stays on the road and can stop before the end from every state in the lane."""
+    ego = REPRO_EGO.copy()
+    ego[0] -= 60.0
+    plan = _controller(REPRO_ROAD).step(Observation(0.0, ego))
+    assert not plan.diagnostics.fallback
+    x, y, psi, v = _fine_poses(plan)
+    assert REPRO_ROAD.box_on_road(x, y, psi, *G.c_half).all()
+    assert np.all(_overshoot(REPRO_ROAD, x, y, psi, v) == 0.0)
+
+
+def test_property_non_fallback_plans_stay_on_road_on_the_fine_grid():
+    """Random observations of the scenario family (every lateral phase, 30 m past to
+    350 m before the lane end, one interacting vehicle): a plan that is not a fallback
+    keeps its c-zone on the road, its heading within psi_max and its stop-before-the-end
+    margin at every 0.1 s sample."""
+    rng = np.random.default_rng(2024)
+    road = MergeRoad(accel_lane_end=300.0)
+    states = sample_scenario_states(300, rng, CFG, road)
+    ctrl = _controller(road)
+    checked = 0
+    for s in states:
+        if s[0] + 0.5 * G.length >= road.accel_lane_end and s[1] < road.merge_boundary_y:
+            continue  # already at the end: not a valid planning state
+        ctrl.reset()
+        plan = ctrl.step(Observation(0.0, s[:8], s[None, 8:], (1,)))
+        if plan.diagnostics.fallback:
+            continue
+        checked += 1
+        x, y, psi, v = _fine_poses(plan)
+        on_road = road.box_on_road(x, y, psi, *G.c_half)
+        assert on_road.all(), (s.tolist(), plan.diagnostics.lateral_plan)
+        assert np.all(np.abs(plan.trajectory["psi"]) <= PSI_MAX + 1e-12), s.tolist()
+        assert np.all(_overshoot(road, x, y, psi, v) == 0.0), s.tolist()
+    assert checked > 150
+
+
+# ------------------------------------------------------------- the lane end is a wall
+def test_stop_rule_excludes_candidates_that_cannot_stop_before_the_end():
+    """Lane keeping 100 m before the end at 25 m/s on an empty road: a candidate is
+    feasible iff the resting point (6 m/s^2) from each of its states is before the end;
+    the candidates that brake early are, those that keep the speed are not."""
+    road = MergeRoad(accel_lane_end=300.0)
+    ego = initial_ego_state(200.0, 0.0, 25.0)
+    ctrl = _controller(road)
+    plan = ctrl.step(Observation(0.0, ego))
+    d = plan.diagnostics
+    lib = plan.library
+    fine = build_ego_library(ego, CFG.library, road, dt=CFG.library.dt_fine)
+    sl = slice(1, None)
+    over = _overshoot(road, fine.x[0, :, sl], fine.y[0, :, sl], fine.heading[0, :, sl],
+                      fine.speed[0, :, sl]).max(axis=1)
+    on_road = road.box_on_road(fine.x[0, :, sl], fine.y[0, :, sl], fine.heading[0, :, sl],
+                               *G.c_half).all(axis=1)
+    heading = (np.abs(fine.heading[0]) <= PSI_MAX).all(axis=1)
+    expected = lib.valid[0] & (over == 0.0) & on_road & heading
+    np.testing.assert_array_equal(d.feasible, expected)
+    assert expected.any() and not expected[lib.valid[0]].all()
+    assert not d.fallback and d.feasible[d.chosen]
+
+
+def test_fallback_prefers_the_emergency_stop_in_the_lane():
+    """45 m before the end at 22 m/s: -4 m/s^2 cannot stop the c-zone front in time
+    (22^2 / 8 = 60.5 m), 6 m/s^2 can (40.3 m). With the target lane blocked alongside,
+    the fallback takes the emergency stop in the lane (not the objective's choice of
+    driving on into the end)."""
+    road = MergeRoad(accel_lane_end=300.0)
+    ego = initial_ego_state(255.0, 0.0, 22.0)
+    env = np.array([[255.0 + dx, road.lane_center(1), 22.0, 0.0] for dx in (-18, -9, 0, 9, 18)])
+    plan = _controller(road).step(Observation(0.0, ego, environment=env))
+    d = plan.diagnostics
+    assert d.fallback and d.info.get("emergency")
+    assert d.lateral_plan == "keep"
+    np.testing.assert_allclose(plan.trajectory["a"][:10], -A_E, atol=1e-9)
+    x, y, psi, v = _fine_poses(plan)
+    assert road.box_on_road(x, y, psi, *G.c_half).all()
+    assert np.all(_overshoot(road, x, y, psi, v) == 0.0)
+    # the library's diagnostics are kept for inspection
+    lib_obj, lib_sp, lib_feas = d.info["library_scores"]
+    assert lib_obj.shape == (CFG.library.n_ego_trajectories,) and not lib_feas.any()
+
+
+def _wall_scenario(v, d_end, road, spacing=10.0):
+    """Ego ``d_end`` m (front of its footprint) before the end at speed ``v``; the target
+    lane a wall of constant-speed cars at the ego's speed, bumper gaps 5 m, from 300 m
+    behind to 150 m ahead (the first 3 nearest the ego interacting, the rest
+    environment)."""
+    x_ego = road.accel_lane_end - d_end - 0.5 * G.length
+    offs = np.arange(-300.0, 150.0 + 1e-9, spacing)
+    near = np.argsort(np.abs(offs))[:3]
+    vehicles = tuple(
+        VehicleSpec(vehicle_id=i + 1, x=float(x_ego + o), v=float(max(v, 8.0)), lane=1,
+                    driver="constant", interacting=bool(i in near))
+        for i, o in enumerate(offs)
+    )
+    return Scenario(name=f"wall-v{v:g}-d{d_end:g}", ego_x=float(x_ego), ego_v=float(v),
+                    vehicles=vehicles, road=road, duration=10.0)
+
+
+def _executed_checks(res, road):
+    """From the executed poses: max overshoot of the footprint front past the lane end
+    while any of the footprint is in the acceleration lane, and whether any footprint
+    overlapped another vehicle's (default-size) footprint."""
+    x, y, psi = res.ego[:, 0], res.ego[:, 1], res.ego[:, 3]
+    hl, hw = G.footprint_half
+    front = x + hl * np.abs(np.cos(psi)) + hw * np.abs(np.sin(psi))
+    low = y - hl * np.abs(np.sin(psi)) - hw * np.cos(psi)
+    in_lane = low < road.merge_boundary_y
+    past = np.where(in_lane, front - road.accel_lane_end, -np.inf).max()
+    hit = boxes_overlap(x[:, None], y[:, None], psi[:, None], G.footprint_half,
+                        res.others[:, :, 0], res.others[:, :, 1], 0.0, G.footprint_half)
+    return past, bool(hit.any())
+
+
+@pytest.mark.parametrize("v", [5.0, 10.0, 15.0, 20.0, 25.0, 30.0])
+def test_blocked_target_lane_the_ego_stops_before_the_end(v):
+    """Closed loop, target lane blocked by a wall of cars: over distances from just
+    beyond the emergency stopping distance (plus the c-zone's 1.5 m) to 150 m, the
+    executed footprint never reaches the lane end and never touches another car."""
+    road = MergeRoad(accel_lane_end=400.0)
+    d_min = v**2 / (2 * A_E) + 0.5 * G.c_margin[0] + 1.0
+    for d_end in (d_min, d_min + 10.0, d_min + 40.0, 150.0):
+        res = run_episode(_wall_scenario(v, d_end, road), _controller(road))
+        past, hit = _executed_checks(res, road)
+        assert past < 0.0, (v, d_end, past, res.outcome)
+        assert not hit, (v, d_end, res.outcome)
+        assert res.outcome != "collision"
