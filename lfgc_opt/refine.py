@@ -767,17 +767,19 @@ class TrajectoryRefiner:
         """:meth:`safety_checks` of the sampled plan (computed once per problem)."""
         if prob.sampled_checks is None:
             r = prob.ref
-            prob.sampled_checks = self.safety_checks(r[:, 0], r[:, 1], r[:, 3], prob)
+            prob.sampled_checks = self.safety_checks(r[:, 0], r[:, 1], r[:, 3], prob, v=r[:, 2])
         return prob.sampled_checks
 
     # ------------------------------------------------------------------ verification
-    def safety_checks(self, x, y, psi, prob: _Problem):
+    def safety_checks(self, x, y, psi, prob: _Problem, v=None):
         """Violation counts of fine-grid trajectories (samples 1..T-1), numpy only.
 
         Uses the sampled controller's own tests: :meth:`MergeRoad.box_on_road` and
         :func:`boxes_overlap` on the collision boxes (c-zones). ``x, y, psi``: ``(T,)``
         (returns one dict) or ``(B, T)`` (a list of B dicts). Each dict holds the road
-        count, ``inter`` (m, 2) collision counts per vehicle and role, ``env`` (e,) counts,
+        count, ``stop_overshoot`` (the stop-before-the-end violation [m] of
+        :meth:`MergeRoad.stop_overshoot`, needs the speeds ``v``; 0 without them),
+        ``inter`` (m, 2) collision counts per vehicle and role, ``env`` (e,) counts,
         ``safety_probability`` sum_k sum_l P_k(l) 1[safe] and the completion count.
         """
         ch = self.cfg.geometry.c_half
@@ -785,6 +787,14 @@ class TrajectoryRefiner:
         single = x.ndim == 1
         x, y, psi = (np.atleast_2d(a)[:, 1:] for a in (x, y, psi))  # (B, T-1)
         road_bad = (~self.road.box_on_road(x, y, psi, *ch)).sum(axis=1)
+        cc, g = self.cfg.controller, self.cfg.geometry
+        if cc.stop_before_end and v is not None:
+            body = (0.0, 0.0) if cc.lane_end_commit == "centre" else g.footprint_half
+            v = np.atleast_2d(np.asarray(v, dtype=float))[:, 1:]
+            over = self.road.stop_overshoot(x, y, psi, v, cc.emergency_decel, body,
+                                            ch).max(axis=1)
+        else:
+            over = np.zeros(len(x))
         sl = slice(1, None)
         hits = boxes_overlap(x[:, None], y[:, None], psi[:, None], ch, prob.obs_x[None, :, sl],
                              prob.obs_y[None, :, sl], prob.obs_psi[None, :, sl], ch).sum(axis=2)
@@ -794,7 +804,8 @@ class TrajectoryRefiner:
         for b in range(len(x)):
             inter = hits[b, :2 * prob.m].reshape(prob.m, 2).astype(int)
             sp = float(np.sum(prob.probs * (inter == 0))) if prob.m else 0.0
-            out.append({"road": int(road_bad[b]), "inter": inter,
+            out.append({"road": int(road_bad[b]), "stop_overshoot": float(over[b]),
+                        "inter": inter,
                         "env": hits[b, 2 * prob.m:].astype(int), "safety_probability": sp,
                         "completion": int(comp[b])})
         return out[0] if single else out
@@ -805,10 +816,17 @@ class TrajectoryRefiner:
         1. finite; 2. dynamics: ``states`` re-integrated with :func:`euler_step` from the
         initial state under ``controls`` matches to ``dyn_tol``; 3. bounds: a, delta_f,
         speed, jerk and steering rate (incl. the step from the previous control);
-        4. safety, compared with the sampled plan on the same fine grid: road, every
+        4. absolute requirements on the fine grid, whatever the sampled plan does: the
+        c-zone on the road at every sample (within the road edges and clear of the end
+        barrier), |psi| <= ``LibraryConfig.psi_max``, and the stop-before-the-end rule of
+        the sampled controller (``ControllerConfig.stop_before_end``: from every state
+        still in the acceleration lane the ego can stop before its end at
+        ``emergency_decel``). A refined plan that fails one is rejected even when the
+        sampled plan fails it too (then the sampled plan, a flagged fallback, is kept);
+        5. safety, compared with the sampled plan on the same fine grid: every
         hard-constrained role and every environment vehicle must be collision-free
         wherever the sampled plan is (and never have more violating samples), the
-        fine-grid safety probability must be >= min(sampled, m - epsilon); 5. the lane
+        fine-grid safety probability must be >= min(sampled, m - epsilon); 6. the lane
         change is complete (|y - y_target| <= lane_tol) where the plan says so.
         """
         rc = self.rc
@@ -834,10 +852,16 @@ class TrajectoryRefiner:
             bad.append("jerk")
         if np.any(np.abs(du[:, 1]) > rc.steer_rate_max + tol / self.dt):
             bad.append("steering rate")
-        checks = self.safety_checks(s[:, 0], s[:, 1], s[:, 3], prob)
+        checks = self.safety_checks(s[:, 0], s[:, 1], s[:, 3], prob, v=s[:, 2])
         checks["dynamics_residual"] = dyn
         if bad:
             return False, "bounds: " + ", ".join(bad), checks
+        if checks["road"] > 0:
+            return False, "road", checks
+        if np.any(np.abs(s[1:, 3]) > self.cfg.library.psi_max + tol):
+            return False, "heading", checks
+        if checks["stop_overshoot"] > 0.0:
+            return False, f"stop before the end ({checks['stop_overshoot']:.2f} m)", checks
         clean = (checks["road"] == 0 and not checks["inter"][prob.included].any()
                  and not checks["env"].any()
                  and checks["safety_probability"] >= prob.m - self.cfg.controller.epsilon)
@@ -851,8 +875,6 @@ class TrajectoryRefiner:
         def worse(new, old):
             return bool(np.any((new > 0) & ((old == 0) | (new > old))))
 
-        if worse(np.asarray(checks["road"]), np.asarray(ref["road"])):
-            return False, "road", checks
         inc = prob.included
         if prob.m and worse(checks["inter"][inc], ref["inter"][inc]):
             return False, "collision (interacting)", checks

@@ -240,3 +240,75 @@ def test_blocked_target_lane_the_ego_stops_before_the_end(v):
         assert past < 0.0, (v, d_end, past, res.outcome)
         assert not hit, (v, d_end, res.outcome)
         assert res.outcome != "collision"
+
+
+# ------------------------------------------------------- the refiner never leaves the road
+@pytest.fixture(scope="module", params=["ipopt", "sqpmethod"])
+def refiner(request):
+    from lfgc_opt.refine import RefineConfig, TrajectoryRefiner
+
+    # a generous budget: the verification, not the clock, must decide here
+    return TrajectoryRefiner(CFG, REPRO_ROAD, solver=request.param,
+                             refine_cfg=RefineConfig(time_budget=2.0))
+
+
+def test_refiner_rejects_off_road_plan_even_if_the_sampled_one_is(refiner):
+    """Issue 10: ``verify`` accepted an off-road refined plan of the reproducer (9 fine
+    samples of the c-zone off the road) because it was "not worse" than the off-road
+    sampled plan. Now the road is an absolute requirement: the refiner falls back to the
+    (flagged) sampled plan, and the refined trajectory it solved is rejected as such."""
+    obs = Observation(0.0, REPRO_EGO)
+    plan = SampledLFGC(CFG, REPRO_ROAD).step(obs)
+    assert plan.diagnostics.fallback
+    refiner.reset()
+    res = refiner.refine(obs, plan)
+    assert res.fallback and res.plan is plan, res.reason
+    assert res.reason == "verify: road"
+    # the solved trajectory: dynamically consistent, within bounds, off the road
+    x, y, psi = res.states[1:, 0], res.states[1:, 1], res.states[1:, 3]
+    assert not REPRO_ROAD.box_on_road(x, y, psi, *G.c_half).all()
+    prob = refiner.prepare(obs, plan)
+    ok, why, checks = refiner.verify(res.states, res.controls, prob)
+    assert not ok and why == "road" and checks["road"] > 0
+    # ... although the sampled plan is off the road at least as often
+    assert refiner.sampled_safety(prob)["road"] >= checks["road"]
+
+
+def test_refiner_rejects_a_plan_that_cannot_stop_before_the_end(refiner):
+    """A straight, on-road, collision-free trajectory whose states near the end are too
+    fast to stop before it at emergency_decel is rejected ("stop before the end")."""
+    road = REPRO_ROAD
+    ego = initial_ego_state(road.accel_lane_end - 110.0, 0.0, 25.0)
+    obs = Observation(0.0, ego)
+    plan = SampledLFGC(CFG, road).step(obs)
+    assert not plan.diagnostics.fallback
+    prob = refiner.prepare(obs, plan)
+    U = np.zeros((refiner.n_knots, 2))  # hold 25 m/s: 100 m in 4 s, on the road
+    states = refiner.rollout(prob.s0, U)
+    controls = refiner.fine_controls(U)
+    prob.u_prev = np.zeros(2)
+    assert road.box_on_road(states[:, 0], states[:, 1], states[:, 3], *G.c_half).all()
+    ok, why, checks = refiner.verify(states, controls, prob)
+    assert not ok and why.startswith("stop before the end"), why
+    # resting point of the last state: x + 4 + 25^2 / 12 past the end
+    expected = states[-1, 0] + G.c_half[0] + 25.0**2 / (2 * A_E) - road.accel_lane_end
+    assert checks["stop_overshoot"] == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("variant", ["refined-ipopt", "refined-sqp"])
+def test_refined_variants_on_the_reproducer(variant):
+    """End to end with the variants by name: the executed plan of the reproducer's step
+    is on the road at every 0.1 s, or the step is a flagged fallback."""
+    from lfgc_opt.refine import RefineConfig
+    from lfgc_opt.variants import make_controller
+
+    ctrl = make_controller(variant, CFG, REPRO_ROAD,
+                           refine_cfg=RefineConfig(time_budget=2.0))
+    for ego in (REPRO_EGO, REPRO_EGO - np.array([60.0, 0, 0, 0, 0, 0, 0, 0])):
+        ctrl.reset()
+        plan = ctrl.step(Observation(0.0, ego))
+        x, y, psi, v = _fine_poses(plan)
+        on = REPRO_ROAD.box_on_road(x, y, psi, *G.c_half).all()
+        assert on or plan.diagnostics.fallback
+        if not plan.diagnostics.fallback:
+            assert np.all(_overshoot(REPRO_ROAD, x, y, psi, v) == 0.0)
