@@ -305,8 +305,9 @@ class SampledLFGC:
         if not fallback:
             cv = int(np.argmax(np.where(sc.feasible, sc.objective, -np.inf)))
         else:
-            # Fallback (docs/design.md): the library's candidates and, before the merge,
-            # the emergency-stop candidates, ranked lexicographically.
+            # No library candidate is feasible: before the merge, add the emergency-stop
+            # candidates; take the best feasible one, else fall back (docs/design.md)
+            # to the safest of both sets, ranked lexicographically.
             cands = [sc]
             if not _merged(obs.ego, road):
                 cands.append(self._score(obs, beliefs, *self._emergency_library(obs.ego)))
@@ -322,11 +323,14 @@ class SampledLFGC:
                     key = (0,) + tuple(float(k[i]) for k in keys)
                 if best is None or key > best[0]:
                     best = (key, j, i)
-            _, j, cv = best
+            key, j, cv = best
             if j == 1:
                 info["emergency"] = True
                 info["library_scores"] = sc.diagnostics_arrays()
                 sc = cands[1]
+            # An emergency stop that meets every constraint is a feasible plan of the
+            # extended candidate set, not a fallback.
+            fallback = key[0] == 0
         lib, fine = sc.lib, sc.fine
         chosen = int(sc.vi[cv])
 

@@ -546,6 +546,7 @@ class TrajectoryRefiner:
                 "ipopt.linear_solver": "mumps",
             }
         else:
+            self._clock = _wall_clock(self.nz, self.ng, self.np_, rc.time_budget)
             lam_f = ca.SX.sym("lam_f")
             lam_g = ca.SX.sym("lam_g", g.numel())
             jr = ca.jacobian(r, z)
@@ -564,6 +565,10 @@ class TrajectoryRefiner:
                 "tol_pr": 1e-7,
                 "tol_du": 1e-4,
                 "hess_lag": hess,
+                # Wall-time budget: sqpmethod has no time limit of its own (only
+                # max_iter), so a callback after every iteration stops the solve when
+                # the next iteration would not fit in time_budget (-> fallback).
+                "iteration_callback": self._clock,
             }
             if self.qpsol == "qrqp":
                 opts["qpsol_options"] = {"print_iter": False, "print_header": False,
@@ -973,11 +978,15 @@ class TrajectoryRefiner:
             args["lam_x0"] = lam_x0
         if lam_g0 is not None:
             args["lam_g0"] = lam_g0
+        clock = getattr(self, "_clock", None)
         t0 = time.perf_counter()
+        if clock is not None:
+            clock.start(t0)
         sol = self._solver(**args)
         elapsed = time.perf_counter() - t0
         st = self._solver.stats()
         return {
+            "stopped_by_clock": bool(clock is not None and clock.stopped),
             "z": np.asarray(sol["x"]).ravel(),
             "lam_x": np.asarray(sol["lam_x"]).ravel(),
             "lam_g": np.asarray(sol["lam_g"]).ravel(),
@@ -996,7 +1005,7 @@ class TrajectoryRefiner:
         # below); its iteration limit is its time budget: fallback unless configured.
         accepted = ["Search_Direction_Becomes_Too_Small"]
         if self.rc.accept_iteration_limit:
-            accepted.append("Maximum_Iterations_Exceeded")
+            accepted += ["Maximum_Iterations_Exceeded", "User_Requested_Stop"]
         return sol["status"] in accepted
 
     def refine(self, obs: Observation, plan: Plan) -> RefineResult:
@@ -1027,6 +1036,9 @@ class TrajectoryRefiner:
         status, iters, t_solve, z = sol["status"], sol["iterations"], sol["time"], sol["z"]
         if not np.all(np.isfinite(z)):
             return fallback("non_finite", status, iters, t_solve)
+        if sol.get("stopped_by_clock") and not self.rc.accept_iteration_limit:
+            return fallback(f"time_budget: stopped after {iters} iterations, "
+                            f"{t_solve * 1e3:.1f} ms", status, iters, t_solve, z=z)
         if not self._accepted_status(sol):
             return fallback(f"solver_status: {status}", status, iters, t_solve, z=z)
         if t_solve > self.rc.time_budget:
@@ -1094,6 +1106,59 @@ class TrajectoryRefiner:
         control = np.array([tr["a"][j - 1], tr["delta"][j - 1]], dtype=float)
         self._prev = {"ego8": np.asarray(plan.plan_states[j], float).copy(), "state": state,
                       "control": control, "z": None, "lam_x": None, "lam_g": None}
+
+
+def _wall_clock(nx: int, ng: int, np_: int, budget: float):
+    """A CasADi iteration callback that stops sqpmethod before it overruns ``budget``.
+
+    Called after every SQP iteration with the iterate (the nlpsol outputs); returns 1
+    ("stop", status ``User_Requested_Stop``) when the elapsed wall time plus the longest
+    iteration of this solve so far would exceed the budget, i.e. when the next
+    iteration would probably not fit. A single QP cannot be interrupted, so the
+    overrun is bounded by the longest iteration (measured in docs/refinement.md).
+    """
+    import casadi as ca
+
+    sizes = {"x": ca.Sparsity.dense(nx), "f": ca.Sparsity.dense(1),
+             "g": ca.Sparsity.dense(ng), "lam_x": ca.Sparsity.dense(nx),
+             "lam_g": ca.Sparsity.dense(ng), "lam_p": ca.Sparsity.dense(np_)}
+
+    class WallClock(ca.Callback):
+        def __init__(self):
+            ca.Callback.__init__(self)
+            self.budget = budget
+            self.t0 = self.last = time.perf_counter()
+            self.longest, self.stopped, self.calls = 0.0, False, 0
+            self.construct("refine_wall_clock", {})
+
+        def start(self, t0: float) -> None:
+            self.t0 = self.last = t0
+            self.longest, self.stopped, self.calls = 0.0, False, 0
+
+        def get_n_in(self):
+            return ca.nlpsol_n_out()
+
+        def get_n_out(self):
+            return 1
+
+        def get_name_in(self, i):
+            return ca.nlpsol_out(i)
+
+        def get_name_out(self, i):
+            return "stop"
+
+        def get_sparsity_in(self, i):
+            return sizes.get(ca.nlpsol_out(i), ca.Sparsity(0, 0))
+
+        def eval(self, arg):
+            now = time.perf_counter()
+            self.calls += 1
+            self.longest = max(self.longest, now - self.last)
+            self.last = now
+            self.stopped = now - self.t0 + self.longest > self.budget
+            return [1 if self.stopped else 0]
+
+    return WallClock()
 
 
 class _CaOps:

@@ -178,13 +178,15 @@ def test_fallback_prefers_the_emergency_stop_in_the_lane():
     """45 m before the end at 22 m/s: -4 m/s^2 cannot stop the c-zone front in time
     (22^2 / 8 = 60.5 m), 6 m/s^2 can (40.3 m). With the target lane blocked alongside,
     the fallback takes the emergency stop in the lane (not the objective's choice of
-    driving on into the end)."""
+    driving on into the end). It meets every constraint, so the step is not a fallback
+    but an emergency plan; the library's own scores are kept."""
     road = MergeRoad(accel_lane_end=300.0)
     ego = initial_ego_state(255.0, 0.0, 22.0)
     env = np.array([[255.0 + dx, road.lane_center(1), 22.0, 0.0] for dx in (-18, -9, 0, 9, 18)])
     plan = _controller(road).step(Observation(0.0, ego, environment=env))
     d = plan.diagnostics
-    assert d.fallback and d.info.get("emergency")
+    assert not d.fallback and d.info.get("emergency")
+    assert d.feasible[d.chosen]
     assert d.lateral_plan == "keep"
     np.testing.assert_allclose(plan.trajectory["a"][:10], -A_E, atol=1e-9)
     x, y, psi, v = _fine_poses(plan)
@@ -312,3 +314,32 @@ def test_refined_variants_on_the_reproducer(variant):
         assert on or plan.diagnostics.fallback
         if not plan.diagnostics.fallback:
             assert np.all(_overshoot(REPRO_ROAD, x, y, psi, v) == 0.0)
+
+
+# ---------------------------------------------------------------- SQP time budget
+def test_sqp_wall_clock_stops_the_solve_within_the_budget():
+    """sqpmethod has only an iteration limit; the refiner's iteration callback stops it
+    when the next iteration would overrun ``time_budget``. With a budget below one
+    iteration it stops at the first callback (iteration 0) instead of iterating to
+    ``max_iter_sqp``, and the step falls back to the sampled plan."""
+    from lfgc_opt.refine import RefineConfig, TrajectoryRefiner
+    from lfgc_opt.scenarios import LF_ROAD, leader_follower_scenario
+
+    sc = leader_follower_scenario("b")
+    obs = Observation(0.0, initial_ego_state(sc.ego_x, 0.0, sc.ego_v),
+                      np.array([[v.x, LF_ROAD.lane_center(v.lane), v.v] for v in sc.vehicles]),
+                      tuple(v.vehicle_id for v in sc.vehicles))
+    plan = _controller(LF_ROAD).step(obs)
+    tight = TrajectoryRefiner(CFG, LF_ROAD, solver="sqpmethod",
+                              refine_cfg=RefineConfig(time_budget=1e-6, max_iter_sqp=50))
+    res = tight.refine(obs, plan)
+    assert res.fallback and res.plan is plan
+    assert res.reason.startswith("time_budget: stopped after 0 iterations"), res.reason
+    assert res.status == "User_Requested_Stop" and res.iterations == 0
+    assert tight._clock.stopped and tight._clock.calls == 1
+    # a generous budget: the clock never fires and the refinement is accepted
+    loose = TrajectoryRefiner(CFG, LF_ROAD, solver="sqpmethod",
+                              refine_cfg=RefineConfig(time_budget=2.0))
+    res = loose.refine(obs, plan)
+    assert not res.fallback, res.reason
+    assert not loose._clock.stopped and loose._clock.calls == res.iterations + 1
