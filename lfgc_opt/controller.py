@@ -368,22 +368,23 @@ class SampledLFGC:
                     diagnostics=diag, library=lib)
 
     def _emergency_library(self, ego):
-        """Emergency-stop candidates: every lateral plan of ``ego``'s library with the
-        constant deceleration ``ControllerConfig.emergency_decel`` held over the horizon
-        (to a standstill). Laid out like the main library (lateral slot x profile) so
-        that indices and lateral-plan names carry over; only profile 0 of each slot is
-        valid (the others are copies). Returns ``(control-sample library, fine library
-        or None)``."""
+        """Emergency-braking candidates: ``ego``'s library with its strongest braking
+        level replaced by ``-ControllerConfig.emergency_decel`` (the defaults: levels
+        -6, 0, +2 m/s^2). Profile 0 holds the emergency deceleration over the whole
+        horizon -- the emergency stop, with every lateral plan (lane keeping: the stop in
+        the lane); the others brake hard for one or two steps and then keep or regain
+        speed (e.g. to let a car pass and merge behind it). Same layout as the library
+        (lateral slot x profile), so indices and lateral-plan names carry over.
+        Returns ``(control-sample library, fine library or None)``."""
         lib_cfg = self.cfg.library
-        a_e = -self.cfg.controller.emergency_decel
-        em_cfg = replace(lib_cfg, accel_levels=(a_e,) * len(lib_cfg.accel_levels))
+        levels = list(lib_cfg.accel_levels)
+        weakest = int(np.argmin(levels))
+        levels[weakest] = min(levels[weakest], -self.cfg.controller.emergency_decel)
+        em_cfg = replace(lib_cfg, accel_levels=tuple(levels))
         if self.cfg.controller.fine_safety_check:
             fine = build_ego_library(ego, em_cfg, self.road, dt=lib_cfg.dt_fine)
-            fine.valid[:, np.arange(fine.valid.shape[1]) % fine.n_profiles != 0] = False
             return fine.precompute("heading", "speed").subsample(lib_cfg.substeps), fine
-        lib = build_ego_library(ego, em_cfg, self.road)
-        lib.valid[:, np.arange(lib.valid.shape[1]) % lib.n_profiles != 0] = False
-        return lib, None
+        return build_ego_library(ego, em_cfg, self.road), None
 
     def _score(self, obs: Observation, beliefs, lib: EgoLibrary, fine) -> _Scores:
         """Objective, S_safe parts and feasibility of the valid candidates of ``lib``

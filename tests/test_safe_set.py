@@ -272,8 +272,11 @@ def test_refiner_rejects_off_road_plan_even_if_the_sampled_one_is(refiner):
     prob = refiner.prepare(obs, plan)
     ok, why, checks = refiner.verify(res.states, res.controls, prob)
     assert not ok and why == "road" and checks["road"] > 0
-    # ... although the sampled plan is off the road at least as often
-    assert refiner.sampled_safety(prob)["road"] >= checks["road"]
+    # ... even if the sampled plan were off the road at every sample ("not worse")
+    prob.sampled_checks = refiner.sampled_safety(prob)
+    prob.sampled_checks["road"] = refiner.n_fine - 1
+    ok, why, _ = refiner.verify(res.states, res.controls, prob)
+    assert not ok and why == "road"
 
 
 def test_refiner_rejects_a_plan_that_cannot_stop_before_the_end(refiner):
