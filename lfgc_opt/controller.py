@@ -38,7 +38,15 @@ from .game import EGO_DIM, PAIR_DIM
 from .policies import ExactGamePolicy, Policy
 from .reward import discount_weights, overlap_interval, own_step_reward
 from .road import MergeRoad
-from .trajectories import AX, LANE, LC_ELAPSED, STATE_FIELDS, EgoLibrary, build_ego_library
+from .trajectories import (
+    AX,
+    LANE,
+    LC_ELAPSED,
+    STATE_FIELDS,
+    EgoLibrary,
+    acceleration_profiles,
+    build_ego_library,
+)
 from .validation import LFGCInputError, require_finite
 
 
@@ -178,6 +186,10 @@ class _Scores:
         return (self.pair_safe * self.env_safe * self.barrier_clear, -self.overshoot,
                 self.edges_ok.astype(float), self.objective)
 
+    def wall_binds(self) -> bool:
+        """Some candidate cannot stop before the lane end or touches its barrier."""
+        return bool(np.any(self.overshoot > 0.0) or not self.barrier_clear.all())
+
     def diagnostics_arrays(self):
         """``objective``, ``safety_probability``, ``feasible`` over the K slots."""
         return (_scatter(self.vi, self.objective, self.K, -np.inf),
@@ -305,11 +317,13 @@ class SampledLFGC:
         if not fallback:
             cv = int(np.argmax(np.where(sc.feasible, sc.objective, -np.inf)))
         else:
-            # No library candidate is feasible: before the merge, add the emergency-stop
-            # candidates; take the best feasible one, else fall back (docs/design.md)
-            # to the safest of both sets, ranked lexicographically.
+            # No library candidate is feasible: if the lane end is what binds (some
+            # candidate cannot stop before it or touches the barrier) and the ego has not
+            # merged, add the emergency-braking candidates; take the best feasible one,
+            # else fall back (docs/design.md) to the safest of both sets, ranked
+            # lexicographically.
             cands = [sc]
-            if not _merged(obs.ego, road):
+            if sc.wall_binds() and not _merged(obs.ego, road):
                 cands.append(self._score(obs, beliefs, *self._emergency_library(obs.ego)))
             best = None
             for j, c in enumerate(cands):
@@ -370,10 +384,11 @@ class SampledLFGC:
     def _emergency_library(self, ego):
         """Emergency-braking candidates: ``ego``'s library with its strongest braking
         level replaced by ``-ControllerConfig.emergency_decel`` (the defaults: levels
-        -6, 0, +2 m/s^2). Profile 0 holds the emergency deceleration over the whole
-        horizon -- the emergency stop, with every lateral plan (lane keeping: the stop in
-        the lane); the others brake hard for one or two steps and then keep or regain
-        speed (e.g. to let a car pass and merge behind it). Same layout as the library
+        -6, 0, +2 m/s^2). Only the profiles that start with the emergency level are
+        valid: profile 0 holds it over the whole horizon -- the emergency stop, with
+        every lateral plan (lane keeping: the stop in the lane); the others brake hard
+        for one or two steps and then keep or regain speed (e.g. to let a car pass and
+        merge behind it). Same layout as the library
         (lateral slot x profile), so indices and lateral-plan names carry over.
         Returns ``(control-sample library, fine library or None)``."""
         lib_cfg = self.cfg.library
@@ -381,10 +396,21 @@ class SampledLFGC:
         weakest = int(np.argmin(levels))
         levels[weakest] = min(levels[weakest], -self.cfg.controller.emergency_decel)
         em_cfg = replace(lib_cfg, accel_levels=tuple(levels))
+        # Only the profiles that brake hard from now on are new (the others start like
+        # a library profile); the rest are masked, which keeps the cost at 1/3.
+        first = acceleration_profiles(levels, lib_cfg.N, lib_cfg.ego_free_steps)[:, 0]
+        hard_now = first == levels[weakest]
+        fine = None
         if self.cfg.controller.fine_safety_check:
             fine = build_ego_library(ego, em_cfg, self.road, dt=lib_cfg.dt_fine)
-            return fine.precompute("heading", "speed").subsample(lib_cfg.substeps), fine
-        return build_ego_library(ego, em_cfg, self.road), None
+            lib = fine.precompute("heading", "speed").subsample(lib_cfg.substeps)
+        else:
+            lib = build_ego_library(ego, em_cfg, self.road)
+        for one in (lib, fine):
+            if one is not None:
+                np.logical_and(one.valid, np.tile(hard_now, one.valid.shape[1] // len(hard_now)),
+                               out=one.valid)
+        return lib, fine
 
     def _score(self, obs: Observation, beliefs, lib: EgoLibrary, fine) -> _Scores:
         """Objective, S_safe parts and feasibility of the valid candidates of ``lib``
@@ -405,9 +431,6 @@ class SampledLFGC:
         lam = discount_weights(w, N)
 
         hl, hw = g.c_half
-        on_road = road.box_on_road(ex, ey, epsi, hl, hw)
-        own = own_step_reward(ex, ey, ev, epsi, cfg, road, w.ego_desired_speed, on_road=on_road)
-        objective = max(m, 1) * (own @ lam)
         # S_safe's road part on the grid that is checked (the fine grid with the fine
         # safety check: between two control samples a lane change can swing the c-zone
         # past the lane end): the c-zone within the road edges and clear of the end
@@ -421,6 +444,13 @@ class SampledLFGC:
             fpsi, fv = fine.heading[0, rows, 1:], fine.speed[0, rows, 1:]
             gx, gy, gpsi, gv = fx, fy, fpsi, fv
         edges, end_hit = road.box_road_status(gx, gy, gpsi, hl, hw)
+        # r2 at the control samples (every sub-th fine sample).
+        on_road = edges & ~end_hit
+        if fine is not None:
+            sub = lib_cfg.substeps
+            on_road = on_road[:, sub - 1::sub]
+        own = own_step_reward(ex, ey, ev, epsi, cfg, road, w.ego_desired_speed, on_road=on_road)
+        objective = max(m, 1) * (own @ lam)
         heading_ok = (np.abs(lib.heading[0, rows]) <= lib_cfg.psi_max).all(axis=1)
         if fine is not None:
             heading_ok &= (np.abs(fpsi) <= lib_cfg.psi_max).all(axis=1)

@@ -89,13 +89,31 @@ class MergeRoad:
         obstacle -- the end barrier -- like a vehicle, not as a mere road departure.
         """
         x, y, psi = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (x, y, psi)))
-        c, s = np.cos(psi), np.sin(psi)
-        # Extents of the box along the world axes.
-        ex = half_length * np.abs(c) + half_width * np.abs(s)
-        ey = half_length * np.abs(s) + half_width * np.abs(c)
-        inside_edges = (y - ey >= self.y_min - 1e-9) & (y + ey <= self.y_max + 1e-9)
-        return inside_edges, self._touches_closed_quadrant(x, y, c, s, ex, ey,
-                                                           half_length, half_width)
+        # Bounds of the world-axis extents without trigonometry (|sin psi| <= |psi|,
+        # |cos psi| <= 1): ex <= hl + hw |psi|, ey <= hl |psi| + hw. Only the poses whose
+        # bounds reach a lateral edge, or the closed part of the acceleration lane,
+        # need the exact test (exact; it keeps the 0.1 s grid cheap in the hot path).
+        a = np.abs(psi)
+        ey_ub = half_length * a + half_width
+        inside_edges = np.ones(x.shape, bool)
+        hits_end = np.zeros(x.shape, bool)
+        near_edge = (y - ey_ub < self.y_min) | (y + ey_ub > self.y_max)
+        if near_edge.any():
+            xe, ye, pe = x[near_edge], y[near_edge], psi[near_edge]
+            c, s = np.abs(np.cos(pe)), np.abs(np.sin(pe))
+            ey = half_length * s + half_width * c
+            inside_edges[near_edge] = (ye - ey >= self.y_min - 1e-9) & (ye + ey <= self.y_max
+                                                                          + 1e-9)
+        near_end = ((x + half_length + half_width * a > self.accel_lane_end)
+                    & (y - ey_ub < self.merge_boundary_y))
+        if near_end.any():
+            xe, ye, pe = x[near_end], y[near_end], psi[near_end]
+            c, s = np.cos(pe), np.sin(pe)
+            ex = half_length * np.abs(c) + half_width * np.abs(s)
+            ey = half_length * np.abs(s) + half_width * np.abs(c)
+            hits_end[near_end] = self._touches_closed_quadrant(xe, ye, c, s, ex, ey,
+                                                               half_length, half_width)
+        return inside_edges, hits_end
 
     def stop_overshoot(self, x, y, psi, v, decel: float, body_half, front_half):
         """How far [m] past the end of the acceleration lane the ego would come to rest
@@ -110,10 +128,20 @@ class MergeRoad:
         in the lane, so a plan through it depends on merging in time.
         """
         x, y, psi, v = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (x, y, psi, v)))
-        c, s = np.abs(np.cos(psi)), np.abs(np.sin(psi))
-        in_lane = y - (body_half[0] * s + body_half[1] * c) < self.merge_boundary_y
-        rest = x + front_half[0] * c + front_half[1] * s + v * v / (2.0 * decel)
-        return np.where(in_lane, np.maximum(rest - self.accel_lane_end, 0.0), 0.0)
+        # Only poses whose resting point may reach the end (front extent <= hl + hw |psi|)
+        # and that may be in the lane need the exact test.
+        out = np.zeros(x.shape)
+        a = np.abs(psi)
+        rest_ub = x + front_half[0] + front_half[1] * a + v * v / (2.0 * decel)
+        cand = (rest_ub > self.accel_lane_end) & (
+            y - (body_half[0] * a + body_half[1]) < self.merge_boundary_y)
+        if cand.any():
+            xe, ye, pe, ve = x[cand], y[cand], psi[cand], v[cand]
+            c, s = np.abs(np.cos(pe)), np.abs(np.sin(pe))
+            in_lane = ye - (body_half[0] * s + body_half[1] * c) < self.merge_boundary_y
+            rest = xe + front_half[0] * c + front_half[1] * s + ve * ve / (2.0 * decel)
+            out[cand] = np.where(in_lane, np.maximum(rest - self.accel_lane_end, 0.0), 0.0)
+        return out
 
     def _touches_closed_quadrant(self, x, y, c, s, ex, ey, hl, hw) -> np.ndarray:
         qx, qy = self.accel_lane_end, self.merge_boundary_y

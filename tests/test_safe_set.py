@@ -346,3 +346,32 @@ def test_sqp_wall_clock_stops_the_solve_within_the_budget():
     res = loose.refine(obs, plan)
     assert not res.fallback, res.reason
     assert not loose._clock.stopped and loose._clock.calls == res.iterations + 1
+
+
+def test_road_status_and_overshoot_shortcuts_are_exact():
+    """The hot-path shortcuts of box_road_status / stop_overshoot (bounds without
+    trigonometry) give exactly the full computation on random poses around the edges
+    and the lane end."""
+    rng = np.random.default_rng(5)
+    road = MergeRoad(accel_lane_end=100.0)
+    n = 20000
+    x = rng.uniform(80.0, 110.0, n)
+    y = rng.uniform(road.y_min - 1.0, road.y_max + 1.0, n)
+    psi = rng.uniform(-0.6, 0.6, n)
+    v = rng.uniform(0.0, 20.0, n)
+    hl, hw = G.c_half
+    c, s = np.cos(psi), np.sin(psi)
+    ex = hl * np.abs(c) + hw * np.abs(s)
+    ey = hl * np.abs(s) + hw * np.abs(c)
+    inside_ref = (y - ey >= road.y_min - 1e-9) & (y + ey <= road.y_max + 1e-9)
+    hits_ref = road._touches_closed_quadrant(x, y, c, s, ex, ey, hl, hw)
+    inside, hits = road.box_road_status(x, y, psi, hl, hw)
+    np.testing.assert_array_equal(inside, inside_ref)
+    np.testing.assert_array_equal(hits, hits_ref)
+    assert hits.any() and (~inside).any() and inside.any()
+    for body in ((0.0, 0.0), G.footprint_half):
+        low = y - (body[0] * np.abs(s) + body[1] * np.abs(c))
+        rest = x + ex + v**2 / (2 * A_E)
+        ref = np.where(low < road.merge_boundary_y, np.maximum(rest - 100.0, 0.0), 0.0)
+        np.testing.assert_allclose(road.stop_overshoot(x, y, psi, v, A_E, body, G.c_half),
+                                   ref, rtol=0, atol=1e-12)
