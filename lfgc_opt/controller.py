@@ -12,15 +12,21 @@ At every control step:
    (for environment vehicles the s-zone term only while in the ego's lane);
 5. keep the candidates meeting the chance constraint
    sum_k sum_l P_k(l) 1[pair (i, k, l) stays safe for tau = 1..N] >= m - epsilon (eq. 23),
-   that stay on the road and clear of every environment vehicle, and take the best.
+   that stay on the road (edges, heading, clear of the end barrier), that can stop
+   before the end of the acceleration lane from every state (``stop_before_end``, at
+   ``ControllerConfig.emergency_decel``) and are clear of every environment vehicle,
+   and take the best.
 
-Fallback when no candidate is feasible (documented in docs/design.md): take the
-candidate that is safest, lexicographically (the largest probability of no collision,
-sum_k P_k(no collision) with the environment clear; then on the road; then the
-objective), and flag ``diagnostics.fallback``.
+When no library candidate is feasible and the lane end binds, the emergency-braking
+candidates (the library with its braking level at -emergency_decel) are scored too; a
+feasible one is taken as a normal plan (``diagnostics.info["emergency"]``). Fallback
+when none of either set is feasible (docs/design.md): the safest candidate,
+lexicographically -- the largest probability of no collision (sum_k P_k(no collision),
+environment and end barrier clear); the smallest stop-before-the-end violation; within
+the road edges and heading bound; the objective -- flagged ``diagnostics.fallback``.
 
-With ``ControllerConfig.fine_safety_check`` (default) the collision part of S_safe is
-also tested on the 0.1 s grid between control samples.
+With ``ControllerConfig.fine_safety_check`` (default) S_safe (collisions, road, heading,
+barrier, stop rule) is tested on the 0.1 s grid between control samples.
 """
 
 from __future__ import annotations

@@ -346,10 +346,12 @@ class TrajectoryRefiner:
     shifted; the candidate with the smaller constraint violation, then cost, is used.
 
     Fallback (``RefineResult.fallback``): solver exception, non-success status,
-    non-finite output, wall-clock time over ``time_budget``, NLP constraint violation
+    non-finite output, wall-clock time over ``time_budget`` (sqpmethod is stopped by an
+    iteration callback before it overruns, :func:`_wall_clock`), NLP constraint violation
     over ``feas_tol`` (infeasible), multiple-shooting defect over ``defect_tol``, or a
     failed numpy verification (dynamics, bounds, road, collisions, chance constraint,
-    lane-change completion; see :meth:`verify`) -> the sampled plan itself is returned.
+    lane-change completion; road, heading and stop-before-the-end are absolute; see
+    :meth:`verify`) -> the sampled plan itself is returned.
     ``stats`` counts calls, fallbacks and reasons.
     """
 
