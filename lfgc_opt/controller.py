@@ -403,20 +403,30 @@ class SampledLFGC:
         levels[weakest] = min(levels[weakest], -self.cfg.controller.emergency_decel)
         em_cfg = replace(lib_cfg, accel_levels=tuple(levels))
         # Only the profiles that brake hard from now on are new (the others start like
-        # a library profile); the rest are masked, which keeps the cost at 1/3.
+        # a library profile): those are built, then laid out in the library's slots
+        # (the other slots are invalid copies), which keeps the cost at ~1/3.
         first = acceleration_profiles(levels, lib_cfg.N, lib_cfg.ego_free_steps)[:, 0]
-        hard_now = first == levels[weakest]
-        fine = None
-        if self.cfg.controller.fine_safety_check:
-            fine = build_ego_library(ego, em_cfg, self.road, dt=lib_cfg.dt_fine)
-            lib = fine.precompute("heading", "speed").subsample(lib_cfg.substeps)
-        else:
-            lib = build_ego_library(ego, em_cfg, self.road)
-        for one in (lib, fine):
-            if one is not None:
-                np.logical_and(one.valid, np.tile(hard_now, one.valid.shape[1] // len(hard_now)),
-                               out=one.valid)
-        return lib, fine
+        hard = np.flatnonzero(first == levels[weakest])
+        n_prof, n_lat = len(first), lib_cfg.n_lateral_plans
+        pos = np.zeros(n_prof, dtype=np.intp)
+        pos[hard] = np.arange(len(hard))
+        src = (np.arange(n_lat)[:, None] * len(hard) + pos[None, :]).ravel()
+        ok = np.zeros(n_prof, bool)
+        ok[hard] = True
+        fine_cfg = self.cfg.controller.fine_safety_check
+        small = build_ego_library(ego, em_cfg, self.road,
+                                  dt=lib_cfg.dt_fine if fine_cfg else None, profile=hard)
+        small.precompute("heading", "speed")
+        full = EgoLibrary(times=small.times, valid=small.valid[:, src] & np.tile(ok, n_lat),
+                          n_profiles=n_prof, bicycle=small.bicycle,
+                          **{name: getattr(small, name)[:, src] for name in STATE_FIELDS})
+        for name in ("speed", "_course_and_curvature", "steering", "heading"):
+            value = small.__dict__[name]
+            full.__dict__[name] = (tuple(a[:, src] for a in value) if isinstance(value, tuple)
+                                   else value[:, src])
+        if fine_cfg:
+            return full.subsample(lib_cfg.substeps), full
+        return full, None
 
     def _score(self, obs: Observation, beliefs, lib: EgoLibrary, fine) -> _Scores:
         """Objective, S_safe parts and feasibility of the valid candidates of ``lib``

@@ -264,7 +264,8 @@ def build_ego_library(ego_states, cfg: LibraryConfig, road: MergeRoad, dt: float
 
     ``dt`` is the sampling step (default: the control period dT; pass ``cfg.dt_fine`` for
     the fine grid). ``profile`` keeps only that longitudinal profile (with every lateral
-    plan: K = 6), e.g. to resample one chosen trajectory finely. Returns an
+    plan: K = 6), e.g. to resample one chosen trajectory finely, or a sequence of
+    profile indices (K = 6 x their number). Returns an
     :class:`EgoLibrary`.
     """
     s = require_finite("ego planning state", ego_states)
@@ -282,7 +283,7 @@ def build_ego_library(ego_states, cfg: LibraryConfig, road: MergeRoad, dt: float
     # Longitudinal part (B, P, T).
     profiles = acceleration_profiles(cfg.accel_levels, N, cfg.ego_free_steps)
     if profile is not None:
-        profiles = profiles[[profile]]
+        profiles = profiles[np.atleast_1d(profile)]
     lx, lvx, lax = longitudinal_rollout(s[:, X], s[:, VX], profiles, dT, times, cfg.ego_v_limits)
 
     # Lateral part (B, L, T) for each of the three modes, then selected per batch element.
