@@ -37,7 +37,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .config import LFGCConfig
+from .config import LFGCConfig, LibraryConfig
 from .dynamics import longitudinal_step
 from .estimator import RoleEstimator
 from .game import EGO_DIM, PAIR_DIM
@@ -183,6 +183,7 @@ class _Scores:
     safety_prob: np.ndarray
     feasible: np.ndarray
     preds: np.ndarray
+    lib_cfg: LibraryConfig | None = None  # None: the controller's own library
 
     def fallback_keys(self):
         """Lexicographic fallback keys, most important first (docs/design.md): the
@@ -330,7 +331,9 @@ class SampledLFGC:
             # lexicographically.
             cands = [sc]
             if sc.wall_binds() and not _merged(obs.ego, road):
-                cands.append(self._score(obs, beliefs, *self._emergency_library(obs.ego)))
+                em_lib, em_fine, em_cfg = self._emergency_library(obs.ego)
+                cands.append(self._score(obs, beliefs, em_lib, em_fine))
+                cands[1].lib_cfg = em_cfg
             best = None
             for j, c in enumerate(cands):
                 if c.feasible.any():  # an emergency stop that meets every constraint
@@ -358,9 +361,9 @@ class SampledLFGC:
         for k, vid in enumerate(obs.interacting_ids):
             self._pending[vid] = sc.preds[k, :, cv, 1, :]
         n_prof = lib.n_profiles
-        if fine is None:  # resample only the chosen trajectory
-            fine_one = build_ego_library(obs.ego, lib_cfg, road, dt=lib_cfg.dt_fine,
-                                         profile=chosen % n_prof)
+        if fine is None:  # resample only the chosen trajectory (from its own library)
+            fine_one = build_ego_library(obs.ego, sc.lib_cfg or lib_cfg, road,
+                                         dt=lib_cfg.dt_fine, profile=chosen % n_prof)
             traj = fine_one.take(0, chosen // n_prof)
             plan_states = fine_one.plan_states()[0, chosen // n_prof]
         else:
@@ -396,7 +399,7 @@ class SampledLFGC:
         for one or two steps and then keep or regain speed (e.g. to let a car pass and
         merge behind it). Same layout as the library
         (lateral slot x profile), so indices and lateral-plan names carry over.
-        Returns ``(control-sample library, fine library or None)``."""
+        Returns ``(control-sample library, fine library or None, its LibraryConfig)``."""
         lib_cfg = self.cfg.library
         levels = list(lib_cfg.accel_levels)
         weakest = int(np.argmin(levels))
@@ -425,8 +428,8 @@ class SampledLFGC:
             full.__dict__[name] = (tuple(a[:, src] for a in value) if isinstance(value, tuple)
                                    else value[:, src])
         if fine_cfg:
-            return full.subsample(lib_cfg.substeps), full
-        return full, None
+            return full.subsample(lib_cfg.substeps), full, em_cfg
+        return full, None, em_cfg
 
     def _score(self, obs: Observation, beliefs, lib: EgoLibrary, fine) -> _Scores:
         """Objective, S_safe parts and feasibility of the valid candidates of ``lib``

@@ -11,6 +11,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -174,7 +176,8 @@ def test_stop_rule_excludes_candidates_that_cannot_stop_before_the_end():
     assert not d.fallback and d.feasible[d.chosen]
 
 
-def test_fallback_prefers_the_emergency_stop_in_the_lane():
+@pytest.mark.parametrize("fine_check", [True, False])
+def test_fallback_prefers_the_emergency_stop_in_the_lane(fine_check):
     """45 m before the end at 22 m/s: -4 m/s^2 cannot stop the c-zone front in time
     (22^2 / 8 = 60.5 m), 6 m/s^2 can (40.3 m). With the target lane blocked alongside,
     the fallback takes the emergency stop in the lane (not the objective's choice of
@@ -183,9 +186,13 @@ def test_fallback_prefers_the_emergency_stop_in_the_lane():
     road = MergeRoad(accel_lane_end=300.0)
     ego = initial_ego_state(255.0, 0.0, 22.0)
     env = np.array([[255.0 + dx, road.lane_center(1), 22.0, 0.0] for dx in (-18, -9, 0, 9, 18)])
-    plan = _controller(road).step(Observation(0.0, ego, environment=env))
+    cfg = replace(CFG, controller=replace(CFG.controller, fine_safety_check=fine_check))
+    plan = _controller(road, cfg).step(Observation(0.0, ego, environment=env))
     d = plan.diagnostics
     assert not d.fallback and d.info.get("emergency")
+    # the executed trajectory is the chosen emergency candidate (resampled finely)
+    np.testing.assert_allclose(plan.plan_states[::CFG.library.substeps],
+                               plan.library.plan_states()[0, d.chosen], atol=1e-9)
     assert d.feasible[d.chosen]
     assert d.lateral_plan == "keep"
     np.testing.assert_allclose(plan.trajectory["a"][:10], -A_E, atol=1e-9)
