@@ -44,6 +44,8 @@ from .road import MergeRoad
 from .validation import require_finite
 
 EGO_DIM = 8
+#: speed [m/s] below which a library sample counts as stopped (its heading is held)
+STOPPED_SPEED = 1.0
 X, Y, VX, VY, AX, AY, LC_ELAPSED, LANE = range(EGO_DIM)
 KEEPING = -1.0
 
@@ -171,8 +173,22 @@ class EgoLibrary:
     def _course_and_curvature(self):
         v = self.speed
         course = np.arctan2(self.vy, self.vx)
+        # A (nearly) stopped car keeps its heading and does not steer: below
+        # STOPPED_SPEED the direction of the velocity and the path curvature (~ 1/v^2)
+        # are numerical noise -- a lane-keeping quintic still settling by millimetres
+        # while braking to a stop gave headings up to pi/2, which excluded every stop in
+        # the lane and turned its c-zone across the marking (a plan into the
+        # acceleration-lane end then looked no worse). Such samples take the course of
+        # the last moving sample (0 if none) and zero curvature.
+        still = v < STOPPED_SPEED
+        if still.any():
+            idx = np.where(still, 0, np.arange(v.shape[-1]))
+            idx = np.maximum.accumulate(idx, axis=-1)
+            first_moving = ~still[..., :1]
+            course = np.where(still, np.take_along_axis(course, idx, axis=-1), course)
+            course = np.where(still & (idx == 0) & ~first_moving, 0.0, course)
         with np.errstate(divide="ignore", invalid="ignore"):
-            kappa = np.where(v > 0.1, (self.vx * self.ay - self.vy * self.ax) / v**3, 0.0)
+            kappa = np.where(v > STOPPED_SPEED, (self.vx * self.ay - self.vy * self.ax) / v**3, 0.0)
         return course, kappa
 
     @cached_property

@@ -382,3 +382,30 @@ def test_road_status_and_overshoot_shortcuts_are_exact():
         ref = np.where(low < road.merge_boundary_y, np.maximum(rest - 100.0, 0.0), 0.0)
         np.testing.assert_allclose(road.stop_overshoot(x, y, psi, v, A_E, body, G.c_half),
                                    ref, rtol=0, atol=1e-12)
+
+
+def test_a_stop_in_the_lane_keeps_its_heading():
+    """Campaign episode lfgc-00158 (seed 0, default family): 8 m before the end at
+    5.4 m/s with a millimetre lateral residual (vy = -0.01 m/s), the library's stops in
+    the lane got headings up to pi/2 at standstill (atan2 of the residual, curvature
+    ~ 1/v^2), were excluded by psi_max and turned their c-zones across the marking; the
+    fallback then turned the ego sideways into the target lane and it was hit. Below
+    STOPPED_SPEED a sample holds its heading, and the emergency stop in the lane is
+    feasible."""
+    from lfgc_opt.trajectories import STOPPED_SPEED
+
+    road = MergeRoad(accel_lane_end=320.355)
+    ego = np.array([311.68, 0.0, 5.36, -0.01, -4.0, 0.02, -1.0, 0.0])
+    fine = build_ego_library(ego, CFG.library, road, dt=CFG.library.dt_fine)
+    keep = slice(0, fine.n_profiles)  # lane keeping, every profile
+    stopped = fine.speed[0, keep] < STOPPED_SPEED
+    assert stopped.any()
+    assert np.all(np.abs(fine.heading[0, keep]) <= PSI_MAX)
+    assert np.all(np.abs(fine.heading[0, keep][stopped]) <= 0.05)
+    assert np.all(fine.steering[0, keep][stopped] == 0.0)
+    plan = _controller(road).step(Observation(0.0, ego))
+    d = plan.diagnostics
+    assert not d.fallback and d.lateral_plan == "keep"
+    x, y, psi, v = _fine_poses(plan)
+    assert road.box_on_road(x, y, psi, *G.c_half).all()
+    assert np.all(_overshoot(road, x, y, psi, v) == 0.0)
