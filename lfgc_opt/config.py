@@ -247,6 +247,10 @@ class ControllerConfig:
     (the lateral plans with ``emergency_decel`` held over the horizon), see
     docs/design.md "Fallback".
 
+    ``stop_margin`` [m] (default 0): the resting point must lie that far before the
+    end. Meant to leave room for a merge from standstill; with 10 m the dense-slow
+    short-lane stress (150 episodes) merged less often (83 % vs 87 %), so it is off.
+
     ``emergency_decel`` [m/s^2, > 0] (*choose*: 6.0): the braking the vehicle can be
     relied on to deliver, not the library's -4 m/s^2 level (that level is locked by the
     policy networks' fingerprint). Full ABS braking of a passenger car reaches ~8-9 m/s^2
@@ -260,10 +264,12 @@ class ControllerConfig:
     stop_before_end: bool = True
     emergency_decel: float = 6.0
     lane_end_commit: str = "centre"
+    stop_margin: float = 0.0
 
     def __post_init__(self):
         require_in_range("ControllerConfig.epsilon", self.epsilon, 0.0, 1.0)
         require_in_range("ControllerConfig.emergency_decel", self.emergency_decel, 0.5, 15.0)
+        require_in_range("ControllerConfig.stop_margin", self.stop_margin, 0.0, 50.0)
         require_choice("ControllerConfig.lane_end_commit", self.lane_end_commit,
                        ("centre", "footprint"))
 

@@ -478,7 +478,8 @@ class SampledLFGC:
         if cfg.controller.stop_before_end:
             body = (0.0, 0.0) if cfg.controller.lane_end_commit == "centre" else g.footprint_half
             overshoot = road.stop_overshoot(gx, gy, gpsi, gv, cfg.controller.emergency_decel,
-                                            body, g.c_half).max(axis=1)
+                                            body, g.c_half,
+                                            margin=cfg.controller.stop_margin).max(axis=1)
         else:
             overshoot = np.zeros(len(edges_ok))
         road_safe = edges_ok & barrier_clear & (overshoot <= 0.0)

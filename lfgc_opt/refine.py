@@ -799,7 +799,7 @@ class TrajectoryRefiner:
             body = (0.0, 0.0) if cc.lane_end_commit == "centre" else g.footprint_half
             v = np.atleast_2d(np.asarray(v, dtype=float))[:, 1:]
             over = self.road.stop_overshoot(x, y, psi, v, cc.emergency_decel, body,
-                                            ch).max(axis=1)
+                                            ch, margin=cc.stop_margin).max(axis=1)
         else:
             over = np.zeros(len(x))
         sl = slice(1, None)

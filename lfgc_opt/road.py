@@ -115,14 +115,16 @@ class MergeRoad:
                                                                half_length, half_width)
         return inside_edges, hits_end
 
-    def stop_overshoot(self, x, y, psi, v, decel: float, body_half, front_half):
+    def stop_overshoot(self, x, y, psi, v, decel: float, body_half, front_half,
+                       margin: float = 0.0):
         """How far [m] past the end of the acceleration lane the ego would come to rest
         from each pose if it braked now at ``decel`` [m/s^2] (> 0) along its path; 0 where
         it stops before the end, and 0 for poses whose ``body_half`` box (the footprint)
         no longer reaches into the acceleration lane (merged, or far enough across the
         marking). The resting point is the front of the ``front_half`` box (the c-zone):
         x + its world x extent + v^2 / (2 decel); the speed v >= vx makes it conservative.
-        Broadcasts over arrays of poses.
+        Broadcasts over arrays of poses. ``margin`` [m]: the resting point must be that
+        far before the end (the overshoot is measured from ``accel_lane_end - margin``).
 
         The lane end is a wall: a pose with a positive overshoot has no way left to stop
         in the lane, so a plan through it depends on merging in time.
@@ -131,16 +133,17 @@ class MergeRoad:
         # Only poses whose resting point may reach the end (front extent <= hl + hw |psi|)
         # and that may be in the lane need the exact test.
         out = np.zeros(x.shape)
+        end = self.accel_lane_end - margin
         a = np.abs(psi)
         rest_ub = x + front_half[0] + front_half[1] * a + v * v / (2.0 * decel)
-        cand = (rest_ub > self.accel_lane_end) & (
+        cand = (rest_ub > end) & (
             y - (body_half[0] * a + body_half[1]) < self.merge_boundary_y)
         if cand.any():
             xe, ye, pe, ve = x[cand], y[cand], psi[cand], v[cand]
             c, s = np.abs(np.cos(pe)), np.abs(np.sin(pe))
             in_lane = ye - (body_half[0] * s + body_half[1] * c) < self.merge_boundary_y
             rest = xe + front_half[0] * c + front_half[1] * s + ve * ve / (2.0 * decel)
-            out[cand] = np.where(in_lane, np.maximum(rest - self.accel_lane_end, 0.0), 0.0)
+            out[cand] = np.where(in_lane, np.maximum(rest - end, 0.0), 0.0)
         return out
 
     def _touches_closed_quadrant(self, x, y, c, s, ex, ey, hl, hw) -> np.ndarray:

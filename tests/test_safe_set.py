@@ -74,6 +74,9 @@ def test_stop_overshoot_hand_computed():
     out = road.stop_overshoot(x, y, 0.0, 20.0, 6.0, (0.0, 0.0), (hl, hw))
     over = 64 + 4 + 400 / 12 - 100  # 1.333 m
     np.testing.assert_allclose(out, [0.0, over, 0.0, over])
+    # a margin moves the wall: the resting point must be 2 m before the end
+    out = road.stop_overshoot(x, y, 0.0, 20.0, 6.0, (0.0, 0.0), (hl, hw), margin=2.0)
+    np.testing.assert_allclose(out, [0.0, over + 2.0, 0.0, over + 2.0])
     # With the footprint as the body the third pose (lowest corner at 0.9 m) still counts.
     out = road.stop_overshoot(x, y, 0.0, 20.0, 6.0, G.footprint_half, (hl, hw))
     assert out[2] == pytest.approx(over)
@@ -92,7 +95,7 @@ def test_box_road_status_splits_edges_and_lane_end():
 
 
 @pytest.mark.parametrize("field,value", [("emergency_decel", 0.0), ("emergency_decel", np.nan),
-                                         ("lane_end_commit", "rear")])
+                                         ("lane_end_commit", "rear"), ("stop_margin", -1.0)])
 def test_controller_config_rejects_bad_wall_settings(field, value):
     with pytest.raises(LFGCInputError, match=field):
         ControllerConfig(**{field: value})
