@@ -12,33 +12,47 @@ At every control step:
    (for environment vehicles the s-zone term only while in the ego's lane);
 5. keep the candidates meeting the chance constraint
    sum_k sum_l P_k(l) 1[pair (i, k, l) stays safe for tau = 1..N] >= m - epsilon (eq. 23),
-   that stay on the road and clear of every environment vehicle, and take the best.
+   that stay on the road (edges, heading, clear of the end barrier), that can stop
+   before the end of the acceleration lane from every state (``stop_before_end``, at
+   ``ControllerConfig.emergency_decel``) and are clear of every environment vehicle,
+   and take the best.
 
-Fallback when no candidate is feasible (documented in docs/design.md): take the
-candidate that is safest, lexicographically (the largest probability of no collision,
-sum_k P_k(no collision) with the environment clear; then on the road; then the
-objective), and flag ``diagnostics.fallback``.
+When no library candidate is feasible and the lane end binds, the emergency-braking
+candidates (the library with its braking level at -emergency_decel) are scored too; a
+feasible one is taken as a normal plan (``diagnostics.info["emergency"]``). Fallback
+when none of either set is feasible (docs/design.md): the safest candidate,
+lexicographically -- the largest probability of no collision (sum_k P_k(no collision),
+environment and end barrier clear); the smallest stop-before-the-end violation; within
+the road edges and heading bound; the objective -- flagged ``diagnostics.fallback``.
 
-With ``ControllerConfig.fine_safety_check`` (default) the collision part of S_safe is
-also tested on the 0.1 s grid between control samples.
+With ``ControllerConfig.fine_safety_check`` (default) S_safe (collisions, road, heading,
+barrier, stop rule) is tested on the 0.1 s grid between control samples.
 """
 
 from __future__ import annotations
 
 import functools
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .config import LFGCConfig
+from .config import LFGCConfig, LibraryConfig
 from .dynamics import longitudinal_step
 from .estimator import RoleEstimator
 from .game import EGO_DIM, PAIR_DIM
 from .policies import ExactGamePolicy, Policy
 from .reward import discount_weights, overlap_interval, own_step_reward
 from .road import MAX_ROAD_EXTENT, MergeRoad
-from .trajectories import AX, LANE, LC_ELAPSED, STATE_FIELDS, EgoLibrary, build_ego_library
+from .trajectories import (
+    AX,
+    LANE,
+    LC_ELAPSED,
+    STATE_FIELDS,
+    EgoLibrary,
+    acceleration_profiles,
+    build_ego_library,
+)
 from .validation import LFGCInputError, fmt, require_array, require_finite
 
 #: Tolerance [m/s] of the speed plausibility checks of :meth:`Observation.check_plausible`.
@@ -261,6 +275,49 @@ def lateral_plan_names(ego_state, cfg: LFGCConfig, road: MergeRoad) -> list[str]
     return ["keep"] + [f"change@{t}" for t in range(N)] + ["nudge"]
 
 
+@dataclass
+class _Scores:
+    """Scores of the valid candidates ``vi`` of one library (arrays over ``vi``)."""
+
+    lib: EgoLibrary
+    fine: EgoLibrary | None
+    vi: np.ndarray
+    K: int
+    objective: np.ndarray
+    pair_safe: np.ndarray  # sum_k sum_l P_k(l) 1[no collision with k]
+    env_safe: np.ndarray  # clear of every environment vehicle
+    edges_ok: np.ndarray  # c-zone within the road edges, |psi| <= psi_max
+    barrier_clear: np.ndarray  # c-zone never touches the end barrier
+    overshoot: np.ndarray  # stop-before-the-end violation [m] (0: can always stop)
+    safety_prob: np.ndarray
+    feasible: np.ndarray
+    preds: np.ndarray
+    lib_cfg: LibraryConfig | None = None  # None: the controller's own library
+
+    def fallback_keys(self):
+        """Lexicographic fallback keys, most important first (docs/design.md): the
+        probability of no collision, the end barrier counted as an obstacle like a
+        vehicle; the stop-before-the-end violation (smaller is better: stopping in the
+        lane beats driving on towards the end); road edges and heading; the objective."""
+        return (self.pair_safe * self.env_safe * self.barrier_clear, -self.overshoot,
+                self.edges_ok.astype(float), self.objective)
+
+    def wall_binds(self) -> bool:
+        """Some candidate cannot stop before the lane end or touches its barrier."""
+        return bool(np.any(self.overshoot > 0.0) or not self.barrier_clear.all())
+
+    def diagnostics_arrays(self):
+        """``objective``, ``safety_probability``, ``feasible`` over the K slots."""
+        return (_scatter(self.vi, self.objective, self.K, -np.inf),
+                _scatter(self.vi, self.safety_prob, self.K, 0.0),
+                _scatter(self.vi, self.feasible, self.K, False))
+
+
+def _merged(ego, road: MergeRoad) -> bool:
+    """The ego's planning state says it is lane keeping in the target lane."""
+    return bool(ego[LC_ELAPSED] < 0 and round(ego[LANE]) == road.target_lane)
+
+
 class SampledLFGC:
     """The paper's controller: pick the best of the sampled ego trajectories (eq. 20).
 
@@ -359,21 +416,138 @@ class SampledLFGC:
     def step(self, obs: Observation) -> Plan:
         t0 = time.perf_counter()
         cfg, lib_cfg, road = self.cfg, self.cfg.library, self.road
-        g, w = cfg.geometry, cfg.reward
         obs.check_plausible(cfg, road)
         beliefs = self._update_beliefs(obs)
         m = len(obs.interacting)
-        N, sub = lib_cfg.N, lib_cfg.substeps
 
         # Score on the control-period samples. With the fine safety check the library is
         # built once on the 0.1 s grid and read at the control samples; without it only
         # the chosen plan is resampled finely.
-        fine = None
         if cfg.controller.fine_safety_check:
             fine = build_ego_library(obs.ego, lib_cfg, road, dt=lib_cfg.dt_fine)
-            lib = fine.precompute("heading", "speed").subsample(sub)
+            lib = fine.precompute("heading", "speed").subsample(lib_cfg.substeps)
         else:
-            lib = build_ego_library(obs.ego, lib_cfg, road)
+            fine, lib = None, build_ego_library(obs.ego, lib_cfg, road)
+        sc = self._score(obs, beliefs, lib, fine)
+        fallback = not sc.feasible.any()
+        info = {}
+        if not fallback:
+            cv = int(np.argmax(np.where(sc.feasible, sc.objective, -np.inf)))
+        else:
+            # No library candidate is feasible: if the lane end is what binds (some
+            # candidate cannot stop before it or touches the barrier) and the ego has not
+            # merged, add the emergency-braking candidates; take the best feasible one,
+            # else fall back (docs/design.md) to the safest of both sets, ranked
+            # lexicographically.
+            cands = [sc]
+            if sc.wall_binds() and not _merged(obs.ego, road):
+                em_lib, em_fine, em_cfg = self._emergency_library(obs.ego)
+                cands.append(self._score(obs, beliefs, em_lib, em_fine))
+                cands[1].lib_cfg = em_cfg
+            best = None
+            for j, c in enumerate(cands):
+                if c.feasible.any():  # an emergency stop that meets every constraint
+                    key = (1, 0.0, 0.0, 1, float(np.max(np.where(c.feasible, c.objective,
+                                                                 -np.inf))))
+                    i = int(np.argmax(np.where(c.feasible, c.objective, -np.inf)))
+                else:
+                    keys = c.fallback_keys()
+                    i = int(np.lexsort(keys[::-1])[-1])
+                    key = (0,) + tuple(float(k[i]) for k in keys)
+                if best is None or key > best[0]:
+                    best = (key, j, i)
+            key, j, cv = best
+            if j == 1:
+                info["emergency"] = True
+                info["library_scores"] = sc.diagnostics_arrays()
+                sc = cands[1]
+            # An emergency stop that meets every constraint is a feasible plan of the
+            # extended candidate set, not a fallback.
+            fallback = key[0] == 0
+        lib, fine = sc.lib, sc.fine
+        chosen = int(sc.vi[cv])
+
+        # Role-conditioned one-step predictions of the chosen plan feed the next update.
+        for k, vid in enumerate(obs.interacting_ids):
+            self._pending[vid] = sc.preds[k, :, cv, 1, :]
+        n_prof = lib.n_profiles
+        if fine is None:  # resample only the chosen trajectory (from its own library)
+            fine_one = build_ego_library(obs.ego, sc.lib_cfg or lib_cfg, road,
+                                         dt=lib_cfg.dt_fine, profile=chosen % n_prof)
+            traj = fine_one.take(0, chosen // n_prof)
+            plan_states = fine_one.plan_states()[0, chosen // n_prof]
+        else:
+            traj = fine.take(0, chosen)
+            plan_states = np.stack([traj[name] for name in STATE_FIELDS], axis=-1)
+        names = lateral_plan_names(obs.ego, cfg, road)
+        objective, safety_prob, feasible = sc.diagnostics_arrays()
+        diag = Diagnostics(
+            time=obs.time,
+            chosen=chosen,
+            lateral_plan=names[chosen // n_prof],
+            beliefs={vid: float(beliefs[k, 0]) for k, vid in enumerate(obs.interacting_ids)},
+            objective=objective,
+            safety_probability=safety_prob,
+            feasible=feasible,
+            fallback=fallback,
+            predictions=sc.preds[:, :, cv],
+            compute_time=0.0,
+            n_interacting=m,
+            info=info,
+        )
+        first = np.array([traj["a"][0], traj["delta"][0]])
+        diag.compute_time = time.perf_counter() - t0
+        return Plan(trajectory=traj, plan_states=plan_states, first_control=first,
+                    diagnostics=diag, library=lib)
+
+    def _emergency_library(self, ego):
+        """Emergency-braking candidates: ``ego``'s library with its strongest braking
+        level replaced by ``-ControllerConfig.emergency_decel`` (the defaults: levels
+        -6, 0, +2 m/s^2). Only the profiles that start with the emergency level are
+        valid: profile 0 holds it over the whole horizon -- the emergency stop, with
+        every lateral plan (lane keeping: the stop in the lane); the others brake hard
+        for one or two steps and then keep or regain speed (e.g. to let a car pass and
+        merge behind it). Same layout as the library
+        (lateral slot x profile), so indices and lateral-plan names carry over.
+        Returns ``(control-sample library, fine library or None, its LibraryConfig)``."""
+        lib_cfg = self.cfg.library
+        levels = list(lib_cfg.accel_levels)
+        weakest = int(np.argmin(levels))
+        levels[weakest] = min(levels[weakest], -self.cfg.controller.emergency_decel)
+        em_cfg = replace(lib_cfg, accel_levels=tuple(levels))
+        # Only the profiles that brake hard from now on are new (the others start like
+        # a library profile): those are built, then laid out in the library's slots
+        # (the other slots are invalid copies), which keeps the cost at ~1/3.
+        first = acceleration_profiles(levels, lib_cfg.N, lib_cfg.ego_free_steps)[:, 0]
+        hard = np.flatnonzero(first == levels[weakest])
+        n_prof, n_lat = len(first), lib_cfg.n_lateral_plans
+        pos = np.zeros(n_prof, dtype=np.intp)
+        pos[hard] = np.arange(len(hard))
+        src = (np.arange(n_lat)[:, None] * len(hard) + pos[None, :]).ravel()
+        ok = np.zeros(n_prof, bool)
+        ok[hard] = True
+        fine_cfg = self.cfg.controller.fine_safety_check
+        small = build_ego_library(ego, em_cfg, self.road,
+                                  dt=lib_cfg.dt_fine if fine_cfg else None, profile=hard)
+        small.precompute("heading", "speed")
+        full = EgoLibrary(times=small.times, valid=small.valid[:, src] & np.tile(ok, n_lat),
+                          n_profiles=n_prof, bicycle=small.bicycle,
+                          **{name: getattr(small, name)[:, src] for name in STATE_FIELDS})
+        for name in ("speed", "_course_and_curvature", "steering", "heading"):
+            value = small.__dict__[name]
+            full.__dict__[name] = (tuple(a[:, src] for a in value) if isinstance(value, tuple)
+                                   else value[:, src])
+        if fine_cfg:
+            return full.subsample(lib_cfg.substeps), full, em_cfg
+        return full, None, em_cfg
+
+    def _score(self, obs: Observation, beliefs, lib: EgoLibrary, fine) -> _Scores:
+        """Objective, S_safe parts and feasibility of the valid candidates of ``lib``
+        (control samples) and ``fine`` (the same library on the 0.1 s grid, or None)."""
+        cfg, lib_cfg, road = self.cfg, self.cfg.library, self.road
+        g, w = cfg.geometry, cfg.reward
+        m = len(obs.interacting)
+        N = lib_cfg.N
         valid = lib.valid[0]
         K = valid.shape[0]
         # Work on the valid candidates only (padded slots are copies; after the merge
@@ -386,18 +560,39 @@ class SampledLFGC:
         lam = discount_weights(w, N)
 
         hl, hw = g.c_half
-        on_road = road.box_on_road(ex, ey, epsi, hl, hw)
+        # S_safe's road part on the grid that is checked (the fine grid with the fine
+        # safety check: between two control samples a lane change can swing the c-zone
+        # past the lane end): the c-zone within the road edges and clear of the end
+        # barrier; kinematic feasibility |psi| <= psi_max (no sideways driving at low
+        # speed; the bound includes t = 0, where the plan's heading depends on its first
+        # command through the path curvature); the stop-before-the-end rule.
+        if fine is None:
+            gx, gy, gpsi, gv = ex, ey, epsi, ev
+        else:
+            fx, fy = fine.x[0, rows, 1:], fine.y[0, rows, 1:]
+            fpsi, fv = fine.heading[0, rows, 1:], fine.speed[0, rows, 1:]
+            gx, gy, gpsi, gv = fx, fy, fpsi, fv
+        edges, end_hit = road.box_road_status(gx, gy, gpsi, hl, hw)
+        # r2 at the control samples (every sub-th fine sample).
+        on_road = edges & ~end_hit
+        if fine is not None:
+            sub = lib_cfg.substeps
+            on_road = on_road[:, sub - 1::sub]
         own = own_step_reward(ex, ey, ev, epsi, cfg, road, w.ego_desired_speed, on_road=on_road)
         objective = max(m, 1) * (own @ lam)
-        # S_safe's road part, plus kinematic feasibility (no sideways driving at low speed).
-        # The heading bound includes t = 0: the plan's initial heading depends on its first
-        # command through the path curvature.
-        road_safe = on_road.all(axis=1) & (
-            np.abs(lib.heading[0, rows]) <= lib_cfg.psi_max).all(axis=1)
+        heading_ok = (np.abs(lib.heading[0, rows]) <= lib_cfg.psi_max).all(axis=1)
         if fine is not None:
-            fx, fy = fine.x[0, rows, 1:], fine.y[0, rows, 1:]
-            fpsi = fine.heading[0, rows, 1:]
-            road_safe &= (np.abs(fpsi) <= lib_cfg.psi_max).all(axis=1)
+            heading_ok &= (np.abs(fpsi) <= lib_cfg.psi_max).all(axis=1)
+        edges_ok = edges.all(axis=1) & heading_ok
+        barrier_clear = ~end_hit.any(axis=1)
+        if cfg.controller.stop_before_end:
+            body = (0.0, 0.0) if cfg.controller.lane_end_commit == "centre" else g.footprint_half
+            overshoot = road.stop_overshoot(gx, gy, gpsi, gv, cfg.controller.emergency_decel,
+                                            body, g.c_half,
+                                            margin=cfg.controller.stop_margin).max(axis=1)
+        else:
+            overshoot = np.zeros(len(edges_ok))
+        road_safe = edges_ok & barrier_clear & (overshoot <= 0.0)
 
         ego_ctrl = lib.plan_states()[0, rows]  # (Kv, N+1, 8)
         preds = self.predict_interacting(ego_ctrl, obs.interacting)  # (m, 2, Kv, N+1, 2)
@@ -414,47 +609,11 @@ class SampledLFGC:
         objective -= env_pen
 
         eps = cfg.controller.epsilon
-        feasible_v = road_safe & env_safe & (safety_prob >= m - eps - 1e-12)
-        fallback = not feasible_v.any()
-        if fallback:
-            # Collision risk first (w_collision > w_offroad): stopping at the lane end beats
-            # merging into an occupied slot; then staying on the road; then the objective.
-            order = np.lexsort((objective, road_safe & env_safe, pair_safe * env_safe))
-            cv = int(order[-1])
-        else:
-            cv = int(np.argmax(np.where(feasible_v, objective, -np.inf)))
-        chosen = int(vi[cv])
-
-        # Role-conditioned one-step predictions of the chosen plan feed the next update.
-        for k, vid in enumerate(obs.interacting_ids):
-            self._pending[vid] = preds[k, :, cv, 1, :]
-        n_prof = lib.n_profiles
-        if fine is None:  # resample only the chosen trajectory
-            fine_one = build_ego_library(obs.ego, lib_cfg, road, dt=lib_cfg.dt_fine,
-                                         profile=chosen % n_prof)
-            traj = fine_one.take(0, chosen // n_prof)
-            plan_states = fine_one.plan_states()[0, chosen // n_prof]
-        else:
-            traj = fine.take(0, chosen)
-            plan_states = np.stack([traj[name] for name in STATE_FIELDS], axis=-1)
-        names = lateral_plan_names(obs.ego, cfg, road)
-        diag = Diagnostics(
-            time=obs.time,
-            chosen=chosen,
-            lateral_plan=names[chosen // n_prof],
-            beliefs={vid: float(beliefs[k, 0]) for k, vid in enumerate(obs.interacting_ids)},
-            objective=_scatter(vi, objective, K, -np.inf),
-            safety_probability=_scatter(vi, safety_prob, K, 0.0),
-            feasible=_scatter(vi, feasible_v, K, False),
-            fallback=fallback,
-            predictions=preds[:, :, cv],
-            compute_time=0.0,
-            n_interacting=m,
-        )
-        first = np.array([traj["a"][0], traj["delta"][0]])
-        diag.compute_time = time.perf_counter() - t0
-        return Plan(trajectory=traj, plan_states=plan_states, first_control=first,
-                    diagnostics=diag, library=lib)
+        feasible = road_safe & env_safe & (safety_prob >= m - eps - 1e-12)
+        return _Scores(lib=lib, fine=fine, vi=vi, K=K, objective=objective,
+                       pair_safe=pair_safe, env_safe=env_safe, edges_ok=edges_ok,
+                       barrier_clear=barrier_clear, overshoot=overshoot,
+                       safety_prob=safety_prob, feasible=feasible, preds=preds)
 
     def _interacting_safety(self, obs, beliefs, preds, ex, ey, epsi, fine):
         """Eq. (21)-(23) terms of the interacting vehicles for the candidates ``(Kv, N)``.

@@ -97,14 +97,74 @@ class MergeRoad:
         x > accel_lane_end, y < merge_boundary_y), tested with separating axes.
         Broadcasts over arrays of poses.
         """
+        inside_edges, hits_end = self.box_road_status(x, y, psi, half_length, half_width)
+        return inside_edges & ~hits_end
+
+    def box_road_status(self, x, y, psi, half_length, half_width):
+        """The two parts of :meth:`box_on_road`: ``(inside_edges, hits_lane_end)``.
+
+        ``inside_edges``: every corner within the lateral road edges; ``hits_lane_end``:
+        the box touches the closed part of the acceleration lane past its end (x >
+        accel_lane_end, y < merge_boundary_y). The controller treats the latter as an
+        obstacle -- the end barrier -- like a vehicle, not as a mere road departure.
+        """
         x, y, psi = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (x, y, psi)))
-        c, s = np.cos(psi), np.sin(psi)
-        # Extents of the box along the world axes.
-        ex = half_length * np.abs(c) + half_width * np.abs(s)
-        ey = half_length * np.abs(s) + half_width * np.abs(c)
-        inside_edges = (y - ey >= self.y_min - 1e-9) & (y + ey <= self.y_max + 1e-9)
-        return inside_edges & ~self._touches_closed_quadrant(x, y, c, s, ex, ey,
-                                                             half_length, half_width)
+        # Bounds of the world-axis extents without trigonometry (|sin psi| <= |psi|,
+        # |cos psi| <= 1): ex <= hl + hw |psi|, ey <= hl |psi| + hw. Only the poses whose
+        # bounds reach a lateral edge, or the closed part of the acceleration lane,
+        # need the exact test (exact; it keeps the 0.1 s grid cheap in the hot path).
+        a = np.abs(psi)
+        ey_ub = half_length * a + half_width
+        inside_edges = np.ones(x.shape, bool)
+        hits_end = np.zeros(x.shape, bool)
+        near_edge = (y - ey_ub < self.y_min) | (y + ey_ub > self.y_max)
+        if near_edge.any():
+            xe, ye, pe = x[near_edge], y[near_edge], psi[near_edge]
+            c, s = np.abs(np.cos(pe)), np.abs(np.sin(pe))
+            ey = half_length * s + half_width * c
+            inside_edges[near_edge] = (ye - ey >= self.y_min - 1e-9) & (ye + ey <= self.y_max
+                                                                          + 1e-9)
+        near_end = ((x + half_length + half_width * a > self.accel_lane_end)
+                    & (y - ey_ub < self.merge_boundary_y))
+        if near_end.any():
+            xe, ye, pe = x[near_end], y[near_end], psi[near_end]
+            c, s = np.cos(pe), np.sin(pe)
+            ex = half_length * np.abs(c) + half_width * np.abs(s)
+            ey = half_length * np.abs(s) + half_width * np.abs(c)
+            hits_end[near_end] = self._touches_closed_quadrant(xe, ye, c, s, ex, ey,
+                                                               half_length, half_width)
+        return inside_edges, hits_end
+
+    def stop_overshoot(self, x, y, psi, v, decel: float, body_half, front_half,
+                       margin: float = 0.0):
+        """How far [m] past the end of the acceleration lane the ego would come to rest
+        from each pose if it braked now at ``decel`` [m/s^2] (> 0) along its path; 0 where
+        it stops before the end, and 0 for poses whose ``body_half`` box (the footprint)
+        no longer reaches into the acceleration lane (merged, or far enough across the
+        marking). The resting point is the front of the ``front_half`` box (the c-zone):
+        x + its world x extent + v^2 / (2 decel); the speed v >= vx makes it conservative.
+        Broadcasts over arrays of poses. ``margin`` [m]: the resting point must be that
+        far before the end (the overshoot is measured from ``accel_lane_end - margin``).
+
+        The lane end is a wall: a pose with a positive overshoot has no way left to stop
+        in the lane, so a plan through it depends on merging in time.
+        """
+        x, y, psi, v = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (x, y, psi, v)))
+        # Only poses whose resting point may reach the end (front extent <= hl + hw |psi|)
+        # and that may be in the lane need the exact test.
+        out = np.zeros(x.shape)
+        end = self.accel_lane_end - margin
+        a = np.abs(psi)
+        rest_ub = x + front_half[0] + front_half[1] * a + v * v / (2.0 * decel)
+        cand = (rest_ub > end) & (
+            y - (body_half[0] * a + body_half[1]) < self.merge_boundary_y)
+        if cand.any():
+            xe, ye, pe, ve = x[cand], y[cand], psi[cand], v[cand]
+            c, s = np.abs(np.cos(pe)), np.abs(np.sin(pe))
+            in_lane = ye - (body_half[0] * s + body_half[1] * c) < self.merge_boundary_y
+            rest = xe + front_half[0] * c + front_half[1] * s + ve * ve / (2.0 * decel)
+            out[cand] = np.where(in_lane, np.maximum(rest - end, 0.0), 0.0)
+        return out
 
     def _touches_closed_quadrant(self, x, y, c, s, ex, ey, hl, hw) -> np.ndarray:
         qx, qy = self.accel_lane_end, self.merge_boundary_y
