@@ -237,6 +237,30 @@ class ControllerConfig:
 
 
 @dataclass(frozen=True)
+class PredictionConfig:
+    """Lateral motion of the other vehicles in the controller's predictions.
+
+    The paper's highway vehicles keep their lateral position (eq. 6). A vehicle whose
+    observed lateral velocity |v sin(psi)| exceeds ``lateral_speed_threshold`` is
+    predicted to be changing lanes: it keeps that lateral velocity until it reaches the
+    centre of the next lane in its direction of motion and is held there
+    (:func:`lfgc_opt.controller.predict_lateral`); below the threshold its lateral
+    position is held as in the paper.
+
+    *choose*: 0.5 m/s. On the 12 shared US-101 merges, samples with a measured lateral
+    speed (finite difference of y) below 0.1 m/s have |v sin(psi)| below 0.31 m/s in 99 %
+    and below 0.50 m/s in 99.9 % of the samples (recorded heading noise of +-0.02 rad at
+    11-25 m/s); a lane change moves at ~1 m/s (3.7 m in 3-4 s).
+    """
+
+    lateral_speed_threshold: float = 0.5
+
+    def __post_init__(self):
+        require_nonnegative("PredictionConfig.lateral_speed_threshold",
+                            self.lateral_speed_threshold)
+
+
+@dataclass(frozen=True)
 class LFGCConfig:
     """Everything the controller and the game need, composed from the parts above."""
 
@@ -245,3 +269,4 @@ class LFGCConfig:
     geometry: VehicleGeometry = field(default_factory=VehicleGeometry)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
+    prediction: PredictionConfig = field(default_factory=PredictionConfig)

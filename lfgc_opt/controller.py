@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .config import LFGCConfig
+from .config import LFGCConfig, PredictionConfig
 from .dynamics import longitudinal_step
 from .estimator import RoleEstimator
 from .game import EGO_DIM, PAIR_DIM
@@ -201,11 +201,15 @@ class SampledLFGC:
         return beliefs
 
     # -------------------------------------------------------------- predictions
-    def predict_interacting(self, ego_states: np.ndarray, others: np.ndarray) -> np.ndarray:
+    def predict_interacting(self, ego_states: np.ndarray, others: np.ndarray,
+                            y_pred: np.ndarray | None = None) -> np.ndarray:
         """Closed-loop predictions under each role.
 
         ``ego_states``: ``(K, N+1, 8)`` candidate plans at the control samples;
-        ``others``: ``(m, 3)``. Returns ``(m, 2, K, N+1, 2)`` predicted [x, v].
+        ``others``: ``(m, 3)``; ``y_pred``: ``(m, N+1)`` predicted lateral positions at the
+        control samples (:meth:`interacting_lateral`; default: held at the observed y, the
+        paper's eq. 6). The policy sees the predicted y of step tau in the pair state of
+        step tau. Returns ``(m, 2, K, N+1, 2)`` predicted [x, v].
 
         Vehicle k's predicted state at step tau depends on the ego plan only through its
         history up to tau - 1, and the candidates share histories (all start at the
@@ -222,7 +226,8 @@ class SampledLFGC:
         # Per role and vehicle, the state of each history class at the current tau.
         x = np.broadcast_to(others[None, :, None, 0], (2, m, 1)).copy()
         v = np.broadcast_to(others[None, :, None, 2], (2, m, 1)).copy()
-        y = others[:, 1]
+        y = (np.broadcast_to(others[:, 1:2], (m, N + 1)) if y_pred is None
+             else np.asarray(y_pred, dtype=float))
         inv_prev = np.zeros(K, dtype=np.intp)  # the single "empty history" class
         out[:, :, :, 0, 0] = others[:, None, None, 0]
         out[:, :, :, 0, 1] = others[:, None, None, 2]
@@ -234,7 +239,7 @@ class SampledLFGC:
             pair = np.empty((2, m, C, PAIR_DIM))
             pair[..., :EGO_DIM] = ego_states[first, tau]
             pair[..., EGO_DIM] = x
-            pair[..., EGO_DIM + 1] = y[None, :, None]
+            pair[..., EGO_DIM + 1] = y[None, :, tau, None]
             pair[..., EGO_DIM + 2] = v
             acc_l, acc_f = self.policy.first_controls(pair[0].reshape(-1, PAIR_DIM),
                                                       pair[1].reshape(-1, PAIR_DIM))
@@ -245,6 +250,19 @@ class SampledLFGC:
             out[:, :, :, tau + 1, 1] = v[:, :, inv].transpose(1, 0, 2)
             inv_prev = inv
         return out
+
+    def interacting_lateral(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
+        """Predicted lateral position and heading ``(m, N*sub+1)`` of each interacting
+        vehicle on the fine grid t = 0, dt_fine, ..., N dT (:func:`predict_lateral` with
+        the lateral velocity v sin(psi) of ``Observation.interacting_heading``): held in
+        its lane unless it is observed changing lanes. The heading is the observed one
+        while it moves sideways, 0 once held."""
+        lib = self.cfg.library
+        t = np.arange(lib.N * lib.substeps + 1) * lib.dt_fine
+        inter, psi = obs.interacting, obs.interacting_heading
+        y, moving = predict_lateral(inter[:, 1], inter[:, 2] * np.sin(psi), t, self.road,
+                                    self.cfg.prediction.lateral_speed_threshold)
+        return y, np.where(moving, psi[:, None], 0.0)
 
     # --------------------------------------------------------------------- step
     def step(self, obs: Observation) -> Plan:
@@ -290,12 +308,14 @@ class SampledLFGC:
             road_safe &= (np.abs(fpsi) <= lib_cfg.psi_max).all(axis=1)
 
         ego_ctrl = lib.plan_states()[0, rows]  # (Kv, N+1, 8)
-        preds = self.predict_interacting(ego_ctrl, obs.interacting)  # (m, 2, Kv, N+1, 2)
+        lat = self.interacting_lateral(obs)  # (m, N*sub+1) y and heading
+        preds = self.predict_interacting(ego_ctrl, obs.interacting,
+                                         lat[0][:, ::sub])  # (m, 2, Kv, N+1, 2)
         fine_poses = None if fine is None else (fx, fy, fpsi)
         # pair_safe = sum_k sum_l P_k(l) 1[no collision]; the chance constraint's sum also
         # needs the road part of S_safe, which does not depend on k or l.
         pair_safe, pen = self._interacting_safety(obs, beliefs, preds, ex, ey, epsi,
-                                                  fine_poses)
+                                                  fine_poses, lat)
         safety_prob = pair_safe * road_safe
         objective -= pen
         env_safe, env_pen = self._environment_safety(
@@ -346,13 +366,16 @@ class SampledLFGC:
         return Plan(trajectory=traj, plan_states=plan_states, first_control=first,
                     diagnostics=diag, library=lib)
 
-    def _interacting_safety(self, obs, beliefs, preds, ex, ey, epsi, fine):
+    def _interacting_safety(self, obs, beliefs, preds, ex, ey, epsi, fine, lat=None):
         """Eq. (21)-(23) terms of the interacting vehicles for the candidates ``(Kv, N)``.
 
         Returns ``pair_safe`` = sum_k sum_l P_k(l) 1[the c-zones never overlap] and the
         expected discounted penalty sum_k sum_l P_k(l) sum_tau lambda^tau (w1 r1 + w5 r5).
         ``fine``: ``(fx, fy, fpsi)`` on the 0.1 s grid (collisions also tested there) or
-        None.
+        None. ``lat``: the vehicles' predicted lateral position and heading on the fine
+        grid (:meth:`interacting_lateral`; default: computed from ``obs``). A vehicle
+        predicted in a lane change is tested at its predicted y of every sample, with the
+        axis-aligned box around its rotated box (:func:`_aabb`).
         """
         cfg = self.cfg
         g, w, lib_cfg = cfg.geometry, cfg.reward, cfg.library
@@ -373,16 +396,23 @@ class SampledLFGC:
         psis = np.concatenate([epsi if fine is None else fine[2], epsi], axis=1)
         is_c = np.arange(nc + N) < nc
         half_self = tuple(np.where(is_c, hc, hs) for hc, hs in zip(g.c_half, g.s_half))
-        # The intervals depend on vehicle k only through its lateral position and boxes:
+        # Each vehicle's lateral position and heading at the same columns.
+        yk, pk = self.interacting_lateral(obs) if lat is None else lat
+        first_cols = slice(sub, None, sub) if fine is None else slice(1, None)
+        yk = np.concatenate([yk[:, first_cols], yk[:, sub::sub]], axis=1)  # (m, nc + N)
+        pk = np.concatenate([pk[:, first_cols], pk[:, sub::sub]], axis=1)
+        # The intervals depend on vehicle k only through its lateral path and boxes:
         # computed once per distinct key (the target-lane vehicles usually share one).
-        keys = [tuple(row) for row in np.column_stack([obs.interacting[:, 1], c_oth, s_oth])]
+        keys = [np.concatenate([yk[k], pk[k], c_oth[k], s_oth[k]]).tobytes()
+                for k in range(m)]
         index = {key: i for i, key in enumerate(dict.fromkeys(keys))}
         which = np.array([index[key] for key in keys])
         lo, hi = (np.empty((len(index), Kv, nc + N)) for _ in range(2))
-        for key, u in index.items():
-            yk, c_box, s_box = key[0], key[1:3], key[3:5]
-            half_other = tuple(np.where(is_c, hc, hs) for hc, hs in zip(c_box, s_box))
-            lo[u], hi[u] = overlap_interval(yk - ys, psis, half_self, half_other)
+        for k in {u: k for k, u in enumerate(which)}.values():  # one vehicle per key
+            boxes = [_aabb(*box, pk[k]) for box in (c_oth[k], s_oth[k])]
+            half_other = tuple(np.where(is_c, hc, hs) for hc, hs in zip(*boxes))
+            lo[which[k]], hi[which[k]] = overlap_interval(yk[k] - ys, psis, half_self,
+                                                          half_other)
         ctrl = slice(nc - N, nc) if fine is None else slice(sub - 1, nc, sub)
         lo_c, hi_c = lo[:, :, ctrl], hi[:, :, ctrl]
         lo_s, hi_s = lo[:, :, nc:], hi[:, :, nc:]
@@ -403,67 +433,121 @@ class SampledLFGC:
 
     def _environment_safety(self, obs, ex, ey, epsi, times, fine):
         """Environment vehicles (:func:`predict_environment`): (clear of every one on the
-        control samples and, with ``fine``, on the 0.1 s grid; discounted penalty)."""
+        control samples and, with ``fine``, on the 0.1 s grid; discounted penalty).
+        A vehicle predicted in a lane change is tested at its predicted y of every
+        sample with the axis-aligned box around its rotated box (:func:`_aabb`); its
+        comfort (s-zone) term counts at the samples where it is predicted in the ego's
+        lane, e.g. once it has entered the acceleration lane behind the ego."""
         g, w = self.cfg.geometry, self.cfg.reward
         Kv = ex.shape[0]
         env = obs.environment
         if len(env) == 0:
             return np.ones(Kv, bool), np.zeros(Kv)
         lam = discount_weights(w, self.cfg.library.N)
+        thr = self.cfg.prediction.lateral_speed_threshold
+        road = self.road
         c_env = _fill(obs.boxes("environment", g.c_margin), g.c_half)
         s_env = _fill(obs.boxes("environment", g.s_margin), g.s_half)
         # Exact culling: a vehicle whose boxes cannot reach any candidate's boxes at any
         # time of the horizon changes nothing (recorded traffic has dozens of them).
         ego_x, ego_y = (ex, ey) if fine is None else fine[:2]
         t_end = (times if fine is None else fine[3])[-1]
-        x_env = predict_environment(env, [0.0, t_end])[0]  # (e, 2), monotone in time
+        x_env, y_env, psi_env = predict_environment(env, [0.0, t_end], road, thr)
+        # x and y are monotone in time; a box rotated by at most |psi| fits in
+        # (hx + hy |sin psi|, hy + hx |sin psi|).
         r_ego = np.hypot(*np.maximum(g.c_half, g.s_half))  # any heading
         hx, hy = np.maximum(c_env, s_env).T
+        sin = np.abs(np.sin(psi_env[:, 0]))
+        hx, hy = hx + hy * sin, hy + hx * sin
         near = ((x_env.max(axis=1) + hx + r_ego > ego_x.min())
                 & (x_env.min(axis=1) - hx - r_ego < ego_x.max())
-                & (env[:, 1] + hy + r_ego > ego_y.min())
-                & (env[:, 1] - hy - r_ego < ego_y.max()))
+                & (y_env.max(axis=1) + hy + r_ego > ego_y.min())
+                & (y_env.min(axis=1) - hy - r_ego < ego_y.max()))
         if not near.any():
             return np.ones(Kv, bool), np.zeros(Kv)
         env, c_env, s_env = env[near], c_env[near], s_env[near]
-        y_env = env[:, 1, None, None]  # (e, 1, 1): held (eq. 6)
 
         def overlaps(x, y, psi, t, half_self, half_env):
-            px = predict_environment(env, t)[0][:, None, :]  # (e, 1, T)
-            lo, hi = overlap_interval(y_env - y, psi, half_self,
-                                      (half_env[:, 0, None, None], half_env[:, 1, None, None]))
+            px, py, ppsi = (a[:, None, :] for a in predict_environment(env, t, road, thr))
+            half = _aabb(half_env[:, 0, None, None], half_env[:, 1, None, None], ppsi)
+            lo, hi = overlap_interval(py - y, psi, half_self, half)  # (e, Kv, T)
             dx = px - x
-            return (dx > lo) & (dx < hi)
+            return (dx > lo) & (dx < hi), py
 
-        c = overlaps(ex, ey, epsi, times, g.c_half, c_env)  # (e, Kv, N)
-        s = overlaps(ex, ey, epsi, times, g.s_half, s_env)
+        c, _ = overlaps(ex, ey, epsi, times, g.c_half, c_env)  # (e, Kv, N)
+        s, py = overlaps(ex, ey, epsi, times, g.s_half, s_env)
         # The comfort (s-zone) term counts against vehicles in the lane the ego is in at
         # that sample; vehicles in other lanes constrain only through the hard collision
         # test (a wide truck one lane over must not forbid the target lane).
-        lane = self.road.lane_of
-        s &= lane(ey)[None] == lane(env[:, 1])[:, None, None]
+        s &= road.lane_of(ey)[None] == road.lane_of(py)
         pen = ((w.w_collision * c + w.w_szone * s) @ lam).sum(axis=0)
         clear = ~c.any(axis=(0, 2))
         if fine is not None:
             fx, fy, fpsi, ft = fine
-            clear &= ~overlaps(fx, fy, fpsi, ft, g.c_half, c_env).any(axis=(0, 2))
+            clear &= ~overlaps(fx, fy, fpsi, ft, g.c_half, c_env)[0].any(axis=(0, 2))
         return clear, pen
 
 
-def predict_environment(env: np.ndarray, times) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Environment vehicles ``(e, 4)`` rows [x, y, v, psi] predicted at ``times`` ``(T,)``:
-    constant speed along their lane -- eq. (6) with zero acceleration, the highway
-    vehicles' model (psi = 0, lateral position held), moving at the observed
-    longitudinal velocity v cos(psi). Returns x, y, psi, each ``(e, T)``.
+def predict_lateral(y, vy, times, road: MergeRoad,
+                    threshold: float = PredictionConfig().lateral_speed_threshold):
+    """Lateral positions ``(n, T)`` at ``times`` ``(T,)`` of vehicles at ``y`` ``(n,)``
+    moving sideways at ``vy`` ``(n,)`` [m/s], and a mask ``(n, T)`` of the samples at which
+    each is still moving sideways.
 
-    Extrapolating the observed heading instead turns heading noise in recorded traffic
-    (+-0.02 rad) into lateral drifts of ~0.3 m over a 4 s horizon (docs/us101.md).
+    A vehicle with |vy| <= ``threshold`` keeps its lateral position (eq. 6, the paper's
+    highway vehicles). Above it the vehicle is changing lanes: it moves at the observed
+    lateral velocity until it reaches the centre of the next lane in its direction of
+    motion (from y = 1.0 m moving left: lane 1, from exactly a lane centre: the lane
+    beside it), then it is held there. Target lanes are clipped to the road's lanes
+    (acceleration lane 0 .. main lane n); a vehicle already beyond the outermost centre in
+    its direction of motion is held. The model is deliberately simple: constant lateral
+    velocity is what the observation supports (no lateral acceleration is observed), and
+    the hold at the lane centre keeps it from drifting off the road over the horizon.
+    """
+    y = np.asarray(y, dtype=float).reshape(-1, 1)
+    vy = np.asarray(vy, dtype=float).reshape(-1, 1)
+    t = np.asarray(times, dtype=float).reshape(1, -1)
+    f = y / road.lane_width
+    lane = np.where(vy > 0, np.floor(f) + 1.0, np.ceil(f) - 1.0)
+    target = road.lane_center(np.clip(lane, 0, road.n_main_lanes))
+    dist = target - y
+    moving = (np.abs(vy) > threshold) & (dist * vy > 0)
+    speed = np.where(moving, np.abs(vy), 0.0)
+    travel = np.minimum(speed * t, np.abs(dist))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        arrival = np.where(moving, np.abs(dist) / np.where(moving, speed, 1.0), 0.0)
+    return y + np.sign(dist) * travel, moving & (t < arrival)
+
+
+def predict_environment(env: np.ndarray, times, road: MergeRoad | None = None,
+                        threshold: float = PredictionConfig().lateral_speed_threshold,
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Environment vehicles ``(e, 4)`` rows [x, y, v, psi] predicted at ``times`` ``(T,)``:
+    constant speed -- eq. (6) with zero acceleration -- at the observed longitudinal
+    velocity v cos(psi); laterally :func:`predict_lateral` with the lateral velocity
+    v sin(psi): held in the lane (psi = 0, the highway vehicles' model) unless it exceeds
+    ``threshold``, then a lane change to the next lane centre at the observed heading,
+    held there. Returns x, y, psi, each ``(e, T)``. ``road``: the lane geometry (default
+    :class:`~lfgc_opt.road.MergeRoad`).
+
+    Extrapolating every observed heading instead turns heading noise in recorded traffic
+    (+-0.02 rad) into lateral drifts of ~0.3 m over a 4 s horizon (docs/us101.md); the
+    threshold keeps that noise out (:class:`~lfgc_opt.config.PredictionConfig`).
     """
     env = np.reshape(env, (-1, 4))
     t = np.asarray(times, dtype=float)
     x = env[:, :1] + (env[:, 2] * np.cos(env[:, 3]))[:, None] * t
-    y = np.broadcast_to(env[:, 1:2], x.shape)
-    return x, y, np.zeros_like(x)
+    y, moving = predict_lateral(env[:, 1], env[:, 2] * np.sin(env[:, 3]), t,
+                                road or MergeRoad(), threshold)
+    return x, y, np.where(moving, env[:, 3:4], 0.0)
+
+
+def _aabb(half_long, half_lat, psi):
+    """Half sizes of the axis-aligned box that contains a box rotated by ``psi``: the
+    lane-changing vehicles' boxes in the axis-aligned interval test (conservative by
+    at most half_long |sin psi| laterally, ~0.2 m for an 8 m box at 0.05 rad)."""
+    c, s = np.abs(np.cos(psi)), np.abs(np.sin(psi))
+    return half_long * c + half_lat * s, half_long * s + half_lat * c
 
 
 def _fine_positions(x, v, dT: float, sub: int) -> np.ndarray:

@@ -71,7 +71,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .config import LFGCConfig
-from .controller import Diagnostics, Observation, Plan, predict_environment
+from .controller import Diagnostics, Observation, Plan, predict_environment, predict_lateral
 from .dynamics import euler_step, longitudinal_step, slip_angle
 from .reward import boxes_overlap
 from .road import MergeRoad
@@ -683,9 +683,17 @@ class TrajectoryRefiner:
         if m:
             fp = fine_predictions(d.predictions, cfg, T)
             ox[:2 * m] = fp[..., 0].reshape(2 * m, T)
-            oy[:2 * m] = np.repeat(obs.interacting[:, 1], 2)[:, None]
+            # Lateral motion as the sampled controller predicts it (held unless observed
+            # changing lanes, controller.predict_lateral).
+            inter = obs.interacting
+            yk, moving = predict_lateral(inter[:, 1], inter[:, 2] * np.sin(
+                obs.interacting_heading), t, road, cfg.prediction.lateral_speed_threshold)
+            oy[:2 * m] = np.repeat(yk, 2, axis=0)
+            opsi[:2 * m] = np.repeat(np.where(moving, obs.interacting_heading[:, None], 0.0),
+                                     2, axis=0)
         if len(env):
-            ox[2 * m:], oy[2 * m:], opsi[2 * m:] = predict_environment(env, t)
+            ox[2 * m:], oy[2 * m:], opsi[2 * m:] = predict_environment(
+                env, t, road, cfg.prediction.lateral_speed_threshold)
         use = np.concatenate([included.ravel(), np.ones(len(env), bool)])
 
         # Path-row bounds from the reference.

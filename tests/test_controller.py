@@ -431,14 +431,53 @@ def test_history_classes_group_exactly_the_equal_histories():
 
 # ------------------------------------------------------------ environment vehicles
 def test_predict_environment_constant_speed_along_the_lane():
+    """Heading noise (recorded: +-0.02 rad; here 20 sin(0.024) = 0.48 m/s, below the
+    0.5 m/s threshold) does not drift the vehicle; x moves at v cos(psi)."""
     from lfgc_opt.controller import predict_environment
 
-    env = np.array([[10.0, 7.0, 20.0, 0.1], [0.0, 3.7, 30.0, 0.0]])
+    env = np.array([[10.0, 7.0, 20.0, 0.024], [0.0, 3.7, 30.0, 0.0]])
     x, y, psi = predict_environment(env, [0.0, 1.0, 2.5])
-    np.testing.assert_allclose(x[0], 10.0 + 20.0 * np.cos(0.1) * np.array([0.0, 1.0, 2.5]))
+    np.testing.assert_allclose(x[0], 10.0 + 20.0 * np.cos(0.024) * np.array([0.0, 1.0, 2.5]))
     np.testing.assert_allclose(x[1], [0.0, 30.0, 75.0])
     np.testing.assert_array_equal(y, [[7.0] * 3, [3.7] * 3])  # heading noise does not drift
     np.testing.assert_array_equal(psi, 0.0)
+
+
+def test_predict_environment_follows_an_observed_lane_change():
+    """A lane-changing vehicle moves at its observed lateral velocity to the next lane
+    centre in its direction of motion and is held there (hand-computed):
+
+    - straddling at y = 1.7 m, v = 20 m/s, psi = -0.1: vy = -1.9967 m/s towards the
+      acceleration lane (centre 0), reached at t = 1.7 / 1.9967 = 0.851 s;
+    - at the target-lane centre y = 3.7, psi = +0.05 at 20 m/s: vy = 0.99958 m/s towards
+      lane 2 (y = 7.4), 3.7 m in 3.702 s;
+    - in the top lane (y = 7.4) moving further left: no lane there, held."""
+    from lfgc_opt.controller import predict_environment
+
+    env = np.array([[0.0, 1.7, 20.0, -0.1], [0.0, 3.7, 20.0, 0.05], [0.0, 7.4, 20.0, 0.1]])
+    t = np.array([0.0, 0.5, 1.0, 3.0, 4.0])
+    x, y, psi = predict_environment(env, t, ROAD)
+    vy0, vy1 = 20.0 * np.sin(-0.1), 20.0 * np.sin(0.05)
+    np.testing.assert_allclose(y[0], [1.7, 1.7 + 0.5 * vy0, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(psi[0], [-0.1, -0.1, 0.0, 0.0, 0.0])  # held once arrived
+    np.testing.assert_allclose(y[1], [3.7, 3.7 + 0.5 * vy1, 3.7 + vy1, 3.7 + 3 * vy1, 7.4])
+    np.testing.assert_allclose(psi[1], [0.05, 0.05, 0.05, 0.05, 0.0])
+    np.testing.assert_array_equal(y[2], 7.4)
+    np.testing.assert_allclose(x[0], 20.0 * np.cos(-0.1) * t)
+
+
+def test_predict_lateral_targets_the_next_lane_centre():
+    from lfgc_opt.controller import predict_lateral
+
+    # y, vy -> lane centre reached after |dy| / |vy| (W = 3.7): from just above a centre
+    # moving up: the next lane; from just below: that centre; down from 0.2: lane 0.
+    y0 = np.array([3.75, 3.65, 0.2, 2.0, 5.0])
+    vy = np.array([1.0, 1.0, -1.0, 0.4, -2.0])  # the 4th below the 0.5 m/s threshold
+    y, moving = predict_lateral(y0, vy, [0.0, 0.04, 10.0], ROAD, 0.5)
+    np.testing.assert_allclose(y[:, -1], [7.4, 3.7, 0.0, 2.0, 3.7])
+    np.testing.assert_allclose(y[:, 1], [3.79, 3.69, 0.16, 2.0, 4.92])
+    np.testing.assert_array_equal(moving[:, -1], False)
+    np.testing.assert_array_equal(moving[:, 0], [True, True, True, False, True])
 
 
 def test_wide_truck_one_lane_over_does_not_penalise_the_target_lane():
@@ -507,3 +546,87 @@ def test_environment_check_matches_a_box_by_box_reference():
     np.testing.assert_array_equal(clear, ref_clear)
     np.testing.assert_allclose(pen, ref_pen, atol=1e-9)
     assert (~clear).any() and clear.any() and (pen > 0).any()  # the case is not trivial
+
+
+# ------------------------------------------------------- laterally moving vehicles
+class RecordingPolicy(FixedPolicy):
+    """FixedPolicy that records the other vehicle's y in every pair state it sees."""
+
+    def __init__(self, cfg, road):
+        super().__init__(cfg, road)
+        self.seen_y = []
+
+    def choose(self, pair_states, role):
+        self.seen_y.append(np.unique(np.asarray(pair_states)[:, 9]))
+        return super().choose(pair_states, role)
+
+
+def test_interacting_vehicle_changing_lanes_is_predicted_into_its_new_lane():
+    """A target-lane vehicle straddling the marking at y = 2.5 m, 20 m/s, heading -0.1 rad
+    (vy = 20 sin(-0.1) = -1.9967 m/s): at the control samples t = 0, 1, 2, 3 s the policy
+    sees it at y = 2.5, 0.5033, 0, 0 (the acceleration-lane centre, reached at 1.252 s),
+    and the collision test uses that y: 40 m ahead of the ego in the acceleration lane at
+    the same speed, nothing else around, a lane-keeping ego would stay clear with the
+    vehicle held at y = 2.5 m (c-zones 2.5 m wide: 2.5 >= 1.25 + 1.25) but now shares the
+    lane with it, and a candidate that speeds up into it is unsafe."""
+    pol = RecordingPolicy(CFG, ROAD)
+    ctrl = SampledLFGC(CFG, ROAD, policy=pol)
+    ego = initial_ego_state(100.0, 0.0, 20.0)
+    veh = np.array([[109.0, 2.5, 20.0]])
+    obs = Observation(0.0, ego, interacting=veh, interacting_ids=(7,),
+                      interacting_heading=np.array([-0.1]))
+    y, psi = ctrl.interacting_lateral(obs)
+    vy = 20.0 * np.sin(-0.1)
+    np.testing.assert_allclose(y[0, ::10], [2.5, 2.5 + vy, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(psi[0, :13], -0.1)  # moving until t = 1.252 s
+    np.testing.assert_array_equal(psi[0, 13:], 0.0)
+    d = ctrl.step(obs).diagnostics
+    # one call per role and control step
+    np.testing.assert_allclose(np.concatenate(pol.seen_y),
+                               np.repeat([2.5, 2.5 + vy, 0.0, 0.0], 2))
+    # Held at 2.5 m the same vehicle 9 m ahead is no risk to any lane-keeping candidate;
+    # predicted into the lane, it is (the fixed policy's follower brakes at -4 m/s^2).
+    held = SampledLFGC(CFG, ROAD, policy=FixedPolicy(CFG, ROAD)).step(
+        Observation(0.0, ego, interacting=veh, interacting_ids=(7,))).diagnostics
+    lk = np.arange(27)  # lane keeping, all 27 profiles
+    assert np.all(held.safety_probability[lk] == 1.0)
+    assert np.any(d.safety_probability[lk] < 1.0)
+    assert d.safety_probability[d.chosen] >= 1 - CFG.controller.epsilon
+    assert not d.fallback
+
+
+def _chosen_plan_hits(plan, env):
+    """Whether the plan's c-zone overlaps any environment vehicle's predicted c-zone on the
+    0.1 s grid (oriented boxes, the lateral motion as predicted)."""
+    from lfgc_opt.controller import predict_environment
+
+    tr = plan.trajectory
+    px, py, ppsi = predict_environment(env, tr["t"], ROAD)
+    c = CFG.geometry.c_half
+    return bool(boxes_overlap(tr["x"], tr["y"], tr["psi"], c, px, py, ppsi, c).any())
+
+
+@pytest.mark.parametrize("alongside", [False, True])
+def test_car_changing_into_the_acceleration_lane_behind_a_slow_ego(alongside):
+    """Issue 10's weave: a target-lane car 30 m behind a slow ego (12 m/s, desired speed
+    12 m/s as in a slow stream) changes into the acceleration lane (y = 2.8 m,
+    vy = 20 sin(-0.1) = -2.0 m/s: in the lane after 1.4 s) at 20 m/s. With its lateral
+    motion predicted the chosen plan keeps the predicted boxes apart (speeding up, or
+    merging into the lane it leaves); with the vehicle held at y = 2.8 m (the paper's
+    model, psi = 0) the ego keeps its speed or brakes and the boxes overlap. ``alongside``:
+    a target-lane car at the ego's side (12 m/s) blocks an immediate merge."""
+    cfg = replace(CFG, reward=replace(CFG.reward, ego_desired_speed=12.0))
+    ego = initial_ego_state(100.0, 0.0, 12.0)
+    weaver = [70.0, 2.8, 20.0, -0.1]
+    env = np.array([weaver] + ([[100.0, W, 12.0, 0.0]] if alongside else []))
+
+    def plan_for(e):
+        return SampledLFGC(cfg, ROAD, policy=FixedPolicy(cfg, ROAD)).step(
+            Observation(0.0, ego, environment=e))
+
+    plan = plan_for(env)
+    assert not plan.diagnostics.fallback
+    assert not _chosen_plan_hits(plan, env)
+    held = env.copy()
+    held[0, 3] = 0.0
+    assert _chosen_plan_hits(plan_for(held), env)  # the old prediction would be hit
