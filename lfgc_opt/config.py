@@ -260,6 +260,44 @@ class PredictionConfig:
                             self.lateral_speed_threshold)
 
 
+DESIRED_SPEED_RULES = ("traffic", "fixed")
+
+
+@dataclass(frozen=True)
+class DesiredSpeedConfig:
+    """The ego's desired speed v_des in r4 of its own objective (eq. 3), set at every
+    control step from what the ego observes (:func:`lfgc_opt.controller.desired_speed`).
+
+    - ``rule = "traffic"`` (default): v_des = min(v_free, v_traffic), with v_free =
+      ``RewardConfig.ego_desired_speed`` (25 m/s, the speed on a free road, i.e. the
+      speed limit of the built-in scenarios) and v_traffic the median longitudinal speed
+      v cos(psi) of the vehicles observed in the target lane (interacting and
+      environment, i.e. those around the gap the ego heads for) whose centre lies within
+      ``traffic_range`` of the ego's; v_free if there is none. Re-evaluated at every step,
+      so a stream that speeds up or slows down is followed (a value frozen at t = 0 from
+      a slow stream makes the ego crawl). A merging car matches the traffic rather than
+      racing it: an ego rewarded for 25 m/s next to a 12 m/s stream accelerates past the
+      gaps it should take and reaches the lane end too fast;
+    - ``rule = "fixed"``: v_des = v_free at every step (the paper's fixed weighting, for
+      ablations).
+
+    The other vehicles' game (and the networks trained on it) keeps predicting the ego
+    with ``RewardConfig.ego_desired_speed``: the rule changes what the ego wants, not how
+    the drivers model it. *choose*: 100 m (the range of the interacting-vehicle search in
+    recorded traffic and ~4 s of travel).
+    """
+
+    rule: str = "traffic"
+    traffic_range: float = 100.0
+
+    def __post_init__(self):
+        if self.rule not in DESIRED_SPEED_RULES:
+            raise LFGCInputError(
+                f"DesiredSpeedConfig.rule must be one of {DESIRED_SPEED_RULES}, got "
+                f"{self.rule!r}")
+        require_positive("DesiredSpeedConfig.traffic_range", self.traffic_range)
+
+
 @dataclass(frozen=True)
 class LFGCConfig:
     """Everything the controller and the game need, composed from the parts above."""
@@ -270,3 +308,4 @@ class LFGCConfig:
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     prediction: PredictionConfig = field(default_factory=PredictionConfig)
+    desired_speed: DesiredSpeedConfig = field(default_factory=DesiredSpeedConfig)

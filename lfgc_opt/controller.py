@@ -295,7 +295,8 @@ class SampledLFGC:
 
         hl, hw = g.c_half
         on_road = road.box_on_road(ex, ey, epsi, hl, hw)
-        own = own_step_reward(ex, ey, ev, epsi, cfg, road, w.ego_desired_speed, on_road=on_road)
+        v_des = desired_speed(obs, cfg, road)
+        own = own_step_reward(ex, ey, ev, epsi, cfg, road, v_des, on_road=on_road)
         objective = max(m, 1) * (own @ lam)
         # S_safe's road part, plus kinematic feasibility (no sideways driving at low speed).
         # The heading bound includes t = 0: the plan's initial heading depends on its first
@@ -360,6 +361,7 @@ class SampledLFGC:
             predictions=preds[:, :, cv],
             compute_time=0.0,
             n_interacting=m,
+            info={"desired_speed": v_des},
         )
         first = np.array([traj["a"][0], traj["delta"][0]])
         diag.compute_time = time.perf_counter() - t0
@@ -486,6 +488,28 @@ class SampledLFGC:
             fx, fy, fpsi, ft = fine
             clear &= ~overlaps(fx, fy, fpsi, ft, g.c_half, c_env)[0].any(axis=(0, 2))
         return clear, pen
+
+
+def desired_speed(obs: Observation, cfg: LFGCConfig, road: MergeRoad) -> float:
+    """The ego's desired speed v_des of this step (r4 of eq. 3), by the rule of
+    :class:`~lfgc_opt.config.DesiredSpeedConfig`: with ``rule = "traffic"``,
+    min(v_free, median v cos(psi) of the vehicles observed in the target lane within
+    ``traffic_range`` of the ego), v_free = ``RewardConfig.ego_desired_speed`` if no
+    vehicle is observed there; with ``rule = "fixed"``, v_free."""
+    v_free = cfg.reward.ego_desired_speed
+    rule = cfg.desired_speed
+    if rule.rule == "fixed":
+        return float(v_free)
+    inter, env = obs.interacting, obs.environment
+    x = np.concatenate([inter[:, 0], env[:, 0]])
+    y = np.concatenate([inter[:, 1], env[:, 1]])
+    v = np.concatenate([inter[:, 2] * np.cos(obs.interacting_heading),
+                        env[:, 2] * np.cos(env[:, 3])])
+    near = (road.lane_of(y) == road.target_lane) & (np.abs(x - obs.ego[0])
+                                                     <= rule.traffic_range)
+    if not near.any():
+        return float(v_free)
+    return float(min(v_free, np.median(v[near])))
 
 
 def predict_lateral(y, vy, times, road: MergeRoad,

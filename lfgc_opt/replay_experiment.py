@@ -24,31 +24,13 @@ Conversion (:func:`replay_setup`, :func:`replay_to_scenario`):
 
 Decisions (all documented in docs/us101.md):
 
-- **desired speed.** :class:`~lfgc_opt.config.RewardConfig` ``ego_desired_speed`` defaults
-  to 25 m/s, the free-flow speed of the built-in scenarios. US-101 at 7:50-8:20 am is
-  congested (target lane 11-17 m/s in these cuts); an ego rewarded for 25 m/s accelerates
-  away from the traffic it must merge into and ends up closing on the vehicles ahead. Each
-  replay therefore uses ``dataclasses.replace(cfg, reward=replace(cfg.reward,
-  ego_desired_speed=v_traffic))`` with ``v_traffic`` (:func:`traffic_speed`) the median
-  recorded speed, at the window start, of the target-lane vehicles within 100 m of the ego
-  (what the ego can observe then; no future data) - the ego's own speed if there are none.
-  The exact game (``policy="exact"``) is solved with that configuration too. A learned
-  policy is bound to the configuration it was trained for (its fingerprint includes the
-  desired speed), so it keeps predicting with the trained configuration: the controller's
-  own objective uses the traffic speed, the interacting vehicles' predicted responses the
-  trained one.
-- **comfort zone in congested traffic.** The s-zone (r5, keeping separation) defaults to
-  16 m long, chosen "so that a merge into a gap of less than 32 m between centres costs
-  comfort" at 25 m/s, a 1.3 s centre-to-centre headway. At 13 m/s the same 32 m is a
-  2.5 s headway; US-101 drivers merge into centre gaps of 10-15 m, and an ego that waits
-  for 32 m keeps slowing down in the merge lane (with the default geometry US101-22:679
-  merges 7 s after the human, -13:118 comes to a near stop). Each replay therefore also
-  scales the s-zone's longitudinal margin by ``v_traffic / 25 m/s``
-  (:func:`speed_scaled_szone`; the same 1.3 s headway; never below the c-zone margin;
-  lateral margin and c-zone unchanged). Like the desired speed it is
-  applied to the exact game as well, not to a learned policy (trained configuration).
-  ``replay_setup(..., desired_speed=None, szone=None)`` keeps the configuration as given
-  (the ablation reported in docs/us101.md).
+- **desired speed: no per-replay adaptation.** The controller sets its desired speed at
+  every step from what it observes (:class:`~lfgc_opt.config.DesiredSpeedConfig`, the same
+  rule as in every other experiment): the median speed of the target-lane vehicles within
+  100 m, capped at the free-road 25 m/s. US-101 at 7:50-8:20 am is congested (target lane
+  11-17 m/s in these cuts), so the rule brings the ego down to the traffic it merges into
+  without any replay-specific setting; the configuration (boxes, weights) is used as
+  given, for the controller and for the exact game alike.
 - **ego starting mid-lane-change / on the marking.** The CommonRoad cuts start at most
   ~4 s before the merge and some humans are already half-way across
   (``y0`` up to 1.85 m of a 3.72 m lane). If ``y0 > 0.25 * lane_width`` (the loader's
@@ -96,7 +78,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import LFGCConfig, RewardConfig, VehicleGeometry
+from .config import LFGCConfig
 from .controller import Observation, SampledLFGC
 from .data.replay import OUTCOMES, format_statistics_table, statistics_table
 from .data.tracks import ReplayScenario, Track
@@ -119,8 +101,6 @@ __all__ = [
     "replay_to_scenario",
     "run_replay",
     "run_replay_experiment",
-    "speed_scaled_szone",
-    "traffic_speed",
 ]
 
 #: Outcomes of a replay: the paper's three plus ``unresolved`` (data ended first) and
@@ -129,11 +109,8 @@ REPLAY_OUTCOMES = (*OUTCOMES, "unresolved", "error")
 
 TARGET_LANE_ID = 5  #: NGSIM id of the target lane
 N_MAIN_LANES = 5  #: main lanes of US-101 (MergeRoad lanes 1..5 = NGSIM lanes 5..1)
-TRAFFIC_SPEED_RANGE_M = 100.0  #: target-lane vehicles within this distance set v_traffic
 MID_LC_FRACTION = 0.25  #: y0 / lane_width above which the ego starts mid-lane-change
 DEFAULT_PERIOD = "US-101 (CommonRoad)"
-#: speed the default comfort zone (s-zone) and desired speed were chosen for [m/s]
-REFERENCE_SPEED = RewardConfig().ego_desired_speed
 
 
 # --------------------------------------------------------------------------------------
@@ -180,23 +157,6 @@ def _episode_track(track: Track, t0: float) -> ReplayTrack:
     )
 
 
-def traffic_speed(rs: ReplayScenario, max_distance: float = TRAFFIC_SPEED_RANGE_M) -> float:
-    """Recorded traffic speed the ego should match [m/s].
-
-    Median speed at the window start of the vehicles in the target lane (NGSIM lane 5)
-    within ``max_distance`` of the ego, interacting ones included; the ego's own recorded
-    speed if there is none. Only data observable at the start are used.
-    """
-    x0, v0 = float(rs.ego.x[0]), float(rs.ego.v[0])
-    speeds = []
-    for tr in (*rs.interacting, *rs.environment):
-        i = int(np.searchsorted(tr.frames, rs.frame_start))
-        if i < len(tr.frames) and tr.frames[i] == rs.frame_start:
-            if int(tr.lane[i]) == TARGET_LANE_ID and abs(float(tr.x[i]) - x0) <= max_distance:
-                speeds.append(float(tr.v[i]))
-    return float(np.median(speeds)) if speeds else v0
-
-
 def lane_change_elapsed(y0: float, lane_width: float, T_lc: float) -> float:
     """Time into a standard lane change at which the lateral offset is ``y0``.
 
@@ -220,8 +180,8 @@ def lane_change_elapsed(y0: float, lane_width: float, T_lc: float) -> float:
 class ReplaySetup:
     """Everything a replay needs besides the controller.
 
-    ``scenario`` for :func:`~lfgc_opt.simulator.run_episode`; ``cfg`` the per-replay
-    configuration (desired speed = ``desired_speed``); ``ego_lc_elapsed`` the elapsed
+    ``scenario`` for :func:`~lfgc_opt.simulator.run_episode`; ``cfg`` the configuration
+    (as given: no per-replay adaptation); ``ego_lc_elapsed`` the elapsed
     lane-change time the ego starts with (``None``: lane keeping in the merge lane);
     ``human`` the human's recorded trajectory (the reference); ``human_merge_time`` the
     recorded merge frame in s from the window start; ``tracks`` every replayed vehicle.
@@ -230,7 +190,6 @@ class ReplaySetup:
     replay: ReplayScenario
     scenario: Scenario
     cfg: LFGCConfig
-    desired_speed: float
     ego_lc_elapsed: float | None
     human: ReplayTrack
     human_merge_time: float | None
@@ -244,43 +203,18 @@ def replay_road(rs: ReplayScenario) -> MergeRoad:
                      accel_lane_end=float(rs.road.merge_lane_end_x))
 
 
-def speed_scaled_szone(geometry: VehicleGeometry, speed: float,
-                       reference_speed: float = REFERENCE_SPEED) -> VehicleGeometry:
-    """The geometry with the s-zone's longitudinal margin scaled by ``speed /
-    reference_speed`` (the comfort zone keeps its time headway), never below the c-zone
-    margin (the s-zone must contain the c-zone). Identity at ``speed = reference_speed``."""
-    long_margin = max(geometry.c_margin[0], geometry.s_margin[0] * speed / reference_speed)
-    return dataclasses.replace(geometry, s_margin=(long_margin, geometry.s_margin[1]))
-
-
 def replay_setup(rs: ReplayScenario, cfg: LFGCConfig | None = None, *,
-                 desired_speed: float | str | None = "traffic",
-                 szone: str | None = "traffic",
                  mid_lane_change: bool | str = "auto") -> ReplaySetup:
     """Turn a recorded merge into a closed-loop scenario (see the module docstring).
 
-    ``desired_speed``: ``"traffic"`` (default, :func:`traffic_speed`), a number [m/s], or
-    ``None`` to keep ``cfg.reward.ego_desired_speed``. ``szone``: ``"traffic"`` (default,
-    :func:`speed_scaled_szone` at the traffic speed) or ``None`` (keep ``cfg.geometry``).
+    The configuration is used as given (the desired speed follows the observed traffic
+    through the controller's own rule, :class:`~lfgc_opt.config.DesiredSpeedConfig`).
     ``mid_lane_change``: ``"auto"`` (start mid-lane-change when ``y0 > 0.25 lane_width``),
     ``True`` or ``False``. Raises :class:`~lfgc_opt.validation.LFGCInputError` for an
     impossible scenario (e.g. the ego starts past the merge-lane end).
     """
     cfg = cfg or LFGCConfig()
     road = replay_road(rs)
-    v_traffic = traffic_speed(rs)
-    if desired_speed == "traffic":
-        v_des = v_traffic
-    elif desired_speed is None:
-        v_des = cfg.reward.ego_desired_speed
-    else:
-        v_des = float(desired_speed)
-    cfg_r = dataclasses.replace(cfg, reward=dataclasses.replace(cfg.reward,
-                                                                ego_desired_speed=v_des))
-    if szone == "traffic":
-        cfg_r = dataclasses.replace(cfg_r, geometry=speed_scaled_szone(cfg.geometry, v_traffic))
-    elif szone is not None:
-        raise ValueError(f"szone must be 'traffic' or None, got {szone!r}")
     t0 = rs.frame_start * rs.dt
     human = _episode_track(rs.ego, t0)
     x0, y0, v0, psi0 = (float(a[0]) for a in (rs.ego.x, rs.ego.y, rs.ego.v, rs.ego.psi))
@@ -309,9 +243,8 @@ def replay_setup(rs: ReplayScenario, cfg: LFGCConfig | None = None, *,
     )
     t_human = None if rs.human_merge_frame is None else (rs.human_merge_frame
                                                           - rs.frame_start) * rs.dt
-    return ReplaySetup(replay=rs, scenario=scenario, cfg=cfg_r, desired_speed=v_des,
-                       ego_lc_elapsed=e0, human=human, human_merge_time=t_human,
-                       tracks=tracks, interacting_ids=inter_ids)
+    return ReplaySetup(replay=rs, scenario=scenario, cfg=cfg, ego_lc_elapsed=e0, human=human,
+                       human_merge_time=t_human, tracks=tracks, interacting_ids=inter_ids)
 
 
 def replay_to_scenario(rs: ReplayScenario, cfg: LFGCConfig | None = None, **kwargs) -> Scenario:
@@ -499,12 +432,21 @@ def _step_records(result: EpisodeResult) -> list[dict]:
             "objective": round(float(obj[d.chosen]), 3) if np.isfinite(obj[d.chosen]) else None,
             "beliefs": {str(k_): round(float(v), 4) for k_, v in d.beliefs.items()},
             "compute_ms": round(1e3 * float(d.compute_time), 2),
+            "desired_speed": _round_or_none((d.info or {}).get("desired_speed"), 2),
         })
         ref = (d.info or {}).get("refine")
         if isinstance(ref, dict):
             recs[-1]["refine"] = {k: ref.get(k) for k in ("status", "fallback", "reason",
                                                           "iterations", "solve_time")}
     return recs
+
+
+def _round_or_none(value, digits: int):
+    return None if value is None else round(float(value), digits)
+
+
+def _desired_speeds(steps: list[dict]) -> list[float]:
+    return [r["desired_speed"] for r in steps if r.get("desired_speed") is not None]
 
 
 def _nearby_extrapolated(setup: ReplaySetup, result: EpisodeResult, t: float | None,
@@ -626,7 +568,10 @@ def run_replay(rs: ReplayScenario, controller: str = "sampled", policy="auto",
         collided_with=[int(v) for v in result.info.get("collided_with", [])],
         final_beliefs={str(k): float(v[-1]) for k, v in result.beliefs.items() if len(v)},
         last_lateral_plan=steps[-1]["lateral_plan"] if steps else None,
-        desired_speed=setup.desired_speed,
+        desired_speed=float(np.median(_desired_speeds(steps))) if _desired_speeds(steps)
+        else None,
+        desired_speed_range=[min(_desired_speeds(steps)), max(_desired_speeds(steps))]
+        if _desired_speeds(steps) else None,
         s_zone_length=setup.cfg.geometry.length + setup.cfg.geometry.s_margin[0],
         ego_start={"x": setup.scenario.ego_x, "y": setup.scenario.ego_y,
                    "v": setup.scenario.ego_v, "psi": setup.scenario.ego_psi},
@@ -777,7 +722,9 @@ def plot_replay(result: EpisodeResult, setup: ReplaySetup, path, row: dict | Non
     ttl = f"{result.scenario} [{result.controller}]: {outcome}"
     if tc is not None and setup.human_merge_time is not None:
         ttl += f", LFGC crosses at {tc:.1f} s, human at {setup.human_merge_time:.1f} s"
-    ttl += f"; v_des = {setup.desired_speed:.1f} m/s"
+    vr = (row or {}).get("desired_speed_range")
+    if vr:
+        ttl += f"; v_des = {vr[0]:.1f}-{vr[1]:.1f} m/s"
     if setup.ego_lc_elapsed is not None:
         ttl += f"; starts mid-lane-change ({setup.ego_lc_elapsed:.2f} s in)"
     fig.suptitle(ttl, fontsize=10)
@@ -808,7 +755,7 @@ TABLE_COLUMNS = [
     ("step_ms_p90", "step p90 [ms]"),
     ("fallback_steps", "fallbacks"),
     ("refine_fallback_steps", "refine fb"),
-    ("desired_speed", "v_des [m/s]"),
+    ("desired_speed", "v_des med [m/s]"),
 ]
 
 CSV_COLUMNS = [
@@ -816,7 +763,7 @@ CSV_COLUMNS = [
     "sim_outcome", "t_cross", "t_human", "dt_vs_human", "t_merge", "merge_slot", "min_gap",
     "min_gap_vehicle", "min_gap_t", "human_min_gap", "min_ttc", "steps", "step_ms_median",
     "step_ms_p90", "step_ms_max", "fallback_steps", "refine_fallback_steps", "collided_with",
-    "desired_speed",
+    "desired_speed", "desired_speed_range",
     "s_zone_length", "start_mid_lane_change",
     "start_lc_elapsed", "lead_time_s", "duration", "accel_lane_end", "ego_x_end",
     "interacting_ids", "n_environment", "human_recorded_until",
@@ -932,7 +879,7 @@ def run_replay_experiment(data_dir=None, out_dir="results/us101",
     ``lfgc_opt.variants``; reported as not available if that module does not import);
     ``policy``: 'auto' / 'learned' / 'exact'; ``only``: run the merges whose name contains
     one of these strings; ``setup_kwargs`` go to :func:`replay_setup` (e.g.
-    ``{"desired_speed": None, "szone": None}`` for the configuration as given).
+    ``{"mid_lane_change": False}``).
 
     Per merge: outcome (success / fail_to_merge / collision / unresolved / error), the
     LFGC's crossing time vs the human's recorded merge time, minimum gap (and the human's),
@@ -959,8 +906,8 @@ def run_replay_experiment(data_dir=None, out_dir="results/us101",
         "ngsim": [str(p) for p in ngsim or ()],
         "policy_requested": policy if isinstance(policy, str) else getattr(policy, "name", "?"),
         "controllers": status,
-        "adaptation": {"desired_speed": "traffic", "szone": "traffic",
-                       "mid_lane_change": "auto", **(setup_kwargs or {})},
+        "adaptation": {"mid_lane_change": "auto", **(setup_kwargs or {})},
+        "desired_speed_rule": dataclasses.asdict(cfg.desired_speed),
         "epsilon": cfg.controller.epsilon, "N": cfg.library.N, "dT": cfg.library.dT,
         "n_merges": len(scenarios),
         "load_errors": load_errors,

@@ -630,3 +630,38 @@ def test_car_changing_into_the_acceleration_lane_behind_a_slow_ego(alongside):
     held = env.copy()
     held[0, 3] = 0.0
     assert _chosen_plan_hits(plan_for(held), env)  # the old prediction would be hit
+
+
+# ------------------------------------------------------------------ desired speed
+def test_desired_speed_follows_the_observed_target_lane_traffic():
+    """v_des = min(25, median v cos(psi) of the target-lane vehicles within 100 m): here
+    interacting at 12 and 14 m/s, an environment car at 10 cos(0.02) = 9.998 m/s; a car
+    two lanes over (30 m/s) and one 150 m ahead (30 m/s) do not count -> median 12."""
+    from lfgc_opt.config import DesiredSpeedConfig
+    from lfgc_opt.controller import desired_speed
+
+    ego = initial_ego_state(100.0, 0.0, 20.0)
+    inter = np.array([[120.0, W, 12.0], [80.0, W + 0.4, 14.0]])
+    env = np.array([[60.0, W, 10.0, 0.02], [100.0, 2 * W, 30.0, 0.0],
+                    [250.0, W, 30.0, 0.0]])
+    obs = Observation(0.0, ego, interacting=inter, interacting_ids=(1, 2), environment=env)
+    assert desired_speed(obs, CFG, ROAD) == pytest.approx(12.0)
+    # only the fast ones: capped at the free-road 25 m/s
+    fast = Observation(0.0, ego, environment=np.array([[110.0, W, 30.0, 0.0]]))
+    assert desired_speed(fast, CFG, ROAD) == 25.0
+    assert desired_speed(Observation(0.0, ego), CFG, ROAD) == 25.0  # nobody observed
+    fixed = replace(CFG, desired_speed=DesiredSpeedConfig(rule="fixed"))
+    assert desired_speed(obs, fixed, ROAD) == 25.0
+    with pytest.raises(LFGCInputError, match="DesiredSpeedConfig.rule"):
+        DesiredSpeedConfig(rule="adapted")
+    # The controller uses it at every step (not frozen at the first one) and reports it.
+    ctrl = fixed_controller()
+    d0 = ctrl.step(obs).diagnostics
+    later = Observation(1.0, ego, interacting=inter + [0.0, 0.0, 6.0], interacting_ids=(1, 2),
+                        environment=env)
+    d1 = ctrl.step(later).diagnostics
+    assert d0.info["desired_speed"] == pytest.approx(12.0)
+    assert d1.info["desired_speed"] == pytest.approx(18.0)  # median of 18, 20, 9.998
+    # and r4 of the objective reads it: on an open road both rules agree
+    open_road = ctrl.step(Observation(2.0, ego)).diagnostics
+    assert open_road.info["desired_speed"] == 25.0

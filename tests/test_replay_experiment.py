@@ -23,8 +23,6 @@ from lfgc_opt.replay_experiment import (
     replay_to_scenario,
     run_replay,
     run_replay_experiment,
-    speed_scaled_szone,
-    traffic_speed,
 )
 from lfgc_opt.simulator import run_episode
 from lfgc_opt.trajectories import LANE, LC_ELAPSED, build_ego_library
@@ -137,24 +135,22 @@ def test_late_vehicle_extrapolated_backwards(cfg):
     assert np.interp(1.0, tr.t, tr.x) == pytest.approx(90.0)
 
 
-def test_traffic_speed_and_szone(cfg):
+def test_replay_uses_the_configuration_as_given_and_the_controllers_speed_rule(cfg):
+    """No per-replay adaptation: the replay's configuration is the one passed in; the
+    desired speed comes from the controller's rule at every step (target-lane vehicles
+    at 12 and 14 m/s around the ego and one at 10 m/s: median 12 m/s)."""
     inter = (straight_track(2, 80.0, W, 12.0, 11, 5), straight_track(3, 20.0, W, 14.0, 11, 5))
     env = (straight_track(4, 60.0, W, 10.0, 11, 5),  # target lane, counts
            straight_track(5, 60.0, 2 * W, 30.0, 11, 4),  # other lane: ignored
            straight_track(6, 400.0, W, 30.0, 11, 5))  # too far: ignored
     rs = synthetic_replay(n=11, others=(inter, env))
-    assert traffic_speed(rs) == pytest.approx(12.0)
     setup = replay_setup(rs, cfg)
-    assert setup.cfg.reward.ego_desired_speed == pytest.approx(12.0)
-    g = setup.cfg.geometry
-    assert g.s_margin[0] == pytest.approx(cfg.geometry.s_margin[0] * 12.0 / 25.0)
-    assert g.c_margin == cfg.geometry.c_margin and g.length == cfg.geometry.length
-    assert speed_scaled_szone(cfg.geometry, 25.0) == cfg.geometry
-    assert speed_scaled_szone(cfg.geometry, 1.0).s_margin[0] == cfg.geometry.c_margin[0]
-    plain = replay_setup(rs, cfg, desired_speed=None, szone=None)
-    assert plain.cfg == cfg
-    # no target-lane vehicle: the ego's own speed
-    assert traffic_speed(synthetic_replay(n=11, others=((), ()))) == pytest.approx(15.0)
+    assert setup.cfg == cfg
+    with pytest.raises(TypeError):
+        replay_setup(rs, cfg, desired_speed=12.0)  # the adaptation is gone
+    row, _ = run_replay(rs, "sampled", "exact", cfg)
+    assert row["step_log"][0]["desired_speed"] == pytest.approx(12.0)
+    assert row["desired_speed"] is not None
 
 
 def test_lane_change_elapsed_inverts_the_quintic():
