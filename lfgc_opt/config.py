@@ -260,6 +260,52 @@ class PredictionConfig:
                             self.lateral_speed_threshold)
 
 
+@dataclass(frozen=True)
+class RoleProbeConfig:
+    """Making the roles observable when they cannot be told apart (beyond the paper).
+
+    A vehicle *alongside* the ego (their s-zones overlap longitudinally) whose belief is
+    ambiguous (both roles at least ``ambiguity``) and did not move by ``stuck`` or more
+    at this step's update although neither role predicted its last motion (the smaller
+    of the two roles' residuals max(|dx| / sigma_x, |dv| / sigma_v) is at least
+    ``unexplained``), while the role-conditioned predictions under the plan the ego would
+    take coincide (separation below ``min_separation``), cannot be identified by
+    waiting: both the driver and the ego may wait for each other until the lane end. The
+    controller then takes, among the feasible candidates (safe under both roles by the
+    chance constraint) whose objective is at most ``max_cost`` below the best:
+
+    - the one under which the two roles' predictions differ most, if one reaches
+      ``min_separation`` (the separation of a candidate is max over the horizon of
+      max(|x_L - x_F| / sigma_x, |v_L - v_F| / sigma_v), the estimator's units of
+      :class:`EstimatorConfig`, capped at ``cap`` per vehicle, summed over the ambiguous
+      vehicles);
+    - otherwise (no safe plan separates the roles' predictions, e.g. both predict the
+      same acceleration alongside) the one with the highest speed after two control
+      periods: a clear speed-up that takes the ego out from alongside, after which a
+      yielding driver falls back and a leader keeps up, so the roles separate.
+
+    *choose*: 0.2, 0.05, ``unexplained`` = 2.0, ``min_separation`` = 1.0 (one standard
+    deviation), ``max_cost`` = 5.0 (one step's lane-distance reward w_target), ``cap`` =
+    3.0. ``enabled = False`` restores the paper's choice.
+    """
+
+    enabled: bool = True
+    ambiguity: float = 0.2
+    stuck: float = 0.05
+    unexplained: float = 2.0
+    min_separation: float = 1.0
+    max_cost: float = 5.0
+    cap: float = 3.0
+
+    def __post_init__(self):
+        require_in_range("RoleProbeConfig.ambiguity", self.ambiguity, 0.0, 0.5)
+        require_in_range("RoleProbeConfig.stuck", self.stuck, 0.0, 1.0)
+        require_nonnegative("RoleProbeConfig.min_separation", self.min_separation)
+        require_nonnegative("RoleProbeConfig.unexplained", self.unexplained)
+        require_nonnegative("RoleProbeConfig.max_cost", self.max_cost)
+        require_positive("RoleProbeConfig.cap", self.cap)
+
+
 DESIRED_SPEED_RULES = ("traffic", "fixed")
 
 
@@ -309,3 +355,4 @@ class LFGCConfig:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     prediction: PredictionConfig = field(default_factory=PredictionConfig)
     desired_speed: DesiredSpeedConfig = field(default_factory=DesiredSpeedConfig)
+    probe: RoleProbeConfig = field(default_factory=RoleProbeConfig)

@@ -169,11 +169,16 @@ class SampledLFGC:
         self.estimators: dict = {}
         self._pending: dict = {}  # vehicle id -> (2, 2) role-conditioned [x, v] predictions
         self._last_time: float | None = None
+        self._prev_belief: dict = {}  # vehicle id -> P(leader) before this step's update
+        self._unexplained: dict = {}  # vehicle id -> min over roles of the residual [sigma]
+        self._ego_ctrl: np.ndarray | None = None  # this step's candidates (Kv, N+1, 8)
 
     def reset(self) -> None:
         self.estimators.clear()
         self._pending.clear()
         self._last_time = None
+        self._prev_belief.clear()
+        self._unexplained.clear()
 
     # ------------------------------------------------------------------ beliefs
     def _update_beliefs(self, obs: Observation) -> np.ndarray:
@@ -189,11 +194,18 @@ class SampledLFGC:
             del self.estimators[vid]
             self._pending.pop(vid, None)
         beliefs = np.zeros((len(ids), 2))
+        self._prev_belief, self._unexplained = {}, {}
+        sigma = np.array([self.cfg.estimator.sigma_x, self.cfg.estimator.sigma_v])
         for k, vid in enumerate(ids):
             est = self.estimators.get(vid)
             if est is None:
                 est = self.estimators[vid] = RoleEstimator(self.cfg.estimator)
             elif vid in self._pending:
+                self._prev_belief[vid] = float(est.mu[0])
+                # How badly the better of the two roles predicted this observation (in
+                # sigma units): large when the driver does what neither role expects.
+                r = np.abs(obs.interacting[k, [0, 2]] - self._pending[vid]) / sigma
+                self._unexplained[vid] = float(r.max(axis=1).min())
                 est.predict(self._pending[vid])
                 est.update(obs.interacting[k, [0, 2]])
             beliefs[k] = est.mu
@@ -309,6 +321,7 @@ class SampledLFGC:
             road_safe &= (np.abs(fpsi) <= lib_cfg.psi_max).all(axis=1)
 
         ego_ctrl = lib.plan_states()[0, rows]  # (Kv, N+1, 8)
+        self._ego_ctrl = ego_ctrl
         lat = self.interacting_lateral(obs)  # (m, N*sub+1) y and heading
         preds = self.predict_interacting(ego_ctrl, obs.interacting,
                                          lat[0][:, ::sub])  # (m, 2, Kv, N+1, 2)
@@ -327,6 +340,7 @@ class SampledLFGC:
         eps = cfg.controller.epsilon
         feasible_v = road_safe & env_safe & (safety_prob >= m - eps - 1e-12)
         fallback = not feasible_v.any()
+        probe = None
         if fallback:
             # Collision risk first (w_collision > w_offroad): stopping at the lane end beats
             # merging into an occupied slot; then staying on the road; then the objective.
@@ -334,6 +348,7 @@ class SampledLFGC:
             cv = int(order[-1])
         else:
             cv = int(np.argmax(np.where(feasible_v, objective, -np.inf)))
+            cv, probe = self._probe_roles(obs, beliefs, preds, objective, feasible_v, cv)
         chosen = int(vi[cv])
 
         # Role-conditioned one-step predictions of the chosen plan feed the next update.
@@ -361,12 +376,65 @@ class SampledLFGC:
             predictions=preds[:, :, cv],
             compute_time=0.0,
             n_interacting=m,
-            info={"desired_speed": v_des},
+            info={"desired_speed": v_des, **({"probe": probe} if probe else {})},
         )
         first = np.array([traj["a"][0], traj["delta"][0]])
         diag.compute_time = time.perf_counter() - t0
         return Plan(trajectory=traj, plan_states=plan_states, first_control=first,
                     diagnostics=diag, library=lib)
+
+    def _probe_roles(self, obs, beliefs, preds, objective, feasible, cv):
+        """Role ambiguity (:class:`~lfgc_opt.config.RoleProbeConfig`): if a vehicle
+        alongside has an ambiguous belief that did not move at this update although
+        neither role predicted its motion, and its two roles are predicted alike under
+        the plan ``cv``, take the feasible candidate (safe
+        under both roles) within ``max_cost`` of the best objective under which the roles'
+        predictions separate most, so that the next observations tell them apart.
+        Returns ``(cv, info)``; ``info`` None when nothing was changed."""
+        pc, g = self.cfg.probe, self.cfg.geometry
+        m = len(obs.interacting)
+        ego = obs.ego
+        if (not pc.enabled or m == 0 or ego[LC_ELAPSED] >= 0
+                or round(ego[LANE]) != self.road.merge_lane):
+            return cv, None
+        ids = obs.interacting_ids
+        moved = np.array([abs(beliefs[k, 0] - self._prev_belief.get(vid, np.inf))
+                          for k, vid in enumerate(ids)])
+        unexplained = np.array([self._unexplained.get(vid, 0.0) for vid in ids])
+        s_oth = _fill(obs.boxes("interacting", g.s_margin), g.s_half)
+        alongside = np.abs(obs.interacting[:, 0] - ego[0]) < g.s_half[0] + s_oth[:, 0]
+        est = self.cfg.estimator
+        # (m, Kv): how far the two roles' predictions drift apart, in sigma units.
+        d = np.abs(preds[:, 0, :, 1:] - preds[:, 1, :, 1:])
+        sep = np.maximum(d[..., 0] / est.sigma_x, d[..., 1] / est.sigma_v).max(axis=-1)
+        stuck = ((beliefs.min(axis=1) >= pc.ambiguity) & (moved < pc.stuck) & alongside
+                 & (unexplained >= pc.unexplained) & (sep[:, cv] < pc.min_separation))
+        if not stuck.any():
+            return cv, None
+        score = np.minimum(sep[stuck], pc.cap).sum(axis=0)
+        cheap = feasible & (objective >= objective[cv] - pc.max_cost)
+        ok = cheap & (score >= pc.min_separation)
+        info = {"vehicles": [obs.interacting_ids[k] for k in np.flatnonzero(stuck)]}
+        if ok.any():  # a plan under which the roles' predictions differ
+            key, info["kind"] = np.where(ok, score, -1.0), "separate"
+        else:
+            # The models cannot tell the roles apart under any safe plan (e.g. both
+            # predict the same acceleration alongside): a clear speed-up, which takes the
+            # ego out from alongside; a yielding driver lets it ahead (and then the roles
+            # separate), a leader speeds up with it. Waiting (the paper's choice) lets
+            # a yielding driver wait too, until the lane end.
+            ok = cheap
+            v2 = np.hypot(*(ego_ctrl[:, 2, [2, 3]].T)) if (ego_ctrl := self._ego_ctrl
+                                                           ) is not None else None
+            if v2 is None:
+                return cv, None
+            key, info["kind"] = np.where(ok, v2, -np.inf), "speed_up"
+        best = int(np.lexsort((np.where(ok, objective, -np.inf), key))[-1])
+        if best == cv:
+            return cv, None
+        info.update(separation=float(score[best]),
+                    objective_cost=float(objective[cv] - objective[best]))
+        return best, info
 
     def _interacting_safety(self, obs, beliefs, preds, ex, ey, epsi, fine, lat=None):
         """Eq. (21)-(23) terms of the interacting vehicles for the candidates ``(Kv, N)``.
