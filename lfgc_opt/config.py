@@ -159,9 +159,12 @@ class RewardConfig:
     - r2 = -1 if the own collision box leaves the drivable area (safety);
     - r3 = -|y - y_target| / lane_width, lateral distance to the target lane (liveness);
     - r4 = -|v - v_des| / v_max, closeness to the desired speed (liveness): v_des is the
-      speed limit for highway vehicles (so r4 = v / v_max - 1, "go fast") and
-      ``ego_desired_speed`` for the ego (*choose*: 25 m/s, the traffic speed of the
-      built-in scenarios; a merging car matches the traffic rather than racing it);
+      speed limit for highway vehicles (so r4 = v / v_max - 1, "go fast"); for the ego
+      ``ego_desired_speed`` is the free-road value (*choose*: 25 m/s, the traffic speed of
+      the built-in scenarios; a merging car matches the traffic rather than racing it):
+      the game (the drivers' model of the ego) uses it as is, the controller's own
+      objective lowers it to the observed traffic at every step
+      (:class:`DesiredSpeedConfig`);
     - r5 = -1 if the safety boxes overlap (comfort: keeping separation).
 
     *choose* (NOTES, same group): weights collision 1000, off-road 500, distance 5,
