@@ -272,10 +272,12 @@ class RoleProbeConfig:
     at this step's update although neither role predicted its last motion (the smaller
     of the two roles' residuals max(|dx| / sigma_x, |dv| / sigma_v) is at least
     ``unexplained``), while the role-conditioned predictions under the plan the ego would
-    take coincide (separation below ``min_separation``), cannot be identified by
-    waiting: both the driver and the ego may wait for each other until the lane end. The
-    controller then takes, among the feasible candidates (safe under both roles by the
-    chance constraint) whose objective is at most ``max_cost`` below the best:
+    take coincide (separation below ``min_separation``), for ``persist`` consecutive
+    control steps, cannot be identified by waiting: both the driver and the ego may wait
+    for each other until the lane end. The controller then takes (and keeps taking while
+    the vehicle stays alongside with an ambiguous belief), among the feasible candidates
+    (safe under both roles by the chance constraint) whose objective is at most
+    ``max_cost`` below the best:
 
     - the one under which the two roles' predictions differ most, if one reaches
       ``min_separation`` (the separation of a candidate is max over the horizon of
@@ -285,17 +287,25 @@ class RoleProbeConfig:
     - otherwise (no safe plan separates the roles' predictions, e.g. both predict the
       same acceleration alongside) the one with the highest speed after two control
       periods: a clear speed-up that takes the ego out from alongside, after which a
-      yielding driver falls back and a leader keeps up, so the roles separate.
+      yielding driver falls back and a leader keeps up, so the roles separate. A
+      vehicle that does not fall back by ``fall_back`` relative to the ego over a
+      speed-up period is taken as not yielding and is not probed again (the ego returns
+      to its normal choice, e.g. merging behind it).
 
-    *choose*: 0.2, 0.05, ``unexplained`` = 2.0, ``min_separation`` = 1.0 (one standard
+    *choose*: 0.2, 0.05, ``unexplained`` = 1.0, ``persist`` = 3 (a driver limited by its
+    car-following guard or a game driver between roles also looks ambiguous for a step
+    or two; probing then costs lane length the ego needs), ``min_separation`` = 1.0 (one standard
     deviation), ``max_cost`` = 5.0 (one step's lane-distance reward w_target), ``cap`` =
-    3.0. ``enabled = False`` restores the paper's choice.
+    3.0, ``fall_back`` = 0.5 m (a +2 m/s^2 speed-up gains 1 m in the first second on a
+    driver that keeps its speed). ``enabled = False`` restores the paper's choice.
     """
 
     enabled: bool = True
     ambiguity: float = 0.2
     stuck: float = 0.05
-    unexplained: float = 2.0
+    unexplained: float = 1.0
+    persist: int = 3
+    fall_back: float = 0.5
     min_separation: float = 1.0
     max_cost: float = 5.0
     cap: float = 3.0
@@ -305,6 +315,10 @@ class RoleProbeConfig:
         require_in_range("RoleProbeConfig.stuck", self.stuck, 0.0, 1.0)
         require_nonnegative("RoleProbeConfig.min_separation", self.min_separation)
         require_nonnegative("RoleProbeConfig.unexplained", self.unexplained)
+        require_nonnegative("RoleProbeConfig.fall_back", self.fall_back)
+        if not isinstance(self.persist, int) or self.persist < 1:
+            raise LFGCInputError(
+                f"RoleProbeConfig.persist must be a positive integer, got {self.persist!r}")
         require_nonnegative("RoleProbeConfig.max_cost", self.max_cost)
         require_positive("RoleProbeConfig.cap", self.cap)
 

@@ -171,6 +171,10 @@ class SampledLFGC:
         self._last_time: float | None = None
         self._prev_belief: dict = {}  # vehicle id -> P(leader) before this step's update
         self._unexplained: dict = {}  # vehicle id -> min over roles of the residual [sigma]
+        self._stuck_steps: dict = {}  # vehicle id -> consecutive steps of role ambiguity
+        self._probing: set = set()  # vehicles whose roles the ego is probing
+        self._probe_dx: dict = {}  # vehicle id -> x_k - x_ego at the last speed-up probe
+        self._probe_done: set = set()  # vehicles that kept up with a speed-up probe
         self._ego_ctrl: np.ndarray | None = None  # this step's candidates (Kv, N+1, 8)
 
     def reset(self) -> None:
@@ -179,6 +183,10 @@ class SampledLFGC:
         self._last_time = None
         self._prev_belief.clear()
         self._unexplained.clear()
+        self._stuck_steps.clear()
+        self._probing.clear()
+        self._probe_dx.clear()
+        self._probe_done.clear()
 
     # ------------------------------------------------------------------ beliefs
     def _update_beliefs(self, obs: Observation) -> np.ndarray:
@@ -396,6 +404,7 @@ class SampledLFGC:
         ego = obs.ego
         if (not pc.enabled or m == 0 or ego[LC_ELAPSED] >= 0
                 or round(ego[LANE]) != self.road.merge_lane):
+            self._probing.clear()
             return cv, None
         ids = obs.interacting_ids
         moved = np.array([abs(beliefs[k, 0] - self._prev_belief.get(vid, np.inf))
@@ -407,8 +416,28 @@ class SampledLFGC:
         # (m, Kv): how far the two roles' predictions drift apart, in sigma units.
         d = np.abs(preds[:, 0, :, 1:] - preds[:, 1, :, 1:])
         sep = np.maximum(d[..., 0] / est.sigma_x, d[..., 1] / est.sigma_v).max(axis=-1)
-        stuck = ((beliefs.min(axis=1) >= pc.ambiguity) & (moved < pc.stuck) & alongside
-                 & (unexplained >= pc.unexplained) & (sep[:, cv] < pc.min_separation))
+        now = ((beliefs.min(axis=1) >= pc.ambiguity) & (moved < pc.stuck) & alongside
+               & (unexplained >= pc.unexplained) & (sep[:, cv] < pc.min_separation))
+        # Only a persistent ambiguity (``persist`` consecutive steps) starts a probe; it
+        # continues while the vehicle stays alongside with an ambiguous belief (once the
+        # ego speeds up, a driver that keeps its speed is nearly "explained" by the
+        # roles' common prediction, but still not identified).
+        # A speed-up probe that the vehicle kept up with (it did not fall back by
+        # ``fall_back`` relative to the ego over the period) shows it is not yielding:
+        # that vehicle is not probed again, the ego returns to its normal choice.
+        dx = obs.interacting[:, 0] - ego[0]
+        for k, vid in enumerate(ids):
+            last = self._probe_dx.get(vid)
+            if vid in self._probing and last is not None and dx[k] > last - pc.fall_back:
+                self._probe_done.add(vid)
+        ambiguous = ((beliefs.min(axis=1) >= pc.ambiguity) & alongside
+                     & np.array([vid not in self._probe_done for vid in ids]))
+        self._stuck_steps = {vid: self._stuck_steps.get(vid, 0) + 1
+                             for k, vid in enumerate(ids) if now[k]}
+        self._probing = {vid for k, vid in enumerate(ids) if ambiguous[k] and (
+            vid in self._probing or self._stuck_steps.get(vid, 0) >= pc.persist)}
+        self._probe_dx = {}
+        stuck = np.array([vid in self._probing for vid in ids])
         if not stuck.any():
             return cv, None
         score = np.minimum(sep[stuck], pc.cap).sum(axis=0)
@@ -429,6 +458,7 @@ class SampledLFGC:
             if v2 is None:
                 return cv, None
             key, info["kind"] = np.where(ok, v2, -np.inf), "speed_up"
+            self._probe_dx = {vid: float(dx[k]) for k, vid in enumerate(ids) if stuck[k]}
         best = int(np.lexsort((np.where(ok, objective, -np.inf), key))[-1])
         if best == cv:
             return cv, None
