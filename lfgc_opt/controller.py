@@ -393,12 +393,13 @@ class SampledLFGC:
 
     def _probe_roles(self, obs, beliefs, preds, objective, feasible, cv):
         """Role ambiguity (:class:`~lfgc_opt.config.RoleProbeConfig`): if a vehicle
-        alongside has an ambiguous belief that did not move at this update although
-        neither role predicted its motion, and its two roles are predicted alike under
-        the plan ``cv``, take the feasible candidate (safe
-        under both roles) within ``max_cost`` of the best objective under which the roles'
-        predictions separate most, so that the next observations tell them apart.
-        Returns ``(cv, info)``; ``info`` None when nothing was changed."""
+        alongside has had an ambiguous belief that did not move although neither role
+        predicted its motion, with its two roles predicted alike under the plan ``cv``,
+        for ``persist`` steps, take the feasible candidate (safe under both roles) within
+        ``max_cost`` of the best objective under which the roles' predictions separate
+        most, or else the clearest speed-up, so that the next observations tell the roles
+        apart instead of both waiting. Returns ``(cv, info)``; ``info`` is None when the
+        choice is unchanged."""
         pc, g = self.cfg.probe, self.cfg.geometry
         m = len(obs.interacting)
         ego = obs.ego
@@ -412,16 +413,17 @@ class SampledLFGC:
         unexplained = np.array([self._unexplained.get(vid, 0.0) for vid in ids])
         s_oth = _fill(obs.boxes("interacting", g.s_margin), g.s_half)
         alongside = np.abs(obs.interacting[:, 0] - ego[0]) < g.s_half[0] + s_oth[:, 0]
+        ambiguous = (beliefs.min(axis=1) >= pc.ambiguity) & alongside
+        if not ambiguous.any():  # the common case: nothing to do (and nothing to keep)
+            self._stuck_steps.clear()
+            self._probing.clear()
+            return cv, None
         est = self.cfg.estimator
         # (m, Kv): how far the two roles' predictions drift apart, in sigma units.
         d = np.abs(preds[:, 0, :, 1:] - preds[:, 1, :, 1:])
         sep = np.maximum(d[..., 0] / est.sigma_x, d[..., 1] / est.sigma_v).max(axis=-1)
-        now = ((beliefs.min(axis=1) >= pc.ambiguity) & (moved < pc.stuck) & alongside
-               & (unexplained >= pc.unexplained) & (sep[:, cv] < pc.min_separation))
-        # Only a persistent ambiguity (``persist`` consecutive steps) starts a probe; it
-        # continues while the vehicle stays alongside with an ambiguous belief (once the
-        # ego speeds up, a driver that keeps its speed is nearly "explained" by the
-        # roles' common prediction, but still not identified).
+        now = (ambiguous & (moved < pc.stuck) & (unexplained >= pc.unexplained)
+               & (sep[:, cv] < pc.min_separation))
         # A speed-up probe that the vehicle kept up with (it did not fall back by
         # ``fall_back`` relative to the ego over the period) shows it is not yielding:
         # that vehicle is not probed again, the ego returns to its normal choice.
@@ -430,8 +432,11 @@ class SampledLFGC:
             last = self._probe_dx.get(vid)
             if vid in self._probing and last is not None and dx[k] > last - pc.fall_back:
                 self._probe_done.add(vid)
-        ambiguous = ((beliefs.min(axis=1) >= pc.ambiguity) & alongside
-                     & np.array([vid not in self._probe_done for vid in ids]))
+        ambiguous &= np.array([vid not in self._probe_done for vid in ids])
+        # Only a persistent ambiguity (``persist`` consecutive steps) starts a probe; it
+        # continues while the vehicle stays alongside with an ambiguous belief (once the
+        # ego speeds up, a driver that keeps its speed is nearly "explained" by the
+        # roles' common prediction, but still not identified).
         self._stuck_steps = {vid: self._stuck_steps.get(vid, 0) + 1
                              for k, vid in enumerate(ids) if now[k]}
         self._probing = {vid for k, vid in enumerate(ids) if ambiguous[k] and (
@@ -509,7 +514,8 @@ class SampledLFGC:
         which = np.array([index[key] for key in keys])
         lo, hi = (np.empty((len(index), Kv, nc + N)) for _ in range(2))
         for k in {u: k for k, u in enumerate(which)}.values():  # one vehicle per key
-            boxes = [_aabb(*box, pk[k]) for box in (c_oth[k], s_oth[k])]
+            boxes = ([_aabb(*box, pk[k]) for box in (c_oth[k], s_oth[k])] if pk[k].any()
+                     else (c_oth[k], s_oth[k]))
             half_other = tuple(np.where(is_c, hc, hs) for hc, hs in zip(*boxes))
             lo[which[k]], hi[which[k]] = overlap_interval(yk[k] - ys, psis, half_self,
                                                           half_other)
