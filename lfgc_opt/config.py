@@ -217,9 +217,12 @@ class RewardConfig:
     - r2 = -1 if the own collision box leaves the drivable area (safety);
     - r3 = -|y - y_target| / lane_width, lateral distance to the target lane (liveness);
     - r4 = -|v - v_des| / v_max, closeness to the desired speed (liveness): v_des is the
-      speed limit for highway vehicles (so r4 = v / v_max - 1, "go fast") and
-      ``ego_desired_speed`` for the ego (*choose*: 25 m/s, the traffic speed of the
-      built-in scenarios; a merging car matches the traffic rather than racing it);
+      speed limit for highway vehicles (so r4 = v / v_max - 1, "go fast"); for the ego
+      ``ego_desired_speed`` is the free-road value (*choose*: 25 m/s, the traffic speed of
+      the built-in scenarios; a merging car matches the traffic rather than racing it):
+      the game (the drivers' model of the ego) uses it as is, the controller's own
+      objective lowers it to the observed traffic at every step
+      (:class:`DesiredSpeedConfig`);
     - r5 = -1 if the safety boxes overlap (comfort: keeping separation).
 
     *choose* (NOTES, same group): weights collision 1000, off-road 500, distance 5,
@@ -338,6 +341,128 @@ class ControllerConfig:
 
 
 @dataclass(frozen=True)
+class PredictionConfig:
+    """Lateral motion of the other vehicles in the controller's predictions.
+
+    The paper's highway vehicles keep their lateral position (eq. 6). A vehicle whose
+    observed lateral velocity |v sin(psi)| exceeds ``lateral_speed_threshold`` is
+    predicted to be changing lanes: it keeps that lateral velocity until it reaches the
+    centre of the next lane in its direction of motion and is held there
+    (:func:`lfgc_opt.controller.predict_lateral`); below the threshold its lateral
+    position is held as in the paper.
+
+    *choose*: 0.5 m/s. On the 12 shared US-101 merges, samples with a measured lateral
+    speed (finite difference of y) below 0.1 m/s have |v sin(psi)| below 0.31 m/s in 99 %
+    and below 0.50 m/s in 99.9 % of the samples (recorded heading noise of +-0.02 rad at
+    11-25 m/s); a lane change moves at ~1 m/s (3.7 m in 3-4 s).
+    """
+
+    lateral_speed_threshold: float = 0.5
+
+    def __post_init__(self):
+        require_nonnegative("PredictionConfig.lateral_speed_threshold",
+                            self.lateral_speed_threshold)
+
+
+@dataclass(frozen=True)
+class RoleProbeConfig:
+    """Making the roles observable when they cannot be told apart (beyond the paper).
+
+    A vehicle *alongside* the ego (their s-zones overlap longitudinally) whose belief is
+    ambiguous (both roles at least ``ambiguity``) and did not move by ``stuck`` or more
+    at this step's update although neither role predicted its last motion (the smaller
+    of the two roles' residuals max(|dx| / sigma_x, |dv| / sigma_v) is at least
+    ``unexplained``), while the role-conditioned predictions under the plan the ego would
+    take coincide (separation below ``min_separation``), for ``persist`` consecutive
+    control steps, cannot be identified by waiting: both the driver and the ego may wait
+    for each other until the lane end. The controller then takes (and keeps taking while
+    the vehicle stays alongside with an ambiguous belief), among the feasible candidates
+    (safe under both roles by the chance constraint) whose objective is at most
+    ``max_cost`` below the best:
+
+    - the one under which the two roles' predictions differ most, if one reaches
+      ``min_separation`` (the separation of a candidate is max over the horizon of
+      max(|x_L - x_F| / sigma_x, |v_L - v_F| / sigma_v), the estimator's units of
+      :class:`EstimatorConfig`, capped at ``cap`` per vehicle, summed over the ambiguous
+      vehicles);
+    - otherwise (no safe plan separates the roles' predictions, e.g. both predict the
+      same acceleration alongside) the one with the highest speed after two control
+      periods: a clear speed-up that takes the ego out from alongside, after which a
+      yielding driver falls back and a leader keeps up, so the roles separate. A
+      vehicle that does not fall back by ``fall_back`` relative to the ego over a
+      speed-up period is taken as not yielding and is not probed again (the ego returns
+      to its normal choice, e.g. merging behind it).
+
+    *choose*: 0.2, 0.05, ``unexplained`` = 1.0, ``persist`` = 3 (a driver limited by its
+    car-following guard or a game driver between roles also looks ambiguous for a step
+    or two; probing then costs lane length the ego needs), ``min_separation`` = 1.0 (one standard
+    deviation), ``max_cost`` = 5.0 (one step's lane-distance reward w_target), ``cap`` =
+    3.0, ``fall_back`` = 0.5 m (a +2 m/s^2 speed-up gains 1 m in the first second on a
+    driver that keeps its speed). ``enabled = False`` restores the paper's choice.
+    """
+
+    enabled: bool = True
+    ambiguity: float = 0.2
+    stuck: float = 0.05
+    unexplained: float = 1.0
+    persist: int = 3
+    fall_back: float = 0.5
+    min_separation: float = 1.0
+    max_cost: float = 5.0
+    cap: float = 3.0
+
+    def __post_init__(self):
+        require_in_range("RoleProbeConfig.ambiguity", self.ambiguity, 0.0, 0.5)
+        require_in_range("RoleProbeConfig.stuck", self.stuck, 0.0, 1.0)
+        require_nonnegative("RoleProbeConfig.min_separation", self.min_separation)
+        require_nonnegative("RoleProbeConfig.unexplained", self.unexplained)
+        require_nonnegative("RoleProbeConfig.fall_back", self.fall_back)
+        if not isinstance(self.persist, int) or self.persist < 1:
+            raise LFGCInputError(
+                f"RoleProbeConfig.persist must be a positive integer, got {self.persist!r}")
+        require_nonnegative("RoleProbeConfig.max_cost", self.max_cost)
+        require_positive("RoleProbeConfig.cap", self.cap)
+
+
+DESIRED_SPEED_RULES = ("traffic", "fixed")
+
+
+@dataclass(frozen=True)
+class DesiredSpeedConfig:
+    """The ego's desired speed v_des in r4 of its own objective (eq. 3), set at every
+    control step from what the ego observes (:func:`lfgc_opt.controller.desired_speed`).
+
+    - ``rule = "traffic"`` (default): v_des = min(v_free, v_traffic), with v_free =
+      ``RewardConfig.ego_desired_speed`` (25 m/s, the speed on a free road, i.e. the
+      speed limit of the built-in scenarios) and v_traffic the median longitudinal speed
+      v cos(psi) of the vehicles observed in the target lane (interacting and
+      environment, i.e. those around the gap the ego heads for) whose centre lies within
+      ``traffic_range`` of the ego's; v_free if there is none. Re-evaluated at every step,
+      so a stream that speeds up or slows down is followed (a value frozen at t = 0 from
+      a slow stream makes the ego crawl). A merging car matches the traffic rather than
+      racing it: an ego rewarded for 25 m/s next to a 12 m/s stream accelerates past the
+      gaps it should take and reaches the lane end too fast;
+    - ``rule = "fixed"``: v_des = v_free at every step (the paper's fixed weighting, for
+      ablations).
+
+    The other vehicles' game (and the networks trained on it) keeps predicting the ego
+    with ``RewardConfig.ego_desired_speed``: the rule changes what the ego wants, not how
+    the drivers model it. *choose*: 100 m (the range of the interacting-vehicle search in
+    recorded traffic and ~4 s of travel).
+    """
+
+    rule: str = "traffic"
+    traffic_range: float = 100.0
+
+    def __post_init__(self):
+        if self.rule not in DESIRED_SPEED_RULES:
+            raise LFGCInputError(
+                f"DesiredSpeedConfig.rule must be one of {DESIRED_SPEED_RULES}, got "
+                f"{self.rule!r}")
+        require_positive("DesiredSpeedConfig.traffic_range", self.traffic_range)
+
+
+@dataclass(frozen=True)
 class LFGCConfig:
     """Everything the controller and the game need, composed from the parts above."""
 
@@ -346,11 +471,16 @@ class LFGCConfig:
     geometry: VehicleGeometry = field(default_factory=VehicleGeometry)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
+    prediction: PredictionConfig = field(default_factory=PredictionConfig)
+    desired_speed: DesiredSpeedConfig = field(default_factory=DesiredSpeedConfig)
+    probe: RoleProbeConfig = field(default_factory=RoleProbeConfig)
 
     def __post_init__(self):
         for name, kind in (("library", LibraryConfig), ("reward", RewardConfig),
                            ("geometry", VehicleGeometry), ("estimator", EstimatorConfig),
-                           ("controller", ControllerConfig)):
+                           ("controller", ControllerConfig),
+                           ("prediction", PredictionConfig),
+                           ("desired_speed", DesiredSpeedConfig), ("probe", RoleProbeConfig)):
             value = getattr(self, name)
             if not isinstance(value, kind):
                 raise LFGCInputError(f"LFGCConfig.{name} must be a {kind.__name__}, got "
