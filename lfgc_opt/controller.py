@@ -416,13 +416,9 @@ class SampledLFGC:
         # time of the horizon changes nothing (recorded traffic has dozens of them).
         ego_x, ego_y = (ex, ey) if fine is None else fine[:2]
         t_end = (times if fine is None else fine[3])[-1]
-        x_env = predict_environment(env, [0.0, t_end])[0]  # (e, 2), monotone in time
-        r_ego = np.hypot(*np.maximum(g.c_half, g.s_half))  # any heading
-        hx, hy = np.maximum(c_env, s_env).T
-        near = ((x_env.max(axis=1) + hx + r_ego > ego_x.min())
-                & (x_env.min(axis=1) - hx - r_ego < ego_x.max())
-                & (env[:, 1] + hy + r_ego > ego_y.min())
-                & (env[:, 1] - hy - r_ego < ego_y.max()))
+        near = environment_in_reach(env, np.maximum(c_env, s_env),
+                                    (ego_x.min(), ego_x.max()), (ego_y.min(), ego_y.max()),
+                                    t_end, np.maximum(g.c_half, g.s_half))
         if not near.any():
             return np.ones(Kv, bool), np.zeros(Kv)
         env, c_env, s_env = env[near], c_env[near], s_env[near]
@@ -448,6 +444,28 @@ class SampledLFGC:
             fx, fy, fpsi, ft = fine
             clear &= ~overlaps(fx, fy, fpsi, ft, g.c_half, c_env).any(axis=(0, 2))
         return clear, pen
+
+
+def environment_in_reach(env: np.ndarray, env_half: np.ndarray, x_range, y_range,
+                         t_end: float, ego_half) -> np.ndarray:
+    """Exact culling of environment vehicles: ``(e,)`` bool, False for a vehicle whose box
+    cannot touch an ego box with its centre in ``x_range`` x ``y_range`` (any heading) at
+    any time in [0, ``t_end``] of its prediction (:func:`predict_environment`, monotone in
+    time, so its end points bound it).
+
+    ``env_half``: ``(e, 2)`` half [length, width] of each vehicle's largest box;
+    ``ego_half``: the ego's largest half [length, width] (its circumradius is used). Shared
+    by the sampled controller (the ranges of all candidates) and the refinement NLP (the
+    ego's reachable set), so both drop exactly the vehicles that cannot matter.
+    """
+    env = np.reshape(env, (-1, 4))
+    x_env = predict_environment(env, [0.0, t_end])[0]  # (e, 2)
+    r_ego = float(np.hypot(*ego_half))
+    hx, hy = np.asarray(env_half, dtype=float).reshape(-1, 2).T
+    return ((x_env.max(axis=1) + hx + r_ego > x_range[0])
+            & (x_env.min(axis=1) - hx - r_ego < x_range[1])
+            & (env[:, 1] + hy + r_ego > y_range[0])
+            & (env[:, 1] - hy - r_ego < y_range[1]))
 
 
 def predict_environment(env: np.ndarray, times) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -71,7 +71,13 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .config import LFGCConfig
-from .controller import Diagnostics, Observation, Plan, predict_environment
+from .controller import (
+    Diagnostics,
+    Observation,
+    Plan,
+    environment_in_reach,
+    predict_environment,
+)
 from .dynamics import euler_step, longitudinal_step, slip_angle
 from .reward import boxes_overlap
 from .road import MergeRoad
@@ -677,7 +683,7 @@ class TrajectoryRefiner:
         # Obstacles on the fine grid, one row each: the interacting vehicles under each
         # role (k, r) in order, then the environment vehicles (constant speed).
         t = np.arange(T) * self.dt
-        env = obs.environment
+        env = self._environment_in_reach(obs.environment, s0, ref)
         n_obs = 2 * m + len(env)
         ox, oy, opsi = np.zeros((n_obs, T)), np.zeros((n_obs, T)), np.zeros((n_obs, T))
         if m:
@@ -762,6 +768,28 @@ class TrajectoryRefiner:
                         probs=probs,
                         completion=completion, sampled_checks=None, m=m)
         return prob
+
+    def _environment_in_reach(self, env, s0, ref) -> np.ndarray:
+        """The environment vehicles that can touch the ego's c-zone within the horizon
+        (:func:`lfgc_opt.controller.environment_in_reach`, the sampled controller's exact
+        culling), against the ego's reachable set: x from x_0 (the heading bound keeps
+        x non-decreasing) to the exact integral of a_max under the speed limit (which
+        bounds the Euler rollout), y anywhere on the road or on the reference. A vehicle
+        dropped here can neither constrain the NLP nor fail the verification; recorded
+        traffic has dozens of them."""
+        env = np.reshape(env, (-1, 4))
+        if len(env) == 0:
+            return env
+        ch = self.cfg.geometry.c_half
+        t_end = (self.n_fine - 1) * self.dt
+        x_hi = float(longitudinal_step(s0[0], s0[2], self.rc.a_bounds[1], t_end,
+                                       *self.cfg.library.ego_v_limits)[0])
+        y_lo = min(self.road.y_min, float(np.min(ref[:, 1])))
+        y_hi = max(self.road.y_max, float(np.max(ref[:, 1])))
+        keep = environment_in_reach(env, np.tile(ch, (len(env), 1)),
+                                    (s0[0] - 1.0, x_hi + 1.0), (y_lo - 1.0, y_hi + 1.0),
+                                    t_end, ch)
+        return env[keep]
 
     def sampled_safety(self, prob: _Problem) -> dict:
         """:meth:`safety_checks` of the sampled plan (computed once per problem)."""
