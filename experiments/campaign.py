@@ -35,6 +35,7 @@ from lfgc_opt.campaign_episode import (
     campaign_table,
     compare_rows,
     episode_fn,
+    fallback_table,
     run_spec,
     split_params,
 )
@@ -55,11 +56,20 @@ def load_config(path) -> dict:
     return params
 
 
+FALLBACK_COLUMNS = [("variant", "variant"), ("reason", "optimisation fallback"),
+                    ("steps", "steps"), ("count", "count"), ("rate", "rate"),
+                    ("rate_excl_sampled", "rate excl. sampled fallbacks")]
+
+
 def print_table(out: Path, echo=print) -> dict:
     summary = summarize(out)
     rows = campaign_table(summary)
     echo(format_table(rows, TABLE_COLUMNS))
-    return {"summary": summary, "table": rows}
+    fb = fallback_table([r for r in load_results(out) if r["status"] == "ok"])
+    if fb:
+        echo("")
+        echo(format_table(fb, FALLBACK_COLUMNS))
+    return {"summary": summary, "table": rows, "fallbacks": fb}
 
 
 def cmd_compare(out: Path, other: Path) -> int:
@@ -141,7 +151,7 @@ def main(argv=None) -> int:
                     "address": args.address, "config": args.config},
         "params": params, "run": {"done": res.done, "skipped": res.skipped,
                                   "errors": res.errors, "wall_time_s": wall},
-        "table": report["table"],
+        "table": report["table"], "fallbacks": report["fallbacks"],
     })
     print(f"summary: {res.summary_path}; report: {out / 'report.json'}")
     return 0 if res.errors == 0 else 1

@@ -27,6 +27,7 @@ times) is a function of the spec alone, whatever the backend or worker.
 
 from __future__ import annotations
 
+import json
 import math
 import time
 
@@ -40,7 +41,8 @@ from .road import MergeRoad
 from .simulator import run_episode
 from .validation import LFGCInputError
 
-REFINED_VARIANTS = ("refined-ipopt", "refined-sqp")
+REFINED_VARIANTS = ("refined-ipopt", "refined-sqp", "refined-sqp-daqp", "refined-sqp-osqp",
+                    "optimised")
 VARIANTS = BASELINES + REFINED_VARIANTS
 OPTION_KEYS = ("policy", "driver_policy", "policy_dir")
 DEFAULT_OPTIONS = {"policy": "auto", "driver_policy": "exact", "policy_dir": None}
@@ -204,8 +206,54 @@ def episode_fn(spec) -> dict:
         "step_time_max": float(np.max(st)) if len(st) else None,
         "step_time_mean": float(np.mean(st)) if len(st) else None,
     }
+    row.update(fallback_row(controller))
     row["wall_time"] = time.perf_counter() - t0
     return row
+
+
+def fallback_row(controller) -> dict:
+    """Result keys of the optimisation stage's fallbacks (refined / optimised variants;
+    empty for the others): ``opt_steps``, ``opt_fallbacks``, ``opt_fallbacks_excl_sampled``
+    (steps where the sampled plan itself was a fallback excluded) and
+    ``opt_fallback_reasons``, a JSON object reason -> count (see
+    :class:`lfgc_opt.variants.FallbackCounter`)."""
+    inner = getattr(controller, "controller", controller)  # NoisyObservations wraps
+    stats = getattr(inner, "fallback_stats", None)
+    if stats is None:
+        return {}
+    fb = stats()
+    return {"opt_steps": fb["steps"], "opt_fallbacks": fb["fallbacks"],
+            "opt_fallbacks_excl_sampled": fb["fallbacks_excl_sampled"],
+            "opt_fallback_reasons": json.dumps(fb["reasons"], sort_keys=True)}
+
+
+def fallback_table(rows: list[dict]) -> list[dict]:
+    """Fallback rate per variant and reason over a campaign's result rows (dicts with
+    ``variant`` and the keys of :func:`fallback_row`; other variants are skipped): one
+    row per (variant, reason) plus an ``all`` row, with steps, count and rate."""
+    acc: dict = {}
+    for r in rows:
+        if r.get("opt_steps") is None:
+            continue
+        a = acc.setdefault(r["variant"], {"steps": 0, "all": 0, "excl": 0, "reasons": {}})
+        a["steps"] += int(r["opt_steps"])
+        a["all"] += int(r["opt_fallbacks"])
+        a["excl"] += int(r.get("opt_fallbacks_excl_sampled") or 0)
+        reasons = r.get("opt_fallback_reasons") or "{}"
+        for k, n in (json.loads(reasons) if isinstance(reasons, str) else reasons).items():
+            a["reasons"][k] = a["reasons"].get(k, 0) + int(n)
+    out = []
+    for name in sorted(acc):
+        a = acc[name]
+        steps = max(a["steps"], 1)
+        out.append({"variant": name, "reason": "all", "steps": a["steps"], "count": a["all"],
+                    "rate": a["all"] / steps, "count_excl_sampled": a["excl"],
+                    "rate_excl_sampled": a["excl"] / steps})
+        for k in sorted(a["reasons"]):
+            out.append({"variant": name, "reason": k, "steps": a["steps"],
+                        "count": a["reasons"][k], "rate": a["reasons"][k] / steps,
+                        "count_excl_sampled": None, "rate_excl_sampled": None})
+    return out
 
 
 def deterministic_part(row: dict) -> dict:

@@ -81,6 +81,7 @@ from .controller import (
 from .dynamics import euler_step, longitudinal_step, slip_angle
 from .reward import boxes_overlap
 from .road import MergeRoad
+from .solvers import qpsol_options
 from .trajectories import EGO_DIM, LANE, LC_ELAPSED
 from .validation import LFGCInputError, require_choice, require_positive
 
@@ -410,7 +411,7 @@ class TrajectoryRefiner:
         lbx, ubx = self._lbx0.copy(), self._ubx0.copy()
         lbx[:4] = ubx[:4] = ref[0]
         lbx[4 * self.n_knots:4 * self.n_knots + 2] = ubx[4 * self.n_knots:4 * self.n_knots + 2] = 0
-        p = np.concatenate([np.zeros(2), ref.ravel()])
+        p = np.concatenate([np.zeros(2), ref.ravel(), np.zeros(self.np_ - self.p_extra_start)])
         try:
             self._solver(x0=self.pack(ref[::self.sub], U), p=p, lbx=lbx, ubx=ubx,
                          lbg=self._lbg0, ubg=self._ubg0)
@@ -418,6 +419,19 @@ class TrajectoryRefiner:
             pass
 
     # ------------------------------------------------------------------ building
+    def _extra_parameters(self):
+        """Extra NLP parameters (an SX column) appended after ``[u_prev, ref]``; none
+        here. :class:`lfgc_opt.optimised.GapNLP` adds its expected-reward data; their
+        values fill ``prob.p[self.p_extra_start:]`` (zeros unless a subclass sets them)."""
+        import casadi as ca
+
+        return ca.SX(0, 1)
+
+    def _extra_residuals(self, F, Uf, p_extra) -> list:
+        """Extra least-squares residuals of the cost (fine-grid states ``F`` and controls
+        ``Uf``, lists of SX columns); none here."""
+        return []
+
     def _build(self) -> None:
         import casadi as ca
 
@@ -427,7 +441,9 @@ class TrajectoryRefiner:
         z = ca.vertcat(ca.vec(S), ca.vec(U))
         u_prev = ca.SX.sym("u_prev", 2)
         ref = ca.SX.sym("ref", 4, T)
-        p = ca.vertcat(u_prev, ca.vec(ref))
+        p_extra = self._extra_parameters()  # empty here; subclasses add cost data
+        p = ca.vertcat(u_prev, ca.vec(ref), p_extra)
+        self.p_extra_start = 2 + 4 * T
         self.nz, self.np_ = z.numel(), p.numel()
 
         # Fine-grid controls (first-order hold) and states (Euler substeps from the nodes).
@@ -506,6 +522,7 @@ class TrajectoryRefiner:
             dl = (lat_acc(S[:, k + 1], U[:, k + 1]) - lat_acc(S[:, k], U[:, k])) / dtc
             res += [np.sqrt(rc.w_jerk * dtc) * d[0], np.sqrt(rc.w_steer_rate * dtc) * d[1],
                     np.sqrt(rc.w_lat_jerk * dtc) * dl]
+        res += self._extra_residuals(F, Uf, p_extra)
         r = ca.vertcat(*res)
         f = ca.sumsqr(r) - rc.w_progress * (F[-1][0] - F[0][0])
 
@@ -575,6 +592,8 @@ class TrajectoryRefiner:
                 opts["qpsol_options"] = {"print_iter": False, "print_header": False,
                                          "print_info": False, "error_on_fail": False,
                                          "max_iter": rc.max_iter_qp}
+            else:  # other QP solvers by name (lfgc_opt.solvers)
+                opts["qpsol_options"] = qpsol_options(self.qpsol, rc.max_iter_qp)
         opts.update(self._extra_options)
         self._solver = ca.nlpsol(f"refine_{self.solver_name}", self.solver_name, nlp, opts)
 
@@ -659,7 +678,7 @@ class TrajectoryRefiner:
         ref = np.column_stack([tr["x"], tr["y"], tr["v"], tr["psi"]]).astype(float)
         ref_u = np.column_stack([tr["a"], tr["delta"]]).astype(float)
         # ``ref`` is a 4 x T symbol vec'ed column-major: column i = the state at sample i.
-        p = np.concatenate([u_prev, ref.ravel()])
+        p = np.concatenate([u_prev, ref.ravel(), np.zeros(self.np_ - self.p_extra_start)])
         lbx, ubx = self._lbx0.copy(), self._ubx0.copy()
         lbx[:4] = ubx[:4] = s0
         nS = 4 * self.n_knots

@@ -1,9 +1,12 @@
 """Controller variants selectable by name, and ride-quality metrics.
 
 - ``"sampled"``: the paper's controller, :class:`~lfgc_opt.controller.SampledLFGC`;
-- ``"refined-ipopt"`` / ``"refined-sqp"``: :class:`RefinedLFGC`, the same sampled
-  controller (same policy, same decision) followed by the CasADi refinement of
-  :mod:`lfgc_opt.refine` with IPOPT or with ``sqpmethod`` + ``qrqp``.
+- ``"refined-ipopt"`` / ``"refined-sqp"`` (/ ``"refined-sqp-daqp"``, ``"refined-sqp-osqp"``):
+  :class:`RefinedLFGC`, the same sampled controller (same policy, same decision)
+  followed by the CasADi refinement of :mod:`lfgc_opt.refine` with IPOPT or with
+  ``sqpmethod`` + ``qrqp`` (/ DAQP, OSQP; solver names: :mod:`lfgc_opt.solvers`);
+- ``"optimised"``: :class:`lfgc_opt.optimised.OptimisedLFGC`, the gap-choosing
+  optimised MPC (one NLP per candidate outcome, the sampled plan as its fallback).
 
 Lane-change bookkeeping of a refined plan
 -----------------------------------------
@@ -29,10 +32,14 @@ from .controller import Observation, Plan, SampledLFGC
 from .policies import Policy
 from .refine import RefineConfig, TrajectoryRefiner
 from .road import MergeRoad
+from .solvers import solver_spec
 from .validation import LFGCInputError
 
-VARIANTS = ("sampled", "refined-ipopt", "refined-sqp")
-_SOLVER_OF = {"refined-ipopt": "ipopt", "refined-sqp": "sqpmethod"}
+VARIANTS = ("sampled", "refined-ipopt", "refined-sqp", "refined-sqp-daqp", "refined-sqp-osqp",
+            "optimised")
+#: refined variant -> solver name of :mod:`lfgc_opt.solvers`
+_SOLVER_OF = {"refined-ipopt": "ipopt", "refined-sqp": "sqp", "refined-sqp-daqp": "sqp-daqp",
+              "refined-sqp-osqp": "sqp-osqp"}
 
 
 class RefinedLFGC:
@@ -55,6 +62,7 @@ class RefinedLFGC:
         self.cfg = sampled.cfg
         self.road = sampled.road
         self.last_result = None
+        self.fallbacks = FallbackCounter()
 
     @property
     def policy(self) -> Policy:
@@ -64,6 +72,11 @@ class RefinedLFGC:
         self.sampled.reset()
         self.refiner.reset()
         self.last_result = None
+        self.fallbacks.clear()
+
+    def fallback_stats(self) -> dict:
+        """Refinement fallbacks of the current episode (:class:`FallbackCounter`)."""
+        return self.fallbacks.as_dict()
 
     def step(self, obs: Observation) -> Plan:
         t0 = time.perf_counter()
@@ -71,6 +84,7 @@ class RefinedLFGC:
         t_sampled = time.perf_counter() - t0
         res = self.refiner.refine(obs, plan)
         self.last_result = res
+        self.fallbacks.count(res.fallback, res.reason, plan.diagnostics.fallback)
         out = res.plan
         d = out.diagnostics
         d.info["refine"] = res.info()
@@ -79,9 +93,58 @@ class RefinedLFGC:
         return out
 
 
+def fallback_reason_key(reason: str) -> str:
+    """Reason class of a fallback message: its text before the first ':' (numbers such as
+    "time_budget: 51.2 ms" dropped), keeping the sub-reason of ``verify`` and
+    ``solver_status`` ("verify: chance constraint", "solver_status:
+    Maximum_Iterations_Exceeded") and dropping parenthesised details."""
+    head, _, rest = str(reason).partition(":")
+    head = head.strip()
+    if head in ("verify", "solver_status", "optimised") and rest.strip():
+        sub = rest.strip().split(" (")[0].split(":")[0].strip()
+        return f"{head}: {sub}"
+    return head.split(" (")[0]
+
+
+class FallbackCounter:
+    """Per-episode count of the steps at which an optimisation stage fell back to the
+    sampled plan, by reason (:func:`fallback_reason_key`). ``sampled_fallback_steps``:
+    steps where the sampled plan itself was the sampled controller's fallback (no
+    feasible candidate); ``fallbacks_excl_sampled`` excludes them (the issue's 2 %
+    criterion)."""
+
+    def __init__(self):
+        self.clear()
+
+    def clear(self) -> None:
+        self.steps = 0
+        self.fallbacks = 0
+        self.sampled_fallback_steps = 0
+        self.fallbacks_excl_sampled = 0
+        self.reasons: dict = {}
+
+    def count(self, fallback: bool, reason: str, sampled_fallback: bool) -> None:
+        self.steps += 1
+        self.sampled_fallback_steps += bool(sampled_fallback)
+        if fallback:
+            self.fallbacks += 1
+            self.fallbacks_excl_sampled += not sampled_fallback
+            key = fallback_reason_key(reason)
+            self.reasons[key] = self.reasons.get(key, 0) + 1
+
+    def as_dict(self) -> dict:
+        return {"steps": self.steps, "fallbacks": self.fallbacks,
+                "sampled_fallback_steps": self.sampled_fallback_steps,
+                "fallbacks_excl_sampled": self.fallbacks_excl_sampled,
+                "reasons": dict(sorted(self.reasons.items()))}
+
+
 def make_controller(name: str, cfg: LFGCConfig | None = None, road: MergeRoad | None = None,
-                    policy: Policy | None = None, refine_cfg: RefineConfig | None = None):
-    """A controller by variant name (one of :data:`VARIANTS`)."""
+                    policy: Policy | None = None, refine_cfg: RefineConfig | None = None,
+                    opt_cfg=None):
+    """A controller by variant name (one of :data:`VARIANTS`). ``refine_cfg``: the
+    refinement NLP's settings (refined variants); ``opt_cfg``: an
+    :class:`lfgc_opt.optimised.OptimisedConfig` (the ``"optimised"`` variant)."""
     if name not in VARIANTS:
         raise LFGCInputError(
             f"unknown controller variant {name!r}; expected one of {', '.join(VARIANTS)}"
@@ -91,7 +154,13 @@ def make_controller(name: str, cfg: LFGCConfig | None = None, road: MergeRoad | 
     sampled = SampledLFGC(cfg, road, policy)
     if name == "sampled":
         return sampled
-    refiner = TrajectoryRefiner(cfg, road, solver=_SOLVER_OF[name], refine_cfg=refine_cfg)
+    if name == "optimised":
+        from .optimised import OptimisedLFGC
+
+        return OptimisedLFGC(sampled, opt_cfg)
+    nlpsol, qpsol = solver_spec(_SOLVER_OF[name])
+    refiner = TrajectoryRefiner(cfg, road, solver=nlpsol, refine_cfg=refine_cfg,
+                                qpsol=qpsol or "qrqp")
     return RefinedLFGC(sampled, refiner, name=name)
 
 

@@ -1,0 +1,437 @@
+"""Gap-choosing optimised MPC: the continuous counterpart of eq. (22) (issue 15, item 2).
+
+The sampled LFGC (:class:`~lfgc_opt.controller.SampledLFGC`) maximises the expected
+discounted reward of eq. (22) ``eq:opt_expect_reward`` over 162 library trajectories
+under the chance constraint (23)-(26). :class:`OptimisedLFGC` optimises the ego's
+controls on the fine grid instead, once per *candidate outcome*, and applies the best:
+
+1. the sampled step runs first (belief update eqs. (15)-(19), library, closed-loop game
+   predictions, chance-constrained choice): its plan is the fallback and its
+   diagnostics give the beliefs;
+2. **outcomes**: every chance-feasible library candidate is labelled with the merge slot
+   it ends in (:func:`merge_gap`: the number of interacting vehicles ahead of the ego
+   when its centre crosses the merge boundary, expected over the roles; ``STAY`` if it
+   does not cross within the horizon). The best candidate of each outcome (by the
+   sampled objective) is that outcome's reference: its lane-change timing, its side of
+   every vehicle, and the interacting vehicles' closed-loop responses to it under both
+   roles, predicted by the policy exactly as the sampled controller predicts them;
+3. **one NLP per outcome** (:class:`GapNLP`, the refinement NLP of
+   :mod:`lfgc_opt.refine` with another cost), over the ego's controls on the fine grid:
+
+   - cost: minus the continuous expected reward, per fine sample with the discount
+     lambda^(t/dT - 1) of eq. (22) and the weight dt/dT: ``max(m, 1)`` x the ego's own
+     terms -- target-lane distance (r3) and desired speed (r4), their absolute values
+     smoothed (sqrt(e^2 + d^2)) and written as least-squares residuals -- plus the
+     belief-weighted s-zone term of each interacting vehicle under each role,
+     ``sum_k sum_l P_k(l) w5 (intrusion / length)^2`` with the intrusion into its
+     s-zone along the side the outcome fixes; plus the refinement's comfort terms and a
+     light lateral tracking of the reference (its lane-change timing);
+   - hard constraints: every role with P_k(l) > epsilon / m and every environment
+     vehicle as separating half-spaces, the road, and the end of the acceleration
+     lane as a wall (the refinement's rows, relaxed only where the reference itself is
+     closer), the model, the control, jerk and steering-rate bounds;
+   - warm start: the previous applied solution shifted, or the reference (quintic);
+4. each solution that passes the refinement's numpy verification is **re-scored by the
+   sampled controller itself** (:meth:`OptimisedLFGC.score_plan`): the policy predicts
+   the interacting vehicles' responses *to the optimised trajectory*, then the sampled
+   controller's own reward (eq. 22) and safety test (road, environment, chance
+   constraint on the control samples and the fine grid) are evaluated. Only plans that
+   pass that test are candidates; the one with the highest expected reward is applied;
+5. fallback: the sampled plan, when the sampled plan itself is the sampled
+   controller's fallback, or when no outcome gives an accepted plan (the reasons are
+   counted, :meth:`OptimisedLFGC.fallback_stats`).
+
+The model, road, predictions and safety checks are the sampled controller's (the same
+object is wrapped); the belief update reads the one-step predictions of the *applied*
+plan. At most ``OptimisedConfig.max_gaps`` outcomes are solved per step (the best by the
+sampled objective), so the step time is bounded and deterministic in its decisions.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from .controller import Observation, Plan, SampledLFGC, _fill, lateral_plan_names
+from .refine import RefineConfig, TrajectoryRefiner, fine_predictions
+from .reward import discount_weights, own_step_reward
+from .solvers import solver_spec
+from .trajectories import STATE_FIELDS, build_ego_library
+from .validation import LFGCInputError
+
+STAY = -1  #: outcome label of the candidates that do not cross the merge boundary
+#: (longitudinal, lateral) depth [m] over which the s-zone term of the gap NLP ramps from
+#: 0 to its full weight: the continuous stand-in of eq. (3)'s overlap indicator r5.
+SZONE_RAMP = (1.0, 0.3)
+#: smoothing of |e| in the own-reward terms (in units of lane width / v_max)
+OWN_SMOOTHING = 0.02
+
+
+def _gap_refine_config() -> RefineConfig:
+    """The refinement settings of the gap NLP: no tracking of the reference's x and v
+    (position and speed come from the expected reward), light lateral tracking (the
+    outcome's lane-change timing), no progress term (r4 is the liveness term)."""
+    return RefineConfig(w_x=0.0, w_y=1.0, w_v=0.0, w_psi=10.0, w_progress=0.0,
+                        max_iter_sqp=15, accept_iteration_limit=True, time_budget=0.08)
+
+
+@dataclass(frozen=True)
+class OptimisedConfig:
+    """Settings of :class:`OptimisedLFGC` (*choose*).
+
+    ``solver``: a name of :mod:`lfgc_opt.solvers` (default ``"sqp"``: sqpmethod + qrqp,
+    ~1-2 ms per NLP); ``max_gaps``: outcomes solved per step (the best by the sampled
+    objective) and ``objective_margin``: only outcomes whose reference is within this
+    much of the best reference's objective (eq. 22 units; the NLP moved the objective by
+    a few units in the LF cases) are solved; ``max_vehicles``: interacting vehicles
+    whose s-zone terms enter the
+    cost (the NLP has a fixed size; extra vehicles still enter as hard constraints and
+    in the re-scoring); ``refine_cfg``: the NLP's grid, bounds, comfort weights and
+    budgets (default :func:`_gap_refine_config`).
+    """
+
+    solver: str = "sqp"
+    max_gaps: int = 3
+    max_vehicles: int = 4
+    objective_margin: float = 20.0
+    refine_cfg: RefineConfig = field(default_factory=_gap_refine_config)
+
+    def __post_init__(self):
+        solver_spec(self.solver)
+        if not self.objective_margin >= 0:
+            raise LFGCInputError(f"OptimisedConfig.objective_margin must be >= 0, "
+                                 f"got {self.objective_margin!r}")
+        for name in ("max_gaps", "max_vehicles"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise LFGCInputError(f"OptimisedConfig.{name} must be an integer >= 1, got {v!r}")
+
+
+class GapNLP(TrajectoryRefiner):
+    """The refinement NLP with the expected-reward cost of one outcome.
+
+    Extra parameters (after ``[u_prev, ref]``): ``own_scale`` = sqrt(max(m, 1)), then for
+    ``R = 2 max_vehicles`` (vehicle, role) rows on the ``T`` fine samples the s-zone
+    boundary ``B`` [m], the side ``G`` (+1: stay behind, x <= B; -1: stay ahead, x >= B;
+    0: inactive) and the residual weight ``W`` = sqrt(P_k(l) w5 lambda^(t/dT-1) dt/dT) /
+    length. Residuals: own terms on the samples 1..T-1 and ``W max(0, G (x - B))``.
+    """
+
+    def __init__(self, cfg, road, solver: str = "sqp", refine_cfg: RefineConfig | None = None,
+                 max_vehicles: int = 4):
+        self.max_rows = 2 * int(max_vehicles)
+        nlpsol, qpsol = solver_spec(solver)
+        super().__init__(cfg, road, solver=nlpsol, refine_cfg=refine_cfg or _gap_refine_config(),
+                         qpsol=qpsol or "qrqp")
+
+    # ------------------------------------------------------------ NLP extensions
+    def _extra_parameters(self):
+        import casadi as ca
+
+        R, T = self.max_rows, self.n_fine
+        return ca.SX.sym("gap", 1 + 3 * R * T + 2 * R)
+
+    def _time_weights(self) -> np.ndarray:
+        """lambda^(t/dT - 1) dt/dT on the fine samples: the discount of eq. (22) (the
+        reward after step tau weighs lambda^tau), spread over the fine samples."""
+        lib = self.cfg.library
+        t = np.arange(self.n_fine) * self.dt
+        return self.cfg.reward.discount ** (t / lib.dT - 1.0) * (self.dt / lib.dT)
+
+    def _extra_residuals(self, F, Uf, p_extra) -> list:
+        import casadi as ca
+
+        cfg, road, T, R = self.cfg, self.road, self.n_fine, self.max_rows
+        w = cfg.reward
+        own = p_extra[0]
+        tw = self._time_weights()
+        yt = float(road.lane_center(road.target_lane))
+        v_des, v_max = w.ego_desired_speed, cfg.library.ego_v_limits[1]
+        res = []
+        d2 = OWN_SMOOTHING ** 2
+        for i in range(1, T):
+            # r^2 = c sqrt(e^2 + d^2) ~ c |e|: the absolute values of r3 and r4 (eq. 3),
+            # smoothed, as least-squares residuals (a pseudo-Huber; Gauss-Newton keeps
+            # every QP convex).
+            c = np.sqrt(tw[i])
+            ey = (F[i][1] - yt) / road.lane_width
+            ev = (F[i][2] - v_des) / v_max
+            res += [own * (c * np.sqrt(w.w_target)) * (ey ** 2 + d2) ** 0.25,
+                    own * (c * np.sqrt(w.w_speed)) * (ev ** 2 + d2) ** 0.25]
+        o, (ramp_x, ramp_y) = 1, SZONE_RAMP
+        for r in range(R):
+            yk, cl = p_extra[o + 3 * R * T + r], p_extra[o + 3 * R * T + R + r]
+            for i in range(self.sub, T, self.sub):  # on the knots (weights x sub)
+                b = p_extra[o + r * T + i]
+                gs = p_extra[o + (R + r) * T + i]
+                wt = p_extra[o + (2 * R + r) * T + i]
+                lon = ca.fmin(1.0, ca.fmax(0.0, gs * (F[i][0] - b)) / ramp_x)
+                dy = ca.sqrt((F[i][1] - yk) ** 2 + 1e-4)
+                lat = ca.fmin(1.0, ca.fmax(0.0, cl - dy) / ramp_y)
+                res.append(wt * lon * lat)
+        return res
+
+    def gap_parameters(self, obs: Observation, plan: Plan, probs) -> np.ndarray:
+        """Values of the extra parameters for the reference ``plan`` (see the class)."""
+        cfg, T, R = self.cfg, self.n_fine, self.max_rows
+        g, w = cfg.geometry, cfg.reward
+        m = len(obs.interacting)
+        out = np.zeros(1 + 3 * R * T + 2 * R)
+        out[0] = np.sqrt(max(m, 1))
+        if m == 0:
+            return out
+        B, G, W = (out[1 + q * R * T:1 + (q + 1) * R * T].reshape(R, T) for q in range(3))
+        YK = out[1 + 3 * R * T:1 + 3 * R * T + R]
+        CL = out[1 + 3 * R * T + R:]
+        tr = plan.trajectory
+        xr, psir = np.asarray(tr["x"]), np.asarray(tr["psi"])
+        sh = g.s_half
+        ex = sh[0] * np.abs(np.cos(psir)) + sh[1] * np.abs(np.sin(psir))
+        ey = sh[0] * np.abs(np.sin(psir)) + sh[1] * np.abs(np.cos(psir))
+        s_oth = _fill(obs.boxes("interacting", g.s_margin), g.s_half)
+        fp = fine_predictions(plan.diagnostics.predictions, cfg, T)[..., 0]  # (m, 2, T)
+        tw = self._time_weights()
+        for k in range(min(m, R // 2)):
+            reach = ex + s_oth[k, 0]
+            for role in range(2):
+                r = 2 * k + role
+                xo = fp[k, role]
+                ahead = xo > xr  # the vehicle is ahead on the reference: stay behind it
+                G[r] = np.where(ahead, 1.0, -1.0)
+                B[r] = np.where(ahead, xo - reach, xo + reach)
+                W[r] = np.sqrt(probs[k, role] * w.w_szone * tw * self.sub)
+                YK[r] = obs.interacting[k, 1]
+                CL[r] = float(np.max(ey)) + s_oth[k, 1]
+        G[:, 0] = W[:, 0] = 0.0
+        return out
+
+    def prepare(self, obs: Observation, plan: Plan):
+        prob = super().prepare(obs, plan)
+        prob.p[self.p_extra_start:] = self.gap_parameters(obs, plan, prob.probs)
+        return prob
+
+
+def merge_gap(ego_ctrl: np.ndarray, preds: np.ndarray, beliefs: np.ndarray,
+              boundary_y: float) -> np.ndarray:
+    """Outcome label of each candidate: ``(K,)`` ints.
+
+    ``ego_ctrl``: ``(K, N+1, 8)`` planning states at the control samples; ``preds``:
+    ``(m, 2, K, N+1, 2)`` [x, v] under each role; ``beliefs`` ``(m, 2)``. The label is
+    the number of interacting vehicles whose expected position sum_l P_k(l) x_k(l) is
+    ahead of the ego at the first control sample where the ego's centre is past the
+    merge boundary (0 = in front of all of them), or :data:`STAY`.
+    """
+    y = ego_ctrl[..., 1]
+    crossed = y >= boundary_y
+    any_cross = crossed.any(axis=1)
+    tau = np.argmax(crossed, axis=1)
+    K = ego_ctrl.shape[0]
+    if preds.shape[0] == 0:
+        return np.where(any_cross, 0, STAY)
+    xo = np.einsum("kr,krit->kit", beliefs, preds[..., 0])  # (m, K, N+1)
+    x_other = xo[:, np.arange(K), tau]  # (m, K)
+    x_ego = ego_ctrl[np.arange(K), tau, 0]
+    n_ahead = (x_other > x_ego[None]).sum(axis=0)
+    return np.where(any_cross, n_ahead, STAY)
+
+
+@dataclass
+class PlanScore:
+    """The sampled controller's verdict on one plan (see :meth:`OptimisedLFGC.score_plan`)."""
+
+    objective: float
+    safety_probability: float
+    road_safe: bool
+    env_safe: bool
+    safe: bool
+    predictions: np.ndarray  # (m, 2, N+1, 2)
+
+
+class OptimisedLFGC:
+    """The gap-choosing optimised MPC (see the module docstring); variant ``"optimised"``.
+
+    ``step(obs)`` returns the applied :class:`Plan`; its ``diagnostics`` are the sampled
+    step's with the applied candidate's ``chosen`` / ``lateral_plan`` / ``predictions``
+    and ``info["optimised"]`` = {``gap``, ``sampled_gap``, ``fallback``, ``reason``,
+    ``gaps`` (per solved outcome: gap, reference, status, fallback/reject reason,
+    objective, solve time), ``sampled_objective``, ``objective``}.
+    """
+
+    name = "optimised"
+
+    def __init__(self, sampled: SampledLFGC, opt_cfg: OptimisedConfig | None = None):
+        from .variants import FallbackCounter
+
+        self.sampled = sampled
+        self.cfg = sampled.cfg
+        self.road = sampled.road
+        self.ocfg = opt_cfg or OptimisedConfig()
+        self.nlp = GapNLP(self.cfg, self.road, solver=self.ocfg.solver,
+                          refine_cfg=self.ocfg.refine_cfg, max_vehicles=self.ocfg.max_vehicles)
+        self.fallbacks = FallbackCounter()
+        self._memory = None
+        self.last_info: dict = {}
+
+    @property
+    def policy(self):
+        return self.sampled.policy
+
+    def reset(self) -> None:
+        self.sampled.reset()
+        self.nlp.reset()
+        self._memory = None
+        self.fallbacks.clear()
+        self.last_info = {}
+
+    def fallback_stats(self) -> dict:
+        """Steps at which the sampled plan was applied, by reason (this episode)."""
+        return self.fallbacks.as_dict()
+
+    # --------------------------------------------------------------- scoring
+    def score_plan(self, obs: Observation, beliefs: np.ndarray, plan_states: np.ndarray,
+                   psi: np.ndarray, v: np.ndarray) -> PlanScore:
+        """Eq. (22) objective and S_safe of one fine-grid plan, by the sampled controller.
+
+        ``plan_states`` ``(T, 8)``, yaw ``psi`` and speed ``v`` ``(T,)`` on the fine grid.
+        The interacting vehicles' responses to this plan are predicted by the policy
+        (:meth:`SampledLFGC.predict_interacting`); reward and safety are the sampled
+        controller's (``own_step_reward``, ``_interacting_safety``,
+        ``_environment_safety``, the road and heading tests of its step), on the control
+        samples and (with ``fine_safety_check``) the fine grid.
+        """
+        s, cfg, road = self.sampled, self.cfg, self.road
+        lib_cfg, g, w = cfg.library, cfg.geometry, cfg.reward
+        sub, N = lib_cfg.substeps, lib_cfg.N
+        m = len(obs.interacting)
+        ctrl = np.asarray(plan_states)[::sub]  # (N+1, 8)
+        ex, ey = ctrl[None, 1:, 0], ctrl[None, 1:, 1]
+        epsi, ev = np.asarray(psi)[None, sub::sub], np.asarray(v)[None, sub::sub]
+        hl, hw = g.c_half
+        on_road = road.box_on_road(ex, ey, epsi, hl, hw)
+        own = own_step_reward(ex, ey, ev, epsi, cfg, road, w.ego_desired_speed, on_road=on_road)
+        lam = discount_weights(w, N)
+        objective = max(m, 1) * (own @ lam)
+        road_ok = on_road.all(axis=1) & (np.abs(np.asarray(psi)[::sub]) <= lib_cfg.psi_max).all()
+        fine = None
+        times = np.arange(N + 1) * lib_cfg.dT
+        if cfg.controller.fine_safety_check:
+            ps = np.asarray(plan_states)
+            fine = (ps[None, 1:, 0], ps[None, 1:, 1], np.asarray(psi)[None, 1:])
+            road_ok &= (np.abs(fine[2]) <= lib_cfg.psi_max).all(axis=1)
+        preds = s.predict_interacting(ctrl[None], obs.interacting)
+        pair_safe, pen = s._interacting_safety(obs, beliefs, preds, ex, ey, epsi, fine)
+        env_fine = None if fine is None else (*fine, np.arange(1, len(plan_states))
+                                              * lib_cfg.dt_fine)
+        env_safe, env_pen = s._environment_safety(obs, ex, ey, epsi, times[1:], env_fine)
+        self._last_terms = {"own": float(objective[0]), "pair": float(pen[0]),
+                            "env": float(env_pen[0])}
+        objective = objective - pen - env_pen
+        sp = float((pair_safe * road_ok)[0])
+        rs, es = bool(road_ok[0]), bool(env_safe[0])
+        eps = cfg.controller.epsilon
+        return PlanScore(objective=float(objective[0]), safety_probability=sp, road_safe=rs,
+                         env_safe=es, safe=rs and es and sp >= m - eps - 1e-12,
+                         predictions=preds[:, :, 0])
+
+    # ------------------------------------------------------------- outcomes
+    def gap_references(self, obs: Observation, plan: Plan, beliefs: np.ndarray):
+        """``(fine library, [(gap, candidate index, objective, predictions)])``: the best
+        chance-feasible library candidate of every outcome, best first."""
+        lib_cfg = self.cfg.library
+        d = plan.diagnostics
+        fine = build_ego_library(obs.ego, lib_cfg, self.road, dt=lib_cfg.dt_fine)
+        lib = fine.precompute("heading", "speed").subsample(lib_cfg.substeps)
+        feas = np.flatnonzero(np.asarray(d.feasible) & np.isfinite(d.objective))
+        if len(feas) == 0:
+            return fine, []
+        ego_ctrl = lib.plan_states()[0, feas]
+        preds = self.sampled.predict_interacting(ego_ctrl, obs.interacting)
+        gaps = merge_gap(ego_ctrl, preds, beliefs, self.road.merge_boundary_y)
+        best: dict = {}
+        for j, (idx, gap) in enumerate(zip(feas, gaps)):
+            obj = float(d.objective[idx])
+            if gap not in best or obj > best[gap][2]:
+                best[gap] = (int(gap), int(idx), obj, preds[:, :, j])
+        refs = sorted(best.values(), key=lambda r: -r[2])
+        return fine, refs
+
+    def _reference_plan(self, fine, idx: int, preds, plan: Plan, names) -> Plan:
+        traj = fine.take(0, idx)
+        ps = np.stack([traj[n] for n in STATE_FIELDS], axis=-1)
+        diag = replace(plan.diagnostics, chosen=idx, predictions=preds,
+                       lateral_plan=names[idx // fine.n_profiles], info={})
+        return Plan(trajectory=traj, plan_states=ps, first_control=np.array(
+            [traj["a"][0], traj["delta"][0]]), diagnostics=diag, library=plan.library)
+
+    # ------------------------------------------------------------------ step
+    def step(self, obs: Observation) -> Plan:
+        t0 = time.perf_counter()
+        plan = self.sampled.step(obs)
+        t_sampled = time.perf_counter() - t0
+        d = plan.diagnostics
+        beliefs = np.array([[d.beliefs[v], 1.0 - d.beliefs[v]] for v in obs.interacting_ids]
+                           ).reshape(-1, 2)
+        info = {"sampled_time": t_sampled, "gaps": [], "fallback": True, "reason": "",
+                "gap": None, "sampled_gap": None, "sampled_objective": float(
+                    d.objective[d.chosen]) if np.isfinite(d.objective[d.chosen]) else None,
+                "objective": None}
+        if d.fallback:
+            return self._fallback(plan, info, "optimised: sampled plan is a fallback", t0, True)
+        fine, refs = self.gap_references(obs, plan, beliefs)
+        for gap, idx, _, _ in refs:
+            if idx == d.chosen:
+                info["sampled_gap"] = gap
+        names = lateral_plan_names(obs.ego, self.cfg, self.road)
+        best = None
+        top = refs[0][2] if refs else 0.0
+        todo = [r for r in refs[: self.ocfg.max_gaps] if r[2] >= top - self.ocfg.objective_margin]
+        for gap, idx, obj_ref, preds in todo:
+            ref_plan = self._reference_plan(fine, idx, preds, plan, names)
+            self.nlp.restore(self._memory)
+            res = self.nlp.refine(obs, ref_plan)
+            entry = {"gap": gap, "reference": idx, "reference_objective": obj_ref,
+                     "status": res.status, "solve_time": res.solve_time,
+                     "iterations": res.iterations, "reason": res.reason, "objective": None}
+            info["gaps"].append(entry)
+            if res.fallback:
+                continue
+            st = res.states
+            sc = self.score_plan(obs, beliefs, res.plan.plan_states, st[:, 3], st[:, 2])
+            entry["objective"] = sc.objective
+            if not sc.safe:
+                entry["reason"] = (f"unsafe: road {sc.road_safe}, environment {sc.env_safe}, "
+                                   f"safety probability {sc.safety_probability:.3f}")
+                continue
+            if best is None or sc.objective > best[0].objective:
+                best = (sc, gap, res, self.nlp.snapshot())
+        if best is None:
+            reasons = [e["reason"].split(":")[0] for e in info["gaps"]] or ["no outcome"]
+            return self._fallback(plan, info, f"optimised: {reasons[0]}", t0, False)
+        sc, gap, res, snap = best
+        self._memory = snap
+        for k, vid in enumerate(obs.interacting_ids):  # the belief update reads these
+            self.sampled._pending[vid] = sc.predictions[k, :, 1, :]
+        out = res.plan
+        diag = replace(out.diagnostics, predictions=sc.predictions,
+                       info=dict(out.diagnostics.info))
+        info.update(fallback=False, gap=gap, objective=sc.objective)
+        diag.info["optimised"] = info
+        diag.compute_time = time.perf_counter() - t0
+        self.last_info = info
+        self.fallbacks.count(False, "", False)
+        return replace(out, diagnostics=diag)
+
+    def _fallback(self, plan: Plan, info: dict, reason: str, t0: float,
+                  sampled_fallback: bool) -> Plan:
+        self.nlp.restore(self._memory)
+        self.nlp._remember_sampled(plan)
+        self._memory = self.nlp.snapshot()
+        info.update(fallback=True, reason=reason)
+        d = plan.diagnostics
+        d.info["optimised"] = info
+        d.compute_time = time.perf_counter() - t0
+        self.last_info = info
+        self.fallbacks.count(True, reason, sampled_fallback)
+        return plan
