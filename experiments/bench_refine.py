@@ -1,22 +1,28 @@
-"""Benchmark of the CasADi trajectory refinement (lfgc_opt.refine), warm-started.
+"""Benchmark of the CasADi trajectory refinement (lfgc_opt.refine), warm-started, per solver.
 
-Runs closed-loop episodes -- the paper's four leader/follower cases (a)-(d) and a few
-seeded random merges (``lfgc_opt.variants.random_scenarios``) -- in which the executed
-plan is the IPOPT-refined one, and at every control step refines the same sampled plan
-with BOTH solvers (IPOPT and sqpmethod/qrqp), each with its own warm-start memory (its
-previous solution shifted). Every refinement is repeated ``--repeats`` times from the
-same warm-start memory and the median of the repeats is the step's time (the machine is
-shared; single-shot times are reported too).
+Suites (``--suites``, default all three):
 
-Two times per step: ``solve`` (the nlpsol call alone) and ``total`` (everything the
-refiner does per step: parameters and bounds from the predictions, warm-start
-selection, the solve, the numpy verification and the plan conversion).
-Targets on this machine: median <= 10 ms (ipopt) and <= 3 ms (sqpmethod/qrqp).
+- ``lf``: the paper's four leader/follower cases (a)-(d) and ``--random`` seeded random
+  merges (``lfgc_opt.variants.random_scenarios``);
+- ``us101``: every recorded US-101 merge of ``--data-dir`` (CommonRoad; 20-31
+  environment vehicles per step), set up as in ``experiments/replay_us101.py``;
+- ``dense``: ``--dense`` seeded dense scenarios (:func:`dense_scenarios`: 3 main lanes,
+  2-3 game-driven vehicles and >= 20 environment vehicles).
 
-Prints a table and writes JSON (``--out``, default ``results/bench_refine.json``).
+In closed loop (the executed plan is the ``--execute`` solver's), at every control step
+every solver of ``--solvers`` (names of ``lfgc_opt.solvers``) refines the same sampled
+plan from its own warm-start memory, ``--repeats`` times (median = the step's time;
+single-shot times are kept too). Per step: ``solve`` (the nlpsol call), ``total``
+(everything the refiner does: culling, bounds, warm start, solve, numpy verification,
+plan conversion), ``sampled`` (the sampled controller's step) and ``step`` = sampled +
+total, the refined controller's step. Targets (issue 15): refined step median <= 10 ms,
+p99 <= 30 ms for at least one solver on the US-101 and dense suites.
 
-    python experiments/bench_refine.py [--policy auto|learned|exact] [--random 4]
-                                       [--repeats 5] [--seed 1] [--out PATH]
+Prints a table per suite and solver and writes JSON (``--out``, default
+``results/bench_refine.json``).
+
+    python experiments/bench_refine.py [--suites lf,us101,dense] [--solvers ipopt,sqp,sqp-daqp]
+        [--policy auto|learned|exact] [--random 4] [--dense 4] [--repeats 3] [--seed 1]
 """
 
 from __future__ import annotations
@@ -31,24 +37,30 @@ from pathlib import Path
 
 import numpy as np
 
-SOLVERS = ("ipopt", "sqpmethod")
-TARGET_MS = {"ipopt": 10.0, "sqpmethod": 3.0}
+DEFAULT_SOLVERS = ("ipopt", "sqp", "sqp-daqp")
+TARGET_STEP_MS = {"median": 10.0, "p99": 30.0}
+REPO = Path(__file__).resolve().parents[1]
 
 
 class ShadowBench:
     """Controller for ``run_episode``: sampled step, then every solver refines the same
     plan (repeated from the same warm-start memory); the ``execute`` solver's plan is run."""
 
-    def __init__(self, cfg, road, policy, repeats: int, execute: str = "ipopt"):
+    def __init__(self, cfg, road, policy, repeats: int, solvers, execute: str,
+                 suite: str = "", scenario: str = ""):
         from lfgc_opt.controller import SampledLFGC
         from lfgc_opt.refine import TrajectoryRefiner
+        from lfgc_opt.solvers import solver_spec
 
         self.cfg, self.name = cfg, f"bench-{execute}"
         self.sampled = SampledLFGC(cfg, road, policy)
-        self.refiners = {s: TrajectoryRefiner(cfg, road, solver=s) for s in SOLVERS}
+        self.refiners = {}
+        for s in solvers:
+            nlpsol, qpsol = solver_spec(s)
+            self.refiners[s] = TrajectoryRefiner(cfg, road, solver=nlpsol, qpsol=qpsol or "qrqp")
         self.repeats, self.execute = repeats, execute
         self.records: list[dict] = []
-        self.scenario = ""
+        self.suite, self.scenario = suite, scenario
 
     def reset(self):
         self.sampled.reset()
@@ -57,7 +69,9 @@ class ShadowBench:
 
     def step(self, obs):
         plan = self.sampled.step(obs)
+        sampled_ms = plan.diagnostics.compute_time * 1e3
         out = plan
+        n_env = len(obs.environment)
         for s, ref in self.refiners.items():
             snap = ref.snapshot()
             solve, total, res = [], [], None
@@ -66,18 +80,72 @@ class ShadowBench:
                 res = ref.refine(obs, plan)
                 solve.append(res.solve_time)
                 total.append(res.total_time)
+            total_ms = float(np.median(total) * 1e3)
             self.records.append({
-                "scenario": self.scenario, "time": float(obs.time), "solver": s,
-                "solve_ms": float(np.median(solve) * 1e3),
-                "total_ms": float(np.median(total) * 1e3),
+                "suite": self.suite, "scenario": self.scenario, "time": float(obs.time),
+                "solver": s, "solve_ms": float(np.median(solve) * 1e3), "total_ms": total_ms,
+                "sampled_ms": sampled_ms, "step_ms": sampled_ms + total_ms,
                 "solve_first_ms": float(solve[0] * 1e3), "total_first_ms": float(total[0] * 1e3),
                 "iterations": int(res.iterations), "status": res.status,
                 "fallback": bool(res.fallback), "reason": res.reason,
+                "sampled_fallback": bool(plan.diagnostics.fallback),
                 "warm_start": res.warm_start, "m": int(len(obs.interacting)),
+                "n_environment": n_env,
             })
             if s == self.execute:
                 out = res.plan
         return out
+
+
+def dense_scenarios(n: int = 4, seed: int = 0, n_env: int = 24, duration: float = 20.0):
+    """``n`` seeded dense forced merges: 3 main lanes, 2-3 game-driven vehicles in the
+    target lane (gaps 14-30 m) and ``n_env`` >= 20 environment vehicles: constant-speed
+    vehicles ahead of them in lane 1 and IDM vehicles behind them, and traffic in
+    lanes 2 and 3 at 14-26 m spacing over about +-150 m around the ego."""
+    from lfgc_opt.road import MergeRoad
+    from lfgc_opt.simulator import Scenario, VehicleSpec
+
+    road = MergeRoad(n_main_lanes=3, accel_lane_end=300.0)
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        v0 = float(rng.uniform(20.0, 26.0))
+        vehicles, vid = [], 1
+        x = float(rng.uniform(-15.0, 15.0))
+        front = x
+        for j in range(int(rng.integers(2, 4))):
+            if j:
+                x -= 5.0 + float(rng.uniform(14.0, 30.0))
+            vehicles.append(VehicleSpec(vid, x=round(x, 2), v=round(v0 + rng.uniform(-1, 1), 2),
+                                        lane=1, driver=str(rng.choice(["leader", "follower"]))))
+            vid += 1
+        back = x
+        env = []
+        xa = front
+        for _ in range(2):  # ahead in lane 1, constant speed (fastest first: no rear-end)
+            xa += 5.0 + float(rng.uniform(20.0, 35.0))
+            env.append(VehicleSpec(vid, x=round(xa, 2), v=round(v0 + 1.5, 2), lane=1,
+                                   driver="constant", interacting=False))
+            vid += 1
+        xb = back
+        for _ in range(2):  # behind in lane 1, IDM
+            xb -= 5.0 + float(rng.uniform(20.0, 35.0))
+            env.append(VehicleSpec(vid, x=round(xb, 2), v=round(v0, 2), lane=1, driver="idm",
+                                   T=1.5, interacting=False))
+            vid += 1
+        lane = 2
+        while len(env) < n_env:
+            xs = -150.0 + float(rng.uniform(0.0, 10.0))
+            while xs < 150.0 and len(env) < n_env:
+                env.append(VehicleSpec(vid, x=round(xs, 2), v=round(v0 + 0.5 * lane, 2),
+                                       lane=lane, driver="idm", T=1.2, interacting=False))
+                vid += 1
+                xs += 5.0 + float(rng.uniform(14.0, 26.0))
+            lane = 3 if lane == 2 else 2
+        out.append(Scenario(name=f"dense-{seed}-{i:02d}", ego_x=0.0,
+                            ego_v=round(float(rng.uniform(20.0, 26.0)), 2),
+                            vehicles=tuple(vehicles + env), road=road, duration=duration))
+    return out
 
 
 def _pct(values) -> dict:
@@ -85,92 +153,153 @@ def _pct(values) -> dict:
     if v.size == 0:
         return {"n": 0}
     return {"n": int(v.size), "median_ms": float(np.median(v)),
-            "p90_ms": float(np.percentile(v, 90)), "mean_ms": float(np.mean(v)),
+            "p90_ms": float(np.percentile(v, 90)), "p99_ms": float(np.percentile(v, 99)),
+            "mean_ms": float(np.mean(v)),
             "max_ms": float(np.max(v))}
 
 
-def summarise(records) -> dict:
+def summarise(records, solvers) -> dict:
     out = {}
-    for s in SOLVERS:
+    for s in solvers:
         rs = [r for r in records if r["solver"] == s]
+        if not rs:
+            continue
         ok = [r for r in rs if not r["fallback"]]
+        excl = [r for r in rs if not r["sampled_fallback"]]
+        reasons: dict = {}
+        for r in rs:
+            if r["fallback"]:
+                key = r["reason"].split(":")[0]
+                if key in ("verify", "solver_status"):
+                    key = ":".join(r["reason"].split(":")[:2]).split(" (")[0]
+                reasons[key] = reasons.get(key, 0) + 1
+        step = _pct([r["step_ms"] for r in rs])
         out[s] = {
             "steps": len(rs),
             "solve": _pct([r["solve_ms"] for r in rs]),
             "total": _pct([r["total_ms"] for r in rs]),
+            "sampled": _pct([r["sampled_ms"] for r in rs]),
+            "step": step,
             "solve_single_shot": _pct([r["solve_first_ms"] for r in rs]),
             "total_single_shot": _pct([r["total_first_ms"] for r in rs]),
-            "iterations_median": float(np.median([r["iterations"] for r in rs])) if rs else None,
+            "iterations_median": float(np.median([r["iterations"] for r in rs])),
             "fallbacks": len(rs) - len(ok),
-            "fallback_reasons": sorted({r["reason"] for r in rs if r["fallback"]}),
+            "fallback_rate": (len(rs) - len(ok)) / len(rs),
+            "fallback_rate_excl_sampled": (sum(r["fallback"] for r in excl) / len(excl)
+                                           if excl else None),
+            "fallback_reasons": dict(sorted(reasons.items())),
             "warm_start_shifted": sum(r["warm_start"] == "shifted" for r in rs),
-            "target_median_ms": TARGET_MS[s],
+            "n_environment_max": max(r["n_environment"] for r in rs),
+            "target_met_step": bool(step["median_ms"] <= TARGET_STEP_MS["median"]
+                                    and step["p99_ms"] <= TARGET_STEP_MS["p99"]),
         }
-        med = out[s]["total"].get("median_ms", np.inf)
-        out[s]["target_met_total"] = bool(med <= TARGET_MS[s])
-        out[s]["target_met_solve"] = bool(out[s]["solve"].get("median_ms", np.inf)
-                                          <= TARGET_MS[s])
     return out
+
+
+def _scenarios(suite: str, args, cfg):
+    """[(scenario, cfg, road, policy, wrapper or None)] of a suite."""
+    from lfgc_opt.scenarios import LF_ROAD, leader_follower_scenario
+    from lfgc_opt.variants import default_policy, random_scenarios
+
+    if suite == "lf":
+        policy, desc = default_policy(cfg, LF_ROAD, args.policy)
+        scs = [leader_follower_scenario(c) for c in args.cases]
+        scs += random_scenarios(args.random, seed=args.seed, road=LF_ROAD)
+        return [(sc, cfg, sc.road, policy, None) for sc in scs], desc
+    if suite == "dense":
+        scs = dense_scenarios(args.dense, seed=args.seed)
+        policy, desc = default_policy(cfg, scs[0].road, args.policy) if scs else (None, "")
+        return [(sc, cfg, sc.road, policy, None) for sc in scs], desc
+    if suite == "us101":
+        from lfgc_opt.replay_experiment import (
+            MidLaneChangeStart,
+            _make_policy,
+            load_replays,
+            replay_setup,
+        )
+
+        reps, errors = load_replays(args.data_dir)
+        if errors:
+            print(f"  us101: load errors {errors}")
+        out, desc = [], ""
+        for rs in reps[: args.max_replays]:
+            setup = replay_setup(rs, cfg)
+            road = setup.scenario.road
+            pol, desc = _make_policy(args.policy, cfg, setup.cfg, road)
+            wrap = None
+            if setup.ego_lc_elapsed is not None:
+                def wrap(c, e0=setup.ego_lc_elapsed):
+                    return MidLaneChangeStart(c, e0)
+            out.append((setup.scenario, setup.cfg, road, pol, wrap))
+        return out, desc
+    raise SystemExit(f"unknown suite {suite!r}; expected lf, us101, dense")
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--suites", default="lf,us101,dense")
+    ap.add_argument("--solvers", default=",".join(DEFAULT_SOLVERS))
     ap.add_argument("--policy", default="auto", choices=("auto", "learned", "exact"))
     ap.add_argument("--cases", default="abcd", help="LF cases to run (default abcd)")
-    ap.add_argument("--random", type=int, default=4, help="random scenarios (default 4)")
+    ap.add_argument("--random", type=int, default=4, help="random LF scenarios (default 4)")
+    ap.add_argument("--dense", type=int, default=4, help="dense scenarios (default 4)")
+    ap.add_argument("--data-dir", default=os.environ.get(
+        "LFGC_US101_DIR", str((REPO / ".." / "shared" / "data" / "us101-commonroad").resolve())))
+    ap.add_argument("--max-replays", type=int, default=100)
     ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--execute", default="ipopt", choices=SOLVERS)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--execute", default=None, help="solver whose plan is executed "
+                    "(default: the first of --solvers)")
     ap.add_argument("--out", default="results/bench_refine.json")
     args = ap.parse_args(argv)
 
     from lfgc_opt.config import LFGCConfig
-    from lfgc_opt.scenarios import LF_ROAD, leader_follower_scenario
     from lfgc_opt.simulator import run_episode
-    from lfgc_opt.variants import default_policy, random_scenarios
+    from lfgc_opt.solvers import solver_spec
 
+    solvers = [s.strip() for s in args.solvers.split(",") if s.strip()]
+    for s in solvers:
+        solver_spec(s)
+    execute = args.execute or solvers[0]
     cfg = LFGCConfig()
-    policy, policy_desc = default_policy(cfg, LF_ROAD, args.policy)
-    print(f"policy: {policy_desc}")
-    scenarios = [leader_follower_scenario(c) for c in args.cases]
-    scenarios += random_scenarios(args.random, seed=args.seed, road=LF_ROAD)
-    bench = ShadowBench(cfg, LF_ROAD, policy, args.repeats, args.execute)
     load0 = os.getloadavg()
     t0 = time.perf_counter()
-    outcomes = {}
-    for sc in scenarios:
-        bench.scenario = sc.name
-        res = run_episode(sc, bench)
-        outcomes[sc.name] = res.outcome
-        n = sum(r["scenario"] == sc.name for r in bench.records) // len(SOLVERS)
-        print(f"  {sc.name:12s} {res.outcome:14s} {n:3d} steps", flush=True)
+    records, outcomes, policies = [], {}, {}
+    for suite in [s.strip() for s in args.suites.split(",") if s.strip()]:
+        items, desc = _scenarios(suite, args, cfg)
+        policies[suite] = desc
+        print(f"suite {suite}: {len(items)} scenarios, policy: {desc}", flush=True)
+        for sc, cfg_s, road, pol, wrap in items:
+            bench = ShadowBench(cfg_s, road, pol, args.repeats, solvers, execute, suite, sc.name)
+            ctrl = bench if wrap is None else wrap(bench)
+            res = run_episode(sc, ctrl, cfg_s)
+            outcomes[f"{suite}/{sc.name}"] = res.outcome
+            records += bench.records
+            n = len(bench.records) // len(solvers)
+            print(f"  {sc.name:28s} {res.outcome:14s} {n:3d} steps", flush=True)
     wall = time.perf_counter() - t0
-    summ = summarise(bench.records)
+    summ = {suite: summarise([r for r in records if r["suite"] == suite], solvers)
+            for suite in policies}
 
     print()
-    print(f"{'solver':22s} {'steps':>5s} {'solve med':>10s} {'solve p90':>10s} "
-          f"{'total med':>10s} {'total p90':>10s} {'iters':>6s} {'fallb':>6s} {'target':>8s}")
-    for s in SOLVERS:
-        r = summ[s]
-        name = "ipopt" if s == "ipopt" else "sqpmethod/qrqp"
-        print(f"{name:22s} {r['steps']:5d} {r['solve']['median_ms']:10.2f} "
-              f"{r['solve']['p90_ms']:10.2f} {r['total']['median_ms']:10.2f} "
-              f"{r['total']['p90_ms']:10.2f} {r['iterations_median']:6.1f} "
-              f"{r['fallbacks']:6d} {'<= ' + format(TARGET_MS[s], 'g') + ' ms':>8s}  "
-              f"{'met' if r['target_met_total'] else 'MISSED'} (total), "
-              f"{'met' if r['target_met_solve'] else 'MISSED'} (solve)")
+    head = (f"{'suite':6s} {'solver':9s} {'steps':>5s} {'solve p50':>9s} {'p99':>7s} "
+            f"{'total p50':>9s} {'sampled p50':>11s} {'step p50':>8s} {'step p99':>8s} "
+            f"{'iters':>5s} {'fallb':>5s}  reasons")
+    print(head)
+    for suite, per in summ.items():
+        for s, r in per.items():
+            print(f"{suite:6s} {s:9s} {r['steps']:5d} {r['solve']['median_ms']:9.2f} "
+                  f"{r['solve']['p99_ms']:7.2f} {r['total']['median_ms']:9.2f} "
+                  f"{r['sampled']['median_ms']:11.2f} {r['step']['median_ms']:8.2f} "
+                  f"{r['step']['p99_ms']:8.2f} {r['iterations_median']:5.1f} "
+                  f"{100 * r['fallback_rate']:4.1f}%  {r['fallback_reasons']}")
     print("times in ms, median of", args.repeats, "repeats per step; load average",
           f"{load0[0]:.2f} -> {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
 
     out = {
-        "benchmark": "refine",
-        "policy": policy_desc,
-        "repeats": args.repeats,
-        "executed_solver": args.execute,
-        "scenarios": outcomes,
-        "summary": summ,
-        "records": bench.records,
-        "wall_time_s": wall,
+        "benchmark": "refine", "policy": policies, "repeats": args.repeats,
+        "solvers": solvers, "executed_solver": execute, "scenarios": outcomes,
+        "summary": summ, "targets": TARGET_STEP_MS, "records": records, "wall_time_s": wall,
         "machine": {"platform": platform.platform(), "python": sys.version.split()[0],
                     "cpus": os.cpu_count(), "loadavg_start": load0,
                     "loadavg_end": os.getloadavg()},

@@ -63,7 +63,8 @@ from .validation import LFGCInputError
 
 STAY = -1  #: outcome label of the candidates that do not cross the merge boundary
 #: (longitudinal, lateral) depth [m] over which the s-zone term of the gap NLP ramps from
-#: 0 to its full weight: the continuous stand-in of eq. (3)'s overlap indicator r5.
+#: 0 to the full weight of eq. (3)'s overlap indicator r5 (a smooth-ish stand-in; shorter
+#: ramps, or no saturation, made sqpmethod stall at its iteration limit).
 SZONE_RAMP = (1.0, 0.3)
 #: smoothing of |e| in the own-reward terms (in units of lane width / v_max)
 OWN_SMOOTHING = 0.02
@@ -72,8 +73,13 @@ OWN_SMOOTHING = 0.02
 def _gap_refine_config() -> RefineConfig:
     """The refinement settings of the gap NLP: no tracking of the reference's x and v
     (position and speed come from the expected reward), light lateral tracking (the
-    outcome's lane-change timing), no progress term (r4 is the liveness term)."""
-    return RefineConfig(w_x=0.0, w_y=1.0, w_v=0.0, w_psi=10.0, w_progress=0.0,
+    outcome's lane-change timing), no progress term (r4 is the liveness term), comfort
+    weights at 1/10 of the refinement's (eq. 22 has none; at the refinement's weights
+    the comfort terms outweighed r4 and the NLP would not accelerate towards v_des; the
+    hard jerk and steering-rate bounds keep the plan smooth)."""
+    return RefineConfig(w_x=0.0, w_y=0.3, w_v=0.0, w_psi=3.0, w_progress=0.0,
+                        w_acc=0.01, w_jerk=0.03, w_steer=0.1, w_steer_rate=5.0,
+                        w_lat_acc=0.05, w_lat_jerk=0.03,
                         max_iter_sqp=15, accept_iteration_limit=True, time_budget=0.08)
 
 
@@ -81,18 +87,19 @@ def _gap_refine_config() -> RefineConfig:
 class OptimisedConfig:
     """Settings of :class:`OptimisedLFGC` (*choose*).
 
-    ``solver``: a name of :mod:`lfgc_opt.solvers` (default ``"sqp"``: sqpmethod + qrqp,
-    ~1-2 ms per NLP); ``max_gaps``: outcomes solved per step (the best by the sampled
-    objective) and ``objective_margin``: only outcomes whose reference is within this
-    much of the best reference's objective (eq. 22 units; the NLP moved the objective by
-    a few units in the LF cases) are solved; ``max_vehicles``: interacting vehicles
-    whose s-zone terms enter the
-    cost (the NLP has a fixed size; extra vehicles still enter as hard constraints and
-    in the re-scoring); ``refine_cfg``: the NLP's grid, bounds, comfort weights and
+    ``solver``: a name of :mod:`lfgc_opt.solvers` (default ``"ipopt"``: sqpmethod + qrqp
+    is 2-3x faster per NLP but stalls at its iteration limit on a third to a half of the
+    gap NLPs, whose s-zone terms are only piecewise smooth); ``max_gaps``: outcomes
+    solved per step (the best by the sampled objective); ``objective_margin``: only
+    outcomes whose reference is within this much of the best reference's objective
+    (eq. 22 units) are solved; ``max_vehicles``: interacting vehicles whose s-zone terms
+    enter the cost (the NLP has a fixed size; extra vehicles still enter as hard
+    constraints and in the re-scoring); ``refine_cfg``: the NLP's grid, bounds, comfort
+    weights and
     budgets (default :func:`_gap_refine_config`).
     """
 
-    solver: str = "sqp"
+    solver: str = "ipopt"
     max_gaps: int = 3
     max_vehicles: int = 4
     objective_margin: float = 20.0

@@ -1,0 +1,256 @@
+"""Tests of lfgc_opt.optimised (the gap-choosing optimised MPC), lfgc_opt.solvers and the
+fallback accounting of the optimisation variants.
+
+The controller and the simulated drivers use a fixed-response policy (leader: +2 m/s^2,
+follower: -4 m/s^2) so that episodes take seconds; the wall-clock budget of the NLPs is
+generous so that the outcomes do not depend on the machine's load.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from lfgc_opt.campaign_episode import fallback_row, fallback_table
+from lfgc_opt.config import LFGCConfig
+from lfgc_opt.optimised import (
+    STAY,
+    OptimisedConfig,
+    OptimisedLFGC,
+    _gap_refine_config,
+    merge_gap,
+)
+from lfgc_opt.policies import Policy
+from lfgc_opt.reward import boxes_overlap
+from lfgc_opt.scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
+from lfgc_opt.simulator import Scenario, VehicleSpec, run_episode
+from lfgc_opt.solvers import solver_spec
+from lfgc_opt.validation import LFGCInputError
+from lfgc_opt.variants import FallbackCounter, fallback_reason_key, make_controller
+
+CFG = LFGCConfig()
+ROAD = LF_ROAD
+OCFG = OptimisedConfig(refine_cfg=dataclasses.replace(_gap_refine_config(), time_budget=2.0))
+
+
+class FixedPolicy(Policy):
+    """Leader: always the +2 profile; follower: always the -4 profile."""
+
+    name = "fixed"
+
+    def choose(self, pair_states, role):
+        ps = self._check(pair_states)
+        level = 2.0 if role in (0, "leader") else -4.0
+        idx = int(np.flatnonzero((self.profiles == level).all(axis=1))[0])
+        return np.full(len(ps), idx)
+
+
+POLICY = FixedPolicy(CFG, ROAD)
+
+
+class Recorder:
+    """Wraps the optimised controller; records (obs, sampled plan, applied plan)."""
+
+    name = "optimised"
+
+    def __init__(self, ctrl: OptimisedLFGC):
+        self.ctrl, self.cfg, self.log = ctrl, ctrl.cfg, []
+        self._sampled_step = ctrl.sampled.step
+        ctrl.sampled.step = self._capture
+        self._last = None
+
+    def _capture(self, obs):
+        self._last = self._sampled_step(obs)
+        return self._last
+
+    def reset(self):
+        self.ctrl.reset()
+
+    def step(self, obs):
+        out = self.ctrl.step(obs)
+        self.log.append((obs, self._last, out))
+        return out
+
+
+def _optimised(road=ROAD):
+    return make_controller("optimised", CFG, road, POLICY, opt_cfg=OCFG)
+
+
+def _beliefs(obs, plan):
+    b = plan.diagnostics.beliefs
+    return np.array([[b[v], 1.0 - b[v]] for v in obs.interacting_ids]).reshape(-1, 2)
+
+
+# ------------------------------------------------------------------- pieces
+def test_merge_gap_hand_computed():
+    """Ego crossing the boundary (y = 1.85) at tau = 2 at x = 10: vehicles expected at
+    x = 20 (ahead) and 0.5 * 12 + 0.5 * 4 = 8 (behind) -> slot 1; never crossing -> STAY."""
+    N = 3
+    ego = np.zeros((2, N + 1, 8))
+    ego[0, :, 0] = [0.0, 5.0, 10.0, 15.0]
+    ego[0, :, 1] = [0.0, 1.0, 2.0, 3.7]
+    ego[1, :, 0] = [0.0, 5.0, 10.0, 15.0]
+    preds = np.zeros((2, 2, 2, N + 1, 2))
+    preds[0, :, :, :, 0] = 20.0
+    preds[1, 0, :, :, 0] = 12.0
+    preds[1, 1, :, :, 0] = 4.0
+    beliefs = np.array([[0.5, 0.5], [0.5, 0.5]])
+    gaps = merge_gap(ego, preds, beliefs, boundary_y=1.85)
+    assert gaps.tolist() == [1, STAY]
+    # With the second vehicle surely a leader at x = 12 > 10 both are ahead: slot 2.
+    gaps = merge_gap(ego, preds, np.array([[0.5, 0.5], [1.0, 0.0]]), boundary_y=1.85)
+    assert gaps.tolist() == [2, STAY]
+
+
+def test_solver_names():
+    assert solver_spec("ipopt") == ("ipopt", None)
+    assert solver_spec("sqp") == ("sqpmethod", "qrqp")
+    assert solver_spec("sqpmethod") == ("sqpmethod", "qrqp")
+    assert solver_spec("sqpmethod:daqp") == ("sqpmethod", "daqp")
+    with pytest.raises(LFGCInputError, match="fatrop"):
+        solver_spec("fatrop")
+    with pytest.raises(LFGCInputError):
+        OptimisedConfig(solver="snopt")
+    with pytest.raises(LFGCInputError):
+        OptimisedConfig(max_gaps=0)
+
+
+def test_fallback_reasons_counted_and_tabulated():
+    assert fallback_reason_key("time_budget: 51.2 ms") == "time_budget"
+    assert fallback_reason_key("verify: chance constraint") == "verify: chance constraint"
+    assert fallback_reason_key("solver_status: Maximum_Iterations_Exceeded") == (
+        "solver_status: Maximum_Iterations_Exceeded")
+    assert fallback_reason_key("infeasible: constraint violation 2.0e-04") == "infeasible"
+    c = FallbackCounter()
+    c.count(False, "", False)
+    c.count(True, "time_budget: 60 ms", False)
+    c.count(True, "time_budget: 70 ms", True)
+    c.count(True, "verify: road", False)
+    d = c.as_dict()
+    assert d == {"steps": 4, "fallbacks": 3, "sampled_fallback_steps": 1,
+                 "fallbacks_excl_sampled": 2, "reasons": {"time_budget": 2, "verify: road": 1}}
+
+    class Ctrl:
+        def fallback_stats(self):
+            return d
+
+    row = fallback_row(Ctrl())
+    assert fallback_row(object()) == {}
+    rows = [dict(row, variant="v"), dict(row, variant="v"), {"variant": "lfgc"}]
+    table = {(r["variant"], r["reason"]): r for r in fallback_table(rows)}
+    assert set(table) == {("v", "all"), ("v", "time_budget"), ("v", "verify: road")}
+    assert table[("v", "all")]["steps"] == 8 and table[("v", "all")]["count"] == 6
+    assert table[("v", "all")]["rate"] == pytest.approx(6 / 8)
+    assert table[("v", "all")]["rate_excl_sampled"] == pytest.approx(4 / 8)
+    assert table[("v", "time_budget")]["count"] == 4
+
+
+def test_score_plan_reproduces_the_sampled_objective():
+    """Re-scoring the sampled controller's own chosen plan gives its objective and
+    feasibility (the responses are re-predicted for that plan: the same ones)."""
+    ctrl = _optimised()
+    rec = Recorder(ctrl)
+    sc = dataclasses.replace(leader_follower_scenario("b"), duration=2.0)
+    run_episode(sc, rec, driver_policy=POLICY)
+    assert rec.log
+    for obs, sampled, _ in rec.log:
+        d = sampled.diagnostics
+        tr = sampled.trajectory
+        s = ctrl.score_plan(obs, _beliefs(obs, sampled), sampled.plan_states, tr["psi"], tr["v"])
+        assert s.objective == pytest.approx(float(d.objective[d.chosen]), abs=1e-9)
+        assert s.safe == bool(d.feasible[d.chosen])
+        np.testing.assert_allclose(s.predictions, d.predictions)
+
+
+# ------------------------------------------------------------------- episodes
+@pytest.mark.parametrize("case", ["b", "d"])
+def test_optimised_lf_case_success(case):
+    """The paper's LF cases: success in the expected slot, no collision, the optimised
+    plan applied at most steps, and every applied optimised plan passes the sampled
+    controller's safety test and keeps clear of the simulated vehicles."""
+    rec = Recorder(_optimised())
+    sc = leader_follower_scenario(case)
+    res = run_episode(sc, rec, driver_policy=POLICY, keep_diagnostics=True)
+    assert res.outcome == "success"
+    assert res.merge_slot == LF_CASES[case][1]
+    applied = 0
+    for obs, sampled, out in rec.log:
+        info = out.diagnostics.info["optimised"]
+        if info["fallback"]:
+            assert out is sampled
+            continue
+        applied += 1
+        assert out is not sampled
+        s = rec.ctrl.score_plan(obs, _beliefs(obs, sampled), out.plan_states,
+                                out.trajectory["psi"], out.trajectory["v"])
+        assert s.safe and s.objective == pytest.approx(info["objective"])
+    assert applied >= len(rec.log) - 1
+    h = CFG.geometry.footprint_half
+    for i in range(len(res.t)):
+        x, y, _, psi = res.ego[i]
+        o = res.others[i]
+        assert not boxes_overlap(x, y, psi, h, o[:, 0], o[:, 1], 0.0, h).any()
+    stats = rec.ctrl.fallback_stats()
+    assert stats["steps"] == len(rec.log)
+    assert stats["fallbacks"] == len(rec.log) - applied
+
+
+def test_optimised_falls_back_instead_of_an_unsafe_plan(monkeypatch):
+    """An NLP 'solution' that drives into the interacting vehicle (accepted by a
+    sabotaged verification) is rejected by the sampled controller's safety test: the
+    sampled plan is applied and the reason is counted."""
+    ctrl = _optimised()
+    rec = Recorder(ctrl)
+    refine = ctrl.nlp.refine
+
+    def sabotaged(obs, plan):
+        res = refine(obs, plan)
+        if res.fallback:
+            return res
+        ps = res.plan.plan_states.copy()
+        yt = ROAD.lane_center(ROAD.target_lane)
+        # Sit on the first interacting vehicle's predicted (leader-role) path in its lane.
+        xo = plan.diagnostics.predictions[0, 0, :, 0]
+        t = np.arange(len(ps)) * CFG.library.dt_fine
+        ps[:, 0] = np.interp(t, np.arange(len(xo)) * CFG.library.dT, xo)
+        ps[:, 1] = yt
+        return dataclasses.replace(res, plan=dataclasses.replace(res.plan, plan_states=ps))
+
+    monkeypatch.setattr(ctrl.nlp, "refine", sabotaged)
+    sc = dataclasses.replace(leader_follower_scenario("b"), duration=1.5)
+    run_episode(sc, rec, driver_policy=POLICY)
+    assert rec.log
+    for _, sampled, out in rec.log:
+        info = out.diagnostics.info["optimised"]
+        assert out is sampled and info["fallback"]
+        assert info["reason"].startswith("optimised: unsafe")
+        assert any(e["reason"].startswith("unsafe") for e in info["gaps"])
+    assert ctrl.fallback_stats()["reasons"] == {"optimised: unsafe": len(rec.log)}
+
+
+def test_optimised_chooses_another_gap_than_the_sampled_decision():
+    """A hand-made merge (one leader-driven vehicle 1 m behind the ego, a car in the
+    second main lane): the sampled controller merges in front of it now (slot 1: the
+    vehicle expected behind the ego at the crossing); the optimised MPC finds a better
+    expected reward by staying in the acceleration lane this step (the smooth plan
+    of that outcome beats its smooth merge plan). The applied plan is safe and is the
+    best of the solved outcomes."""
+    sc = Scenario(name="hand-gap", ego_x=0.0, ego_v=23.15, road=ROAD, duration=1.0,
+                  vehicles=(VehicleSpec(1, x=-1.02, v=21.17, lane=1, driver="leader"),
+                            VehicleSpec(2, x=29.69, v=22.75, lane=2, driver="constant",
+                                        interacting=False)))
+    rec = Recorder(_optimised())
+    run_episode(sc, rec, driver_policy=POLICY)
+    obs, sampled, out = rec.log[0]
+    info = out.diagnostics.info["optimised"]
+    assert info["sampled_gap"] == 1
+    assert not info["fallback"]
+    assert info["gap"] == STAY != info["sampled_gap"]
+    solved = [e["objective"] for e in info["gaps"] if e["objective"] is not None]
+    assert len(solved) >= 2 and info["objective"] == max(solved)
+    s = rec.ctrl.score_plan(obs, _beliefs(obs, sampled), out.plan_states,
+                            out.trajectory["psi"], out.trajectory["v"])
+    assert s.safe
+    assert out.plan_states[-1, 1] < ROAD.merge_boundary_y  # it did stay
