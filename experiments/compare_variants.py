@@ -1,4 +1,4 @@
-"""Compare controller variants (sampled vs CasADi-refined) on the same merges.
+"""Compare controller variants (sampled vs CasADi-refined vs optimised) on the same merges.
 
 Scenarios: the paper's four leader/follower cases (a)-(d) and ``--random`` seeded random
 merges (``lfgc_opt.variants.random_scenarios``: 1-3 game-driven vehicles, random gaps and
@@ -81,6 +81,8 @@ def run_one(sc, variant, cfg, policy, expected_slot, group):
     rs = step_time_stats([r["solve_time"] for r in refine])
     rt = step_time_stats([r["total_time"] for r in refine])
     fb = sum(r["fallback"] for r in refine)
+    stats = getattr(ctrl.inner, "fallback_stats", None)  # refined and optimised variants
+    fbs = stats() if stats is not None else None
     row = {
         "scenario": sc.name, "group": group, "variant": variant, "outcome": res.outcome,
         "merge_slot": res.merge_slot, "expected_slot": expected_slot,
@@ -97,7 +99,11 @@ def run_one(sc, variant, cfg, policy, expected_slot, group):
         "refine_fallbacks": int(fb) if refine else None,
         "refine_fallback_rate": fb / len(refine) if refine else None,
         "sampled_fallback_steps": int(res.fallback_steps),
+        "opt_steps": fbs["steps"] if fbs else None,
+        "opt_fallbacks": fbs["fallbacks"] if fbs else None,
+        "opt_fallbacks_excl_sampled": fbs["fallbacks_excl_sampled"] if fbs else None,
         "wall_s": wall,
+        "_reason_counts": dict(fbs["reasons"]) if fbs else {},
         "_fallback_reasons": sorted({r["reason"] for r in refine if r["fallback"]}),
         "_step_times": [float(x) for x in res.step_times],
         "_refine_times": [float(r["solve_time"]) for r in refine],
@@ -111,6 +117,14 @@ def run_one(sc, variant, cfg, policy, expected_slot, group):
 def _mean(xs):
     xs = [x for x in xs if x is not None and np.isfinite(x)]
     return float(np.mean(xs)) if xs else None
+
+
+def _sum_counts(dicts) -> dict:
+    out: dict = {}
+    for d in dicts:
+        for k, n in d.items():
+            out[k] = out.get(k, 0) + int(n)
+    return dict(sorted(out.items()))
 
 
 def aggregate(rows, variants) -> dict:
@@ -149,7 +163,15 @@ def aggregate(rows, variants) -> dict:
             "refine_fallbacks": int(sum(flags)),
             "refine_fallback_rate": float(np.mean(flags)) if flags else None,
             "fallback_reasons": sorted({x for r in rs for x in r["_fallback_reasons"]}),
+            "opt_steps": sum(r["opt_steps"] or 0 for r in rs),
+            "opt_fallbacks": sum(r["opt_fallbacks"] or 0 for r in rs),
+            "opt_fallbacks_excl_sampled": sum(r["opt_fallbacks_excl_sampled"] or 0 for r in rs),
+            "fallback_reason_counts": _sum_counts(r["_reason_counts"] for r in rs),
         }
+        st = out[v]["opt_steps"]
+        out[v]["opt_fallback_rate"] = out[v]["opt_fallbacks"] / st if st else None
+        out[v]["opt_fallback_rate_excl_sampled"] = (out[v]["opt_fallbacks_excl_sampled"] / st
+                                                    if st else None)
     base = by.get("sampled")
     if base:
         jb = {r["scenario"]: r["jerk_rms"] for r in base}
@@ -196,6 +218,15 @@ def print_table(agg, variants, title):
               f"{f(rs.get('p90_ms'), '7.2f')} "
               f"{f(None if a['refine_fallback_rate'] is None else 100 * a['refine_fallback_rate'], '5.1f')} "  # noqa: E501
               f"{'-' if red is None else format(100 * red, '5.1f') + '%':>6s}")
+    for v in variants:
+        a = agg[v]
+        if a.get("opt_steps"):
+            rate = a["opt_fallback_rate"]
+            reasons = ", ".join(f"{k}: {n} ({100 * n / a['opt_steps']:.1f} %)"
+                                for k, n in a["fallback_reason_counts"].items()) or "none"
+            print(f"  {v}: optimisation fallbacks {a['opt_fallbacks']}/{a['opt_steps']} "
+                  f"({100 * rate:.1f} %; excluding sampled fallbacks "
+                  f"{100 * a['opt_fallback_rate_excl_sampled']:.1f} %) -- {reasons}")
 
 
 def plot_case(name, traces, out_dir: Path):
@@ -208,7 +239,7 @@ def plot_case(name, traces, out_dir: Path):
 
     fig, axes = plt.subplots(3, 1, figsize=(9, 9))
     styles = {"sampled": ("k", "-"), "refined-ipopt": ("tab:blue", "--"),
-              "refined-sqp": ("tab:orange", ":")}
+              "refined-sqp": ("tab:orange", ":"), "optimised": ("tab:green", "-.")}
     for v, tr in traces.items():
         c, ls = styles.get(v, (None, "-"))
         e = tr["ego"]

@@ -96,7 +96,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--policy", default="auto", choices=["auto", "learned", "exact"],
                    help="predictor of the interacting vehicles (auto: learned if shipped)")
     r.add_argument("--controller", default="sampled",
-                   help="controller variant: sampled, refined-ipopt, refined-sqp")
+                   help="controller variant: sampled, refined-ipopt, refined-sqp, "
+                        "refined-sqp-daqp, refined-sqp-osqp, optimised")
     r.add_argument("--out", default="results/run", help="output folder")
     r.set_defaults(func=_cmd_run)
 

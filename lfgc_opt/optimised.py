@@ -60,6 +60,7 @@ from .reward import discount_weights, own_step_reward
 from .solvers import solver_spec
 from .trajectories import STATE_FIELDS, build_ego_library
 from .validation import LFGCInputError
+from .variants import FallbackCounter, fallback_reason_key
 
 STAY = -1  #: outcome label of the candidates that do not cross the merge boundary
 #: (longitudinal, lateral) depth [m] over which the s-zone term of the gap NLP ramps from
@@ -269,8 +270,6 @@ class OptimisedLFGC:
     name = "optimised"
 
     def __init__(self, sampled: SampledLFGC, opt_cfg: OptimisedConfig | None = None):
-        from .variants import FallbackCounter
-
         self.sampled = sampled
         self.cfg = sampled.cfg
         self.road = sampled.road
@@ -414,8 +413,9 @@ class OptimisedLFGC:
             if best is None or sc.objective > best[0].objective:
                 best = (sc, gap, res, self.nlp.snapshot())
         if best is None:
-            reasons = [e["reason"].split(":")[0] for e in info["gaps"]] or ["no outcome"]
-            return self._fallback(plan, info, f"optimised: {reasons[0]}", t0, False)
+            reasons = [fallback_reason_key(e["reason"]) for e in info["gaps"]]
+            return self._fallback(plan, info, f"optimised: {(reasons or ['no outcome'])[0]}",
+                                  t0, False)
         sc, gap, res, snap = best
         self._memory = snap
         for k, vid in enumerate(obs.interacting_ids):  # the belief update reads these

@@ -100,7 +100,9 @@ def fallback_reason_key(reason: str) -> str:
     Maximum_Iterations_Exceeded") and dropping parenthesised details."""
     head, _, rest = str(reason).partition(":")
     head = head.strip()
-    if head in ("verify", "solver_status", "optimised") and rest.strip():
+    if head == "optimised" and rest.strip():  # the optimised MPC: "optimised: <reason>"
+        return f"optimised: {fallback_reason_key(rest.strip())}"
+    if head in ("verify", "solver_status") and rest.strip():
         sub = rest.strip().split(" (")[0].split(":")[0].strip()
         return f"{head}: {sub}"
     return head.split(" (")[0]

@@ -123,6 +123,9 @@ def test_fallback_reasons_counted_and_tabulated():
     assert fallback_reason_key("solver_status: Maximum_Iterations_Exceeded") == (
         "solver_status: Maximum_Iterations_Exceeded")
     assert fallback_reason_key("infeasible: constraint violation 2.0e-04") == "infeasible"
+    assert fallback_reason_key("optimised: solver_status: Maximum_Iterations_Exceeded") == (
+        "optimised: solver_status: Maximum_Iterations_Exceeded")
+    assert fallback_reason_key("optimised: time_budget") == "optimised: time_budget"
     c = FallbackCounter()
     c.count(False, "", False)
     c.count(True, "time_budget: 60 ms", False)
