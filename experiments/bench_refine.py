@@ -15,8 +15,10 @@ plan from its own warm-start memory, ``--repeats`` times (median = the step's ti
 single-shot times are kept too). Per step: ``solve`` (the nlpsol call), ``total``
 (everything the refiner does: culling, bounds, warm start, solve, numpy verification,
 plan conversion), ``sampled`` (the sampled controller's step) and ``step`` = sampled +
-total, the refined controller's step. Targets (issue 15): refined step median <= 10 ms,
-p99 <= 30 ms for at least one solver on the US-101 and dense suites.
+total, the refined controller's step; each also as process CPU time (``*_cpu``: less
+sensitive to other jobs on a shared machine than the wall clock). Targets (issue 15):
+refined step median <= 10 ms, p99 <= 30 ms for at least one solver on the US-101 and
+dense suites.
 
 Prints a table per suite and solver and writes JSON (``--out``, default
 ``results/bench_refine.json``).
@@ -68,23 +70,30 @@ class ShadowBench:
             r.reset()
 
     def step(self, obs):
+        c0 = time.process_time()
         plan = self.sampled.step(obs)
+        sampled_cpu_ms = (time.process_time() - c0) * 1e3
         sampled_ms = plan.diagnostics.compute_time * 1e3
         out = plan
         n_env = len(obs.environment)
         for s, ref in self.refiners.items():
             snap = ref.snapshot()
-            solve, total, res = [], [], None
+            solve, total, cpu, res = [], [], [], None
             for _ in range(self.repeats):
                 ref.restore(snap)
+                c0 = time.process_time()
                 res = ref.refine(obs, plan)
+                cpu.append(time.process_time() - c0)
                 solve.append(res.solve_time)
                 total.append(res.total_time)
             total_ms = float(np.median(total) * 1e3)
+            cpu_ms = float(np.median(cpu) * 1e3)
             self.records.append({
                 "suite": self.suite, "scenario": self.scenario, "time": float(obs.time),
                 "solver": s, "solve_ms": float(np.median(solve) * 1e3), "total_ms": total_ms,
                 "sampled_ms": sampled_ms, "step_ms": sampled_ms + total_ms,
+                "total_cpu_ms": cpu_ms, "sampled_cpu_ms": sampled_cpu_ms,
+                "step_cpu_ms": sampled_cpu_ms + cpu_ms,
                 "solve_first_ms": float(solve[0] * 1e3), "total_first_ms": float(total[0] * 1e3),
                 "iterations": int(res.iterations), "status": res.status,
                 "fallback": bool(res.fallback), "reason": res.reason,
@@ -180,6 +189,9 @@ def summarise(records, solvers) -> dict:
             "total": _pct([r["total_ms"] for r in rs]),
             "sampled": _pct([r["sampled_ms"] for r in rs]),
             "step": step,
+            "total_cpu": _pct([r["total_cpu_ms"] for r in rs]),
+            "sampled_cpu": _pct([r["sampled_cpu_ms"] for r in rs]),
+            "step_cpu": _pct([r["step_cpu_ms"] for r in rs]),
             "solve_single_shot": _pct([r["solve_first_ms"] for r in rs]),
             "total_single_shot": _pct([r["total_first_ms"] for r in rs]),
             "iterations_median": float(np.median([r["iterations"] for r in rs])),
@@ -284,14 +296,15 @@ def main(argv=None) -> int:
     print()
     head = (f"{'suite':6s} {'solver':9s} {'steps':>5s} {'solve p50':>9s} {'p99':>7s} "
             f"{'total p50':>9s} {'sampled p50':>11s} {'step p50':>8s} {'step p99':>8s} "
-            f"{'iters':>5s} {'fallb':>5s}  reasons")
+            f"{'cpu step p50':>12s} {'p99':>7s} {'iters':>5s} {'fallb':>5s}  reasons")
     print(head)
     for suite, per in summ.items():
         for s, r in per.items():
             print(f"{suite:6s} {s:9s} {r['steps']:5d} {r['solve']['median_ms']:9.2f} "
                   f"{r['solve']['p99_ms']:7.2f} {r['total']['median_ms']:9.2f} "
                   f"{r['sampled']['median_ms']:11.2f} {r['step']['median_ms']:8.2f} "
-                  f"{r['step']['p99_ms']:8.2f} {r['iterations_median']:5.1f} "
+                  f"{r['step']['p99_ms']:8.2f} {r['step_cpu']['median_ms']:12.2f} "
+                  f"{r['step_cpu']['p99_ms']:7.2f} {r['iterations_median']:5.1f} "
                   f"{100 * r['fallback_rate']:4.1f}%  {r['fallback_reasons']}")
     print("times in ms, median of", args.repeats, "repeats per step; load average",
           f"{load0[0]:.2f} -> {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
