@@ -42,7 +42,7 @@ from .simulator import run_episode
 from .validation import LFGCInputError
 
 REFINED_VARIANTS = ("refined-ipopt", "refined-sqp", "refined-sqp-daqp", "refined-sqp-osqp",
-                    "optimised")
+                    "refined-fatrop", "refined-sqp-hpipm", "optimised")
 VARIANTS = BASELINES + REFINED_VARIANTS
 OPTION_KEYS = ("policy", "driver_policy", "policy_dir")
 DEFAULT_OPTIONS = {"policy": "auto", "driver_policy": "exact", "policy_dir": None}

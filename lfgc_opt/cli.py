@@ -97,7 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="predictor of the interacting vehicles (auto: learned if shipped)")
     r.add_argument("--controller", default="sampled",
                    help="controller variant: sampled, refined-ipopt, refined-sqp, "
-                        "refined-sqp-daqp, refined-sqp-osqp, optimised")
+                        "refined-sqp-daqp, refined-sqp-osqp, refined-fatrop, refined-sqp-hpipm, "
+                        "optimised")
     r.add_argument("--out", default="results/run", help="output folder")
     r.set_defaults(func=_cmd_run)
 

@@ -85,7 +85,7 @@ from .solvers import qpsol_options
 from .trajectories import EGO_DIM, LANE, LC_ELAPSED
 from .validation import LFGCInputError, require_choice, require_positive
 
-SOLVERS = ("ipopt", "sqpmethod")
+SOLVERS = ("ipopt", "sqpmethod", "fatrop")  # fatrop and sqpmethod + hpipm: lfgc_opt.ocp
 _SMOOTH_EPS2 = 1e-6  # |s|_s = sqrt(s^2 + eps^2), an upper bound of |s| (<= 1e-3 above)
 _N_PATH_ROWS = 5  # x + ex, x - ex, y + ey, y - ey, lane-end edge
 
@@ -393,7 +393,20 @@ class TrajectoryRefiner:
             self.path_idx = np.arange(self.sub, self.n_fine, self.sub)
         self._extra_options = dict(solver_options or {})
         self.warm_multipliers = solver == "ipopt"
+        # FATROP and HPIPM need the stage-wise layout (lfgc_opt.ocp): the default layout
+        # is built first (its helper functions are used throughout), then the solver is
+        # replaced by the stage-wise one.
+        stage = self.solver_name == "fatrop" or self.qpsol == "hpipm"
+        if stage:
+            name, qp = self.solver_name, self.qpsol
+            self.solver_name, self.qpsol = "sqpmethod", "qrqp"
         self._build()
+        if stage:
+            from .ocp import StageSolver
+
+            self.solver_name, self.qpsol = name, qp
+            self._solver = StageSolver(self, "fatrop" if name == "fatrop" else "sqpmethod",
+                                       qp, self._extra_options)
         self.stats = {"calls": 0, "fallbacks": 0, "reasons": {}}
         self._prev = None
         if warmup:
@@ -525,6 +538,9 @@ class TrajectoryRefiner:
         res += self._extra_residuals(F, Uf, p_extra)
         r = ca.vertcat(*res)
         f = ca.sumsqr(r) - rc.w_progress * (F[-1][0] - F[0][0])
+        # The pieces of the NLP, for solvers that need another layout (lfgc_opt.ocp).
+        self._sym = {"z": z, "p": p, "r": r, "g": g, "linear": -rc.w_progress * (F[-1][0]
+                                                                                - F[0][0])}
 
         # Open-loop rollout of the same model (used for warm starts and for the returned
         # trajectory, which is therefore exactly Euler-consistent).

@@ -12,18 +12,20 @@ name                solver
 ``sqp-qrqp``        the same
 ``sqp-daqp``        ``sqpmethod`` + DAQP (dense active set)
 ``sqp-osqp``        ``sqpmethod`` + OSQP (ADMM, tight tolerances and polishing)
+``fatrop``          FATROP (OCP interior point) on the stage-wise layout
+``sqp-hpipm``       ``sqpmethod`` + HPIPM (OCP QP) on the stage-wise layout
 ==================  =============================================================
 
 ``sqpmethod`` and ``sqpmethod:<qp>`` are accepted as aliases. What CasADi 3.8.2's wheel
 ships and what works on this NLP (measured on the US-101 replay steps, see
-docs/refinement.md): qrqp is the fastest QP solver (1-2 ms per NLP); DAQP works but is
-dense (15-40 ms); OSQP needs tolerances of 1e-8 to pass the 1e-5 feasibility check of
-the refinement and then takes 0.1-2.6 s; HPIPM and FATROP exploit an optimal-control
-structure (stage-wise variables x0, u0, x1, ...; constraints coupling only consecutive
-stages) that the refinement NLP's layout (all states, then all controls; rate rows
-coupling consecutive controls) does not have: CasADi rejects it at construction
-("specified structure of A does not correspond"), and FATROP without structure
-detection is dense and slow (50-130 ms, once 16 s). They are therefore not offered.
+docs/refinement.md): qrqp is the fastest QP solver; DAQP works but is dense; OSQP needs
+tolerances of 1e-8 to pass the 1e-5 feasibility check of the refinement and then takes
+0.1-2.6 s. FATROP and HPIPM exploit an optimal-control structure (stage-wise variables
+x0, u0, x1, ...; rows coupling only consecutive stages through the dynamics) that the
+refinement NLP's own layout (all states, then all controls; rate rows coupling
+consecutive controls) does not have -- CasADi rejects it at construction -- so for them
+the NLP is rebuilt in the stage-wise layout of :mod:`lfgc_opt.ocp` (same optimum).
+qpOASES prints its licence banner on every construction and is not offered.
 
 ``jit`` options (:func:`jit_options`) compile the solver's functions with gcc
 (``compiler = "shell"``); off by default: building takes 5-9 s per solver and saved
@@ -41,8 +43,10 @@ SOLVER_NAMES = {
     "sqp-qrqp": ("sqpmethod", "qrqp"),
     "sqp-daqp": ("sqpmethod", "daqp"),
     "sqp-osqp": ("sqpmethod", "osqp"),
+    "fatrop": ("fatrop", None),
+    "sqp-hpipm": ("sqpmethod", "hpipm"),
 }
-QP_SOLVERS = ("qrqp", "daqp", "osqp")
+QP_SOLVERS = ("qrqp", "daqp", "osqp", "hpipm")
 
 
 def solver_spec(name: str) -> tuple[str, str | None]:
@@ -72,6 +76,8 @@ def qpsol_options(qpsol: str, max_iter: int = 50) -> dict:
                 "error_on_fail": False, "max_iter": max_iter}
     if qpsol == "daqp":
         return {"error_on_fail": False}
+    if qpsol == "hpipm":
+        return {"error_on_fail": False, "hpipm": {"iter_max": 2 * max_iter}}
     if qpsol == "osqp":
         return {"error_on_fail": False, "warm_start_primal": True,
                 "osqp": {"verbose": False, "eps_abs": 1e-8, "eps_rel": 1e-8,

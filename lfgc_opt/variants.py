@@ -36,10 +36,11 @@ from .solvers import solver_spec
 from .validation import LFGCInputError
 
 VARIANTS = ("sampled", "refined-ipopt", "refined-sqp", "refined-sqp-daqp", "refined-sqp-osqp",
-            "optimised")
+            "refined-fatrop", "refined-sqp-hpipm", "optimised")
 #: refined variant -> solver name of :mod:`lfgc_opt.solvers`
 _SOLVER_OF = {"refined-ipopt": "ipopt", "refined-sqp": "sqp", "refined-sqp-daqp": "sqp-daqp",
-              "refined-sqp-osqp": "sqp-osqp"}
+              "refined-sqp-osqp": "sqp-osqp", "refined-fatrop": "fatrop",
+              "refined-sqp-hpipm": "sqp-hpipm"}
 
 
 class RefinedLFGC:

@@ -109,8 +109,10 @@ def test_solver_names():
     assert solver_spec("sqp") == ("sqpmethod", "qrqp")
     assert solver_spec("sqpmethod") == ("sqpmethod", "qrqp")
     assert solver_spec("sqpmethod:daqp") == ("sqpmethod", "daqp")
-    with pytest.raises(LFGCInputError, match="fatrop"):
-        solver_spec("fatrop")
+    assert solver_spec("fatrop") == ("fatrop", None)
+    assert solver_spec("sqp-hpipm") == ("sqpmethod", "hpipm")
+    with pytest.raises(LFGCInputError, match="sqp-hpipm"):
+        solver_spec("snopt")
     with pytest.raises(LFGCInputError):
         OptimisedConfig(solver="snopt")
     with pytest.raises(LFGCInputError):
