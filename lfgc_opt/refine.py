@@ -398,15 +398,15 @@ class TrajectoryRefiner:
         # replaced by the stage-wise one.
         stage = self.solver_name == "fatrop" or self.qpsol == "hpipm"
         if stage:
-            name, qp = self.solver_name, self.qpsol
-            self.solver_name, self.qpsol = "sqpmethod", "qrqp"
+            name, qp, extra = self.solver_name, self.qpsol, self._extra_options
+            self.solver_name, self.qpsol, self._extra_options = "sqpmethod", "qrqp", {}
         self._build()
         if stage:
             from .ocp import StageSolver
 
-            self.solver_name, self.qpsol = name, qp
+            self.solver_name, self.qpsol, self._extra_options = name, qp, extra
             self._solver = StageSolver(self, "fatrop" if name == "fatrop" else "sqpmethod",
-                                       qp, self._extra_options)
+                                       qp, extra)
         self.stats = {"calls": 0, "fallbacks": 0, "reasons": {}}
         self._prev = None
         if warmup:
