@@ -49,7 +49,7 @@ def load_config(path) -> dict:
     with open(path) as f:
         raw = json.load(f)
     params = dict(raw.get("scenario", {}))
-    for key in ("policy", "driver_policy", "policy_dir"):
+    for key in ("policy", "driver_policy", "policy_dir", "nlp_time_budget"):
         if key in raw:
             params[key] = raw[key]
     split_params(params)  # validate now, not in 1000 workers
@@ -118,6 +118,10 @@ def main(argv=None) -> int:
     p.add_argument("--config", default=str(DEFAULT_CONFIG), help="scenario family (JSON)")
     p.add_argument("--policy-dir", default=None,
                    help="folder with leader.pt/follower.pt to use instead of the shipped models")
+    p.add_argument("--nlp-time-budget", type=float, default=None, metavar="SECONDS",
+                   help="wall-clock budget per NLP solve of the refined / optimised variants "
+                   "(default: theirs, 50 / 80 ms; a large value, e.g. 10, makes their "
+                   "outcomes independent of the machine's load)")
     p.add_argument("--retry-errors", action="store_true", help="re-run episodes that raised")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--compare", metavar="OTHER_OUT", help="compare --out with another campaign")
@@ -136,6 +140,9 @@ def main(argv=None) -> int:
     params = load_config(args.config)
     if args.policy_dir:
         params["policy_dir"] = str(Path(args.policy_dir).resolve())
+    if args.nlp_time_budget is not None:
+        params["nlp_time_budget"] = args.nlp_time_budget
+        split_params(params)
     specs = make_specs(variants, args.n, seed=args.seed, params=params)
     t0 = time.perf_counter()
     res = run_campaign(specs, episode_fn, out, backend=args.backend, workers=args.workers,

@@ -10,8 +10,10 @@ picklable module-level function of an :class:`~lfgc_opt.campaign.EpisodeSpec` al
 - ``spec.params`` may also hold the options :data:`OPTION_KEYS`: ``policy``, the
   controller's game predictor ('auto' (default): the shipped learned networks if
   present, else the exact game; 'learned'; 'exact') and ``driver_policy``, the game the
-  simulated leader/follower drivers play ('exact' (default): the ground truth), and
-  ``policy_dir``, a folder of model files to use instead of the shipped networks;
+  simulated leader/follower drivers play ('exact' (default): the ground truth),
+  ``policy_dir``, a folder of model files to use instead of the shipped networks, and
+  ``nlp_time_budget``, the wall-clock budget [s] per NLP of the refined / optimised
+  variants (default: theirs; see :func:`make_variant`);
 - ``spec.variant`` names the controller: a baseline of :mod:`lfgc_opt.baselines`
   ('lfgc', 'cv-prediction', 'frozen-belief', 'rule-based') or a refined variant of
   :mod:`lfgc_opt.variants` ('refined-ipopt', 'refined-sqp', when that module exists);
@@ -44,8 +46,9 @@ from .validation import LFGCInputError
 REFINED_VARIANTS = ("refined-ipopt", "refined-sqp", "refined-sqp-daqp", "refined-sqp-osqp",
                     "refined-fatrop", "refined-sqp-hpipm", "optimised")
 VARIANTS = BASELINES + REFINED_VARIANTS
-OPTION_KEYS = ("policy", "driver_policy", "policy_dir")
-DEFAULT_OPTIONS = {"policy": "auto", "driver_policy": "exact", "policy_dir": None}
+OPTION_KEYS = ("policy", "driver_policy", "policy_dir", "nlp_time_budget")
+DEFAULT_OPTIONS = {"policy": "auto", "driver_policy": "exact", "policy_dir": None,
+                   "nlp_time_budget": None}
 #: Result keys measured on the wall clock (excluded from determinism checks).
 TIMING_KEYS = ("step_time_median", "step_time_p90", "step_time_max", "step_time_mean",
                "wall_time")
@@ -64,6 +67,11 @@ def split_params(params: dict) -> tuple[ScenarioRanges, dict]:
         if options[key] not in ("auto", "learned", "exact"):
             raise LFGCInputError(f"option {key!r} must be 'auto', 'learned' or 'exact', "
                                  f"got {options[key]!r}")
+    tb = options["nlp_time_budget"]
+    if tb is not None and not (isinstance(tb, (int, float)) and not isinstance(tb, bool)
+                               and math.isfinite(tb) and tb > 0):
+        raise LFGCInputError(f"option 'nlp_time_budget' must be a number of seconds > 0 or "
+                             f"None, got {tb!r}")
     return ScenarioRanges.from_params(params), options
 
 
@@ -97,8 +105,15 @@ def get_policy(kind: str, cfg: LFGCConfig, road: MergeRoad, policy_dir: str | No
     return type(base)(cfg, road)
 
 
-def make_variant(variant: str, cfg: LFGCConfig, road: MergeRoad, policy):
-    """The controller of a campaign variant (see the module docstring)."""
+def make_variant(variant: str, cfg: LFGCConfig, road: MergeRoad, policy,
+                 nlp_time_budget: float | None = None):
+    """The controller of a campaign variant (see the module docstring).
+
+    ``nlp_time_budget``: wall-clock budget [s] per NLP solve of the refined / optimised
+    variants instead of their defaults (50 / 80 ms). Those budgets make an episode
+    depend on the machine's load (a solve over budget falls back to the sampled plan);
+    a large budget (e.g. 10 s) makes campaign outcomes reproducible on a busy machine,
+    the iteration limits still bounding the work."""
     if variant in BASELINES:
         return make_baseline(variant, cfg, road, policy=policy)
     if variant in REFINED_VARIANTS:
@@ -106,7 +121,18 @@ def make_variant(variant: str, cfg: LFGCConfig, road: MergeRoad, policy):
             from .variants import make_controller
         except ImportError as exc:
             raise LFGCInputError(f"variant {variant!r} needs lfgc_opt.variants ({exc})") from exc
-        return make_controller(variant, cfg, road, policy=policy)
+        if nlp_time_budget is None:
+            return make_controller(variant, cfg, road, policy=policy)
+        import dataclasses
+
+        from .optimised import OptimisedConfig, _gap_refine_config
+        from .refine import RefineConfig
+
+        return make_controller(
+            variant, cfg, road, policy=policy,
+            refine_cfg=RefineConfig(time_budget=nlp_time_budget),
+            opt_cfg=OptimisedConfig(refine_cfg=dataclasses.replace(
+                _gap_refine_config(), time_budget=nlp_time_budget)))
     raise LFGCInputError(f"unknown variant {variant!r}; expected one of {', '.join(VARIANTS)}")
 
 
@@ -155,7 +181,7 @@ def run_spec(spec, keep_diagnostics: bool = False):
     policy = None
     if spec.variant in ("lfgc", "frozen-belief") + REFINED_VARIANTS:
         policy = get_policy(options["policy"], cfg, road, options["policy_dir"])
-    controller = make_variant(spec.variant, cfg, road, policy)
+    controller = make_variant(spec.variant, cfg, road, policy, options["nlp_time_budget"])
     sx, sv = ranges.measurement_noise
     if sx > 0 or sv > 0:
         noise_seed = int(np.random.SeedSequence([spec.seed, 1]).generate_state(1)[0])

@@ -9,6 +9,7 @@ generous so that the outcomes do not depend on the machine's load.
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -259,3 +260,38 @@ def test_optimised_chooses_another_gap_than_the_sampled_decision():
                             out.trajectory["psi"], out.trajectory["v"])
     assert s.safe
     assert out.plan_states[-1, 1] < ROAD.merge_boundary_y  # it did stay
+
+
+# ------------------------------------------------------------------- campaign options
+def test_campaign_nlp_time_budget_option():
+    from lfgc_opt.campaign_episode import make_variant, split_params
+
+    _, opts = split_params({"nlp_time_budget": 7.0})
+    assert opts["nlp_time_budget"] == 7.0
+    assert split_params({})[1]["nlp_time_budget"] is None
+    for bad in (-1.0, 0, "fast", float("inf"), True):
+        with pytest.raises(LFGCInputError, match="nlp_time_budget"):
+            split_params({"nlp_time_budget": bad})
+    ref = make_variant("refined-sqp", CFG, ROAD, POLICY, nlp_time_budget=7.0)
+    assert ref.refiner.rc.time_budget == 7.0
+    opt = make_variant("optimised", CFG, ROAD, POLICY, nlp_time_budget=7.0)
+    assert opt.nlp.rc.time_budget == 7.0
+    assert opt.nlp.rc.w_x == _gap_refine_config().w_x == 0.0  # the gap NLP's own weights
+    default = make_variant("refined-sqp", CFG, ROAD, POLICY)
+    assert default.refiner.rc.time_budget == 0.05
+
+
+def test_campaign_row_reports_optimisation_fallbacks():
+    from lfgc_opt.campaign import EpisodeSpec
+    from lfgc_opt.campaign_episode import episode_fn
+
+    spec = EpisodeSpec(episode_id="opt-1", variant="optimised", seed=3,
+                       params={"n_interacting": [1, 1], "duration": 3.0,
+                               "nlp_time_budget": 5.0})
+    row = episode_fn(spec)
+    assert row["opt_steps"] == row["steps"] == 3
+    assert 0 <= row["opt_fallbacks"] <= row["opt_steps"]
+    reasons = json.loads(row["opt_fallback_reasons"])
+    assert sum(reasons.values()) == row["opt_fallbacks"]
+    assert row["outcome"] in ("success", "fail_to_merge", "collision", "road_departure",
+                              "infeasible_motion")
