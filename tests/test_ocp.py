@@ -81,3 +81,45 @@ def test_sqp_hpipm_returns_verified_plans(steps):
         res = r.refine(obs, plan)
         assert not res.fallback, res.reason
         assert res.cost_refined <= res.cost_warm + 1e-9
+
+
+def test_refine_environment_culling_is_exact(monkeypatch):
+    """Dropping the environment vehicles that cannot reach the ego changes nothing: the
+    same refined plan as with every vehicle in the NLP, and far vehicles are dropped."""
+    from lfgc_opt.simulator import Scenario, VehicleSpec
+
+    pol = FixedPolicy(CFG, LF_ROAD)
+    env = [VehicleSpec(10 + i, x=-300.0 + 25.0 * i, v=24.0, lane=2, driver="constant",
+                       interacting=False) for i in range(24)]
+    sc = Scenario(name="dense", ego_x=0.0, ego_v=24.0, road=LF_ROAD, duration=3.0,
+                  vehicles=(VehicleSpec(1, x=-12.0, v=24.0, lane=1, driver="follower"),
+                            *env))
+    sampled = SampledLFGC(CFG, LF_ROAD, pol)
+    log = []
+
+    class Rec:
+        name, cfg = "rec", CFG
+
+        def reset(self):
+            sampled.reset()
+
+        def step(self, obs):
+            plan = sampled.step(obs)
+            log.append((obs, plan))
+            return plan
+
+    run_episode(sc, Rec(), driver_policy=pol)
+    a = TrajectoryRefiner(CFG, LF_ROAD, solver="sqpmethod", refine_cfg=RC)
+    b = TrajectoryRefiner(CFG, LF_ROAD, solver="sqpmethod", refine_cfg=RC)
+    monkeypatch.setattr(b, "_environment_in_reach", lambda env, s0, ref: env)
+    for obs, plan in log:
+        assert len(obs.environment) == 24
+        kept = a._environment_in_reach(obs.environment, np.array([obs.ego[0], obs.ego[1],
+                                                                  24.0, 0.0]),
+                                       np.column_stack([plan.trajectory[k] for k in
+                                                        ("x", "y", "v", "psi")]))
+        assert 0 < len(kept) < 12
+        ra, rb = a.refine(obs, plan), b.refine(obs, plan)
+        assert ra.fallback == rb.fallback and ra.reason == rb.reason
+        if not ra.fallback:
+            np.testing.assert_allclose(ra.states, rb.states, atol=1e-9)
