@@ -63,9 +63,11 @@ from .validation import LFGCInputError
 from .variants import FallbackCounter, fallback_reason_key
 
 STAY = -1  #: outcome label of the candidates that do not cross the merge boundary
-#: (longitudinal, lateral) depth [m] over which the s-zone term of the gap NLP ramps from
-#: 0 to the full weight of eq. (3)'s overlap indicator r5 (a smooth-ish stand-in; shorter
-#: ramps, or no saturation, made sqpmethod stall at its iteration limit).
+#: (longitudinal, lateral) length [m] over which the s-zone term of the gap NLP ramps from
+#: 0 to the full weight of eq. (3)'s overlap indicator r5, ending at the s-zone edge (a
+#: ramp ending beyond the edge made small overlaps cheap: the NLP optimum sat just inside
+#: the s-zone, which the indicator charges in full; shorter ramps, or no saturation, made
+#: sqpmethod stall at its iteration limit).
 SZONE_RAMP = (1.0, 0.3)
 #: smoothing of |e| in the own-reward terms (in units of lane width / v_max)
 OWN_SMOOTHING = 0.02
@@ -175,9 +177,12 @@ class GapNLP(TrajectoryRefiner):
                 b = p_extra[o + r * T + i]
                 gs = p_extra[o + (R + r) * T + i]
                 wt = p_extra[o + (2 * R + r) * T + i]
-                lon = ca.fmin(1.0, ca.fmax(0.0, gs * (F[i][0] - b)) / ramp_x)
+                # The ramps end AT the s-zone edge (full weight for any overlap, as the
+                # indicator r5) and start one ramp length before it: a small overlap is
+                # never cheap, the optimum keeps a margin instead.
+                lon = ca.fmin(1.0, ca.fmax(0.0, gs * (F[i][0] - b) + ramp_x) / ramp_x)
                 dy = ca.sqrt((F[i][1] - yk) ** 2 + 1e-4)
-                lat = ca.fmin(1.0, ca.fmax(0.0, cl - dy) / ramp_y)
+                lat = ca.fmin(1.0, ca.fmax(0.0, cl - dy + ramp_y) / ramp_y)
                 res.append(wt * lon * lat)
         return res
 
@@ -201,6 +206,11 @@ class GapNLP(TrajectoryRefiner):
         s_oth = _fill(obs.boxes("interacting", g.s_margin), g.s_half)
         fp = fine_predictions(plan.diagnostics.predictions, cfg, T)[..., 0]  # (m, 2, T)
         tw = self._time_weights()
+        # Spread over the knots (a gradient everywhere) and, at the control samples where
+        # eq. (22) reads r5, topped up to its full weight lambda^(tau-1).
+        wt = tw * self.sub
+        ctrl = np.arange(cfg.library.substeps, T, cfg.library.substeps)
+        wt[ctrl] = np.maximum(wt[ctrl], tw[ctrl] * cfg.library.dT / self.dt)
         for k in range(min(m, R // 2)):
             reach = ex + s_oth[k, 0]
             for role in range(2):
@@ -209,7 +219,7 @@ class GapNLP(TrajectoryRefiner):
                 ahead = xo > xr  # the vehicle is ahead on the reference: stay behind it
                 G[r] = np.where(ahead, 1.0, -1.0)
                 B[r] = np.where(ahead, xo - reach, xo + reach)
-                W[r] = np.sqrt(probs[k, role] * w.w_szone * tw * self.sub)
+                W[r] = np.sqrt(probs[k, role] * w.w_szone * wt)
                 YK[r] = obs.interacting[k, 1]
                 CL[r] = float(np.max(ey)) + s_oth[k, 1]
         G[:, 0] = W[:, 0] = 0.0
