@@ -38,6 +38,7 @@ from lfgc_opt.campaign_episode import (
     campaign_table,
     compare_rows,
     episode_fn,
+    fallback_table,
     run_spec,
     split_params,
 )
@@ -56,7 +57,7 @@ from lfgc_opt.validation import (
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "default.json"
 
 
-CONFIG_KEYS = ("scenario", "policy", "driver_policy", "policy_dir")
+CONFIG_KEYS = ("scenario", "policy", "driver_policy", "policy_dir", "nlp_time_budget")
 
 
 def load_config(path) -> dict:
@@ -83,7 +84,7 @@ def load_config(path) -> dict:
         raise CLIError(f"--config {str(path)!r}: 'scenario' must be an object of ranges, got "
                        f"{scenario!r}")
     params = dict(scenario)
-    for key in ("policy", "driver_policy", "policy_dir"):
+    for key in ("policy", "driver_policy", "policy_dir", "nlp_time_budget"):
         if key in raw:
             params[key] = raw[key]
     try:
@@ -118,11 +119,20 @@ def check_dask_address(address: str, timeout: float = 5.0) -> None:
                        f"({exc.strerror or exc})") from None
 
 
+FALLBACK_COLUMNS = [("variant", "variant"), ("reason", "optimisation fallback"),
+                    ("steps", "steps"), ("count", "count"), ("rate", "rate"),
+                    ("rate_excl_sampled", "rate excl. sampled fallbacks")]
+
+
 def print_table(out: Path, echo=print) -> dict:
     summary = summarize(out)
     rows = campaign_table(summary)
     echo(format_table(rows, TABLE_COLUMNS))
-    return {"summary": summary, "table": rows}
+    fb = fallback_table([r for r in load_results(out) if r["status"] == "ok"])
+    if fb:
+        echo("")
+        echo(format_table(fb, FALLBACK_COLUMNS))
+    return {"summary": summary, "table": rows, "fallbacks": fb}
 
 
 def cmd_compare(out: Path, other: Path) -> int:
@@ -186,6 +196,10 @@ def _main(argv) -> int:
                    help="load --policy-dir files without checking their sha256 against the "
                         "folder's model_card.json (own files; sets LFGC_TRUST_MODEL_FILES=1 "
                         "for the worker processes)")
+    p.add_argument("--nlp-time-budget", type=float, default=None, metavar="SECONDS",
+                   help="wall-clock budget per NLP solve of the refined / optimised variants "
+                   "(default: theirs, 50 / 80 ms; a large value, e.g. 10, makes their "
+                   "outcomes independent of the machine's load)")
     p.add_argument("--retry-errors", action="store_true", help="re-run episodes that raised")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--compare", metavar="OTHER_OUT", help="compare --out with another campaign")
@@ -219,6 +233,12 @@ def _main(argv) -> int:
     if args.address:
         check_dask_address(args.address)
     writable_dir("--out", out)
+    if args.nlp_time_budget is not None:
+        params["nlp_time_budget"] = args.nlp_time_budget
+        try:
+            split_params(params)
+        except LFGCInputError as exc:
+            raise CLIError(f"--nlp-time-budget: {exc}") from None
     specs = make_specs(variants, args.n, seed=args.seed, params=params)
     t0 = time.perf_counter()
     res = run_campaign(specs, episode_fn, out, backend=args.backend, workers=args.workers,
@@ -234,7 +254,7 @@ def _main(argv) -> int:
                     "address": args.address, "config": args.config},
         "params": params, "run": {"done": res.done, "skipped": res.skipped,
                                   "errors": res.errors, "wall_time_s": wall},
-        "table": report["table"],
+        "table": report["table"], "fallbacks": report["fallbacks"],
     })
     print(f"summary: {res.summary_path}; report: {out / 'report.json'}")
     return 0 if res.errors == 0 else 1

@@ -10,8 +10,10 @@ picklable module-level function of an :class:`~lfgc_opt.campaign.EpisodeSpec` al
 - ``spec.params`` may also hold the options :data:`OPTION_KEYS`: ``policy``, the
   controller's game predictor ('auto' (default): the shipped learned networks if
   present, else the exact game; 'learned'; 'exact') and ``driver_policy``, the game the
-  simulated leader/follower drivers play ('exact' (default): the ground truth), and
-  ``policy_dir``, a folder of model files to use instead of the shipped networks;
+  simulated leader/follower drivers play ('exact' (default): the ground truth),
+  ``policy_dir``, a folder of model files to use instead of the shipped networks, and
+  ``nlp_time_budget``, the wall-clock budget [s] per NLP of the refined / optimised
+  variants (default: theirs; see :func:`make_variant`);
 - ``spec.variant`` names the controller: a baseline of :mod:`lfgc_opt.baselines`
   ('lfgc', 'cv-prediction', 'frozen-belief', 'rule-based') or a refined variant of
   :mod:`lfgc_opt.variants` ('refined-ipopt', 'refined-sqp', when that module exists);
@@ -27,6 +29,7 @@ times) is a function of the spec alone, whatever the backend or worker.
 
 from __future__ import annotations
 
+import json
 import math
 import time
 
@@ -40,10 +43,12 @@ from .simulator import run_episode
 from .stats import wilson_interval
 from .validation import LFGCInputError
 
-REFINED_VARIANTS = ("refined-ipopt", "refined-sqp")
+REFINED_VARIANTS = ("refined-ipopt", "refined-sqp", "refined-sqp-daqp", "refined-sqp-osqp",
+                    "refined-fatrop", "refined-sqp-hpipm", "optimised")
 VARIANTS = BASELINES + REFINED_VARIANTS
-OPTION_KEYS = ("policy", "driver_policy", "policy_dir")
-DEFAULT_OPTIONS = {"policy": "auto", "driver_policy": "exact", "policy_dir": None}
+OPTION_KEYS = ("policy", "driver_policy", "policy_dir", "nlp_time_budget")
+DEFAULT_OPTIONS = {"policy": "auto", "driver_policy": "exact", "policy_dir": None,
+                   "nlp_time_budget": None}
 #: Result keys measured on the wall clock (excluded from determinism checks).
 TIMING_KEYS = ("step_time_median", "step_time_p90", "step_time_max", "step_time_mean",
                "wall_time")
@@ -62,6 +67,11 @@ def split_params(params: dict) -> tuple[ScenarioRanges, dict]:
         if options[key] not in ("auto", "learned", "exact"):
             raise LFGCInputError(f"option {key!r} must be 'auto', 'learned' or 'exact', "
                                  f"got {options[key]!r}")
+    tb = options["nlp_time_budget"]
+    if tb is not None and not (isinstance(tb, (int, float)) and not isinstance(tb, bool)
+                               and math.isfinite(tb) and tb > 0):
+        raise LFGCInputError(f"option 'nlp_time_budget' must be a number of seconds > 0 or "
+                             f"None, got {tb!r}")
     return ScenarioRanges.from_params(params), options
 
 
@@ -95,8 +105,15 @@ def get_policy(kind: str, cfg: LFGCConfig, road: MergeRoad, policy_dir: str | No
     return type(base)(cfg, road)
 
 
-def make_variant(variant: str, cfg: LFGCConfig, road: MergeRoad, policy):
-    """The controller of a campaign variant (see the module docstring)."""
+def make_variant(variant: str, cfg: LFGCConfig, road: MergeRoad, policy,
+                 nlp_time_budget: float | None = None):
+    """The controller of a campaign variant (see the module docstring).
+
+    ``nlp_time_budget``: wall-clock budget [s] per NLP solve of the refined / optimised
+    variants instead of their defaults (50 / 80 ms). Those budgets make an episode
+    depend on the machine's load (a solve over budget falls back to the sampled plan);
+    a large budget (e.g. 10 s) makes campaign outcomes reproducible on a busy machine,
+    the iteration limits still bounding the work."""
     if variant in BASELINES:
         return make_baseline(variant, cfg, road, policy=policy)
     if variant in REFINED_VARIANTS:
@@ -104,7 +121,18 @@ def make_variant(variant: str, cfg: LFGCConfig, road: MergeRoad, policy):
             from .variants import make_controller
         except ImportError as exc:
             raise LFGCInputError(f"variant {variant!r} needs lfgc_opt.variants ({exc})") from exc
-        return make_controller(variant, cfg, road, policy=policy)
+        if nlp_time_budget is None:
+            return make_controller(variant, cfg, road, policy=policy)
+        import dataclasses
+
+        from .optimised import OptimisedConfig, _gap_refine_config
+        from .refine import RefineConfig
+
+        return make_controller(
+            variant, cfg, road, policy=policy,
+            refine_cfg=RefineConfig(time_budget=nlp_time_budget),
+            opt_cfg=OptimisedConfig(refine_cfg=dataclasses.replace(
+                _gap_refine_config(), time_budget=nlp_time_budget)))
     raise LFGCInputError(f"unknown variant {variant!r}; expected one of {', '.join(VARIANTS)}")
 
 
@@ -146,7 +174,7 @@ def run_spec(spec, keep_diagnostics: bool = False):
     policy = None
     if spec.variant in ("lfgc", "frozen-belief") + REFINED_VARIANTS:
         policy = get_policy(options["policy"], cfg, road, options["policy_dir"])
-    controller = make_variant(spec.variant, cfg, road, policy)
+    controller = make_variant(spec.variant, cfg, road, policy, options["nlp_time_budget"])
     sx, sv = ranges.measurement_noise
     if sx > 0 or sv > 0:
         noise_seed = int(np.random.SeedSequence([spec.seed, 1]).generate_state(1)[0])
@@ -201,8 +229,54 @@ def episode_fn(spec) -> dict:
         "step_time_max": float(np.max(st)) if len(st) else None,
         "step_time_mean": float(np.mean(st)) if len(st) else None,
     }
+    row.update(fallback_row(controller))
     row["wall_time"] = time.perf_counter() - t0
     return row
+
+
+def fallback_row(controller) -> dict:
+    """Result keys of the optimisation stage's fallbacks (refined / optimised variants;
+    empty for the others): ``opt_steps``, ``opt_fallbacks``, ``opt_fallbacks_excl_sampled``
+    (steps where the sampled plan itself was a fallback excluded) and
+    ``opt_fallback_reasons``, a JSON object reason -> count (see
+    :class:`lfgc_opt.variants.FallbackCounter`)."""
+    inner = getattr(controller, "controller", controller)  # NoisyObservations wraps
+    stats = getattr(inner, "fallback_stats", None)
+    if stats is None:
+        return {}
+    fb = stats()
+    return {"opt_steps": fb["steps"], "opt_fallbacks": fb["fallbacks"],
+            "opt_fallbacks_excl_sampled": fb["fallbacks_excl_sampled"],
+            "opt_fallback_reasons": json.dumps(fb["reasons"], sort_keys=True)}
+
+
+def fallback_table(rows: list[dict]) -> list[dict]:
+    """Fallback rate per variant and reason over a campaign's result rows (dicts with
+    ``variant`` and the keys of :func:`fallback_row`; other variants are skipped): one
+    row per (variant, reason) plus an ``all`` row, with steps, count and rate."""
+    acc: dict = {}
+    for r in rows:
+        if r.get("opt_steps") is None:
+            continue
+        a = acc.setdefault(r["variant"], {"steps": 0, "all": 0, "excl": 0, "reasons": {}})
+        a["steps"] += int(r["opt_steps"])
+        a["all"] += int(r["opt_fallbacks"])
+        a["excl"] += int(r.get("opt_fallbacks_excl_sampled") or 0)
+        reasons = r.get("opt_fallback_reasons") or "{}"
+        for k, n in (json.loads(reasons) if isinstance(reasons, str) else reasons).items():
+            a["reasons"][k] = a["reasons"].get(k, 0) + int(n)
+    out = []
+    for name in sorted(acc):
+        a = acc[name]
+        steps = max(a["steps"], 1)
+        out.append({"variant": name, "reason": "all", "steps": a["steps"], "count": a["all"],
+                    "rate": a["all"] / steps, "count_excl_sampled": a["excl"],
+                    "rate_excl_sampled": a["excl"] / steps})
+        for k in sorted(a["reasons"]):
+            out.append({"variant": name, "reason": k, "steps": a["steps"],
+                        "count": a["reasons"][k], "rate": a["reasons"][k] / steps,
+                        "count_excl_sampled": None, "rate_excl_sampled": None})
+    return out
 
 
 def deterministic_part(row: dict) -> dict:

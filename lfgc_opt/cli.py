@@ -16,9 +16,9 @@ import sys
 import numpy as np
 
 from .validation import ArgumentParser, parse_cases, run_cli, writable_dir
+from .variants import VARIANTS as CONTROLLERS
 
 #: Controller variants of ``--controller`` (lfgc_opt.variants.VARIANTS).
-CONTROLLERS = ("sampled", "refined-ipopt", "refined-sqp")
 
 
 def _cmd_run(args) -> int:
@@ -107,7 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--policy", default="auto", choices=["auto", "learned", "exact"],
                    help="predictor of the interacting vehicles (auto: learned if shipped)")
     r.add_argument("--controller", default="sampled", choices=CONTROLLERS,
-                   help="controller variant: sampled, refined-ipopt, refined-sqp")
+                   help="controller variant: " + ", ".join(CONTROLLERS))
     r.add_argument("--out", default="results/run", help="output folder")
     r.set_defaults(func=_cmd_run)
 

@@ -586,19 +586,38 @@ class SampledLFGC:
     def _score(self, obs: Observation, beliefs, lib: EgoLibrary, fine) -> _Scores:
         """Objective, S_safe parts and feasibility of the valid candidates of ``lib``
         (control samples) and ``fine`` (the same library on the 0.1 s grid, or None)."""
-        cfg, lib_cfg, road = self.cfg, self.cfg.library, self.road
-        g, w = cfg.geometry, cfg.reward
-        m = len(obs.interacting)
-        N = lib_cfg.N
         valid = lib.valid[0]
         K = valid.shape[0]
         # Work on the valid candidates only (padded slots are copies; after the merge
         # only 27 of 162 remain); map back to the K slots for the diagnostics.
         vi = np.flatnonzero(valid)
         rows = slice(None) if len(vi) == K else vi
+        fine_poses = None if fine is None else (
+            fine.x[0, rows, 1:], fine.y[0, rows, 1:], fine.heading[0, rows, 1:],
+            fine.speed[0, rows, 1:], fine.times[1:])
+        terms = self.score_candidates(obs, beliefs, lib.plan_states()[0, rows],
+                                      lib.heading[0, rows], lib.speed[0, rows], lib.times,
+                                      fine_poses)
+        return _Scores(lib=lib, fine=fine, vi=vi, K=K, **terms)
+
+    def score_candidates(self, obs: Observation, beliefs, ego_ctrl, heading, speed, times,
+                         fine=None) -> dict:
+        """Eq. (22) `eq:opt_expect_reward` objective and S_safe terms of ``Kv`` ego plans.
+
+        ``ego_ctrl`` ``(Kv, N+1, 8)`` planning states, ``heading`` / ``speed``
+        ``(Kv, N+1)`` at the control ``times`` ``(N+1,)``; ``fine``: ``(x, y, psi, v,
+        t)`` on the 0.1 s grid without t = 0 (``(Kv, T)`` each, ``t`` ``(T,)``) or None.
+        One definition for the sampled library and for any other plan scored against
+        it (the optimised variant's NLP solutions). Returns the fields of
+        :class:`_Scores` other than the library bookkeeping.
+        """
+        cfg, lib_cfg, road = self.cfg, self.cfg.library, self.road
+        g, w = cfg.geometry, cfg.reward
+        m = len(obs.interacting)
+        N = lib_cfg.N
         after = slice(1, None)
-        ex, ey = lib.x[0, rows, after], lib.y[0, rows, after]
-        epsi, ev = lib.heading[0, rows, after], lib.speed[0, rows, after]
+        ex, ey = ego_ctrl[:, after, 0], ego_ctrl[:, after, 1]
+        epsi, ev = heading[:, after], speed[:, after]
         lam = discount_weights(w, N)
 
         hl, hw = g.c_half
@@ -611,8 +630,7 @@ class SampledLFGC:
         if fine is None:
             gx, gy, gpsi, gv = ex, ey, epsi, ev
         else:
-            fx, fy = fine.x[0, rows, 1:], fine.y[0, rows, 1:]
-            fpsi, fv = fine.heading[0, rows, 1:], fine.speed[0, rows, 1:]
+            fx, fy, fpsi, fv, ft = fine
             gx, gy, gpsi, gv = fx, fy, fpsi, fv
         edges, end_hit = road.box_road_status(gx, gy, gpsi, hl, hw)
         # r2 at the control samples (every sub-th fine sample).
@@ -623,7 +641,7 @@ class SampledLFGC:
         v_des = desired_speed(obs, cfg, road)
         own = own_step_reward(ex, ey, ev, epsi, cfg, road, v_des, on_road=on_road)
         objective = max(m, 1) * (own @ lam)
-        heading_ok = (np.abs(lib.heading[0, rows]) <= lib_cfg.psi_max).all(axis=1)
+        heading_ok = (np.abs(heading) <= lib_cfg.psi_max).all(axis=1)
         if fine is not None:
             heading_ok &= (np.abs(fpsi) <= lib_cfg.psi_max).all(axis=1)
         edges_ok = edges.all(axis=1) & heading_ok
@@ -637,7 +655,6 @@ class SampledLFGC:
             overshoot = np.zeros(len(edges_ok))
         road_safe = edges_ok & barrier_clear & (overshoot <= 0.0)
 
-        ego_ctrl = lib.plan_states()[0, rows]  # (Kv, N+1, 8)
         self._ego_ctrl = ego_ctrl
         lat = self.interacting_lateral(obs)  # (m, N*sub+1) y and heading
         preds = self.predict_interacting(ego_ctrl, obs.interacting,
@@ -650,17 +667,16 @@ class SampledLFGC:
         safety_prob = pair_safe * road_safe
         objective -= pen
         env_safe, env_pen = self._environment_safety(
-            obs, ex, ey, epsi, lib.times[after],
-            None if fine is None else (fx, fy, fpsi, fine.times[1:]))
+            obs, ex, ey, epsi, np.asarray(times)[after],
+            None if fine is None else (fx, fy, fpsi, ft))
         objective -= env_pen
 
         eps = cfg.controller.epsilon
         feasible = road_safe & env_safe & (safety_prob >= m - eps - 1e-12)
-        return _Scores(lib=lib, fine=fine, vi=vi, K=K, objective=objective,
-                       pair_safe=pair_safe, env_safe=env_safe, edges_ok=edges_ok,
-                       barrier_clear=barrier_clear, overshoot=overshoot,
-                       safety_prob=safety_prob, feasible=feasible, preds=preds,
-                       desired_speed=v_des)
+        return dict(objective=objective, pair_safe=pair_safe, env_safe=env_safe,
+                    edges_ok=edges_ok, barrier_clear=barrier_clear, overshoot=overshoot,
+                    safety_prob=safety_prob, feasible=feasible, preds=preds,
+                    desired_speed=v_des)
 
     def _probe_roles(self, obs, beliefs, preds, objective, feasible, cv):
         """Role ambiguity (:class:`~lfgc_opt.config.RoleProbeConfig`): if a vehicle
@@ -829,17 +845,9 @@ class SampledLFGC:
         # time of the horizon changes nothing (recorded traffic has dozens of them).
         ego_x, ego_y = (ex, ey) if fine is None else fine[:2]
         t_end = (times if fine is None else fine[3])[-1]
-        x_env, y_env, psi_env = predict_environment(env, [0.0, t_end], road, thr)
-        # x and y are monotone in time; a box rotated by at most |psi| fits in
-        # (hx + hy |sin psi|, hy + hx |sin psi|).
-        r_ego = np.hypot(*np.maximum(g.c_half, g.s_half))  # any heading
-        hx, hy = np.maximum(c_env, s_env).T
-        sin = np.abs(np.sin(psi_env[:, 0]))
-        hx, hy = hx + hy * sin, hy + hx * sin
-        near = ((x_env.max(axis=1) + hx + r_ego > ego_x.min())
-                & (x_env.min(axis=1) - hx - r_ego < ego_x.max())
-                & (y_env.max(axis=1) + hy + r_ego > ego_y.min())
-                & (y_env.min(axis=1) - hy - r_ego < ego_y.max()))
+        near = environment_in_reach(env, np.maximum(c_env, s_env),
+                                    (ego_x.min(), ego_x.max()), (ego_y.min(), ego_y.max()),
+                                    t_end, np.maximum(g.c_half, g.s_half), road, thr)
         if not near.any():
             return np.ones(Kv, bool), np.zeros(Kv)
         env, c_env, s_env = env[near], c_env[near], s_env[near]
@@ -863,6 +871,36 @@ class SampledLFGC:
             fx, fy, fpsi, ft = fine
             clear &= ~overlaps(fx, fy, fpsi, ft, g.c_half, c_env)[0].any(axis=(0, 2))
         return clear, pen
+
+
+def environment_in_reach(env: np.ndarray, env_half: np.ndarray, x_range, y_range,
+                         t_end: float, ego_half, road: MergeRoad | None = None,
+                         threshold: float = PredictionConfig().lateral_speed_threshold,
+                         ) -> np.ndarray:
+    """Exact culling of environment vehicles: ``(e,)`` bool, False for a vehicle whose box
+    cannot touch an ego box with its centre in ``x_range`` x ``y_range`` (any heading) at
+    any time in [0, ``t_end``] of its prediction (:func:`predict_environment`, monotone in
+    time in x and in y, so its end points bound it; a vehicle predicted in a lane change
+    is rotated by at most its observed |psi|, so its box fits in
+    (hx + hy |sin psi|, hy + hx |sin psi|)).
+
+    ``env_half``: ``(e, 2)`` half [length, width] of each vehicle's largest box;
+    ``ego_half``: the ego's largest half [length, width] (its circumradius is used). Shared
+    by the sampled controller (the ranges of all candidates) and the refinement NLP (the
+    ego's reachable set), so both drop exactly the vehicles that cannot matter.
+    """
+    env = np.reshape(env, (-1, 4))
+    x_env, y_env, psi_env = predict_environment(env, [0.0, t_end], road, threshold)  # (e, 2)
+    r_ego = float(np.hypot(*ego_half))
+    hx, hy = np.asarray(env_half, dtype=float).reshape(-1, 2).T
+    sin = np.abs(np.sin(psi_env[:, 0]))
+    hx, hy = hx + hy * sin, hy + hx * sin
+    return ((x_env.max(axis=1) + hx + r_ego > x_range[0])
+            & (x_env.min(axis=1) - hx - r_ego < x_range[1])
+            & (y_env.max(axis=1) + hy + r_ego > y_range[0])
+            & (y_env.min(axis=1) - hy - r_ego < y_range[1]))
+
+
 
 
 _BOUNDS_CACHE: dict = {}

@@ -71,14 +71,22 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .config import LFGCConfig
-from .controller import Diagnostics, Observation, Plan, predict_environment, predict_lateral
+from .controller import (
+    Diagnostics,
+    Observation,
+    Plan,
+    environment_in_reach,
+    predict_environment,
+    predict_lateral,
+)
 from .dynamics import euler_step, longitudinal_step, slip_angle
 from .reward import boxes_overlap
 from .road import MergeRoad
+from .solvers import qpsol_options
 from .trajectories import EGO_DIM, LANE, LC_ELAPSED
 from .validation import LFGCInputError, require_choice, require_positive
 
-SOLVERS = ("ipopt", "sqpmethod")
+SOLVERS = ("ipopt", "sqpmethod", "fatrop")  # fatrop and sqpmethod + hpipm: lfgc_opt.ocp
 _SMOOTH_EPS2 = 1e-6  # |s|_s = sqrt(s^2 + eps^2), an upper bound of |s| (<= 1e-3 above)
 _N_PATH_ROWS = 5  # x + ex, x - ex, y + ey, y - ey, lane-end edge
 
@@ -388,7 +396,20 @@ class TrajectoryRefiner:
             self.path_idx = np.arange(self.sub, self.n_fine, self.sub)
         self._extra_options = dict(solver_options or {})
         self.warm_multipliers = solver == "ipopt"
+        # FATROP and HPIPM need the stage-wise layout (lfgc_opt.ocp): the default layout
+        # is built first (its helper functions are used throughout), then the solver is
+        # replaced by the stage-wise one.
+        stage = self.solver_name == "fatrop" or self.qpsol == "hpipm"
+        if stage:
+            name, qp, extra = self.solver_name, self.qpsol, self._extra_options
+            self.solver_name, self.qpsol, self._extra_options = "sqpmethod", "qrqp", {}
         self._build()
+        if stage:
+            from .ocp import StageSolver
+
+            self.solver_name, self.qpsol, self._extra_options = name, qp, extra
+            self._solver = StageSolver(self, "fatrop" if name == "fatrop" else "sqpmethod",
+                                       qp, extra)
         self.stats = {"calls": 0, "fallbacks": 0, "reasons": {}}
         self._prev = None
         if warmup:
@@ -406,7 +427,7 @@ class TrajectoryRefiner:
         lbx, ubx = self._lbx0.copy(), self._ubx0.copy()
         lbx[:4] = ubx[:4] = ref[0]
         lbx[4 * self.n_knots:4 * self.n_knots + 2] = ubx[4 * self.n_knots:4 * self.n_knots + 2] = 0
-        p = np.concatenate([np.zeros(2), ref.ravel()])
+        p = np.concatenate([np.zeros(2), ref.ravel(), np.zeros(self.np_ - self.p_extra_start)])
         try:
             self._solver(x0=self.pack(ref[::self.sub], U), p=p, lbx=lbx, ubx=ubx,
                          lbg=self._lbg0, ubg=self._ubg0)
@@ -414,6 +435,19 @@ class TrajectoryRefiner:
             pass
 
     # ------------------------------------------------------------------ building
+    def _extra_parameters(self):
+        """Extra NLP parameters (an SX column) appended after ``[u_prev, ref]``; none
+        here. :class:`lfgc_opt.optimised.GapNLP` adds its expected-reward data; their
+        values fill ``prob.p[self.p_extra_start:]`` (zeros unless a subclass sets them)."""
+        import casadi as ca
+
+        return ca.SX(0, 1)
+
+    def _extra_residuals(self, F, Uf, p_extra) -> list:
+        """Extra least-squares residuals of the cost (fine-grid states ``F`` and controls
+        ``Uf``, lists of SX columns); none here."""
+        return []
+
     def _build(self) -> None:
         import casadi as ca
 
@@ -423,7 +457,9 @@ class TrajectoryRefiner:
         z = ca.vertcat(ca.vec(S), ca.vec(U))
         u_prev = ca.SX.sym("u_prev", 2)
         ref = ca.SX.sym("ref", 4, T)
-        p = ca.vertcat(u_prev, ca.vec(ref))
+        p_extra = self._extra_parameters()  # empty here; subclasses add cost data
+        p = ca.vertcat(u_prev, ca.vec(ref), p_extra)
+        self.p_extra_start = 2 + 4 * T
         self.nz, self.np_ = z.numel(), p.numel()
 
         # Fine-grid controls (first-order hold) and states (Euler substeps from the nodes).
@@ -502,8 +538,12 @@ class TrajectoryRefiner:
             dl = (lat_acc(S[:, k + 1], U[:, k + 1]) - lat_acc(S[:, k], U[:, k])) / dtc
             res += [np.sqrt(rc.w_jerk * dtc) * d[0], np.sqrt(rc.w_steer_rate * dtc) * d[1],
                     np.sqrt(rc.w_lat_jerk * dtc) * dl]
+        res += self._extra_residuals(F, Uf, p_extra)
         r = ca.vertcat(*res)
         f = ca.sumsqr(r) - rc.w_progress * (F[-1][0] - F[0][0])
+        # The pieces of the NLP, for solvers that need another layout (lfgc_opt.ocp).
+        self._sym = {"z": z, "p": p, "r": r, "g": g, "linear": -rc.w_progress * (F[-1][0]
+                                                                                - F[0][0])}
 
         # Open-loop rollout of the same model (used for warm starts and for the returned
         # trajectory, which is therefore exactly Euler-consistent).
@@ -576,6 +616,8 @@ class TrajectoryRefiner:
                 opts["qpsol_options"] = {"print_iter": False, "print_header": False,
                                          "print_info": False, "error_on_fail": False,
                                          "max_iter": rc.max_iter_qp}
+            else:  # other QP solvers by name (lfgc_opt.solvers)
+                opts["qpsol_options"] = qpsol_options(self.qpsol, rc.max_iter_qp)
         opts.update(self._extra_options)
         self._solver = ca.nlpsol(f"refine_{self.solver_name}", self.solver_name, nlp, opts)
 
@@ -660,7 +702,7 @@ class TrajectoryRefiner:
         ref = np.column_stack([tr["x"], tr["y"], tr["v"], tr["psi"]]).astype(float)
         ref_u = np.column_stack([tr["a"], tr["delta"]]).astype(float)
         # ``ref`` is a 4 x T symbol vec'ed column-major: column i = the state at sample i.
-        p = np.concatenate([u_prev, ref.ravel()])
+        p = np.concatenate([u_prev, ref.ravel(), np.zeros(self.np_ - self.p_extra_start)])
         lbx, ubx = self._lbx0.copy(), self._ubx0.copy()
         lbx[:4] = ubx[:4] = s0
         nS = 4 * self.n_knots
@@ -684,7 +726,7 @@ class TrajectoryRefiner:
         # Obstacles on the fine grid, one row each: the interacting vehicles under each
         # role (k, r) in order, then the environment vehicles (constant speed).
         t = np.arange(T) * self.dt
-        env = obs.environment
+        env = self._environment_in_reach(obs.environment, s0, ref)
         n_obs = 2 * m + len(env)
         ox, oy, opsi = np.zeros((n_obs, T)), np.zeros((n_obs, T)), np.zeros((n_obs, T))
         if m:
@@ -777,6 +819,29 @@ class TrajectoryRefiner:
                         probs=probs,
                         completion=completion, sampled_checks=None, m=m)
         return prob
+
+    def _environment_in_reach(self, env, s0, ref) -> np.ndarray:
+        """The environment vehicles that can touch the ego's c-zone within the horizon
+        (:func:`lfgc_opt.controller.environment_in_reach`, the sampled controller's exact
+        culling), against the ego's reachable set: x from x_0 (the heading bound keeps
+        x non-decreasing) to the exact integral of a_max under the speed limit (which
+        bounds the Euler rollout), y anywhere on the road or on the reference. A vehicle
+        dropped here can neither constrain the NLP nor fail the verification; recorded
+        traffic has dozens of them."""
+        env = np.reshape(env, (-1, 4))
+        if len(env) == 0:
+            return env
+        ch = self.cfg.geometry.c_half
+        t_end = (self.n_fine - 1) * self.dt
+        x_hi = float(longitudinal_step(s0[0], s0[2], self.rc.a_bounds[1], t_end,
+                                       *self.cfg.library.ego_v_limits)[0])
+        y_lo = min(self.road.y_min, float(np.min(ref[:, 1])))
+        y_hi = max(self.road.y_max, float(np.max(ref[:, 1])))
+        keep = environment_in_reach(env, np.tile(ch, (len(env), 1)),
+                                    (s0[0] - 1.0, x_hi + 1.0), (y_lo - 1.0, y_hi + 1.0),
+                                    t_end, ch, self.road,
+                                    self.cfg.prediction.lateral_speed_threshold)
+        return env[keep]
 
     def sampled_safety(self, prob: _Problem) -> dict:
         """:meth:`safety_checks` of the sampled plan (computed once per problem)."""
