@@ -35,12 +35,40 @@ weights). The family, with the defaults:
   does not hold it; :class:`NoisyObservations` wraps a controller and perturbs each
   :class:`~lfgc_opt.controller.Observation` before the wrapped ``step``.
 
+Stress families (issue 10, item 8): :data:`FAMILIES` names the default family and four
+presets (:data:`FAMILY_PRESETS`; ``ScenarioRanges.preset(name)``,
+``generate_scenario(seed, family=name)``, config files
+``experiments/configs/stress_<name>.json``). Each is seeded like the default (the
+default family's draws are unchanged: the extra draws happen only when a preset enables
+them):
+
+- ``weaving`` (a): 2-5 interacting target-lane vehicles; ``n_weavers`` ~ U{1..2} of them
+  -- the nearest ahead of the ego, then the nearest behind it -- become IDM drivers
+  (``idm_T``) that change into the acceleration lane at ``weaver_time`` ~ U(0.5, 4) s
+  over ``weaver_duration`` ~ U(3, 5) s (quintic; the simulator starts the change only
+  when the acceleration lane beside it is clear, and drops it when it could no longer
+  end before the lane end); ``n_lane0_ahead`` ~ U{0..1} slower environment cars ahead
+  of the ego in its own lane, ``lane0_offset`` ~ U(30, 90) m ahead, ``lane0_slower`` ~
+  U(2, 8) m/s slower (at least 5 m/s), IDM with that speed as desired speed; each
+  changes into the target lane with probability ``lane0_merge_prob`` (0.5) at
+  ``weaver_time``, else it stops before the lane end;
+- ``dense_slow`` (b): traffic 10-16 m/s, 3-5 interacting vehicles 15-40 m apart (bumper),
+  1-3 environment vehicles 15-40 m beyond -- about 30 vehicles per km in the target lane
+  --, ego 12-22 m/s, acceleration lanes of 120-220 m ending at the barrier;
+- ``trucks`` (c): the default family with ``truck_fraction`` = 35 % of the vehicles
+  ``truck_length`` ~ U(10, 18) m long and ``truck_width`` = 2.5 m wide (positions keep
+  the drawn bumper gaps);
+- ``noise`` (d): the default family with ``measurement_noise`` = (0.3 m, 0.3 m/s).
+
 Feasibility (checked on every draw; a violating draw is rejected and redrawn from the
 same generator, so the result is still a function of the seed): no two vehicles of a
 lane overlap or start closer than ``min_initial_gap`` (2 m, IDM's s0) bumper to
-bumper, no constant-speed vehicle closes in on another, and the ego's front is at least
+bumper, no constant-speed vehicle closes in on another, the ego's front is at least
 ``min_merge_distance(ego_speed)`` = v (T_lc + dT) + 20 m before the end of the
-acceleration lane (room to complete a lane change started after one control period).
+acceleration lane (room to complete a lane change started after one control period),
+and the ego can always stay in its lane and stop: at -4 m/s^2 after one control period
+(v dT + v^2 / 8 + 2 m) before the lane end minus the queue of acceleration-lane cars
+stopped there, and behind the first of those cars right away.
 Impossible ranges raise :class:`~lfgc_opt.validation.LFGCInputError` after ``max_tries``
 rejections.
 
