@@ -100,6 +100,11 @@ class RuleBasedConfig:
       speed 1.875 * 3.7 m / 3 s = 2.3 m/s then keeps the course below 0.43 rad < psi_max)
       -- its IDM braking is floored for the rest of the change (the gap test made the
       new leader safe at constant speeds);
+    - gap creation (a merging driver's usual move): while lane keeping in the
+      acceleration lane the ego also follows the nearest target-lane vehicle ahead as a
+      virtual leader, IDM with headway ``virtual_T`` (0.5 s; 0 disables), its braking for
+      it limited to ``virtual_b`` (2 m/s^2), so that it drops in behind that vehicle
+      instead of driving alongside it until the lane end;
     - once a lane change has started it is completed (no abort); after the merge the
       ego follows its new leader with the IDM.
     """
@@ -112,10 +117,14 @@ class RuleBasedConfig:
     check_dt: float = 0.5
     min_lc_speed: float = 8.0
     lc_speed_floor: float = 5.0
+    virtual_T: float = 0.5
+    virtual_b: float = 2.0
 
     def __post_init__(self):
         require_positive("RuleBasedConfig.min_lc_speed", self.min_lc_speed)
         require_positive("RuleBasedConfig.lc_speed_floor", self.lc_speed_floor)
+        require_nonnegative("RuleBasedConfig.virtual_T", self.virtual_T)
+        require_positive("RuleBasedConfig.virtual_b", self.virtual_b)
         require_positive("RuleBasedConfig.b_safe", self.b_safe)
         require_positive("RuleBasedConfig.follower_T", self.follower_T)
         require_nonnegative("RuleBasedConfig.min_gap", self.min_gap)
@@ -166,6 +175,7 @@ class RuleBasedMerger:
         self.ego_idm = replace(rc.idm, v0=v0)
         self.follower_idm = replace(IDMParams(), T=rc.follower_T)
         self.ego_interaction_idm = replace(self.ego_idm, v0=np.inf)
+        self.virtual_idm = replace(self.ego_idm, T=max(rc.virtual_T, 1e-3))
         self.last_check: GapCheck | None = None
 
     def reset(self) -> None:
@@ -220,6 +230,15 @@ class RuleBasedMerger:
             a_l = self._idm(ve, xs[j] - xe - 0.5 * L - hl[j], ve - vs[j], self.ego_idm)
             if in_target_lane or obs.ego[LC_ELAPSED] >= 0:
                 a, target = min(a, a_l), ids[j]
+        if not in_target_lane and obs.ego[LC_ELAPSED] < 0 and ahead.any() \
+                and self.rule_cfg.virtual_T > 0:
+            # gap creation: settle behind the target-lane vehicle ahead (virtual leader,
+            # short headway, gentle braking only) so that the gap beside opens
+            j = int(np.argmin(np.where(ahead, xs, np.inf)))
+            a_v = max(self._idm(ve, max(xs[j] - xe - 0.5 * L - hl[j], 0.1), ve - vs[j],
+                                self.virtual_idm), -self.rule_cfg.virtual_b)
+            if a_v < a:
+                a, target = a_v, f"virtual:{ids[j]}"
         if not in_target_lane:
             # the vehicle ahead in the acceleration lane (a slower car, a weaver)
             ids0, xs0, vs0, hl0 = self._own_lane_vehicles(obs)

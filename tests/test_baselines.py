@@ -182,15 +182,24 @@ def test_rule_based_blocked_until_the_lane_end_stops_there_unmerged(cfg):
     # a 20-car constant-speed platoon (4 m bumper gaps) passes the ego while it brakes
     # for the lane end; once the lane is clear the ego stands 2 m before the end. The
     # former rule-based ego then slid 3.5 m sideways at a crawl (issue 10; now
-    # 'infeasible_motion'); a car that cannot move stays put: fail_to_merge.
+    # 'infeasible_motion'); a car that cannot move stays put: fail_to_merge. (Without
+    # gap creation, virtual_T = 0, as the former baseline drove.)
+    from lfgc_opt.baselines import RuleBasedConfig
+
     road = MergeRoad(accel_lane_end=150.0)
     platoon = tuple(VehicleSpec(k + 1, x=60.0 - 9.0 * k, v=20.0, lane=1, driver="constant")
                     for k in range(20))
     sc = Scenario("blocked", ego_x=0.0, ego_v=20.0, vehicles=platoon, road=road, duration=25.0)
-    r = run_episode(sc, RuleBasedMerger(cfg, road), cfg, keep_diagnostics=True)
+    rb = RuleBasedMerger(cfg, road, RuleBasedConfig(virtual_T=0.0))
+    r = run_episode(sc, rb, cfg, keep_diagnostics=True)
     assert r.outcome == "fail_to_merge", r.info
     assert r.info["end_reason"] == "stopped_at_lane_end"
     assert np.all(r.ego[:, 1] == 0.0)
     assert r.ego[-1, 0] + 2.5 < road.accel_lane_end
     refused = {d.info.get("lane_change_refused") for d in r.diagnostics}
     assert refused & {"speed", "heading"}
+    # with gap creation (the default) it drops in behind the platoon, at a car's course
+    r = run_episode(sc, RuleBasedMerger(cfg, road), cfg, keep_diagnostics=True)
+    assert r.outcome == "success" and r.merge_slot == 20, r.info  # behind all 20
+    assert np.abs(r.ego[:, 3]).max() <= cfg.library.psi_max
+    assert r.min_gap > 0.0
