@@ -212,7 +212,7 @@ class Scenario:
                     f"at the start")
             in_lane0 = (v.y is None and v.lane == 0) or (
                 v.y is not None and v.y < self.road.merge_boundary_y)
-            half = 0.5 * (v.length or 0.0)
+            half = 0.5 * (v.length or geo.length)
             if in_lane0 and v.driver != "replay" and v.x + half >= self.road.accel_lane_end:
                 raise LFGCInputError(
                     f"vehicle {v.vehicle_id} starts in the acceleration lane at x = {v.x} m, "

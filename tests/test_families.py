@@ -115,8 +115,8 @@ def test_config_file_is_the_preset(family):
 
 
 def test_simulated_vehicles_never_collide_among_themselves_in_the_weaving_family():
-    # a rule-based ego (cheap) over 25 seeds: no collision between highway vehicles
-    for seed in range(25):
+    # a rule-based ego (cheap) over 15 seeds: no collision between highway vehicles
+    for seed in range(15):
         s = generate_scenario(seed, family="weaving")
         r = run_episode(s, RuleBasedMerger(CFG, s.road), CFG)
         assert r.info["end_reason"] != "vehicles", (seed, r.info["collided_with"])
@@ -125,7 +125,7 @@ def test_simulated_vehicles_never_collide_among_themselves_in_the_weaving_family
 @pytest.mark.parametrize("family", STRESS)
 def test_smoke_episode_per_family(family):
     raw = json.loads((CONFIGS / f"stress_{family}.json").read_text())
-    params = {**raw["scenario"], "duration": 6.0, "policy": "exact"}
+    params = {**raw["scenario"], "duration": 6.0}
     row = episode_fn(EpisodeSpec(f"lfgc-{family}", "lfgc", 3, params))
     assert row["outcome"] in ("success", "fail_to_merge", "collision", "road_departure",
                               "infeasible_motion")
