@@ -3,6 +3,7 @@
     lfgc-opt run                 one merge on the built-in default scenario (summary + figure)
     lfgc-opt experiment lf       the paper's leader/follower experiment (Sec. V-A)
     lfgc-opt train-policies      DAgger training of the leader/follower networks (Sec. III-B)
+    lfgc-opt commonroad solve    CommonRoad planning problems (extras; docs/commonroad.md)
 """
 
 from __future__ import annotations
@@ -107,6 +108,10 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--controller", default="sampled")
     e.add_argument("--out", default="results/lf")
     e.set_defaults(func=_cmd_experiment)
+
+    from .commonroad.cli import add_commonroad_parser
+
+    add_commonroad_parser(sub)
 
     sub.add_parser("train-policies", help="DAgger training (arguments: see --help)",
                    add_help=False)

@@ -1,0 +1,241 @@
+"""CommonRoad solution files and the drivability checker's independent checks.
+
+The executed ego trajectory (the simulator's fine-grid poses ``[x, y, v, psi]`` in the
+straightened road frame) is mapped back to scenario coordinates with the inverse of the
+loader's :class:`~lfgc_opt.data.commonroad.RoadFrame` and written as a CommonRoad
+``PlanningProblemSolution`` with the kinematic single-track model (KS).
+
+Vehicle type. The project's bicycle (:class:`lfgc_opt.dynamics.BicycleParams`) has
+l_f = l_r = 2.5 m (wheelbase 5 m) and a 5 x 2 m footprint; CommonRoad's passenger cars have
+wheelbases of 2.39 (Ford Escort), 2.47 (VW Vanagon) and 2.58 m (BMW 320i). The closest is
+the BMW 320i (vehicle type 2: wheelbase 2.58 m, 4.51 x 1.61 m, steering +-1.066 rad at
+<= 0.4 rad/s). The KS steering angle of each state is the one that produces the executed
+yaw rate, ``delta = atan(L * dpsi/dt / v)`` with that wheelbase. The checks below use the
+project's 5 x 2 m footprint for the ego (the footprint the project's own collision test
+used), so both sides judge the same box.
+
+Checks (:func:`check_trajectory`), all from ``commonroad-drivability-checker``:
+
+- feasibility: ``feasibility_checker.trajectory_feasibility`` with ``VehicleDynamics.KS``
+  (can the KS model with its input bounds drive from each state to the next?);
+- collision: ``create_collision_checker`` on the scenario's obstacles (the recorded vehicle
+  the ego replaces removed) against the ego's time-variant footprint;
+- road compliance: ``create_road_boundary_obstacle`` (oriented rectangles on the boundary of
+  the lanelet union) against the ego's footprint at each step, plus every footprint corner
+  on a lanelet (commonroad-io's ``find_lanelet_by_position``; the boundary rectangles alone
+  miss a footprint that lies entirely off the road).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "EGO_VEHICLE_TYPE",
+    "check_trajectory",
+    "ks_trajectory",
+    "road_to_scenario",
+    "smooth_boundary",
+    "write_solution",
+]
+
+#: name of commonroad's VehicleType closest to the project's bicycle (see module docstring)
+EGO_VEHICLE_TYPE = "BMW_320i"
+
+
+SMOOTH_HALF_WINDOW = 5.0  #: m, half width of the moving average of the exported boundary
+
+
+def smooth_boundary(frame, half_window: float = SMOOTH_HALF_WINDOW):
+    """A C2 version of the frame's lane-5/6 boundary ``b(X)`` for the export.
+
+    The lanelet boundary is digitised about every metre with heading kinks of up to
+    0.06 rad between segments; a trajectory that is smooth in the straightened frame maps
+    through the piecewise-linear ``b(X)`` to one with those kinks, which no vehicle model
+    drives. The export therefore maps through a moving average of ``b`` over
+    ``+-half_window`` (1 m grid, linear extrapolation at the ends) interpolated by a cubic
+    spline. Returns ``(b, b_prime, max_deviation)`` with the largest distance [m] between
+    the smoothed and the loader's boundary.
+    """
+    from scipy.interpolate import CubicSpline
+
+    bx, by = np.asarray(frame.b_x, float), np.asarray(frame.b_y, float)
+    g = np.arange(bx[0], bx[-1] + 1e-9, 1.0)
+    if len(g) < 4:
+        return (lambda X: frame.boundary(X)), (lambda X: frame.boundary_slope(X)), 0.0
+    raw = np.interp(g, bx, by)
+    k = max(1, int(round(half_window)))
+    k = min(k, len(g) - 2)
+    pad = np.r_[raw[0] - (raw[1] - raw[0]) * np.arange(k, 0, -1), raw,
+                raw[-1] + (raw[-1] - raw[-2]) * np.arange(1, k + 1)]
+    sm = np.convolve(pad, np.ones(2 * k + 1) / (2 * k + 1), mode="valid")
+    spline = CubicSpline(g, sm)
+    return spline, spline.derivative(), float(np.abs(sm - raw).max())
+
+
+def road_to_scenario(frame, x, y, psi, smooth: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of :meth:`RoadFrame.to_road` / :meth:`RoadFrame.heading`: road-frame
+    ``x, y, psi`` -> scenario positions ``(n, 2)`` and orientations ``(n,)``.
+
+    ``smooth=False``: the exact inverse of the loader's frame (piecewise-linear boundary;
+    the heading uses its +-10 m slope, like the loader). ``smooth=True`` (the export):
+    through :func:`smooth_boundary`, position and heading from the same C2 curve, so the
+    heading is the direction of motion.
+    """
+    x, y, psi = (np.atleast_1d(np.asarray(a, dtype=float)) for a in (x, y, psi))
+    X = x + frame.x0
+    if smooth:
+        b, db, _ = smooth_boundary(frame)
+        Xc = np.clip(X, frame.b_x[0], frame.b_x[-1])
+        # beyond the mapped boundary: continue along the end tangent
+        bX = b(Xc) + db(Xc) * (X - Xc)
+        slope = db(Xc)
+    else:
+        bX, slope = frame.boundary(X), frame.boundary_slope(X)
+    Y = y - frame.y_offset + bX
+    c, s = math.cos(frame.theta), math.sin(frame.theta)
+    pos = np.column_stack([X * c - Y * s, X * s + Y * c]) + np.asarray(frame.origin)
+    if smooth:  # direction of motion: dY/dX = tan(psi) + b'(X)
+        ori = frame.theta + np.arctan2(np.sin(psi) + np.cos(psi) * slope, np.cos(psi))
+    else:
+        ori = psi + frame.theta + np.arctan(slope)
+    return pos, np.arctan2(np.sin(ori), np.cos(ori))
+
+
+def _vehicle_params():
+    from commonroad.common.solution import VehicleType, vehicle_parameters
+
+    vt = getattr(VehicleType, EGO_VEHICLE_TYPE)
+    return vt, vehicle_parameters[vt]
+
+
+def ks_trajectory(frame, ego: np.ndarray, time_step0: int, dt: float):
+    """commonroad ``Trajectory`` of ``KSState`` from the executed poses ``ego`` (T, 4)
+    ``[x, y, v, psi]`` (road frame, one row per ``dt``) starting at ``time_step0``."""
+    from commonroad.scenario.state import KSState
+    from commonroad.scenario.trajectory import Trajectory
+
+    _, p = _vehicle_params()
+    L = float(p.a + p.b)
+    pos, ori = road_to_scenario(frame, ego[:, 0], ego[:, 1], ego[:, 3])
+    v = np.asarray(ego[:, 2], dtype=float)
+    yaw_rate = np.gradient(np.unwrap(ori), dt) if len(ori) > 1 else np.zeros(1)
+    delta = np.where(v > 0.1, np.arctan(L * yaw_rate / np.maximum(v, 0.1)), 0.0)
+    delta = np.clip(delta, p.steering.min, p.steering.max)
+    states = [KSState(position=pos[k], steering_angle=float(delta[k]), velocity=float(v[k]),
+                      orientation=float(ori[k]), time_step=int(time_step0 + k))
+              for k in range(len(v))]
+    return Trajectory(initial_time_step=int(time_step0), state_list=states)
+
+
+def write_solution(path, scenario_id, planning_problem_id: int, trajectory,
+                   cost_function: str = "SA1") -> Path:
+    """Write a CommonRoad solution file (commonroad-io's ``CommonRoadSolutionWriter``,
+    KS model, :data:`EGO_VEHICLE_TYPE`)."""
+    from commonroad.common.solution import (
+        CommonRoadSolutionWriter,
+        CostFunction,
+        PlanningProblemSolution,
+        Solution,
+        VehicleModel,
+    )
+
+    vt, _ = _vehicle_params()
+    pps = PlanningProblemSolution(planning_problem_id=int(planning_problem_id),
+                                  vehicle_model=VehicleModel.KS, vehicle_type=vt,
+                                  cost_function=getattr(CostFunction, cost_function),
+                                  trajectory=trajectory)
+    sol = Solution(scenario_id, [pps])
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    CommonRoadSolutionWriter(sol).write_to_file(output_path=str(path.parent),
+                                                filename=path.name, overwrite=True)
+    return path
+
+
+def _ego_prediction(trajectory, length: float, width: float):
+    from commonroad.geometry.shape import Rectangle
+    from commonroad.prediction.prediction import TrajectoryPrediction
+
+    return TrajectoryPrediction(trajectory, Rectangle(length, width))
+
+
+def check_trajectory(scenario, trajectory, ego_length: float, ego_width: float, dt: float,
+                     exclude_obstacles=(), feasibility: bool = True) -> dict:
+    """The drivability checker's verdicts on an executed ego trajectory.
+
+    Returns ``{'feasible', 'infeasible_step', 'collision_free', 'collision_step',
+    'collided_with', 'road_compliant', 'off_road_step'}`` (steps are CommonRoad time
+    steps; ``None`` when the check passed). ``exclude_obstacles``: obstacle ids left out of
+    the collision check (the recorded vehicle the ego replaces).
+    """
+    from commonroad.geometry.shape import Rectangle
+    from commonroad_dc.boundary.boundary import create_road_boundary_obstacle
+    from commonroad_dc.collision.collision_detection.pycrcc_collision_dispatch import (
+        create_collision_checker,
+        create_collision_object,
+    )
+
+    out: dict = {}
+    # feasibility (KS model, vehicle type's input bounds)
+    if feasibility:
+        import commonroad_dc.feasibility.feasibility_checker as fc
+        from commonroad_dc.feasibility.vehicle_dynamics import VehicleDynamics
+
+        vt, _ = _vehicle_params()
+        ok, inputs = fc.trajectory_feasibility(trajectory, VehicleDynamics.KS(vt), dt)
+        out["feasible"] = bool(ok)
+        n_ok = len(inputs.state_list) - (0 if ok else 1)
+        out["infeasible_step"] = None if ok else int(trajectory.initial_time_step + n_ok)
+    else:
+        out["feasible"], out["infeasible_step"] = None, None
+
+    # collision against every obstacle
+    exclude = {int(i) for i in exclude_obstacles}
+    ego_co = create_collision_object(_ego_prediction(trajectory, ego_length, ego_width))
+    t0 = trajectory.initial_time_step
+    steps = [s.time_step for s in trajectory.state_list]
+    hits: dict[int, int] = {}
+    for ob in (*scenario.dynamic_obstacles, *scenario.static_obstacles):
+        if int(ob.obstacle_id) in exclude:
+            continue
+        ob_co = create_collision_object(ob)
+        if not ego_co.collide(ob_co):
+            continue
+        for ts in steps:
+            e_at = ego_co.obstacle_at_time(ts)
+            o_at = ob_co.obstacle_at_time(ts) if hasattr(ob_co, "obstacle_at_time") else ob_co
+            if e_at is not None and o_at is not None and e_at.collide(o_at):
+                hits[int(ob.obstacle_id)] = int(ts)
+                break
+        else:
+            hits[int(ob.obstacle_id)] = int(t0)
+    out["collision_free"] = not hits
+    out["collision_step"] = min(hits.values()) if hits else None
+    out["collided_with"] = sorted(hits, key=lambda k: (hits[k], k))
+
+    # road compliance: the ego's footprint never touches the road boundary (the
+    # drivability checker's oriented boundary rectangles catch a crossing) and its
+    # corners all lie on some lanelet (catches a footprint entirely off the road)
+    _, boundary = create_road_boundary_obstacle(scenario, method="obb_rectangles")
+    corners = []
+    for s in trajectory.state_list:
+        c, sn = math.cos(s.orientation), math.sin(s.orientation)
+        for a, b in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+            dx, dy = 0.5 * ego_length * a, 0.5 * ego_width * b
+            corners.append(np.asarray(s.position) + [dx * c - dy * sn, dx * sn + dy * c])
+    on = scenario.lanelet_network.find_lanelet_by_position(corners)
+    off = None
+    for k, s in enumerate(trajectory.state_list):
+        rect = Rectangle(ego_length, ego_width, center=np.asarray(s.position),
+                         orientation=float(s.orientation))
+        if not all(on[4 * k: 4 * k + 4]) or create_collision_object(rect).collide(boundary):
+            off = int(s.time_step)
+            break
+    out["road_compliant"] = off is None
+    out["off_road_step"] = off
+    _ = create_collision_checker  # imported to fail early when pycrcc is missing
+    return out
