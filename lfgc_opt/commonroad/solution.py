@@ -10,7 +10,9 @@ l_f = l_r = 2.5 m (wheelbase 5 m) and a 5 x 2 m footprint; CommonRoad's passenge
 wheelbases of 2.39 (Ford Escort), 2.47 (VW Vanagon) and 2.58 m (BMW 320i). The closest is
 the BMW 320i (vehicle type 2: wheelbase 2.58 m, 4.51 x 1.61 m, steering +-1.066 rad at
 <= 0.4 rad/s). The KS steering angle of each state is the one that produces the executed
-yaw rate, ``delta = atan(L * dpsi/dt / v)`` with that wheelbase. The checks below use the
+course rate, ``delta = atan(L * dchi/dt / v)`` with that wheelbase, and the KS heading is
+the course minus the centre's slip angle (:func:`ks_trajectory`: the checker's KS state is
+the rear axle, the written position the vehicle centre). The checks below use the
 project's 5 x 2 m footprint for the ego (the footprint the project's own collision test
 used), so both sides judge the same box.
 
@@ -119,12 +121,20 @@ def ks_trajectory(frame, ego: np.ndarray, time_step0: int, dt: float):
     from commonroad.scenario.trajectory import Trajectory
 
     _, p = _vehicle_params()
-    L = float(p.a + p.b)
-    pos, ori = road_to_scenario(frame, ego[:, 0], ego[:, 1], ego[:, 3])
-    v = np.asarray(ego[:, 2], dtype=float)
-    yaw_rate = np.gradient(np.unwrap(ori), dt) if len(ori) > 1 else np.zeros(1)
-    delta = np.where(v > 0.1, np.arctan(L * yaw_rate / np.maximum(v, 0.1)), 0.0)
+    L, b = float(p.a + p.b), float(p.b)
+    pos, course = road_to_scenario(frame, ego[:, 0], ego[:, 1], ego[:, 3])
+    v_c = np.asarray(ego[:, 2], dtype=float)
+    # The project's heading is the course of the vehicle centre; the KS model's state is
+    # the rear axle's heading and speed (the drivability checker places the centre b
+    # ahead of the rear axle). Turning at course rate chi' needs the steering angle
+    # delta = atan(L chi' / v) and puts the centre's course beta = atan(b tan(delta) / L)
+    # ahead of the heading, so orientation = course - beta, v_rear = v_centre cos(beta).
+    rate = np.gradient(np.unwrap(course), dt) if len(course) > 1 else np.zeros(1)
+    delta = np.where(v_c > 0.1, np.arctan(L * rate / np.maximum(v_c, 0.1)), 0.0)
     delta = np.clip(delta, p.steering.min, p.steering.max)
+    beta = np.arctan(b * np.tan(delta) / L)
+    ori = np.arctan2(np.sin(course - beta), np.cos(course - beta))
+    v = v_c * np.cos(beta)
     states = [KSState(position=pos[k], steering_angle=float(delta[k]), velocity=float(v[k]),
                       orientation=float(ori[k]), time_step=int(time_step0 + k))
               for k in range(len(v))]
