@@ -60,7 +60,7 @@ def test_prepare_folder_fixes_routes_on_a_copy(tmp_path):
 
 def _speed(row, vid, t_max):
     k = int(round(t_max / 0.1))
-    return row["traffic"][vid][: k + 1, 2]
+    return row["sumo_speed"][vid][: k + 1]
 
 
 def test_sumo_vehicle_brakes_only_when_the_ego_merges_in_front():

@@ -68,6 +68,7 @@ __all__ = [
 ]
 
 TAIL_S = 5.0  #: simulated time after the merge (the new follower's reaction) [s]
+MAX_STEPS = 600  #: cap of a reactive run (60 s) when neither merge nor lane end ends it
 INVALID = 1e6  #: |position| above this is SUMO's "not inserted" placeholder
 
 
@@ -367,6 +368,14 @@ def _simulation_class():
             for c in libsumo.simulation.getCollisions():
                 self.collisions.append({"step": int(time_step), "collider": c.collider,
                                         "victim": c.victim, "type": c.type})
+            # SUMO's own longitudinal speeds (the synced CommonRoad velocity adds the
+            # lateral speed, which spikes in SUMO's instantaneous sublane lane changes)
+            speeds = {}
+            for vid in libsumo.vehicle.getIDList():
+                cr = self._id_mapper.sumo2cr(vid)
+                if cr is not None:
+                    speeds[int(cr)] = float(libsumo.vehicle.getSpeed(vid))
+            self.long_speed[int(time_step)] = speeds
             sid = getattr(self, "ego_sumo_id", None)
             if sid is not None and sid in libsumo.vehicle.getIDList():
                 self.ego_speed.append((int(time_step), float(libsumo.vehicle.getSpeed(sid))))
@@ -390,7 +399,8 @@ def _road_state(frame, ob, k):
                                                                             np.nan) or 0.0)
 
 
-def _metrics(planner: LFGCSumoPlanner, scenario, frame, n_steps: int) -> dict:
+def _metrics(planner: LFGCSumoPlanner, scenario, frame, n_steps: int,
+             long_speed: dict | None = None) -> dict:
     """Outcome and numbers from the executed ego states and SUMO's synced vehicles."""
     g = planner.cfg.geometry
     road = planner.road
@@ -453,11 +463,14 @@ def _metrics(planner: LFGCSumoPlanner, scenario, frame, n_steps: int) -> dict:
         if behind.any():
             j = int(np.argmax(np.where(behind, xy[kc, :, 0], -np.inf)))
             follower = ids[j]
-            v = xy[kc:, j, 2]
-            v = v[np.isfinite(v)]
-            a = np.diff(v) / dt
-            f_brake = float(a.min()) if len(a) else None
-            f_dv = float(v[0] - v.min()) if len(v) else None
+            if long_speed:  # SUMO's longitudinal speed, NaN where absent
+                v = np.array([long_speed.get(k, {}).get(follower, np.nan)
+                              for k in range(kc, K)])
+            else:
+                v = xy[kc:, j, 2]
+            a = np.diff(v) / dt  # NaN next to a step without a state
+            f_brake = float(np.nanmin(a)) if np.isfinite(a).any() else None
+            f_dv = float(v[0] - np.nanmin(v)) if np.isfinite(v).any() else None
     del acc  # SUMO's acceleration attribute is not used: speed differences are
     return {"outcome": outcome, "collision_step": collision_step, "collided_with": collided,
             "t_merge": None if merge is None else merge * dt, "t_cross": t_cross,
@@ -465,7 +478,9 @@ def _metrics(planner: LFGCSumoPlanner, scenario, frame, n_steps: int) -> dict:
             "min_gap_vehicle": min_gap_id, "new_follower": follower,
             "new_follower_min_accel": f_brake, "new_follower_speed_drop": f_dv,
             "ego_poses": P, "steps_simulated": K - 1,
-            "traffic": {vid: xy[:, j] for j, vid in enumerate(ids)}}
+            "traffic": {vid: xy[:, j] for j, vid in enumerate(ids)},
+            "sumo_speed": {vid: np.array([(long_speed or {}).get(k, {}).get(vid, np.nan)
+                                          for k in range(K)]) for vid in ids}}
 
 
 def run_sumo_scenario(folder, controller: str = "sampled", policy="auto",
@@ -479,7 +494,8 @@ def run_sumo_scenario(folder, controller: str = "sampled", policy="auto",
     a scripted ego). Returns the result row (outcome, t_cross / t_merge, min gap, the new
     follower's braking, step times, SUMO's collisions, the drivability checker's verdicts,
     SUMO's seed). ``keep_traffic``: also ``row['traffic']`` (vehicle id -> (K, 4)
-    road-frame states per 0.1 s, NaN where absent) and ``row['ego']`` (K, 4).
+    road-frame states per 0.1 s, NaN where absent), ``row['sumo_speed']`` (id -> SUMO's
+    longitudinal speed per step) and ``row['ego']`` (K, 4).
     """
     from commonroad_sumo import SumoProject
     from commonroad_sumo.simulation.interactive_simulation import (
@@ -520,17 +536,23 @@ def run_sumo_scenario(folder, controller: str = "sampled", policy="auto",
         Sim = _simulation_class()
         sim = Sim(scenario, pps, SumoProject.from_folder(copy), simulation_config=sim_cfg)
         sim.planner, sim.step_wall, sim.collisions, sim.ego_speed = planner, [], [], []
+        sim.long_speed = {}
         sim.install_ego_insertion(setup.scenario.ego_v)
-        horizon = task["replay"].frame_end if max_steps is None else int(max_steps)
+        # the forced merge ends at the merge (+ TAIL_S) or the lane end, not at the
+        # CommonRoad goal's time window (recorded as goal_horizon_steps); cap MAX_STEPS
+        goal_end = task["replay"].frame_end
+        horizon = MAX_STEPS if max_steps is None else int(max_steps)
         t_wall = time.perf_counter()
         result = sim.run(planner, reevaluation_interval=planner.sub,
                          max_simulation_steps=int(horizon))
         wall = time.perf_counter() - t_wall
         n_steps = len(sim.step_wall)
-        m = _metrics(planner, result.scenario, rec.frame, n_steps)
+        m = _metrics(planner, result.scenario, rec.frame, n_steps, sim.long_speed)
         P = m.pop("ego_poses")
         traffic = m.pop("traffic")
-        if keep_traffic:  # road-frame [x, y, v, psi] of every vehicle per step (NaN: absent)
+        sumo_speed = m.pop("sumo_speed")
+        if keep_traffic:
+            row["sumo_speed"] = sumo_speed  # id -> SUMO longitudinal speed per step
             row["traffic"] = traffic
             row["ego"] = P
         planned_v = P[:, 2]
@@ -543,6 +565,9 @@ def run_sumo_scenario(folder, controller: str = "sampled", policy="auto",
             planning_problem_id=task["planning_problem_id"], policy=note,
             interacting_ids=list(setup.interacting_ids), desired_speed=setup.desired_speed,
             **m, end_reason=planner.end_reason or "horizon", horizon_steps=int(horizon),
+            goal_horizon_steps=int(goal_end),
+            merged_within_goal_horizon=(m["t_merge"] is not None
+                                        and m["t_merge"] <= goal_end * rec.dt + 1e-9),
             step_ms_median=float(np.median(comp)) if comp else None,
             step_ms_p90=float(np.percentile(comp, 90)) if comp else None,
             sumo_step_ms_median=1e3 * float(np.median(sim.step_wall)) if n_steps else None,
@@ -620,6 +645,7 @@ CSV_COLUMNS = [
     "scenario", "mode", "controller", "seed", "outcome", "t_cross", "t_merge", "min_gap",
     "min_gap_vehicle", "new_follower", "new_follower_min_accel", "new_follower_speed_drop",
     "step_ms_median", "step_ms_p90", "sumo_step_ms_median", "fallback_steps",
+    "merged_within_goal_horizon", "goal_horizon_steps",
     "collided_with", "sumo_collisions", "cr_collision_free", "cr_feasible",
     "cr_road_compliant", "checks_agree", "sumo_ego_speed_error_max", "routes_fixed",
     "end_reason", "error",
