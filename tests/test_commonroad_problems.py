@@ -116,3 +116,15 @@ def test_solve_writes_a_checked_solution(tmp_path):
     # the goal (lane 4, time steps 57-67) is two lane changes away and after the merge
     assert r["goal_lane"] == 4 and r["goal_reached"] is False
     assert (tmp_path / "summary.csv").read_text().count("\n") == 3
+
+
+def test_cli_solve_lists_problems_that_are_not_forced_merges(tmp_path):
+    import json
+
+    from lfgc_opt.cli import main
+
+    rc = main(["commonroad", "solve", str(F12), "--out", str(tmp_path), "--no-plots"])
+    assert rc == 0
+    rows = json.loads((tmp_path / "summary.json").read_text())["rows"]
+    assert [(r["task"], r["outcome"]) for r in rows] == [("USA_US101-12_1_T-1:pp308",
+                                                          "not_run")]

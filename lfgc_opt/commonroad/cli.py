@@ -3,6 +3,17 @@
 from __future__ import annotations
 
 
+def _guarded(fn):
+    """A missing extra is a clear message and exit code 2, not a traceback."""
+    def run(args) -> int:
+        try:
+            return fn(args)
+        except ImportError as exc:
+            print(f"lfgc-opt commonroad: {exc}")
+            return 2
+    return run
+
+
 def _controllers(text: str) -> list[str]:
     return [c.strip() for c in text.split(",") if c.strip()]
 
@@ -29,7 +40,11 @@ def _cmd_check_replays(args) -> int:
 
 
 def _cmd_sumo(args) -> int:
+    from .problems import require_checks
     from .sumo import run_interactive
+
+    require_checks()
+    import commonroad_sumo  # noqa: F401 - fail early with the hint below
 
     summary = run_interactive(args.folders, args.out, _controllers(args.controller),
                               args.policy, seed=args.seed, plots=not args.no_plots,
@@ -54,14 +69,14 @@ def add_commonroad_parser(sub) -> None:
     s.add_argument("--no-feasibility", action="store_true",
                    help="skip the KS feasibility check (the slowest check)")
     common(s, "results/commonroad")
-    s.set_defaults(func=_cmd_solve)
+    s.set_defaults(func=_guarded(_cmd_solve))
 
     r = cs.add_parser("check-replays",
                       help="the recorded US-101 merges with CommonRoad's checks")
     r.add_argument("data_dir", help="folder of the CommonRoad US-101 files")
     r.add_argument("--only", action="append", help="run merges whose name contains this")
     common(r, "results/commonroad-replay")
-    r.set_defaults(func=_cmd_check_replays)
+    r.set_defaults(func=_guarded(_cmd_check_replays))
 
     m = cs.add_parser("sumo", help="interactive scenarios with reactive SUMO traffic")
     m.add_argument("folders", nargs="+", help="CommonRoad interactive scenario folders")
@@ -69,4 +84,4 @@ def add_commonroad_parser(sub) -> None:
     m.add_argument("--no-replay", action="store_true",
                    help="skip the non-reactive replay of the recorded traffic")
     common(m, "results/commonroad-sumo")
-    m.set_defaults(func=_cmd_sumo)
+    m.set_defaults(func=_guarded(_cmd_sumo))

@@ -47,11 +47,26 @@ __all__ = [
     "check_recorded_merges",
     "evaluate_run",
     "planning_tasks",
+    "require_checks",
     "solve_files",
 ]
 
 MERGE_LANES = (6, 7)  #: lanes that end or turn off next to a main lane (auxiliary, on-ramp)
 TARGET_LANE = 5  #: the adjacent main lane
+
+
+def require_checks() -> None:
+    """Raise ``ImportError`` with the install hint unless commonroad-io and a working
+    commonroad-drivability-checker are importable (the checker needs commonroad-io
+    2024.x, docs/commonroad.md)."""
+    try:
+        import commonroad  # noqa: F401
+        import commonroad_dc.feasibility.feasibility_checker  # noqa: F401
+    except ImportError as exc:
+        raise ImportError(
+            f"CommonRoad's checks are not available ({exc}); install the extra: pip install "
+            "'lfgc-opt[commonroad-checks]' (commonroad-io 2024.x + "
+            "commonroad-drivability-checker, docs/commonroad.md)") from exc
 
 
 def _safe(name: str) -> str:
@@ -343,6 +358,7 @@ def solve_files(files: Sequence, out_dir="results/commonroad",
     from ..data.commonroad import read_commonroad
     from ..replay_experiment import run_replay
 
+    require_checks()
     cfg = cfg or LFGCConfig()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -424,6 +440,7 @@ def check_recorded_merges(data_dir, out_dir="results/commonroad-replay",
     from ..data.commonroad import read_commonroad
     from ..replay_experiment import load_replays, run_replay
 
+    require_checks()
     cfg = cfg or LFGCConfig()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
