@@ -381,9 +381,11 @@ def _simulation_class():
                 self.ego_speed.append((int(time_step), float(libsumo.vehicle.getSpeed(sid))))
 
         def _reached_simulation_end_condition(self, time_step: int) -> bool:
+            # the forced merge decides, not the CommonRoad goal (a time-only goal such as
+            # US101-24_2's would otherwise stop the run before the ego could merge)
             if self.planner is not None and self.planner.done:
                 return True
-            return super()._reached_simulation_end_condition(time_step)
+            return time_step >= self._max_simulation_steps
 
     return _Sim
 
@@ -470,7 +472,10 @@ def _metrics(planner: LFGCSumoPlanner, scenario, frame, n_steps: int,
                 v = xy[kc:, j, 2]
             a = np.diff(v) / dt  # NaN next to a step without a state
             f_brake = float(np.nanmin(a)) if np.isfinite(a).any() else None
-            f_dv = float(v[0] - np.nanmin(v)) if np.isfinite(v).any() else None
+            # largest speed loss from the running maximum after the crossing
+            vf = np.where(np.isfinite(v), v, np.nan)
+            f_dv = (float(np.nanmax(np.fmax.accumulate(vf) - vf))
+                    if np.isfinite(vf).any() else None)
     del acc  # SUMO's acceleration attribute is not used: speed differences are
     return {"outcome": outcome, "collision_step": collision_step, "collided_with": collided,
             "t_merge": None if merge is None else merge * dt, "t_cross": t_cross,
