@@ -96,6 +96,23 @@ def test_checker_sees_a_collision_and_a_road_departure(rec22):
     assert far["road_compliant"] is False and far["off_road_step"] == int(tr.frames[0])
 
 
+def test_road_compliance_ignores_the_slivers_between_lanelets(rec22):
+    """The recorded human of merge 22:679 crosses the lane-6/5 marking on the road (well
+    before the auxiliary lane ends). The
+    lanelet union has sliver holes along such markings; the verdict closes them, while
+    the drivability checker's raw boundary (built from the union's inner contours too)
+    is reported beside it."""
+    scenario, _ = open_scenario(F22)
+    tr = rec22.tracks[679]
+    ego = np.column_stack([tr.x, tr.y, tr.v, tr.psi])
+    crossing = (tr.y > 0.3) & (tr.y < 3.4) & (tr.x < rec22.road.merge_lane_end_x - 10.0)
+    traj = ks_trajectory(rec22.frame, ego[crossing], int(tr.frames[crossing][0]), 0.1)
+    c = check_trajectory(scenario, traj, tr.length, tr.width, 0.1, feasibility=False,
+                         exclude_obstacles=[679])
+    assert c["road_sliver_holes"] > 0
+    assert c["road_compliant"] is True and c["off_road_step"] is None
+
+
 def test_solve_writes_a_checked_solution(tmp_path):
     from commonroad.common.solution import CommonRoadSolutionReader, VehicleModel
 

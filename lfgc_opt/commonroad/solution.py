@@ -22,10 +22,11 @@ Checks (:func:`check_trajectory`), all from ``commonroad-drivability-checker``:
   (can the KS model with its input bounds drive from each state to the next?);
 - collision: ``create_collision_checker`` on the scenario's obstacles (the recorded vehicle
   the ego replaces removed) against the ego's time-variant footprint;
-- road compliance: ``create_road_boundary_obstacle`` (oriented rectangles on the boundary of
-  the lanelet union) against the ego's footprint at each step, plus every footprint corner
-  on a lanelet (commonroad-io's ``find_lanelet_by_position``; the boundary rectangles alone
-  miss a footprint that lies entirely off the road).
+- road compliance: the footprint inside the union of the lanelet polygons with its sliver
+  holes closed (:data:`ROAD_SLIVER`; see :func:`check_trajectory`). The checker's own
+  ``create_road_boundary_obstacle`` (oriented rectangles on the union's contours) is run
+  too and its first contact reported as ``dc_boundary_contact_step``: its inner contours
+  are the slivers between lanelets, so it also fires on the lane marking.
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ __all__ = [
     "write_solution",
 ]
 
+ROAD_SLIVER = 0.05  #: m, half width of the gaps between lanelets closed for road compliance
 #: name of commonroad's VehicleType closest to the project's bicycle (see module docstring)
 EGO_VEHICLE_TYPE = "BMW_320i"
 
@@ -227,24 +229,38 @@ def check_trajectory(scenario, trajectory, ego_length: float, ego_width: float, 
     out["collision_step"] = min(hits.values()) if hits else None
     out["collided_with"] = sorted(hits, key=lambda k: (hits[k], k))
 
-    # road compliance: the ego's footprint never touches the road boundary (the
-    # drivability checker's oriented boundary rectangles catch a crossing) and its
-    # corners all lie on some lanelet (catches a footprint entirely off the road)
+    # road compliance. The union of the lanelet polygons has sliver holes between
+    # neighbouring lanelets whose shared boundaries do not coincide exactly (164 of them in
+    # US101-22, up to a few mm wide); the drivability checker's boundary rectangles are
+    # built from that union's contours, inner ones included, so an ego on the lane marking
+    # "touches the boundary". The verdict is therefore the footprint inside the lanelet
+    # union closed by ROAD_SLIVER (holes narrower than 2 ROAD_SLIVER removed, the outer
+    # edge kept); the checker's raw verdict is kept beside it (dc_boundary_contact_step).
+    import shapely
+
+    union = shapely.union_all([shapely.Polygon(ll.polygon.vertices)
+                               for ll in scenario.lanelet_network.lanelets])
+    road = union.buffer(ROAD_SLIVER, join_style=2).buffer(-ROAD_SLIVER, join_style=2)
+    road = road.buffer(1e-6)
     _, boundary = create_road_boundary_obstacle(scenario, method="obb_rectangles")
-    corners = []
+    off = dc_contact = None
     for s in trajectory.state_list:
         c, sn = math.cos(s.orientation), math.sin(s.orientation)
-        for a, b in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
-            dx, dy = 0.5 * ego_length * a, 0.5 * ego_width * b
-            corners.append(np.asarray(s.position) + [dx * c - dy * sn, dx * sn + dy * c])
-    on = scenario.lanelet_network.find_lanelet_by_position(corners)
-    off = None
-    for k, s in enumerate(trajectory.state_list):
-        rect = Rectangle(ego_length, ego_width, center=np.asarray(s.position),
-                         orientation=float(s.orientation))
-        if not all(on[4 * k: 4 * k + 4]) or create_collision_object(rect).collide(boundary):
+        corners = [np.asarray(s.position) + [0.5 * ego_length * a * c - 0.5 * ego_width * b * sn,
+                                              0.5 * ego_length * a * sn + 0.5 * ego_width * b * c]
+                   for a, b in ((1, 1), (1, -1), (-1, -1), (-1, 1))]
+        if off is None and not road.contains(shapely.Polygon(corners)):
             off = int(s.time_step)
+        if dc_contact is None:
+            rect = Rectangle(ego_length, ego_width, center=np.asarray(s.position),
+                             orientation=float(s.orientation))
+            if create_collision_object(rect).collide(boundary):
+                dc_contact = int(s.time_step)
+        if off is not None and dc_contact is not None:
             break
+    out["dc_boundary_contact_step"] = dc_contact
+    out["road_sliver_holes"] = int(sum(len(g.interiors) for g in getattr(union, "geoms",
+                                                                          [union])))
     out["road_compliant"] = off is None
     out["off_road_step"] = off
     _ = create_collision_checker  # imported to fail early when pycrcc is missing
