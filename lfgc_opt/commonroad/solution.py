@@ -25,8 +25,8 @@ Checks (:func:`check_trajectory`), all from ``commonroad-drivability-checker``:
 - road compliance: the footprint inside the union of the lanelet polygons with its sliver
   holes closed (:data:`ROAD_SLIVER`; see :func:`check_trajectory`). The checker's own
   ``create_road_boundary_obstacle`` (oriented rectangles on the union's contours) is run
-  too and its first contact reported as ``dc_boundary_contact_step``: its inner contours
-  are the slivers between lanelets, so it also fires on the lane marking.
+  too and its first contact reported as ``dc_boundary_contact_step``; it does not cover
+  the open ends of the map (a footprint past the downstream end of the mapped road).
 """
 
 from __future__ import annotations
@@ -230,12 +230,14 @@ def check_trajectory(scenario, trajectory, ego_length: float, ego_width: float, 
     out["collided_with"] = sorted(hits, key=lambda k: (hits[k], k))
 
     # road compliance. The union of the lanelet polygons has sliver holes between
-    # neighbouring lanelets whose shared boundaries do not coincide exactly (164 of them in
-    # US101-22, up to a few mm wide); the drivability checker's boundary rectangles are
-    # built from that union's contours, inner ones included, so an ego on the lane marking
-    # "touches the boundary". The verdict is therefore the footprint inside the lanelet
-    # union closed by ROAD_SLIVER (holes narrower than 2 ROAD_SLIVER removed, the outer
-    # edge kept); the checker's raw verdict is kept beside it (dc_boundary_contact_step).
+    # neighbouring lanelets whose shared boundaries do not coincide exactly (164 in
+    # US101-22, a few mm wide): a footprint corner on the lane marking can lie in one and
+    # outside every lanelet (22:679 with refined-ipopt, step 34: 5 mm outside lanelet 20).
+    # The verdict is therefore the footprint inside the lanelet union closed by
+    # ROAD_SLIVER (holes narrower than 2 ROAD_SLIVER removed, the outer edge kept). The
+    # drivability checker's own boundary (oriented rectangles along the lanelet union's
+    # contours) is checked too and its first contact kept as dc_boundary_contact_step;
+    # it does not cover the open ends of the map.
     import shapely
 
     union = shapely.union_all([shapely.Polygon(ll.polygon.vertices)
