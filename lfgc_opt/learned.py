@@ -76,6 +76,8 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
+import time
 from importlib import resources
 from pathlib import Path
 
@@ -90,11 +92,22 @@ from .trajectories import AX, AY, LANE, LC_ELAPSED, VX, VY, X, Y
 from .validation import LFGCInputError
 
 FORMAT = "lfgc-opt/learned-policy"
-FORMAT_VERSION = 1
+#: File format 2 adds the optional ``feature_version``, ``domain`` and a lane-width range
+#: in the fingerprint; version 1 files (no domain) are still read (see :data:`LEGACY_DOMAIN`).
+FORMAT_VERSION = 2
+READABLE_FORMAT_VERSIONS = (1, 2)
 REGENERATE = "lfgc-opt train-policies"
 N_BASE_FEATURES = 15
 MODEL_FILES = {"leader": "leader.pt", "follower": "follower.pt"}
 _SAT_TOL = 1e-6
+#: Feature set of new trainings: 1 = the original 39 features; 2 = lane-normalised (the
+#: ego's lateral velocity and acceleration divided by the lane width, plus the lane width
+#: itself as the last feature), so one network serves a range of lane widths.
+FEATURE_VERSION = 2
+NOMINAL_LANE_WIDTH = 3.7
+#: Environment variable naming a folder to load the "shipped" models from instead of the
+#: ``lfgc_opt.models`` package (e.g. freshly trained models before they are installed).
+MODEL_DIR_ENV = "LFGC_OPT_MODEL_DIR"
 
 
 class ModelFileError(LFGCInputError):
@@ -117,7 +130,8 @@ def _num(v):
     return float(v)
 
 
-def config_fingerprint(cfg: LFGCConfig, road: MergeRoad) -> dict:
+def config_fingerprint(cfg: LFGCConfig, road: MergeRoad,
+                       lane_width_range: tuple[float, float] | None = None) -> dict:
     """What a trained policy depends on, as a flat ``{name: value}`` dict.
 
     Checked on load: the library (sizes 162/81, N, dT, T_lc, T_abort, acceleration levels,
@@ -127,9 +141,13 @@ def config_fingerprint(cfg: LFGCConfig, road: MergeRoad) -> dict:
     only as the ego's distance to it), ``road.n_main_lanes`` (the game only involves the
     acceleration lane and the target lane) and ``library.dt_fine`` (the game samples the
     libraries at dT). The estimator and controller settings do not enter the game.
+
+    ``lane_width_range``: for networks trained over several lane widths (lane-normalised
+    features), the fingerprint holds ``road.lane_width_range = [lo, hi]`` instead of one
+    ``road.lane_width``; a configuration matches if its lane width lies in the range.
     """
     lib, w, g = cfg.library, cfg.reward, cfg.geometry
-    return {
+    fp = {
         "library.n_ego_trajectories": lib.n_ego_trajectories,
         "library.n_highway_trajectories": lib.n_highway_trajectories,
         "library.N": lib.N,
@@ -153,6 +171,10 @@ def config_fingerprint(cfg: LFGCConfig, road: MergeRoad) -> dict:
         "road.n_main_lanes": int(road.n_main_lanes),
         "library.dt_fine": _num(lib.dt_fine),
     }
+    if lane_width_range is not None:
+        del fp["road.lane_width"]
+        fp["road.lane_width_range"] = [_num(lane_width_range[0]), _num(lane_width_range[1])]
+    return fp
 
 
 INFORMATIONAL_KEYS = ("road.accel_lane_end", "road.n_main_lanes", "library.dt_fine")
@@ -176,10 +198,19 @@ def _same(a, b) -> bool:
 
 
 def fingerprint_mismatch(trained: dict, current: dict) -> list[tuple[str, object, object]]:
-    """Checked entries that differ: ``[(name, trained value, current value), ...]``."""
+    """Checked entries that differ: ``[(name, trained value, current value), ...]``.
+
+    A trained ``road.lane_width_range`` accepts any current ``road.lane_width`` inside it
+    (reported as ``road.lane_width`` with the range as the trained value otherwise)."""
     out = []
+    rng = trained.get("road.lane_width_range")
     for key, value in current.items():
         if key in INFORMATIONAL_KEYS:
+            continue
+        if key == "road.lane_width" and rng is not None:
+            lo, hi = float(rng[0]), float(rng[1])
+            if not lo - 1e-9 <= float(value) <= hi + 1e-9:
+                out.append((key, [lo, hi], value))
             continue
         if key not in trained or not _same(trained[key], value):
             out.append((key, trained.get(key, "<missing>"), value))
@@ -195,18 +226,32 @@ def _fmt(v) -> str:
 
 
 # -------------------------------------------------------------------------- features
-def n_features(cfg: LFGCConfig) -> int:
+def n_features(cfg: LFGCConfig, version: int = FEATURE_VERSION) -> int:
     """Number of input features: 15 + 4 N saturation indicators + 2 N reach gaps (39 for
-    N = 4)."""
-    return N_BASE_FEATURES + 6 * cfg.library.N
+    N = 4), plus the lane width in version 2 (40)."""
+    _check_version(version)
+    return N_BASE_FEATURES + 6 * cfg.library.N + (1 if version >= 2 else 0)
 
 
-def pair_features_reference(pair_states, cfg: LFGCConfig, road: MergeRoad) -> np.ndarray:
+def _check_version(version):
+    if version not in (1, 2):
+        raise ModelFileError(f"unknown feature version {version!r}; this lfgc-opt knows 1, 2")
+
+
+def _lateral_scale(version: int, lane_width: float) -> float:
+    """Divisor of the ego's lateral velocity / acceleration features: 2 (version 1) or the
+    lane width (version 2: a lane change over T_lc scales with the lane width, so
+    ``vy / lane_width`` is the same for every lane width)."""
+    return 2.0 if version == 1 else float(lane_width)
+
+
+def pair_features_reference(pair_states, cfg: LFGCConfig, road: MergeRoad,
+                            version: int = FEATURE_VERSION) -> np.ndarray:
     """Readable definition of the features (slow: column by column); see
     :class:`FeatureMap` for the fast equivalent used everywhere else."""
     ps = np.asarray(pair_states, dtype=float)
     B = ps.shape[0]
-    f = np.empty((B, n_features(cfg)))
+    f = np.empty((B, n_features(cfg, version)))
     lib = cfg.library
     lw = road.lane_width
     xe, vx = ps[:, X], ps[:, VX]
@@ -219,8 +264,9 @@ def pair_features_reference(pair_states, cfg: LFGCConfig, road: MergeRoad) -> np
     f[:, 2] = ps[:, Y] / lw
     f[:, 3] = (yk - ps[:, Y]) / lw
     f[:, 4] = (vx - 25.0) / 10.0
-    f[:, 5] = ps[:, VY] / 2.0
-    f[:, 6] = ps[:, AY] / 2.0
+    lat = _lateral_scale(version, lw)
+    f[:, 5] = ps[:, VY] / lat
+    f[:, 6] = ps[:, AY] / lat
     changing = el >= 0
     f[:, 7] = changing
     f[:, 8] = np.where(changing, el, 0.0) / lib.T_lc
@@ -245,6 +291,8 @@ def pair_features_reference(pair_states, cfg: LFGCConfig, road: MergeRoad) -> np
             x, v = longitudinal_step(x, v, a, lib.dT, ev_lo, ev_hi)
             f[:, c] = np.clip(dx + vk * (j * lib.dT) - x, -150.0, 150.0) / 20.0
             c += 1
+    if version >= 2:
+        f[:, c] = (lw - NOMINAL_LANE_WIDTH) / 0.5
     return f
 
 
@@ -256,10 +304,11 @@ class FeatureMap:
     indicators, reach gaps), so that each block is written as one slice.
     """
 
-    def __init__(self, cfg: LFGCConfig, road: MergeRoad):
+    def __init__(self, cfg: LFGCConfig, road: MergeRoad, version: int = FEATURE_VERSION):
         lib = cfg.library
         N, dT = lib.N, lib.dT
-        self.n = n_features(cfg)
+        self.version = version
+        self.n = n_features(cfg, version)
         hv_lo, hv_hi = lib.highway_v_limits
         ev_lo, ev_hi = lib.ego_v_limits
         lw = road.lane_width
@@ -272,8 +321,8 @@ class FeatureMap:
             (2, {Y: 1 / lw}, 0.0, -inf, inf),
             (3, {YK: 1 / lw, Y: -1 / lw}, 0.0, -inf, inf),
             (4, {VX: 0.1}, -2.5, -inf, inf),
-            (5, {VY: 0.5}, 0.0, -inf, inf),
-            (6, {AY: 0.5}, 0.0, -inf, inf),
+            (5, {VY: 1 / _lateral_scale(version, lw)}, 0.0, -inf, inf),
+            (6, {AY: 1 / _lateral_scale(version, lw)}, 0.0, -inf, inf),
             (8, {LC_ELAPSED: 1 / lib.T_lc}, 0.0, 0.0, inf),
             (9, {LANE: 1.0}, 0.0, -inf, inf),
             (10, {VK: 0.1}, -2.5, -inf, inf),
@@ -282,6 +331,8 @@ class FeatureMap:
             (13, {VK: 0.25}, -hv_lo / 4, -1.0, 1.0),
             (14, {VX: -0.25}, ev_hi / 4, -1.0, 1.0),
         ]
+        if version >= 2:  # the lane width: a constant column, last in the reference
+            lin.append((self.n - 1, {}, (lw - NOMINAL_LANE_WIDTH) / 0.5, -inf, inf))
         # Indicator block: feature = (ps @ a + c >= 0).
         a_hi, a_lo = max(lib.accel_levels), min(lib.accel_levels)
         ind = [(7, {LC_ELAPSED: 1.0}, 0.0)]
@@ -319,8 +370,9 @@ class FeatureMap:
         A_r = np.zeros((PAIR_DIM, 2 * N))
         A_r[XK], A_r[X], A_r[VK] = 1.0, -1.0, T
         self.A_r = A_r
+        n_reach = 2 * N
         self.order = np.concatenate([self.lin_cols, self.ind_cols,
-                                     np.arange(self.reach0, self.n)])
+                                     np.arange(self.reach0, self.reach0 + n_reach)])
 
     def __call__(self, pair_states, out=None) -> np.ndarray:
         ps = np.asarray(pair_states, dtype=float)
@@ -347,10 +399,91 @@ class FeatureMap:
         return f
 
 
-def pair_features(pair_states, cfg: LFGCConfig, road: MergeRoad, out=None) -> np.ndarray:
+def pair_features(pair_states, cfg: LFGCConfig, road: MergeRoad, out=None,
+                  version: int = FEATURE_VERSION) -> np.ndarray:
     """Relative, scaled features ``(B, n_features(cfg))`` float32 of pair states ``(B, 11)``
     (see the module docstring; :func:`pair_features_reference` is the readable version)."""
-    return FeatureMap(cfg, road)(pair_states, out=out)
+    return FeatureMap(cfg, road, version)(pair_states, out=out)
+
+
+# ---------------------------------------------------------------- training domain
+#: Quantities of a pair state whose training range a model records (its *domain*), in the
+#: order of :func:`domain_values`: the longitudinal offset x_k - x_ego (clipped to
+#: [-150, 150] m like feature 0), the ego's distance to its lane end (clipped to [-30, 200]
+#: m like feature 1), the lateral positions of the ego and of k in lanes (y / lane width:
+#: 0 = acceleration-lane centre, 0.5 = the marking, 1 = target-lane centre), the ego's
+#: speed, its lateral velocity in lanes per second, and k's speed. A row is in the domain
+#: when every quantity lies within the recorded [min, max]; the clipped quantities accept
+#: anything beyond the clip bound when training reached that bound (the network sees the
+#: same features there).
+DOMAIN_FEATURES = ("dx", "d_end", "y_ego_lanes", "y_k_lanes", "v_ego", "vy_ego_lanes", "v_k")
+_DOMAIN_CLIP = {"dx": (-150.0, 150.0), "d_end": (-30.0, 200.0)}
+
+#: Domain of model files that record none (format 1, the networks trained before the domain
+#: was recorded). Their training data (docs/policies.md): target-lane vehicles at the lane
+#: centre, 30 % of the iteration-0 states with N(0, 0.2 m) lateral noise -> |y_k - centre|
+#: <= 0.4 m (2 sigma) on 3.7 m lanes; k's speed clipped to the highway limits [8, 35] m/s;
+#: ego speeds 0-35 m/s. The ego's lateral state and the offsets are not constrained (not
+#: recorded; the ego sampler covers every lateral phase of its library).
+LEGACY_DOMAIN = {
+    "dx": [-150.0, 150.0],
+    "d_end": [-30.0, 200.0],
+    "y_ego_lanes": [-np.inf, np.inf],
+    "y_k_lanes": [(3.7 - 0.4) / 3.7, (3.7 + 0.4) / 3.7],
+    "v_ego": [0.0, 35.0],
+    "vy_ego_lanes": [-np.inf, np.inf],
+    "v_k": [8.0, 35.0],
+    "lane_width": [3.7, 3.7],
+}
+
+
+def _domain_affine(road: MergeRoad):
+    """``(A, b)`` with ``domain_values = ps @ A + b`` before clipping."""
+    lw = road.lane_width
+    XK, YK, VK = 8, 9, 10
+    A = np.zeros((PAIR_DIM, len(DOMAIN_FEATURES)))
+    b = np.zeros(len(DOMAIN_FEATURES))
+    A[XK, 0], A[X, 0] = 1.0, -1.0
+    A[X, 1], b[1] = -1.0, road.accel_lane_end
+    A[Y, 2] = 1.0 / lw
+    A[YK, 3] = 1.0 / lw
+    A[VX, 4] = 1.0
+    A[VY, 5] = 1.0 / lw
+    A[VK, 6] = 1.0
+    return A, b
+
+
+def domain_values(pair_states, road: MergeRoad) -> np.ndarray:
+    """The :data:`DOMAIN_FEATURES` of pair states ``(B, 11)`` -> ``(B, 7)``."""
+    A, b = _domain_affine(road)
+    v = np.asarray(pair_states, dtype=float) @ A + b
+    for name, (lo, hi) in _DOMAIN_CLIP.items():
+        j = DOMAIN_FEATURES.index(name)
+        v[:, j] = np.clip(v[:, j], lo, hi)
+    return v
+
+
+def domain_of(values, lane_widths) -> dict:
+    """A domain (``{name: [min, max]}``, plus ``lane_width``) from training values."""
+    v = np.asarray(values, dtype=float)
+    dom = {name: [float(v[:, j].min()), float(v[:, j].max())]
+           for j, name in enumerate(DOMAIN_FEATURES)}
+    lw = np.asarray(lane_widths, dtype=float)
+    dom["lane_width"] = [float(lw.min()), float(lw.max())]
+    return dom
+
+
+def _domain_bounds(domain: dict):
+    lo = np.array([float(domain[n][0]) for n in DOMAIN_FEATURES])
+    hi = np.array([float(domain[n][1]) for n in DOMAIN_FEATURES])
+    for name, (clo, chi) in _DOMAIN_CLIP.items():  # reached the clip: anything beyond is in
+        j = DOMAIN_FEATURES.index(name)
+        if lo[j] <= clo + 1e-6:
+            lo[j] = -np.inf
+        if hi[j] >= chi - 1e-6:
+            hi[j] = np.inf
+    tol = 1e-6 * np.maximum(1.0, np.abs(np.where(np.isfinite(lo), lo, 0.0)))
+    return lo - tol, hi + tol
 
 
 # ------------------------------------------------------------------------ the network
@@ -533,8 +666,10 @@ def flush_tiny(weights, biases, tol: float = 1e-12):
 
 # ---------------------------------------------------------------------------- file IO
 def save_model(path, *, role: str, state_dict: dict, hidden, feature_mean, feature_std,
-               fingerprint: dict, training: dict | None = None) -> Path:
-    """Write one role's network and its metadata as a torch file."""
+               fingerprint: dict, training: dict | None = None,
+               feature_version: int = FEATURE_VERSION, domain: dict | None = None) -> Path:
+    """Write one role's network and its metadata (feature version, training domain) as a
+    torch file."""
     import torch
 
     path = Path(path)
@@ -551,6 +686,8 @@ def save_model(path, *, role: str, state_dict: dict, hidden, feature_mean, featu
         "fingerprint": fingerprint,
         "fingerprint_digest": fingerprint_digest(fingerprint),
         "training": training or {},
+        "feature_version": int(feature_version),
+        "domain": {k: [float(a), float(b)] for k, (a, b) in (domain or {}).items()},
     }
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(payload, tmp)
@@ -578,10 +715,11 @@ def read_model(path, cfg: LFGCConfig, road: MergeRoad, role: str | None = None) 
             f"policy model file {path} is not an lfgc-opt policy model "
             f"(no '{FORMAT}' header); {_regen_hint()}"
         )
-    if payload.get("format_version") != FORMAT_VERSION:
+    if payload.get("format_version") not in READABLE_FORMAT_VERSIONS:
         raise ModelFileError(
             f"policy model file {path} has format version {payload.get('format_version')}, "
-            f"this lfgc-opt reads version {FORMAT_VERSION}; {_regen_hint()}"
+            f"this lfgc-opt reads versions "
+            f"{', '.join(map(str, READABLE_FORMAT_VERSIONS))}; {_regen_hint()}"
         )
     if role is not None and payload.get("role") != role:
         raise ModelFileError(
@@ -604,7 +742,8 @@ def read_model(path, cfg: LFGCConfig, road: MergeRoad, role: str | None = None) 
         biases = [sd[f"{2 * i}.bias"].numpy() for i in range(n_lin)]
         mean = payload["feature_mean"].numpy()
         std = payload["feature_std"].numpy()
-        nf = n_features(cfg)
+        payload["feature_version"] = int(payload.get("feature_version", 1))
+        nf = n_features(cfg, payload["feature_version"])
         dims = [nf, *hidden, cfg.library.n_highway_trajectories]
         for i, w in enumerate(weights):
             if w.shape != (dims[i], dims[i + 1]) or biases[i].shape != (dims[i + 1],):
@@ -624,7 +763,12 @@ def read_model(path, cfg: LFGCConfig, road: MergeRoad, role: str | None = None) 
 
 
 def package_model_dir():
-    """The folder of the shipped models (the ``lfgc_opt.models`` package)."""
+    """The folder of the shipped models: the ``lfgc_opt.models`` package, or the folder
+    named by the environment variable ``LFGC_OPT_MODEL_DIR`` (:data:`MODEL_DIR_ENV`) if set
+    (e.g. to try freshly trained models before installing them)."""
+    env = os.environ.get(MODEL_DIR_ENV)
+    if env:
+        return Path(env)
     return resources.files("lfgc_opt.models")
 
 
@@ -635,16 +779,37 @@ class LearnedPolicy(Policy):
     ``models`` maps ``"leader"``/``"follower"`` to checked model payloads (see
     :meth:`load` and :meth:`from_package`). ``backend``: ``"numpy"`` (default, float32
     forward pass of the exported weights) or ``"torch"`` (same weights, one thread).
+
+    Out-of-domain fallback: the models record the range of every
+    :data:`DOMAIN_FEATURES` quantity they were trained on (``domain``; files without one
+    get :data:`LEGACY_DOMAIN`). A network is only an imitation of the game where it saw
+    data: a pair state outside the domain (e.g. k straddling the lane marking for networks
+    trained on lane-centre vehicles) is answered by the exact game
+    (:class:`~lfgc_opt.policies.ExactGamePolicy`) for those rows only, the rest of the
+    batch by the network. ``ood="exact"`` (default) does that; ``ood="network"`` answers
+    every row by the network (training rollouts, diagnostics). :attr:`diagnostics` counts
+    the rows evaluated, those answered exactly (in total and per quantity outside its
+    range) and the time spent in the exact game. ``domain`` overrides the recorded one.
     """
 
     name = "learned"
 
-    def __init__(self, cfg: LFGCConfig, road: MergeRoad, models: dict, backend: str = "numpy"):
+    def __init__(self, cfg: LFGCConfig, road: MergeRoad, models: dict, backend: str = "numpy",
+                 ood: str = "exact", domain: dict | None = None):
         super().__init__(cfg, road)
         if backend not in ("numpy", "torch"):
             raise LFGCInputError(f"unknown backend {backend!r}; expected 'numpy' or 'torch'")
+        if ood not in ("exact", "network"):
+            raise LFGCInputError(f"unknown ood mode {ood!r}; expected 'exact' or 'network'")
         self.backend = backend
+        self.ood = ood
         self.models = models
+        versions = {int(models[r].get("feature_version", 1)) for r in ROLES}
+        if len(versions) != 1:
+            raise ModelFileError(
+                f"the leader and follower models use different feature versions {versions}; "
+                f"{_regen_hint()}")
+        self.feature_version = versions.pop()
         cls = _NumpyMLP if backend == "numpy" else _TorchMLP
         self._nets = [cls(*flush_tiny(models[r]["_weights"], models[r]["_biases"]))
                       for r in ROLES]
@@ -654,23 +819,81 @@ class LearnedPolicy(Policy):
         rng = np.random.default_rng(12345)
         self._hash = rng.standard_normal(PAIR_DIM) * np.array(
             [1.0, 3.0, 2.0, 5.0, 0.0, 11.0, 13.0, 17.0, 1.3, 3.1, 2.3])  # AX ignored
-        self._fmap = FeatureMap(cfg, road)
+        self._fmap = FeatureMap(cfg, road, self.feature_version)
         self._nf = self._fmap.n
         self._feat_buf = np.empty((0, self._nf), np.float32)
+        if domain is None:
+            domain = models["leader"].get("domain") or LEGACY_DOMAIN
+        self.domain = {k: [float(a), float(b)] for k, (a, b) in domain.items()}
+        self._dom_A, self._dom_b = _domain_affine(road)
+        self._dom_lo, self._dom_hi = _domain_bounds(self.domain)
+        lw_lo, lw_hi = self.domain.get("lane_width", [-np.inf, np.inf])
+        #: the road's lane width itself is outside the domain: every row goes to the game
+        self._road_outside = not lw_lo - 1e-9 <= road.lane_width <= lw_hi + 1e-9
+        self._exact = None
+        self.reset_diagnostics()
+
+    def reset_diagnostics(self):
+        """Zero the counters of :attr:`diagnostics`."""
+        self.diagnostics = {"rows": 0, "out_of_domain_rows": 0, "exact_seconds": 0.0,
+                            "outside": {n: 0 for n in (*DOMAIN_FEATURES, "lane_width")}}
+
+    # ------------------------------------------------------------ domain check
+    def in_domain(self, pair_states) -> np.ndarray:
+        """Boolean mask of the rows inside the recorded training domain."""
+        ps = np.asarray(pair_states, dtype=float)
+        if self._road_outside:
+            return np.zeros(len(ps), bool)
+        v = ps @ self._dom_A
+        v += self._dom_b
+        return ((v >= self._dom_lo) & (v <= self._dom_hi)).all(axis=1)
+
+    def _exact_choice(self, ps: np.ndarray, out: np.ndarray, role: int) -> np.ndarray:
+        """Rows ``out`` of ``ps`` answered by the exact game (counted)."""
+        if self._exact is None:
+            from .policies import ExactGamePolicy
+
+            self._exact = ExactGamePolicy(self.cfg, self.road)
+        d = self.diagnostics
+        n_out = int(out.sum())
+        d["out_of_domain_rows"] += n_out
+        if self._road_outside:
+            d["outside"]["lane_width"] += n_out
+        else:
+            v = domain_values(ps[out], self.road)
+            low = v < self._dom_lo
+            high = v > self._dom_hi
+            for j, name in enumerate(DOMAIN_FEATURES):
+                d["outside"][name] += int((low[:, j] | high[:, j]).sum())
+        t0 = time.perf_counter()
+        res = self._exact.choose(ps[out], role)
+        d["exact_seconds"] += time.perf_counter() - t0
+        return res
+
+    def _apply_fallback(self, ps: np.ndarray, choice: np.ndarray, role: int) -> np.ndarray:
+        self.diagnostics["rows"] += len(ps)
+        if self.ood == "network" or len(ps) == 0:
+            return choice
+        out = ~self.in_domain(ps)
+        if out.any():
+            choice = np.array(choice, copy=True)
+            choice[out] = self._exact_choice(ps, out, role)
+        return choice
 
     # ------------------------------------------------------------------ loading
     @classmethod
-    def load(cls, path, cfg: LFGCConfig, road: MergeRoad, backend: str = "numpy"):
+    def load(cls, path, cfg: LFGCConfig, road: MergeRoad, backend: str = "numpy",
+             ood: str = "exact"):
         """Load from a folder holding ``leader.pt`` and ``follower.pt`` (or from a path to
         either file; its sibling is taken from the same folder)."""
         path = Path(path)
         folder = path.parent if path.suffix == ".pt" else path
         models = {r: read_model(folder / MODEL_FILES[r], cfg, road, role=r) for r in ROLES}
-        return cls(cfg, road, models, backend=backend)
+        return cls(cfg, road, models, backend=backend, ood=ood)
 
     @classmethod
     def from_package(cls, cfg: LFGCConfig | None = None, road: MergeRoad | None = None,
-                     backend: str = "numpy"):
+                     backend: str = "numpy", ood: str = "exact"):
         """The models shipped in ``lfgc_opt.models`` (trained for ``LFGCConfig()`` and the
         lane geometry of :data:`lfgc_opt.scenarios.LF_ROAD`).
 
@@ -684,9 +907,12 @@ class LearnedPolicy(Policy):
         models = {}
         for r in ROLES:
             res = base / MODEL_FILES[r]
+            if isinstance(base, Path):
+                models[r] = read_model(res, cfg, road, role=r)
+                continue
             with resources.as_file(res) as p:
                 models[r] = read_model(p, cfg, road, role=r)
-        return cls(cfg, road, models, backend=backend)
+        return cls(cfg, road, models, backend=backend, ood=ood)
 
     # ---------------------------------------------------------------- inference
     def _features(self, ps: np.ndarray) -> np.ndarray:
@@ -714,11 +940,13 @@ class LearnedPolicy(Policy):
 
     def choose(self, pair_states, role) -> np.ndarray:
         ps = self._check(pair_states)
-        net = self._nets[role_index(role)]
+        r = role_index(role)
+        net = self._nets[r]
         if len(ps) <= 8:
-            return net.argmax(self._features(ps))
+            return self._apply_fallback(ps, net.argmax(self._features(ps)), r)
         first, inverse = self._distinct(ps)
-        return net.argmax(self._features(ps[first]))[inverse]
+        rows = ps[first]
+        return self._apply_fallback(rows, net.argmax(self._features(rows)), r)[inverse]
 
     def first_control(self, pair_states, role) -> np.ndarray:
         return self._first[self.choose(pair_states, role)]
@@ -732,11 +960,13 @@ class LearnedPolicy(Policy):
             return super().first_controls(pl, pf)
         feats = self._features(np.concatenate([pl, pf])).reshape(2, n, self._nf)
         choice = self._both.argmax(feats)
-        return self._first[choice[0]], self._first[choice[1]]
+        cl = self._apply_fallback(pl, choice[0], 0)
+        cf = self._apply_fallback(pf, choice[1], 1)
+        return self._first[cl], self._first[cf]
 
     def logits(self, pair_states, role) -> np.ndarray:
         """Raw scores ``(B, 81)`` (numpy backend weights; for diagnostics)."""
         ps = self._check(pair_states)
         m = self.models[ROLES[role_index(role)]]
         return _NumpyMLP(m["_weights"], m["_biases"]).logits(
-            pair_features(ps, self.cfg, self.road))
+            pair_features(ps, self.cfg, self.road, version=self.feature_version))

@@ -31,6 +31,8 @@ lfgc_opt.training --help`` shows the CLI (the package CLI exposes it as
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import hashlib
 import json
 import os
 import platform
@@ -46,10 +48,13 @@ from .config import LFGCConfig
 from .controller import SampledLFGC
 from .game import EGO_DIM, PAIR_DIM, ROLES, _optimal_set, reward_matrices, solve_pair_games
 from .learned import (
+    FEATURE_VERSION,
     MODEL_FILES,
     LearnedPolicy,
     build_network,
     config_fingerprint,
+    domain_of,
+    domain_values,
     fingerprint_digest,
     fold_normalisation,
     n_features,
@@ -63,11 +68,55 @@ from .simulator import Scenario, VehicleSpec, run_episode
 from .trajectories import build_ego_library, highway_profiles, initial_ego_state
 
 TIE_TOL = 1e-9
+#: Lane widths the networks are trained for (lane-normalised features, feature version 2).
+LANE_WIDTH_RANGE = (3.0, 4.5)
+#: Training lane widths are drawn on this grid [m] (one road per width for the expert).
+LANE_WIDTH_STEP = 0.05
+#: Share of training roads with the nominal 3.7 m lanes (the default road of every
+#: experiment).
+NOMINAL_SHARE = 0.25
+
+
+def _road_with(road: MergeRoad, lane_width: float) -> MergeRoad:
+    return road if abs(road.lane_width - lane_width) < 1e-9 else dataclasses.replace(
+        road, lane_width=float(lane_width))
+
+
+def sample_lane_widths(n: int, rng: np.random.Generator, road: MergeRoad,
+                       lane_width_range=LANE_WIDTH_RANGE) -> np.ndarray:
+    """``n`` training lane widths: the road's own width with probability
+    :data:`NOMINAL_SHARE`, else uniform on the :data:`LANE_WIDTH_STEP` grid of the range
+    (``lane_width_range=None``: always the road's width)."""
+    if lane_width_range is None:
+        return np.full(n, float(road.lane_width))
+    lo, hi = lane_width_range
+    grid = np.round(np.arange(lo, hi + 1e-9, LANE_WIDTH_STEP), 6)
+    w = grid[rng.integers(len(grid), size=n)]
+    return np.where(rng.random(n) < NOMINAL_SHARE, float(road.lane_width), w)
+
+
+def sample_k_lateral(n: int, rng: np.random.Generator, lane_width: float) -> np.ndarray:
+    """Lateral positions [m] of the interacting vehicle over everything the controller
+    may query, in lanes u = y / lane_width: 35 % the target-lane centre (half of them with
+    N(0, 0.2 m) noise), 25 % straddling the marking u ~ U(0.2, 0.8), 15 % in the
+    acceleration lane u ~ U(-0.35, 0.3), 15 % anywhere in the target lane U(0.7, 1.3),
+    10 % beyond it U(1.3, 2.2)."""
+    u = rng.random(n)
+    y = np.empty(n)
+    lw = float(lane_width)
+    c = u < 0.35
+    y[c] = lw + np.where(rng.random(c.sum()) < 0.5, rng.normal(0.0, 0.2, c.sum()), 0.0)
+    for (a, b), (lo, hi) in (((0.35, 0.60), (0.2, 0.8)), ((0.60, 0.75), (-0.35, 0.3)),
+                             ((0.75, 0.90), (0.7, 1.3)), ((0.90, 1.01), (1.3, 2.2))):
+        m = (u >= a) & (u < b)
+        y[m] = lw * rng.uniform(lo, hi, m.sum())
+    return y
 
 
 # ------------------------------------------------------------------ iteration 0 states
 def sample_scenario_states(n: int, rng: np.random.Generator, cfg: LFGCConfig,
-                           road: MergeRoad, chunk: int = 64) -> np.ndarray:
+                           road: MergeRoad, chunk: int = 64,
+                           k_lateral: str = "centre") -> np.ndarray:
     """``n`` pair states ``(n, 11)`` from the forced-merge scenario family.
 
     Ego: a lane-keeping root state in the acceleration lane with speed ~ U(12, 35) m/s
@@ -80,10 +129,16 @@ def sample_scenario_states(n: int, rng: np.random.Generator, cfg: LFGCConfig,
     Its x is then placed at a distance d_end from the acceleration-lane end,
     d_end ~ U(-30, 160) m (65 %) or U(160, 350) m.
 
-    Interacting vehicle: target lane (centre, 30 % with N(0, 0.2) m lateral noise),
-    dx = x_k - x_ego ~ U(-60, 40) m (85 %) or U(-100, 80) m, speed
-    clip(vx_ego + N(0, 4)) (50 %) or uniform in the highway speed limits.
+    Interacting vehicle (``k_lateral="centre"``, the original family): target lane
+    (centre, 30 % with N(0, 0.2) m lateral noise), dx = x_k - x_ego ~ U(-60, 40) m (85 %)
+    or U(-100, 80) m, speed clip(vx_ego + N(0, 4)) (50 %) or uniform in the highway speed
+    limits. ``k_lateral="wide"``: the lateral position from :func:`sample_k_lateral`
+    (acceleration lane to beyond the target lane, straddling the marking) and 10 % of the
+    speeds uniform in [0, v_min] (slow and stopped vehicles, below the library's lower
+    speed limit).
     """
+    if k_lateral not in ("centre", "wide"):
+        raise ValueError(f"k_lateral must be 'centre' or 'wide', got {k_lateral!r}")
     lib = cfg.library
     out = np.empty((n, PAIR_DIM))
     lo_e, hi_e = lib.ego_v_limits
@@ -106,13 +161,35 @@ def sample_scenario_states(n: int, rng: np.random.Generator, cfg: LFGCConfig,
     dx = np.where(rng.random(n) < 0.85, rng.uniform(-60.0, 40.0, n),
                   rng.uniform(-100.0, 80.0, n))
     out[:, 8] = out[:, 0] + dx
-    out[:, 9] = road.lane_center(road.target_lane) + np.where(
-        rng.random(n) < 0.3, rng.normal(0.0, 0.2, n), 0.0)
+    if k_lateral == "centre":
+        out[:, 9] = road.lane_center(road.target_lane) + np.where(
+            rng.random(n) < 0.3, rng.normal(0.0, 0.2, n), 0.0)
+    else:
+        out[:, 9] = sample_k_lateral(n, rng, road.lane_width)
     hv_lo, hv_hi = lib.highway_v_limits
     vk = np.where(rng.random(n) < 0.5, out[:, 2] + rng.normal(0.0, 4.0, n),
                   rng.uniform(hv_lo, hv_hi, n))
     out[:, 10] = np.clip(vk, hv_lo, hv_hi)
+    if k_lateral == "wide":
+        slow = rng.random(n) < 0.1
+        out[slow, 10] = rng.uniform(0.0, hv_lo, slow.sum())
     return out
+
+
+def sample_domain_states(n: int, rng: np.random.Generator, cfg: LFGCConfig, road: MergeRoad,
+                         lane_width_range=LANE_WIDTH_RANGE, k_lateral: str = "wide",
+                         block: int = 512):
+    """Iteration-0 states over a range of lane widths: blocks of ``block`` states, each on
+    a road with a lane width from :func:`sample_lane_widths`; returns ``(states (n, 11),
+    lane_widths (n,))``."""
+    nb = (n + block - 1) // block
+    widths = sample_lane_widths(nb, rng, road, lane_width_range)
+    out, ws = [], []
+    for i, w in enumerate(widths):
+        b = min(block, n - i * block)
+        out.append(sample_scenario_states(b, rng, cfg, _road_with(road, w), k_lateral=k_lateral))
+        ws.append(np.full(b, w))
+    return np.concatenate(out), np.concatenate(ws)
 
 
 def _along_library(states, rng, cfg, road, dt: float = 0.25):
@@ -168,13 +245,15 @@ class RecordingPolicy(Policy):
 
 
 def random_scenario(rng: np.random.Generator, cfg: LFGCConfig, road: MergeRoad,
-                    name: str = "dagger") -> Scenario:
+                    name: str = "dagger", straddle: float = 0.0) -> Scenario:
     """A randomised forced merge: 1-3 interacting vehicles in the target lane.
 
     Traffic speed ~ U(16, 32) m/s (each vehicle +- N(0, 1.5)), ego speed traffic +
     N(0, 3) in [10, 35]; the ego starts 100-350 m before the lane end; vehicles at
     offsets in [-60, 40] m at least 12 m apart; drivers leader / follower (the exact
-    game), 15 % IDM / IDM-yield / constant speed.
+    game), 15 % IDM / IDM-yield / constant speed. With probability ``straddle`` a vehicle
+    drives off the lane centre, at y = lane_width * U(0.55, 0.95) (over or near the
+    marking).
     """
     hv_lo, hv_hi = cfg.library.highway_v_limits
     m = int(rng.choice([1, 2, 3], p=[0.2, 0.3, 0.5]))
@@ -193,43 +272,77 @@ def random_scenario(rng: np.random.Generator, cfg: LFGCConfig, road: MergeRoad,
         driver = ("leader" if u < 0.425 else "follower" if u < 0.85 else
                   str(rng.choice(["idm", "idm_yield", "constant"])))
         v = float(np.clip(traffic + rng.normal(0.0, 1.5), hv_lo, hv_hi))
+        y = None
+        if straddle > 0 and rng.random() < straddle:
+            y = float(road.lane_width * rng.uniform(0.55, 0.95))
         vehicles.append(VehicleSpec(vehicle_id=i + 1, x=ego_x + o, v=v, lane=1, driver=driver,
-                                    T=float(rng.uniform(0.5, 2.5))))
+                                    T=float(rng.uniform(0.5, 2.5)), y=y))
     return Scenario(name=name, ego_x=ego_x, ego_v=ego_v, vehicles=tuple(vehicles), road=road,
                     duration=30.0)
 
 
-def collect_rollout_states(policy: Policy, n: int, rng: np.random.Generator,
+def collect_rollout_states(policy, n: int, rng: np.random.Generator,
                            cfg: LFGCConfig, road: MergeRoad, cap: int = 24,
-                           max_episodes: int = 2000, progress: bool = False):
-    """Run the controller with ``policy`` in random merges until at least ``2 n`` states
-    per role are recorded; return ``({role: (n, 11) states}, info)``, a uniform subsample.
+                           max_episodes: int = 2000, progress: bool = False,
+                           lane_width_range=None, augment: float = 0.0,
+                           straddle: float = 0.0):
+    """Run the controller with the learner in random merges until at least ``2 n`` states
+    per role are recorded; return ``({role: (n, 11) states}, {role: (n,) lane widths},
+    info)``, a uniform subsample.
+
+    ``policy``: a :class:`Policy` for ``road``, or ``policy(road) -> Policy`` (needed with
+    ``lane_width_range``: each episode runs on a road with a lane width from
+    :func:`sample_lane_widths`). ``augment``: share of the recorded states whose
+    interacting vehicle is moved laterally (:func:`sample_k_lateral`) and, for a tenth of
+    those, given a speed in [0, 35] m/s: the controller's prediction holds k's y, so these
+    are the queries a vehicle at that position would cause. ``straddle``: see
+    :func:`random_scenario`.
     """
-    rec = RecordingPolicy(policy, rng, cap=cap)
-    ctrl = SampledLFGC(cfg, road, rec)
+    def make(road_w):
+        return policy if isinstance(policy, Policy) else policy(road_w)
+
     outcomes: dict = {}
     episodes, steps = 0, 0
     bar = tqdm(total=2 * n, desc="  rollouts", unit="state", leave=False, disable=not progress)
     have = 0
+    recs = []  # (RecordingPolicy, lane width)
+    ctrls: dict = {}
     while episodes < max_episodes:
-        res = run_episode(random_scenario(rng, cfg, road, name=f"dagger-{episodes}"), ctrl,
-                          cfg=cfg)
+        w = float(sample_lane_widths(1, rng, road, lane_width_range)[0])
+        road_w = _road_with(road, w)
+        if w not in ctrls:
+            rec = RecordingPolicy(make(road_w), rng, cap=cap)
+            ctrls[w] = (SampledLFGC(cfg, road_w, rec), rec)
+            recs.append((rec, w))
+        ctrl, rec = ctrls[w]
+        res = run_episode(random_scenario(rng, cfg, road_w, name=f"dagger-{episodes}",
+                                          straddle=straddle), ctrl, cfg=cfg)
         episodes += 1
         steps += len(res.step_times)
         outcomes[res.outcome] = outcomes.get(res.outcome, 0) + 1
-        now = min(sum(len(a) for a in rec.records[r]) for r in (0, 1))
+        now = min(sum(sum(len(a) for a in rc.records[r]) for rc, _ in recs) for r in (0, 1))
         bar.update(min(now, 2 * n) - have)
         have = min(now, 2 * n)
         if now >= 2 * n:
             break
     bar.close()
-    out = {}
+    out, widths = {}, {}
+    hv_lo, hv_hi = cfg.library.highway_v_limits
     for r in (0, 1):
-        pool = rec.states(r)
-        idx = rng.choice(len(pool), min(n, len(pool)), replace=False)
-        out[r] = pool[np.sort(idx)]
+        pool = np.concatenate([rc.states(r) for rc, _ in recs])
+        pool_w = np.concatenate([np.full(len(rc.states(r)), w) for rc, w in recs])
+        idx = np.sort(rng.choice(len(pool), min(n, len(pool)), replace=False))
+        st, ws = pool[idx].copy(), pool_w[idx]
+        if augment > 0:
+            moved = np.flatnonzero(rng.random(len(st)) < augment)
+            for w in np.unique(ws[moved]):
+                sel = moved[ws[moved] == w]
+                st[sel, 9] = sample_k_lateral(len(sel), rng, w)
+            fast = moved[rng.random(len(moved)) < 0.1]
+            st[fast, 10] = rng.uniform(0.0, hv_hi, len(fast))
+        out[r], widths[r] = st, ws
     info = {"episodes": episodes, "control_steps": steps, "outcomes": outcomes}
-    return out, info
+    return out, widths, info
 
 
 # --------------------------------------------------------------------------- labelling
@@ -303,6 +416,117 @@ def label_states(states, roles=(0, 1), cfg: LFGCConfig | None = None,
             bar.update(len(part))
     sec = time.perf_counter() - t0
     return {r: Labels(states, choice[r], q[r], sec / len(roles)) for r in roles}
+
+
+def label_grouped(states, widths, roles, cfg: LFGCConfig, road: MergeRoad,
+                  keep_q: bool = True, progress: bool = False, desc: str = "labelling",
+                  expert=None) -> dict:
+    """:func:`label_states` for states on roads of different lane widths (``widths``, one
+    per state): each group is labelled on its own road (the expert's rewards depend on the
+    lane geometry). ``expert`` (synthetic, tests) is used for every group as is."""
+    states = np.asarray(states, dtype=float)
+    widths = np.asarray(widths, dtype=float)
+    n, K = len(states), cfg.library.n_highway_trajectories
+    roles = tuple(roles)
+    choice = {r: np.empty(n, np.int64) for r in roles}
+    q = {r: np.empty((n, K)) if keep_q else None for r in roles}
+    sec = 0.0
+    for w in np.unique(widths):
+        sel = np.flatnonzero(widths == w)
+        road_w = _road_with(road, w)
+        lab = label_states(states[sel], roles, cfg, road_w, keep_q=keep_q, progress=progress,
+                           desc=f"{desc} (lane {w:.2f} m)", expert=expert)
+        for r in roles:
+            choice[r][sel] = lab[r].choice
+            if keep_q:
+                q[r][sel] = lab[r].q
+        sec += lab[roles[0]].seconds * len(roles)
+    return {r: Labels(states, choice[r], q[r], sec / len(roles)) for r in roles}
+
+
+def grouped_features(states, widths, cfg: LFGCConfig, road: MergeRoad,
+                     version: int = FEATURE_VERSION) -> np.ndarray:
+    """:func:`pair_features` of states on roads of different lane widths."""
+    states = np.asarray(states, dtype=float)
+    widths = np.asarray(widths, dtype=float)
+    out = np.empty((len(states), n_features(cfg, version)), np.float32)
+    for w in np.unique(widths):
+        sel = widths == w
+        out[sel] = pair_features(states[sel], cfg, _road_with(road, w), version=version)
+    return out
+
+
+def grouped_domain_values(states, widths, road: MergeRoad) -> np.ndarray:
+    """:func:`lfgc_opt.learned.domain_values` of states on roads of different widths."""
+    states = np.asarray(states, dtype=float)
+    widths = np.asarray(widths, dtype=float)
+    out = np.empty((len(states), 7))
+    for w in np.unique(widths):
+        sel = widths == w
+        out[sel] = domain_values(states[sel], _road_with(road, w))
+    return out
+
+
+#: Regions of the interacting vehicle's lateral position for the per-region agreement
+#: (vehicle half width h = geometry.width / 2, lane width w): its footprint entirely in the
+#: acceleration lane (y_k <= w/2 - h), over the marking (|y_k - w/2| < h), in the target
+#: lane (w/2 + h <= y_k <= 1.5 w), beyond the target lane.
+REGIONS = ("acceleration lane", "straddling", "target lane", "beyond target lane")
+#: Lane-width bins of the per-region agreement.
+WIDTH_BINS = (("3.00-3.45 m", 3.0, 3.475), ("3.50-3.95 m (not 3.7)", 3.475, 3.975),
+              ("3.70 m", 3.7, 3.7), ("4.00-4.50 m", 3.975, 4.5))
+
+
+def region_of(states, widths, half_width: float) -> np.ndarray:
+    """Index into :data:`REGIONS` of each state's interacting vehicle."""
+    yk = np.asarray(states)[:, 9]
+    w = np.asarray(widths, dtype=float)
+    mark = 0.5 * w
+    reg = np.full(len(yk), 3)
+    reg[yk <= 1.5 * w] = 2
+    reg[np.abs(yk - mark) < half_width] = 1
+    reg[yk <= mark - half_width] = 0
+    return reg
+
+
+def _width_bin(widths) -> list[np.ndarray]:
+    w = np.asarray(widths, dtype=float)
+    masks = []
+    for _name, lo, hi in WIDTH_BINS:
+        if lo == hi:
+            masks.append(np.abs(w - lo) < 1e-6)
+        else:
+            masks.append((w >= lo - 1e-9) & (w <= hi + 1e-9) & (np.abs(w - 3.7) >= 1e-6))
+    return masks
+
+
+def per_region_metrics(choice, labels: Labels, widths, profiles, half_width: float) -> dict:
+    """:func:`agreement_metrics` per lateral region and lane-width bin:
+    ``{region: {"all": metrics, width bin: metrics}}`` (empty cells left out)."""
+    reg = region_of(labels.states, widths, half_width)
+    bins = _width_bin(widths)
+    out = {}
+    for i, name in enumerate(REGIONS):
+        cell = {}
+        for sel_name, sel in (("all", reg == i),
+                              *((b[0], (reg == i) & m) for b, m in zip(WIDTH_BINS, bins))):
+            if sel.sum() == 0:
+                continue
+            sub = Labels(labels.states[sel], labels.choice[sel],
+                         None if labels.q is None else labels.q[sel], 0.0)
+            cell[sel_name] = agreement_metrics(np.asarray(choice)[sel], sub, profiles)
+        if cell:
+            out[name] = cell
+    return out
+
+
+def sha256_of(path) -> str:
+    """Hex SHA-256 of a file (the model card's ``sha256`` entries)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def agreement_metrics(choice, labels: Labels, profiles) -> dict:
@@ -390,21 +614,29 @@ def fit_network(features, targets, *, hidden, epochs: int, seed: int, init_state
             "train_top1": train_acc, "hidden": list(hidden)}
 
 
-def _payload(fit: dict, cfg, road, role) -> dict:
-    """An in-memory model payload (what :func:`lfgc_opt.learned.read_model` returns)."""
+def _payload(fit: dict, cfg, road, role, domain=None) -> dict:
+    """An in-memory model payload (what :func:`lfgc_opt.learned.read_model` returns); the
+    feature version follows from the input size (39: version 1, 40: version 2)."""
     sd = fit["state_dict"]
     n_lin = len(fit["hidden"]) + 1
     w = [sd[f"{2 * i}.weight"].numpy().T.astype(np.float64) for i in range(n_lin)]
     b = [sd[f"{2 * i}.bias"].numpy().astype(np.float64) for i in range(n_lin)]
     w, b = fold_normalisation(w, b, fit["feature_mean"], fit["feature_std"])
+    version = 1 if w[0].shape[0] == n_features(cfg, 1) else 2
     return {"role": role, "_weights": w, "_biases": b, "_path": None,
-            "fingerprint": config_fingerprint(cfg, road), "hidden": fit["hidden"]}
+            "fingerprint": config_fingerprint(cfg, road), "hidden": fit["hidden"],
+            "feature_version": version, "domain": domain}
 
 
-def policy_from_fits(fits: dict, cfg: LFGCConfig, road: MergeRoad) -> LearnedPolicy:
-    """A :class:`LearnedPolicy` from in-memory training results ``{0: fit, 1: fit}``."""
-    return LearnedPolicy(cfg, road, {ROLES[r]: _payload(fits[r], cfg, road, ROLES[r])
-                                     for r in (0, 1)})
+def policy_from_fits(fits: dict, cfg: LFGCConfig, road: MergeRoad, ood: str = "network",
+                     domain: dict | None = None) -> LearnedPolicy:
+    """A :class:`LearnedPolicy` from in-memory training results ``{0: fit, 1: fit}``.
+
+    ``ood="network"`` (default): every row by the network (the learner as trained, for
+    DAgger rollouts and evaluation); ``"exact"`` with ``domain`` for the deployed policy.
+    """
+    return LearnedPolicy(cfg, road, {ROLES[r]: _payload(fits[r], cfg, road, ROLES[r], domain)
+                                     for r in (0, 1)}, ood=ood)
 
 
 # ------------------------------------------------------------------------------ DAgger
@@ -421,7 +653,9 @@ def train_policies(out_dir=None, *, iterations: int = 5, samples_per_iteration: 
                    road: MergeRoad | None = None, eval_samples: int | None = None,
                    hidden=DEFAULT_HIDDEN, final_epochs: int | None = None, cap: int = 24,
                    progress: bool = True, write: bool = True, save_data=None,
-                   lr: float = 3e-3, batch_size: int = 1024, expert=None) -> dict:
+                   lr: float = 3e-3, batch_size: int = 1024, expert=None,
+                   lane_width_range=LANE_WIDTH_RANGE, augment: float = 0.4,
+                   straddle: float = 0.15, checkpoints: bool = False) -> dict:
     """Train both policy networks with DAgger and write them to ``out_dir``.
 
     ``iterations``: DAgger rounds (round 0 = scenario-family samples, rounds 1.. = the
@@ -431,6 +665,16 @@ def train_policies(out_dir=None, *, iterations: int = 5, samples_per_iteration: 
     warm-started from the previous round (``final_epochs`` for the last round, default
     ``4 * epochs``); ``eval_samples``: held-out states per role from the final learner's
     distribution (default ``samples_per_iteration // 3``).
+
+    Training domain (feature version 2, lane-normalised): lane widths in
+    ``lane_width_range`` (``None``: only the road's width; the fingerprint then records that
+    width), the interacting vehicle anywhere from the acceleration lane to beyond the target
+    lane (:func:`sample_k_lateral`; in the rollouts ``augment`` of the recorded states are
+    moved laterally and ``straddle`` of the simulated vehicles drive off the lane centre),
+    speeds 0-35 m/s. The recorded domain (:func:`lfgc_opt.learned.domain_of` over every
+    training state) is written into the model files and the card; held-out agreement is
+    reported per lateral region and lane-width bin. ``checkpoints``: also write each
+    round's networks to ``out_dir/checkpoints/iter<k>/`` (a safety net for long runs).
 
     Writes ``leader.pt``, ``follower.pt``, ``MODEL_CARD.md`` and ``model_card.json`` (unless
     ``write=False``) and returns the metrics (the content of ``model_card.json``).
@@ -453,50 +697,60 @@ def train_policies(out_dir=None, *, iterations: int = 5, samples_per_iteration: 
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     profiles = highway_profiles(cfg.library)
+    version = FEATURE_VERSION
+    half_width = 0.5 * cfg.geometry.width
+    fp = config_fingerprint(cfg, road, lane_width_range=lane_width_range)
 
     data = {r: {"X": [], "y": []} for r in (0, 1)}
-    raw: dict = {"states": [], "iteration": [], "y0": [], "y1": []}
-    history, fits, policy = [], {0: None, 1: None}, None
+    raw: dict = {"states": [], "widths": [], "iteration": [], "y0": [], "y1": []}
+    dom_vals, dom_widths = [], []
+    history, fits, policy_for = [], {0: None, 1: None}, None
     label_seconds, n_labelled = 0.0, 0
     outer = tqdm(range(iterations), desc="DAgger", unit="iter", disable=not progress)
     for it in outer:
         t_it = time.perf_counter()
         rec: dict = {"iteration": it}
         if it == 0:
-            states = sample_scenario_states(samples_per_iteration, rng, cfg, road)
+            states, widths = sample_domain_states(samples_per_iteration, rng, cfg, road,
+                                                  lane_width_range)
             rec["source"] = "scenario family"
         else:
             # Half of the new states from the leader network's queries, half from the
             # follower's; every state is labelled for both roles (one reward evaluation).
-            per_role, info = collect_rollout_states(
-                policy, (samples_per_iteration + 1) // 2, rng, cfg, road, cap=cap,
-                progress=progress)
+            per_role, per_role_w, info = collect_rollout_states(
+                policy_for, (samples_per_iteration + 1) // 2, rng, cfg, road, cap=cap,
+                progress=progress, lane_width_range=lane_width_range, augment=augment,
+                straddle=straddle)
             states = np.concatenate([per_role[0], per_role[1]])
+            widths = np.concatenate([per_role_w[0], per_role_w[1]])
             rec["source"] = "learner rollouts"
             rec["rollouts"] = info
         t_roll = time.perf_counter() - t_it
-        labs = label_states(states, (0, 1), cfg, road, keep_q=it > 0, progress=progress,
-                            expert=expert,
-                            desc="  expert labels")
+        labs = label_grouped(states, widths, (0, 1), cfg, road, keep_q=it > 0,
+                             progress=progress, expert=expert, desc="  expert labels")
         label_seconds += 2 * labs[0].seconds
         n_labelled += len(states)
+        dom_vals.append(grouped_domain_values(states, widths, road))
+        dom_widths.append(widths)
         if save_data is not None:
             raw["states"].append(states)
+            raw["widths"].append(widths)
             raw["iteration"].append(np.full(len(states), it))
             raw["y0"].append(labs[0].choice)
             raw["y1"].append(labs[1].choice)
+        feats = grouped_features(states, widths, cfg, road, version)
         for r in (0, 1):
             lab = labs[r]
-            if policy is not None:  # the learner that produced the states, before retraining
+            if policy_for is not None:  # the learner that produced the states, before retraining
                 own = per_role[r]
-                sub = Labels(own, lab.choice[:len(own)] if r == 0 else lab.choice[-len(own):],
-                             lab.q[:len(own)] if r == 0 else lab.q[-len(own):], 0.0)
+                sl = slice(0, len(own)) if r == 0 else slice(len(states) - len(own), None)
+                sub = Labels(own, lab.choice[sl], lab.q[sl], 0.0)
                 rec[f"{ROLES[r]}_pre_train"] = agreement_metrics(
-                    policy.choose(sub.states, r), sub, profiles)
-            data[r]["X"].append(pair_features(lab.states, cfg, road))
+                    _choose_grouped(policy_for, own, per_role_w[r], r, road), sub, profiles)
+            data[r]["X"].append(feats)
             data[r]["y"].append(lab.choice)
             rec[f"{ROLES[r]}_new_samples"] = int(len(lab.choice))
-        del labs
+        del labs, feats
         last = it == iterations - 1
         for r in (0, 1):
             X = np.concatenate(data[r]["X"])
@@ -513,41 +767,57 @@ def train_policies(out_dir=None, *, iterations: int = 5, samples_per_iteration: 
             rec[f"{ROLES[r]}_aggregate_samples"] = int(len(y))
             rec[f"{ROLES[r]}_train_top1"] = fits[r]["train_top1"]
             rec[f"{ROLES[r]}_train_loss"] = fits[r]["loss"]
-        policy = policy_from_fits(fits, cfg, road)
+            del X, y
+        policy_for = _LearnerOnRoads(fits, cfg)
+
         rec["rollout_seconds"] = t_roll
         rec["seconds"] = time.perf_counter() - t_it
         history.append(rec)
+        if write and checkpoints and not last:
+            domain = domain_of(np.concatenate(dom_vals), np.concatenate(dom_widths))
+            _save_models(out_dir / "checkpoints" / f"iter{it}", fits, hidden, fp, version,
+                         domain, {"seed": seed, "iteration": it, "complete": False})
         outer.set_postfix(leader=f"{fits[0]['train_top1']:.3f}",
                           follower=f"{fits[1]['train_top1']:.3f}")
     outer.close()
+    domain = domain_of(np.concatenate(dom_vals), np.concatenate(dom_widths))
+    del dom_vals
 
     # Held-out evaluation on the final learner's own state distribution (per role: the
     # states that role's network is queried on), and on fresh iteration-0 states.
     t_eval = time.perf_counter()
     eval_rng = np.random.default_rng([seed, 7919])
-    ev_states, ev_info = collect_rollout_states(policy, eval_samples, eval_rng, cfg, road,
-                                                cap=cap, progress=progress)
-    iter0 = sample_scenario_states(max(1, eval_samples // 2), eval_rng, cfg, road)
-    lab0 = label_states(iter0, (0, 1), cfg, road, progress=progress, expert=expert,
-                        desc="  held-out (iteration-0 family)")
+    ev_states, ev_widths, ev_info = collect_rollout_states(
+        policy_for, eval_samples, eval_rng, cfg, road, cap=cap, progress=progress,
+        lane_width_range=lane_width_range, augment=augment, straddle=straddle)
+    iter0, iter0_w = sample_domain_states(max(1, eval_samples // 2), eval_rng, cfg, road,
+                                          lane_width_range)
+    lab0 = label_grouped(iter0, iter0_w, (0, 1), cfg, road, progress=progress, expert=expert,
+                         desc="  held-out (iteration-0 family)")
     final, final_iter0, held = {}, {}, {}
+    regions, regions_iter0 = {}, {}
     for r in (0, 1):
-        lab = label_states(ev_states[r], (r,), cfg, road, progress=progress, expert=expert,
-                           desc=f"  held-out {ROLES[r]}")[r]
+        lab = label_grouped(ev_states[r], ev_widths[r], (r,), cfg, road, progress=progress,
+                            expert=expert, desc=f"  held-out {ROLES[r]}")[r]
         held[r] = lab
-        final[ROLES[r]] = agreement_metrics(policy.choose(lab.states, r), lab, profiles)
-        final_iter0[ROLES[r]] = agreement_metrics(policy.choose(iter0, r), lab0[r], profiles)
+        ch = _choose_grouped(policy_for, lab.states, ev_widths[r], r, road)
+        ch0 = _choose_grouped(policy_for, iter0, iter0_w, r, road)
+        final[ROLES[r]] = agreement_metrics(ch, lab, profiles)
+        final_iter0[ROLES[r]] = agreement_metrics(ch0, lab0[r], profiles)
+        regions[ROLES[r]] = per_region_metrics(ch, lab, ev_widths[r], profiles, half_width)
+        regions_iter0[ROLES[r]] = per_region_metrics(ch0, lab0[r], iter0_w, profiles,
+                                                     half_width)
     if save_data is not None:
         np.savez_compressed(
             save_data, **{k: np.concatenate(v) for k, v in raw.items()},
             heldout_states0=held[0].states, heldout_y0=held[0].choice,
-            heldout_q0=held[0].q, heldout_states1=held[1].states, heldout_y1=held[1].choice,
-            heldout_q1=held[1].q, iter0_states=iter0, iter0_y0=lab0[0].choice,
+            heldout_q0=held[0].q, heldout_w0=ev_widths[0], heldout_states1=held[1].states,
+            heldout_y1=held[1].choice, heldout_q1=held[1].q, heldout_w1=ev_widths[1],
+            iter0_states=iter0, iter0_w=iter0_w, iter0_y0=lab0[0].choice,
             iter0_y1=lab0[1].choice)
     eval_seconds = time.perf_counter() - t_eval
     total = time.perf_counter() - t_start
 
-    fp = config_fingerprint(cfg, road)
     import torch as _t
 
     metrics = {
@@ -557,12 +827,19 @@ def train_policies(out_dir=None, *, iterations: int = 5, samples_per_iteration: 
         "epochs": epochs,
         "final_epochs": final_epochs,
         "hidden": list(hidden),
-        "n_features": n_features(cfg),
+        "n_features": n_features(cfg, version),
+        "feature_version": version,
         "record_cap_per_call": cap,
+        "lane_width_range": None if lane_width_range is None else list(lane_width_range),
+        "rollout_lateral_augment": augment,
+        "rollout_straddling_vehicles": straddle,
+        "domain": domain,
         "history": history,
         "heldout_final_distribution": final,
         "heldout_final_distribution_info": ev_info,
         "heldout_iteration0_family": final_iter0,
+        "heldout_per_region": regions,
+        "heldout_iteration0_per_region": regions_iter0,
         "target_top1": 0.95,
         "meets_target": {k: bool(v["top1"] >= 0.95) for k, v in final.items()},
         "expert_label_seconds": label_seconds,
@@ -579,24 +856,58 @@ def train_policies(out_dir=None, *, iterations: int = 5, samples_per_iteration: 
             [f"--iterations {iterations}", f"--samples {samples_per_iteration}",
              f"--epochs {epochs}", f"--final-epochs {final_epochs}",
              f"--hidden {','.join(map(str, hidden))}", f"--batch-size {batch_size}",
-             f"--lr {lr:g}", f"--seed {seed}"]),
+             f"--lr {lr:g}", f"--seed {seed}",
+             "--lane-widths " + ("road" if lane_width_range is None else
+                                 ",".join(f"{v:g}" for v in lane_width_range))]),
         "batch_size": batch_size,
         "lr": lr,
     }
     if write:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        for r in (0, 1):
-            f = fits[r]
-            save_model(out_dir / MODEL_FILES[ROLES[r]], role=ROLES[r],
-                       state_dict=f["state_dict"], hidden=hidden,
-                       feature_mean=f["feature_mean"], feature_std=f["feature_std"],
-                       fingerprint=fp, training={
-                           "seed": seed, "iterations": iterations,
-                           "samples_per_iteration": samples_per_iteration,
-                           "heldout_top1": final[ROLES[r]]["top1"]})
+        training = {"seed": seed, "iterations": iterations,
+                    "samples_per_iteration": samples_per_iteration,
+                    "heldout_top1": {k: v["top1"] for k, v in final.items()}}
+        metrics["sha256"] = _save_models(out_dir, fits, hidden, fp, version, domain, training)
         (out_dir / "model_card.json").write_text(json.dumps(metrics, indent=2) + "\n")
         (out_dir / "MODEL_CARD.md").write_text(model_card_markdown(metrics))
     return metrics
+
+
+class _LearnerOnRoads:
+    """``learner(road) -> LearnedPolicy`` of fixed fits, one policy per lane width."""
+
+    def __init__(self, fits, cfg):
+        self.fits, self.cfg, self.cache = dict(fits), cfg, {}
+
+    def __call__(self, road_w):
+        if road_w.lane_width not in self.cache:
+            self.cache[road_w.lane_width] = policy_from_fits(self.fits, self.cfg, road_w)
+        return self.cache[road_w.lane_width]
+
+
+def _choose_grouped(policy_for, states, widths, role, road):
+    """The learner's choice for states on roads of different lane widths."""
+    out = np.empty(len(states), np.int64)
+    for w in np.unique(widths):
+        sel = np.asarray(widths) == w
+        out[sel] = policy_for(_road_with(road, w)).choose(states[sel], role)
+    return out
+
+
+def _save_models(folder, fits, hidden, fp, version, domain, training) -> dict:
+    """Write ``leader.pt`` / ``follower.pt``; returns their SHA-256 ``{file: hex}``."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    digests = {}
+    for r in (0, 1):
+        f = fits[r]
+        name = MODEL_FILES[ROLES[r]]
+        save_model(folder / name, role=ROLES[r], state_dict=f["state_dict"], hidden=hidden,
+                   feature_mean=f["feature_mean"], feature_std=f["feature_std"],
+                   fingerprint=fp, training=training, feature_version=version, domain=domain)
+        digests[name] = sha256_of(folder / name)
+    if training.get("complete") is False:  # a checkpoint: no model card, only checksums
+        (folder / "sha256.json").write_text(json.dumps(digests, indent=2) + "\n")
+    return digests
 
 
 # --------------------------------------------------------------------------- model card
@@ -723,6 +1034,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--save-data", type=Path, default=None,
                    help="also write the aggregated data set to this .npz file")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--lane-widths", type=str, default="3.0,4.5",
+                   help="range of training lane widths 'lo,hi' in m (lane-normalised "
+                        "features; default 3.0,4.5), or 'road' for the LF road's 3.7 m only")
+    p.add_argument("--checkpoints", action="store_true",
+                   help="also write each DAgger round's networks to OUT_DIR/checkpoints/")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
@@ -730,11 +1046,19 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     hidden = tuple(int(h) for h in args.hidden.split(",") if h.strip())
+    lw_range = None
+    if args.lane_widths.strip() != "road":
+        lo, hi = (float(v) for v in args.lane_widths.split(","))
+        if not 0 < lo <= hi:
+            raise SystemExit(f"--lane-widths must be 'lo,hi' with 0 < lo <= hi, got "
+                             f"{args.lane_widths!r}")
+        lw_range = (lo, hi)
     m = train_policies(args.out_dir, iterations=args.iterations,
                        samples_per_iteration=args.samples, epochs=args.epochs, seed=args.seed,
                        eval_samples=args.eval_samples, hidden=hidden,
                        final_epochs=args.final_epochs, batch_size=args.batch_size, lr=args.lr,
-                       save_data=args.save_data, progress=not args.no_progress)
+                       save_data=args.save_data, progress=not args.no_progress,
+                       lane_width_range=lw_range, checkpoints=args.checkpoints)
     out = args.out_dir or default_model_dir()
     for role, v in m["heldout_final_distribution"].items():
         print(f"{role:8s}: top-1 {100 * v['top1']:.2f} %  up to ties "
