@@ -6,7 +6,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -45,8 +44,9 @@ def make_policy(name: str, cfg: LFGCConfig, road) -> Policy:
         except Exception as exc:  # noqa: BLE001 -- reported, then the documented fallback
             if name == "learned":
                 raise
-            print(f"note: learned policies unavailable ({exc}); using the exact game",
-                  file=sys.stderr)
+            from .policies import warn_exact_fallback
+
+            warn_exact_fallback(f"{type(exc).__name__}: {exc}")
             return ExactGamePolicy(cfg, road)
     raise ValueError(f"unknown policy {name!r}; expected exact, learned or auto")
 

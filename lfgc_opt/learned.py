@@ -78,6 +78,7 @@ import json
 import math
 import os
 import time
+import warnings
 from importlib import resources
 from pathlib import Path
 
@@ -473,9 +474,23 @@ def domain_of(values, lane_widths) -> dict:
     return dom
 
 
+#: The domain check accepts each recorded range widened by this share of its span on both
+#: sides (e.g. 0.02 lanes = 7 cm of lateral position for a range of one lane): the
+#: recorded min / max are sample extremes, and a state a hair beyond them (an ego a few mm
+#: past its lane centre) is no different for the network.
+DOMAIN_MARGIN = 0.02
+
+
+class OutOfDomainWarning(UserWarning):
+    """Pair states outside a learned policy's training domain were answered by the exact
+    game (correct, but slower); issued once per policy object."""
+
+
 def _domain_bounds(domain: dict):
     lo = np.array([float(domain[n][0]) for n in DOMAIN_FEATURES])
     hi = np.array([float(domain[n][1]) for n in DOMAIN_FEATURES])
+    span = np.where(np.isfinite(hi - lo), hi - lo, 0.0)
+    lo, hi = lo - DOMAIN_MARGIN * span, hi + DOMAIN_MARGIN * span
     for name, (clo, chi) in _DOMAIN_CLIP.items():  # reached the clip: anything beyond is in
         j = DOMAIN_FEATURES.index(name)
         if lo[j] <= clo + 1e-6:
@@ -831,6 +846,7 @@ class LearnedPolicy(Policy):
         #: the road's lane width itself is outside the domain: every row goes to the game
         self._road_outside = not lw_lo - 1e-9 <= road.lane_width <= lw_hi + 1e-9
         self._exact = None
+        self._warned = False
         self.reset_diagnostics()
 
     def reset_diagnostics(self):
@@ -865,6 +881,16 @@ class LearnedPolicy(Policy):
             high = v > self._dom_hi
             for j, name in enumerate(DOMAIN_FEATURES):
                 d["outside"][name] += int((low[:, j] | high[:, j]).sum())
+        if not self._warned:
+            self._warned = True
+            which = [k for k, v in d["outside"].items() if v]
+            warnings.warn(
+                f"{n_out} of {len(ps)} pair states lie outside the training domain of the "
+                f"learned networks ({', '.join(which)} outside the recorded range; files "
+                f"{self.paths.get('leader')}); those rows are answered by the exact game "
+                f"(correct, but a few ms per distinct row instead of microseconds). Counted in "
+                f"LearnedPolicy.diagnostics; this warning is shown once per policy.",
+                OutOfDomainWarning, stacklevel=4)
         t0 = time.perf_counter()
         res = self._exact.choose(ps[out], role)
         d["exact_seconds"] += time.perf_counter() - t0

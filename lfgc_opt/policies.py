@@ -8,6 +8,7 @@ re-applies at every predicted step (closed-loop prediction, Sec. IV-B).
 
 from __future__ import annotations
 
+import warnings
 from abc import ABC, abstractmethod
 
 import numpy as np
@@ -17,6 +18,30 @@ from .game import PAIR_DIM, role_index, solve_pair_games
 from .road import MergeRoad
 from .trajectories import highway_profiles
 from .validation import require_finite
+
+#: What choosing the exact game instead of the learned networks costs (measured with
+#: ``experiments/bench_controller.py`` at m = 3 interacting vehicles, see docs/policies.md).
+EXACT_GAME_COST = ("the exact game costs ~0.9 s per controller step at m = 3 instead of "
+                   "~5 ms with the learned networks (about 200x slower)")
+
+
+class PredictorFallbackWarning(UserWarning):
+    """The learned networks do not apply and the exact game is used instead (slow)."""
+
+
+def warn_exact_fallback(reason: str, stacklevel: int = 3) -> str:
+    """Warn that ``policy='auto'`` fell back to the exact game; returns the message.
+
+    Never silent (issue #12): the message names why the networks do not apply, what it
+    costs, and how to choose explicitly (``'exact'`` to accept the game without this
+    warning, ``'learned'`` to get the error instead of the fallback).
+    """
+    msg = (f"learned leader/follower networks not used: {reason}. Falling back to the exact "
+           f"game: {EXACT_GAME_COST}. Choose explicitly with policy='exact' (no warning) or "
+           f"policy='learned' (raises instead of falling back); `lfgc-opt train-policies` "
+           f"retrains the networks.")
+    warnings.warn(msg, PredictorFallbackWarning, stacklevel=stacklevel)
+    return msg
 
 
 class Policy(ABC):

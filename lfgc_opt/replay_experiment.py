@@ -398,6 +398,9 @@ def _make_policy(name: str, base_cfg: LFGCConfig, cfg_r: LFGCConfig, road: Merge
     except Exception as exc:  # noqa: BLE001 - reported, then the documented fallback
         if name == "learned":
             raise
+        from .policies import warn_exact_fallback
+
+        warn_exact_fallback(f"{type(exc).__name__}: {exc}")
         return ExactGamePolicy(cfg_r, road), f"exact game (learned unavailable: {exc})"
 
 

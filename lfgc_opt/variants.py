@@ -99,10 +99,12 @@ def default_policy(cfg: LFGCConfig, road: MergeRoad, kind: str = "auto"):
     """``(policy, description)`` for the experiments.
 
     ``kind``: ``"auto"`` -- the learned networks (:meth:`LearnedPolicy.from_package`) if
-    the module and its model files are available, else the exact game (the description
-    says why); ``"learned"`` (raises if unavailable); ``"exact"``.
+    the module and its model files are available and match the configuration, else the
+    exact game with a :class:`~lfgc_opt.policies.PredictorFallbackWarning` naming the
+    reason and the cost (the description says why too); ``"learned"`` (raises if
+    unavailable); ``"exact"``.
     """
-    from .policies import ExactGamePolicy
+    from .policies import ExactGamePolicy, warn_exact_fallback
 
     if kind not in ("auto", "learned", "exact"):
         raise LFGCInputError(f"unknown policy kind {kind!r}; expected one of auto, learned, exact")
@@ -115,6 +117,7 @@ def default_policy(cfg: LFGCConfig, road: MergeRoad, kind: str = "auto"):
             if kind == "learned":
                 raise
             why = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+            warn_exact_fallback(why)
             return ExactGamePolicy(cfg, road), f"exact game (learned policy unavailable: {why})"
     return ExactGamePolicy(cfg, road), "exact game"
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import shutil
 import subprocess
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -13,16 +14,22 @@ from lfgc_opt.config import LFGCConfig, LibraryConfig, RewardConfig
 from lfgc_opt.controller import Observation, SampledLFGC
 from lfgc_opt.game import solve_pair_games
 from lfgc_opt.learned import (
+    DOMAIN_FEATURES,
+    LEGACY_DOMAIN,
     MODEL_FILES,
     FeatureMap,
     LearnedPolicy,
     ModelFileError,
+    OutOfDomainWarning,
     config_fingerprint,
+    domain_values,
     fingerprint_mismatch,
+    n_features,
     package_model_dir,
     pair_features,
     pair_features_reference,
 )
+from lfgc_opt.policies import ExactGamePolicy, PredictorFallbackWarning
 from lfgc_opt.road import MergeRoad
 from lfgc_opt.scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
 from lfgc_opt.simulator import World, run_episode
@@ -33,8 +40,9 @@ from lfgc_opt.training import (
     solve_both_roles,
     train_policies,
 )
-from lfgc_opt.trajectories import highway_profiles, initial_ego_state
+from lfgc_opt.trajectories import AY, VY, Y, highway_profiles, initial_ego_state
 from lfgc_opt.validation import LFGCInputError
+from lfgc_opt.variants import default_policy
 
 CFG = LFGCConfig()
 REGEN = "lfgc-opt train-policies"
@@ -64,6 +72,40 @@ def test_fast_features_match_reference(states):
     ref = pair_features_reference(s, CFG, LF_ROAD)[:, fm.order]
     assert fast.dtype == np.float32 and fast.shape == (len(s), fm.n)
     np.testing.assert_allclose(fast, ref, atol=1e-5)
+
+
+@pytest.mark.parametrize("lane_width", [3.0, 3.7, 4.5])
+def test_fast_features_match_reference_both_versions(states, lane_width):
+    road = MergeRoad(lane_width=lane_width, accel_lane_end=LF_ROAD.accel_lane_end)
+    s = states.copy()
+    s[:, 9] = np.linspace(-0.3, 2.2, len(s)) * lane_width  # k anywhere across the road
+    for version in (1, 2):
+        fm = FeatureMap(CFG, road, version)
+        assert fm.n == n_features(CFG, version) == 39 + (version - 1)
+        ref = pair_features_reference(s, CFG, road, version=version)[:, fm.order]
+        np.testing.assert_allclose(pair_features(s, CFG, road, version=version), ref,
+                                   atol=1e-5)
+
+
+def test_v2_features_are_lane_normalised(states):
+    """The same states with every lateral quantity scaled by 4.4 / 3.7 on a 4.4 m road:
+    all version-2 features equal except the lane-width column ((4.4 - 3.7) / 0.5 = 1.4)."""
+    wide = MergeRoad(lane_width=4.4, accel_lane_end=LF_ROAD.accel_lane_end)
+    s = states.copy()
+    s[:, 9] = np.linspace(0.0, 1.2, len(s)) * 3.7
+    scaled = s.copy()
+    for col in (Y, VY, AY, 9):  # y, vy, ay of the ego; y of k
+        scaled[:, col] *= 4.4 / 3.7
+    a = pair_features_reference(s, CFG, LF_ROAD, version=2)
+    b = pair_features_reference(scaled, CFG, wide, version=2)
+    np.testing.assert_allclose(a[:, :-1], b[:, :-1], atol=1e-9)
+    np.testing.assert_allclose(a[:, -1], 0.0)
+    np.testing.assert_allclose(b[:, -1], 1.4)
+    # version 1 is not normalised: vy / 2 differs
+    v1a = pair_features_reference(s, CFG, LF_ROAD, version=1)
+    v1b = pair_features_reference(scaled, CFG, wide, version=1)
+    moving = np.abs(s[:, VY]) > 0.1
+    assert moving.any() and not np.allclose(v1a[moving, 5], v1b[moving, 5])
 
 
 def test_features_are_relative(states):
@@ -337,3 +379,147 @@ def test_both_roles_in_one_pass_match_the_per_role_calls(states, backend):
     np.testing.assert_array_equal(a_l, pol.first_control(lead[:7], 0))
     with pytest.raises(LFGCInputError, match="pair state must be finite"):
         pol.first_controls(np.full((2, 11), np.nan), follow[:2])
+
+
+# ------------------------------------------------------------ out-of-domain fallback
+def _constant_models(choice: int, version: int = 2, domain=None):
+    """Models whose network always answers ``choice`` (zero weights, one-hot bias)."""
+    nf = n_features(CFG, version)
+    b = np.zeros(81)
+    b[choice] = 1.0
+    m = {"_weights": [np.zeros((nf, 4)), np.zeros((4, 81))], "_biases": [np.zeros(4), b],
+         "feature_version": version, "domain": domain}
+    return {"leader": dict(m), "follower": dict(m)}
+
+
+def _mixed_batch():
+    """Rows 0-3 plain target-lane states (in every domain); rows 4-7 the same with k
+    straddling the marking (y = 2.0 m on 3.7 m lanes); rows 8-9 with k at a standstill."""
+    base = np.array([_pair(*row) for row in FIXED[:4]])
+    straddle = base.copy()
+    straddle[:, 9] = 2.0
+    stopped = base[:2].copy()
+    stopped[:, 10] = 0.0
+    return np.concatenate([base, straddle, stopped])
+
+
+def test_out_of_domain_rows_answered_by_the_exact_game():
+    """A network that always answers 80 (full acceleration) with the domain of the
+    lane-centre networks: rows outside it get exactly the game's answer, the others 80."""
+    pol = LearnedPolicy(CFG, LF_ROAD, _constant_models(80, domain=LEGACY_DOMAIN))
+    ps = _mixed_batch()
+    inside = pol.in_domain(ps)
+    np.testing.assert_array_equal(inside, [True] * 4 + [False] * 6)
+    exact = ExactGamePolicy(CFG, LF_ROAD)
+    prof = highway_profiles(CFG.library)
+    for r in (0, 1):
+        pol.reset_diagnostics()
+        want = exact.choose(ps[~inside], r)
+        assert np.any(want != 80)  # the fallback is visible in the answers
+        got = pol.choose(ps, r)
+        np.testing.assert_array_equal(got[inside], 80)
+        np.testing.assert_array_equal(got[~inside], want)
+        d = pol.diagnostics
+        assert d["rows"] == 10 and d["out_of_domain_rows"] == 6
+        assert d["outside"]["y_k_lanes"] == 4 and d["outside"]["v_k"] == 2
+        assert d["exact_seconds"] > 0
+    # the controller's batched path splits the same way
+    pol.reset_diagnostics()
+    al, af = pol.first_controls(ps, ps[::-1])
+    np.testing.assert_array_equal(al[inside], prof[80, 0])
+    np.testing.assert_array_equal(al[~inside], prof[exact.choose(ps[~inside], 0), 0])
+    np.testing.assert_array_equal(af[::-1][~inside],
+                                  prof[exact.choose(ps[~inside], 1), 0])
+    assert pol.diagnostics["out_of_domain_rows"] == 12
+    # ood="network" answers every row by the network
+    raw = LearnedPolicy(CFG, LF_ROAD, _constant_models(80, domain=LEGACY_DOMAIN),
+                        ood="network")
+    np.testing.assert_array_equal(raw.choose(ps, 0), 80)
+    assert raw.diagnostics["out_of_domain_rows"] == 0
+
+
+def test_out_of_domain_warning_once_per_policy():
+    pol = LearnedPolicy(CFG, LF_ROAD, _constant_models(80, domain=LEGACY_DOMAIN))
+    ps = _mixed_batch()
+    with pytest.warns(OutOfDomainWarning, match="y_k_lanes.*exact game"):
+        pol.choose(ps, 0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        pol.choose(ps, 1)  # counted, not warned again
+        pol.choose(ps[:4], 0)  # in the domain: nothing to warn about
+    assert pol.diagnostics["out_of_domain_rows"] == 12
+
+
+def test_files_without_a_domain_get_the_legacy_domain():
+    pol = LearnedPolicy(CFG, LF_ROAD, _constant_models(80, version=1, domain=None))
+    assert pol.domain == LEGACY_DOMAIN and pol.feature_version == 1
+    assert not pol.in_domain(_mixed_batch()[4:]).any()
+
+
+def test_road_lane_width_outside_the_domain_sends_every_row_to_the_game():
+    dom = dict(LEGACY_DOMAIN)
+    road = MergeRoad(lane_width=4.2, accel_lane_end=LF_ROAD.accel_lane_end)
+    pol = LearnedPolicy(CFG, road, _constant_models(80, domain=dom))
+    ps = _mixed_batch()[:4]
+    ps[:, 9] = 4.2
+    assert not pol.in_domain(ps).any()
+    with pytest.warns(OutOfDomainWarning, match="lane_width"):
+        got = pol.choose(ps, 1)
+    np.testing.assert_array_equal(got, ExactGamePolicy(CFG, road).choose(ps, 1))
+    assert pol.diagnostics["outside"]["lane_width"] == 4
+
+
+def test_domain_bounds_are_checked_per_quantity():
+    """Each quantity just inside / outside its recorded range (plus the 2 % margin)."""
+    dom = {n: [0.0, 1.0] for n in DOMAIN_FEATURES}
+    dom.update(dx=[-50.0, 50.0], d_end=[0.0, 150.0], v_ego=[5.0, 30.0], v_k=[8.0, 30.0],
+               y_ego_lanes=[0.0, 1.0], y_k_lanes=[0.5, 1.5], vy_ego_lanes=[-1.0, 1.0],
+               lane_width=[3.7, 3.7])
+    pol = LearnedPolicy(CFG, LF_ROAD, _constant_models(80, domain=dom))
+    row = _pair(LF_ROAD.accel_lane_end - 100.0, 20.0, 10.0, 20.0)
+    assert pol.in_domain(row[None])[0]
+    vals = domain_values(row[None], LF_ROAD)[0]
+    np.testing.assert_allclose(vals, [10.0, 100.0, 0.0, 1.0, 20.0, 0.0, 20.0])
+    for col, inside, outside in ((10, 30.4, 30.5), (2, 30.4, 30.6), (9, 5.6, 5.7)):
+        a, b = row.copy(), row.copy()
+        a[col], b[col] = inside, outside  # margins: 0.44 m/s, 0.5 m/s, 0.02 lanes
+        assert pol.in_domain(a[None])[0] and not pol.in_domain(b[None])[0], col
+
+
+# --------------------------------------------------------- lane-width fingerprints
+def test_lane_width_range_fingerprint():
+    fp = config_fingerprint(CFG, LF_ROAD, lane_width_range=(3.0, 4.5))
+    assert "road.lane_width" not in fp and fp["road.lane_width_range"] == [3.0, 4.5]
+    for w in (3.0, 3.5, 4.0, 4.5):
+        assert fingerprint_mismatch(fp, config_fingerprint(CFG, MergeRoad(lane_width=w))) \
+            == []
+    diff = fingerprint_mismatch(fp, config_fingerprint(CFG, MergeRoad(lane_width=4.6)))
+    assert diff == [("road.lane_width", [3.0, 4.5], 4.6)]
+    # a single trained width still has to match exactly
+    fp1 = config_fingerprint(CFG, LF_ROAD)
+    assert fingerprint_mismatch(fp1, config_fingerprint(CFG, MergeRoad(lane_width=4.0)))
+
+
+# ----------------------------------------------------- no silent predictor swap (#12)
+def test_auto_policy_warns_when_the_networks_do_not_apply():
+    road = MergeRoad(lane_width=5.0)  # outside every trained lane width
+    with pytest.warns(PredictorFallbackWarning,
+                      match=r"road\.lane_width.*exact game.*0\.9 s per controller step.*"
+                            r"policy='exact'") as rec:
+        pol, desc = default_policy(CFG, road, "auto")
+    assert isinstance(pol, ExactGamePolicy) and "exact game" in desc
+    assert len(rec) == 1
+    with pytest.raises(ModelFileError, match="road.lane_width"):
+        default_policy(CFG, road, "learned")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        pol, _ = default_policy(CFG, road, "exact")  # an explicit choice: no warning
+    assert isinstance(pol, ExactGamePolicy)
+
+
+def test_make_policy_auto_warns_too():
+    from lfgc_opt.experiments import make_policy
+
+    with pytest.warns(PredictorFallbackWarning, match="200x slower"):
+        pol = make_policy("auto", CFG, MergeRoad(lane_width=5.0))
+    assert isinstance(pol, ExactGamePolicy)
