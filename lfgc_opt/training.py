@@ -955,6 +955,7 @@ def model_card_markdown(m: dict) -> str:
         lines.append(f"| {role} | {v['n']} | {100 * v['top1']:.2f} % | "
                      f"{100 * v['top1_up_to_ties']:.2f} % | {v['first_control_mae']:.4f} | "
                      f"{v['regret_mean']:.4f} |")
+    lines += _domain_and_region_lines(m)
     lines += [
         "",
         "## Training data per DAgger iteration",
@@ -998,7 +999,8 @@ def model_card_markdown(m: dict) -> str:
         f"Digest `{m['fingerprint_digest']}`. Loading checks every entry except",
         "`road.accel_lane_end`, `road.n_main_lanes` and `library.dt_fine` (the road enters",
         "the features only as the ego's distance to the lane end; the game involves only the",
-        "acceleration lane and the target lane and samples at dT).",
+        "acceleration lane and the target lane and samples at dT); a `road.lane_width_range`",
+        "accepts every lane width inside it.",
         "",
         "```json",
         json.dumps(m["fingerprint"], indent=1),
@@ -1006,6 +1008,66 @@ def model_card_markdown(m: dict) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def _pct(v) -> str:
+    return f"{100 * v:.1f} %"
+
+
+def _domain_and_region_lines(m: dict) -> list[str]:
+    """Model-card sections: training domain, per-region agreement, checksums."""
+    lines: list[str] = []
+    regions = m.get("heldout_per_region")
+    if regions:
+        lines += [
+            "",
+            "## Held-out agreement per region",
+            "",
+            "Same held-out states, split by the interacting vehicle's lateral position "
+            "(vehicle half width h, lane width w: *acceleration lane* y_k <= w/2 - h, "
+            "*straddling* the marking |y_k - w/2| < h, *target lane* up to 1.5 w, *beyond*) "
+            "and lane width. Each cell: top-1 / top-1 up to ties / first-control agreement "
+            "(n states).",
+            "",
+            "| role | held-out set | region | all widths | "
+            + " | ".join(b[0] for b in WIDTH_BINS) + " |",
+            "|---|---|---|---|" + "---|" * len(WIDTH_BINS),
+        ]
+        for source, key in (("closed-loop", "heldout_per_region"),
+                            ("iteration-0 family", "heldout_iteration0_per_region")):
+            for role, per in m.get(key, {}).items():
+                for region, cells in per.items():
+                    row = [role, source, region]
+                    for width in ("all", *(b[0] for b in WIDTH_BINS)):
+                        v = cells.get(width)
+                        row.append("-" if v is None else
+                                   f"{_pct(v['top1'])} / {_pct(v.get('top1_up_to_ties', 0))}"
+                                   f" / {_pct(v['first_control_agreement'])} (n={v['n']})")
+                    lines.append("| " + " | ".join(row) + " |")
+    dom = m.get("domain")
+    if dom:
+        lines += [
+            "",
+            "## Training domain (out-of-domain queries go to the exact game)",
+            "",
+            "Range of each quantity over every training state (`lfgc_opt.learned."
+            "DOMAIN_FEATURES`); `LearnedPolicy` answers a pair state outside any range "
+            "(widened by `DOMAIN_MARGIN` = 2 % of the span) by the exact game, and counts it "
+            "in `LearnedPolicy.diagnostics`. dx and d_end are clipped like features 0 and 1: "
+            "a range reaching the clip bound accepts everything beyond it.",
+            "",
+            "| quantity | min | max |",
+            "|---|---|---|",
+        ]
+        for k, (lo, hi) in dom.items():
+            lines.append(f"| {k} | {lo:.3f} | {hi:.3f} |")
+        lines += ["", "Not covered: vehicle footprints other than the configured "
+                  "length x width (the pair state carries no size; `geometry.length` / "
+                  "`width` are in the fingerprint)."]
+    if m.get("sha256"):
+        lines += ["", "## Checksums (SHA-256)", ""]
+        lines += [f"- `{k}`: `{v}`" for k, v in m["sha256"].items()]
+    return lines
 
 
 # --------------------------------------------------------------------------------- CLI
