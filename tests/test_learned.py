@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 import shutil
 import subprocess
 import sys
@@ -34,8 +36,11 @@ from lfgc_opt.road import MergeRoad
 from lfgc_opt.scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
 from lfgc_opt.simulator import World, run_episode
 from lfgc_opt.training import (
+    REGIONS,
     fit_network,
     policy_from_fits,
+    region_of,
+    sample_k_lateral,
     sample_scenario_states,
     solve_both_roles,
     train_policies,
@@ -331,8 +336,44 @@ def test_small_dagger_learns_a_known_answer(tmp_path):
         acc = np.mean(pol.choose(s, r) == y[r][0])
         majority = np.max(np.bincount(y[r][0])) / len(s)
         assert acc >= 0.93 and majority < 0.8, (r, acc, majority)
-    assert (tmp_path / "MODEL_CARD.md").read_text().startswith("# Model card")
-    assert '"fingerprint"' in (tmp_path / "model_card.json").read_text()
+    card_md = (tmp_path / "MODEL_CARD.md").read_text()
+    assert card_md.startswith("# Model card") and "per region" in card_md
+    card = json.loads((tmp_path / "model_card.json").read_text())
+    assert "fingerprint" in card
+    # contract: the card holds the SHA-256 of each weight file
+    for name in ("leader.pt", "follower.pt"):
+        assert card["sha256"][name] == hashlib.sha256((tmp_path / name).read_bytes()).hexdigest()
+    # the recorded domain: lane widths inside the trained range, k across the road
+    lo, hi = card["domain"]["lane_width"]
+    assert 3.0 <= lo < 3.7 < hi <= 4.5 and card["fingerprint"]["road.lane_width_range"] == [
+        3.0, 4.5]
+    y_lo, y_hi = card["domain"]["y_k_lanes"]
+    assert y_lo < 0.1 and y_hi > 1.9
+    assert set(card["heldout_per_region"]["leader"]) >= {"straddling", "target lane"}
+    # lane-normalised networks load on any lane width of the range, not outside it
+    for w in (3.0, 4.5):
+        pol_w = LearnedPolicy.load(tmp_path, CFG, MergeRoad(lane_width=w))
+        assert pol_w.feature_version == 2 and pol_w.domain == card["domain"]
+    with pytest.raises(ModelFileError, match="road.lane_width"):
+        LearnedPolicy.load(tmp_path, CFG, MergeRoad(lane_width=4.6))
+
+
+def test_regions_of_the_lateral_position():
+    """3.7 m lanes, 2 m wide vehicles: the marking at 1.85 m, footprint half width 1 m."""
+    y = np.array([0.0, 0.85, 0.86, 1.85, 2.84, 2.85, 3.7, 5.55, 5.56])
+    ps = np.zeros((len(y), 11))
+    ps[:, 9] = y
+    names = [REGIONS[i] for i in region_of(ps, np.full(len(y), 3.7), 1.0)]
+    assert names == ["acceleration lane", "acceleration lane", "straddling", "straddling",
+                     "straddling", "target lane", "target lane", "target lane",
+                     "beyond target lane"]
+
+
+def test_wide_lateral_sampling_covers_the_road():
+    y = sample_k_lateral(20000, np.random.default_rng(0), 4.0) / 4.0
+    assert -0.36 < y.min() < -0.3 and 2.1 < y.max() < 2.21
+    assert 0.2 < np.mean(np.abs(y - 0.5) < 0.25) < 0.35  # about a quarter over the marking
+    assert 0.3 < np.mean(np.abs(y - 1.0) < 0.15) < 0.5  # within 0.6 m of the lane centre
 
 
 def test_fit_is_seeded_and_reproducible():
