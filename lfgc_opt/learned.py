@@ -438,6 +438,25 @@ LEGACY_DOMAIN = {
 }
 
 
+#: Regions of the interacting vehicle's lateral position for the per-region agreement
+#: (vehicle half width h = geometry.width / 2, lane width w): its footprint entirely in the
+#: acceleration lane (y_k <= w/2 - h), over the marking (|y_k - w/2| < h), in the target
+#: lane (w/2 + h <= y_k <= 1.5 w), beyond the target lane.
+REGIONS = ("acceleration lane", "straddling", "target lane", "beyond target lane")
+
+
+def region_of(states, widths, half_width: float) -> np.ndarray:
+    """Index into :data:`REGIONS` of each state's interacting vehicle."""
+    yk = np.asarray(states)[:, 9]
+    w = np.asarray(widths, dtype=float)
+    mark = 0.5 * w
+    reg = np.full(len(yk), 3)
+    reg[yk <= 1.5 * w] = 2
+    reg[np.abs(yk - mark) < half_width] = 1
+    reg[yk <= mark - half_width] = 0
+    return reg
+
+
 def _domain_affine(road: MergeRoad):
     """``(A, b)`` with ``domain_values = ps @ A + b`` before clipping."""
     lw = road.lane_width
@@ -682,7 +701,8 @@ def flush_tiny(weights, biases, tol: float = 1e-12):
 # ---------------------------------------------------------------------------- file IO
 def save_model(path, *, role: str, state_dict: dict, hidden, feature_mean, feature_std,
                fingerprint: dict, training: dict | None = None,
-               feature_version: int = FEATURE_VERSION, domain: dict | None = None) -> Path:
+               feature_version: int = FEATURE_VERSION, domain: dict | None = None,
+               exact_regions=()) -> Path:
     """Write one role's network and its metadata (feature version, training domain) as a
     torch file."""
     import torch
@@ -703,6 +723,7 @@ def save_model(path, *, role: str, state_dict: dict, hidden, feature_mean, featu
         "training": training or {},
         "feature_version": int(feature_version),
         "domain": {k: [float(a), float(b)] for k, (a, b) in (domain or {}).items()},
+        "exact_regions": [str(r) for r in exact_regions],
     }
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(payload, tmp)
@@ -805,12 +826,19 @@ class LearnedPolicy(Policy):
     every row by the network (training rollouts, diagnostics). :attr:`diagnostics` counts
     the rows evaluated, those answered exactly (in total and per quantity outside its
     range) and the time spent in the exact game. ``domain`` overrides the recorded one.
+
+    ``exact_regions``: lateral regions of k (names from :data:`REGIONS`) answered by the
+    exact game even inside the domain; default: those the model file lists (training marks
+    a region whose held-out first-control agreement is below
+    ``lfgc_opt.training.REGION_MIN_AGREEMENT``); ``()`` trusts the network everywhere in
+    its domain (faster, less faithful there).
     """
 
     name = "learned"
 
     def __init__(self, cfg: LFGCConfig, road: MergeRoad, models: dict, backend: str = "numpy",
-                 ood: str = "exact", domain: dict | None = None):
+                 ood: str = "exact", domain: dict | None = None,
+                 exact_regions: tuple[str, ...] | None = None):
         super().__init__(cfg, road)
         if backend not in ("numpy", "torch"):
             raise LFGCInputError(f"unknown backend {backend!r}; expected 'numpy' or 'torch'")
@@ -840,6 +868,17 @@ class LearnedPolicy(Policy):
         if domain is None:
             domain = models["leader"].get("domain") or LEGACY_DOMAIN
         self.domain = {k: [float(a), float(b)] for k, (a, b) in domain.items()}
+        if exact_regions is None:
+            exact_regions = models["leader"].get("exact_regions") or ()
+        unknown = [r for r in exact_regions if r not in REGIONS]
+        if unknown:
+            raise LFGCInputError(f"unknown exact_regions {unknown}; expected names from "
+                                 f"{', '.join(REGIONS)}")
+        #: lateral regions of k answered by the exact game even inside the domain (where
+        #: the held-out agreement of the networks was too low, see the model card)
+        self.exact_regions = tuple(exact_regions)
+        self._exact_idx = np.array([REGIONS.index(r) for r in self.exact_regions], int)
+        self._half_width = 0.5 * cfg.geometry.width
         self._dom_A, self._dom_b = _domain_affine(road)
         self._dom_lo, self._dom_hi = _domain_bounds(self.domain)
         lw_lo, lw_hi = self.domain.get("lane_width", [-np.inf, np.inf])
@@ -852,7 +891,8 @@ class LearnedPolicy(Policy):
     def reset_diagnostics(self):
         """Zero the counters of :attr:`diagnostics`."""
         self.diagnostics = {"rows": 0, "out_of_domain_rows": 0, "exact_seconds": 0.0,
-                            "outside": {n: 0 for n in (*DOMAIN_FEATURES, "lane_width")}}
+                            "outside": {n: 0 for n in (*DOMAIN_FEATURES, "lane_width",
+                                                       "exact_region")}}
 
     # ------------------------------------------------------------ domain check
     def in_domain(self, pair_states) -> np.ndarray:
@@ -862,7 +902,14 @@ class LearnedPolicy(Policy):
             return np.zeros(len(ps), bool)
         v = ps @ self._dom_A
         v += self._dom_b
-        return ((v >= self._dom_lo) & (v <= self._dom_hi)).all(axis=1)
+        ok = ((v >= self._dom_lo) & (v <= self._dom_hi)).all(axis=1)
+        if len(self._exact_idx):
+            ok &= ~self._in_exact_region(ps)
+        return ok
+
+    def _in_exact_region(self, ps: np.ndarray) -> np.ndarray:
+        reg = region_of(ps, np.full(len(ps), self.road.lane_width), self._half_width)
+        return np.isin(reg, self._exact_idx)
 
     def _exact_choice(self, ps: np.ndarray, out: np.ndarray, role: int) -> np.ndarray:
         """Rows ``out`` of ``ps`` answered by the exact game (counted)."""
@@ -881,6 +928,8 @@ class LearnedPolicy(Policy):
             high = v > self._dom_hi
             for j, name in enumerate(DOMAIN_FEATURES):
                 d["outside"][name] += int((low[:, j] | high[:, j]).sum())
+            if len(self._exact_idx):
+                d["outside"]["exact_region"] += int(self._in_exact_region(ps[out]).sum())
         if not self._warned:
             self._warned = True
             which = [k for k, v in d["outside"].items() if v]
@@ -909,17 +958,18 @@ class LearnedPolicy(Policy):
     # ------------------------------------------------------------------ loading
     @classmethod
     def load(cls, path, cfg: LFGCConfig, road: MergeRoad, backend: str = "numpy",
-             ood: str = "exact"):
+             ood: str = "exact", exact_regions: tuple[str, ...] | None = None):
         """Load from a folder holding ``leader.pt`` and ``follower.pt`` (or from a path to
         either file; its sibling is taken from the same folder)."""
         path = Path(path)
         folder = path.parent if path.suffix == ".pt" else path
         models = {r: read_model(folder / MODEL_FILES[r], cfg, road, role=r) for r in ROLES}
-        return cls(cfg, road, models, backend=backend, ood=ood)
+        return cls(cfg, road, models, backend=backend, ood=ood, exact_regions=exact_regions)
 
     @classmethod
     def from_package(cls, cfg: LFGCConfig | None = None, road: MergeRoad | None = None,
-                     backend: str = "numpy", ood: str = "exact"):
+                     backend: str = "numpy", ood: str = "exact",
+                     exact_regions: tuple[str, ...] | None = None):
         """The models shipped in ``lfgc_opt.models`` (trained for ``LFGCConfig()`` and the
         lane geometry of :data:`lfgc_opt.scenarios.LF_ROAD`).
 
@@ -938,7 +988,7 @@ class LearnedPolicy(Policy):
                 continue
             with resources.as_file(res) as p:
                 models[r] = read_model(p, cfg, road, role=r)
-        return cls(cfg, road, models, backend=backend, ood=ood)
+        return cls(cfg, road, models, backend=backend, ood=ood, exact_regions=exact_regions)
 
     # ---------------------------------------------------------------- inference
     def _features(self, ps: np.ndarray) -> np.ndarray:

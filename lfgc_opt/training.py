@@ -50,6 +50,7 @@ from .game import EGO_DIM, PAIR_DIM, ROLES, _optimal_set, reward_matrices, solve
 from .learned import (
     FEATURE_VERSION,
     MODEL_FILES,
+    REGIONS,
     LearnedPolicy,
     build_network,
     config_fingerprint,
@@ -60,6 +61,7 @@ from .learned import (
     n_features,
     package_model_dir,
     pair_features,
+    region_of,
     save_model,
 )
 from .policies import Policy
@@ -72,6 +74,11 @@ TIE_TOL = 1e-9
 LANE_WIDTH_RANGE = (3.0, 4.5)
 #: Training lane widths are drawn on this grid [m] (one road per width for the expert).
 LANE_WIDTH_STEP = 0.05
+#: A lateral region whose held-out first-control agreement (closed-loop held-out states,
+#: either role) is below this is marked ``exact_regions`` in the model files: the deployed
+#: policy answers k there by the exact game even inside the domain (safety first; the
+#: networks' errors in one region are not hidden by their accuracy elsewhere).
+REGION_MIN_AGREEMENT = 0.95
 #: Share of training roads with the nominal 3.7 m lanes (the default road of every
 #: experiment).
 NOMINAL_SHARE = 0.25
@@ -467,26 +474,9 @@ def grouped_domain_values(states, widths, road: MergeRoad) -> np.ndarray:
     return out
 
 
-#: Regions of the interacting vehicle's lateral position for the per-region agreement
-#: (vehicle half width h = geometry.width / 2, lane width w): its footprint entirely in the
-#: acceleration lane (y_k <= w/2 - h), over the marking (|y_k - w/2| < h), in the target
-#: lane (w/2 + h <= y_k <= 1.5 w), beyond the target lane.
-REGIONS = ("acceleration lane", "straddling", "target lane", "beyond target lane")
 #: Lane-width bins of the per-region agreement.
 WIDTH_BINS = (("3.00-3.45 m", 3.0, 3.475), ("3.50-3.95 m (not 3.7)", 3.475, 3.975),
               ("3.70 m", 3.7, 3.7), ("4.00-4.50 m", 3.975, 4.5))
-
-
-def region_of(states, widths, half_width: float) -> np.ndarray:
-    """Index into :data:`REGIONS` of each state's interacting vehicle."""
-    yk = np.asarray(states)[:, 9]
-    w = np.asarray(widths, dtype=float)
-    mark = 0.5 * w
-    reg = np.full(len(yk), 3)
-    reg[yk <= 1.5 * w] = 2
-    reg[np.abs(yk - mark) < half_width] = 1
-    reg[yk <= mark - half_width] = 0
-    return reg
 
 
 def _width_bin(widths) -> list[np.ndarray]:
@@ -868,8 +858,47 @@ def train_policies(out_dir=None, *, iterations: int = 5, samples_per_iteration: 
                     "heldout_top1": {k: v["top1"] for k, v in final.items()}}
         metrics["sha256"] = _save_models(out_dir, fits, hidden, fp, version, domain, training)
         (out_dir / "model_card.json").write_text(json.dumps(metrics, indent=2) + "\n")
-        (out_dir / "MODEL_CARD.md").write_text(model_card_markdown(metrics))
+        metrics = mark_exact_regions(out_dir)
     return metrics
+
+
+def exact_regions_from(metrics: dict, threshold: float = REGION_MIN_AGREEMENT) -> list:
+    """Regions (:data:`REGIONS`) whose closed-loop held-out first-control agreement is
+    below ``threshold`` for either role (see :data:`REGION_MIN_AGREEMENT`)."""
+    out = []
+    per = metrics.get("heldout_per_region", {})
+    for region in REGIONS:
+        vals = [per[role][region]["all"]["first_control_agreement"]
+                for role in per if region in per[role]]
+        if vals and min(vals) < threshold:
+            out.append(region)
+    return out
+
+
+def mark_exact_regions(model_dir, threshold: float = REGION_MIN_AGREEMENT) -> dict:
+    """Write ``exact_regions`` (:func:`exact_regions_from` the card's held-out numbers)
+    into both model files of ``model_dir``, then refresh the card (``exact_regions``,
+    ``region_min_agreement``, ``sha256``, ``MODEL_CARD.md``). Returns the card."""
+    import torch
+
+    model_dir = Path(model_dir)
+    card = json.loads((model_dir / "model_card.json").read_text())
+    regions = exact_regions_from(card, threshold)
+    digests = {}
+    for name in MODEL_FILES.values():
+        path = model_dir / name
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+        payload["exact_regions"] = list(regions)
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        torch.save(payload, tmp)
+        tmp.replace(path)
+        digests[name] = sha256_of(path)
+    card["exact_regions"] = regions
+    card["region_min_agreement"] = threshold
+    card["sha256"] = digests
+    (model_dir / "model_card.json").write_text(json.dumps(card, indent=2) + "\n")
+    (model_dir / "MODEL_CARD.md").write_text(model_card_markdown(card))
+    return card
 
 
 class _LearnerOnRoads:
@@ -1064,6 +1093,18 @@ def _domain_and_region_lines(m: dict) -> list[str]:
         lines += ["", "Not covered: vehicle footprints other than the configured "
                   "length x width (the pair state carries no size; `geometry.length` / "
                   "`width` are in the fingerprint)."]
+    if "exact_regions" in m:
+        regs = m["exact_regions"]
+        lines += [
+            "",
+            "## Regions answered by the exact game",
+            "",
+            f"Regions whose closed-loop held-out first-control agreement is below "
+            f"{100 * m.get('region_min_agreement', REGION_MIN_AGREEMENT):.0f} % for either "
+            f"role: **{', '.join(regs) if regs else 'none'}**. `LearnedPolicy` answers k "
+            "there by the exact game even inside the domain (`exact_regions=()` trusts the "
+            "networks everywhere in the domain: faster, less faithful there).",
+        ]
     if m.get("sha256"):
         lines += ["", "## Checksums (SHA-256)", ""]
         lines += [f"- `{k}`: `{v}`" for k, v in m["sha256"].items()]

@@ -564,3 +564,25 @@ def test_make_policy_auto_warns_too():
     with pytest.warns(PredictorFallbackWarning, match="200x slower"):
         pol = make_policy("auto", CFG, MergeRoad(lane_width=5.0))
     assert isinstance(pol, ExactGamePolicy)
+
+
+def test_exact_regions_inside_the_domain():
+    """A region the training marked as too inaccurate (here: straddling) goes to the game
+    even inside the domain; exact_regions=() trusts the network there."""
+    wide = {n: [-np.inf, np.inf] for n in DOMAIN_FEATURES}
+    wide["lane_width"] = [3.0, 4.5]
+    models = _constant_models(80, domain=wide)
+    models["leader"]["exact_regions"] = ["straddling"]
+    pol = LearnedPolicy(CFG, LF_ROAD, models)
+    assert pol.exact_regions == ("straddling",)
+    ps = _mixed_batch()  # rows 4-7 straddle (y = 2.0 m), the rest at the lane centre
+    np.testing.assert_array_equal(pol.in_domain(ps), [True] * 4 + [False] * 4 + [True] * 2)
+    with pytest.warns(OutOfDomainWarning, match="exact_region"):
+        got = pol.choose(ps, 0)
+    np.testing.assert_array_equal(got[4:8], ExactGamePolicy(CFG, LF_ROAD).choose(ps[4:8], 0))
+    np.testing.assert_array_equal(np.delete(got, range(4, 8)), 80)
+    assert pol.diagnostics["outside"]["exact_region"] == 4
+    trusting = LearnedPolicy(CFG, LF_ROAD, models, exact_regions=())
+    assert trusting.in_domain(ps).all()
+    with pytest.raises(LFGCInputError, match="unknown exact_regions"):
+        LearnedPolicy(CFG, LF_ROAD, models, exact_regions=("shoulder",))
