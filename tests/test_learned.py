@@ -289,8 +289,10 @@ def test_mismatched_configuration():
     cfg_w = LFGCConfig(reward=RewardConfig(w_szone=50.0))
     with pytest.raises(ModelFileError, match="reward.weights"):
         LearnedPolicy.from_package(cfg_w, LF_ROAD)
-    with pytest.raises(ModelFileError, match="road.lane_width=3.7.*road.lane_width=3.5"):
-        LearnedPolicy.from_package(CFG, MergeRoad(lane_width=3.5))
+    # lane widths outside the trained one / range (the shipped networks accept 3.0-4.5 m)
+    with pytest.raises(ModelFileError, match=r"trained for road.lane_width=.*this "
+                                             r"configuration has road.lane_width=5\b"):
+        LearnedPolicy.from_package(CFG, MergeRoad(lane_width=5.0))
 
 
 def test_lane_end_position_is_not_part_of_the_check():
