@@ -975,7 +975,9 @@ class LearnedPolicy(Policy):
 
         ``road`` must be the road the controller runs on (default ``MergeRoad()``, as for
         :class:`~lfgc_opt.controller.SampledLFGC`): the ego's distance to its lane end is
-        a feature. Any ``accel_lane_end`` works; the lane width must match the training.
+        a feature. Any ``accel_lane_end`` works; the lane width must match the training
+        (lie in the trained ``road.lane_width_range``, 3.0-4.5 m for the shipped version-2
+        networks). ``LFGC_OPT_MODEL_DIR`` overrides the folder (:func:`package_model_dir`).
         """
         cfg = cfg or LFGCConfig()
         road = road or MergeRoad()

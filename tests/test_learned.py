@@ -588,3 +588,40 @@ def test_exact_regions_inside_the_domain():
     assert trusting.in_domain(ps).all()
     with pytest.raises(LFGCInputError, match="unknown exact_regions"):
         LearnedPolicy(CFG, LF_ROAD, models, exact_regions=("shoulder",))
+
+
+# ------------------------------------------- the shipped (this checkout's) networks
+REPO_MODELS = __import__("pathlib").Path(__file__).resolve().parents[1] / "models"
+
+
+def test_shipped_models_record_domain_checksums_and_lane_range():
+    """The networks in this checkout's models/ (what installs as lfgc_opt.models)."""
+    card = json.loads((REPO_MODELS / "model_card.json").read_text())
+    for name in ("leader.pt", "follower.pt"):
+        digest = hashlib.sha256((REPO_MODELS / name).read_bytes()).hexdigest()
+        assert card["sha256"][name] == digest, name
+    dom = card["domain"]
+    assert dom["lane_width"] == [3.0, 4.5]
+    assert dom["y_k_lanes"][0] <= -0.3 and dom["y_k_lanes"][1] >= 2.1
+    assert dom["v_k"][0] < 0.5 and dom["v_k"][1] == 35.0 and dom["v_ego"] == [0.0, 35.0]
+    for w in (3.0, 3.7, 4.5):
+        pol = LearnedPolicy.load(REPO_MODELS, CFG, MergeRoad(lane_width=w))
+        assert pol.feature_version == 2 and pol.exact_regions == tuple(card["exact_regions"])
+        row = _pair(100.0, 25.0, -20.0, 25.0, lane_y=w)  # lane centre: the network
+        assert pol.in_domain(row[None])[0]
+    # every region below the agreement threshold is marked for the exact game
+    for region in ("straddling", "acceleration lane"):
+        vals = [card["heldout_per_region"][r][region]["all"]["first_control_agreement"]
+                for r in ("leader", "follower")]
+        assert (region in card["exact_regions"]) == (min(vals) < card["region_min_agreement"])
+
+
+def test_auto_uses_the_networks_on_4_m_lanes(monkeypatch):
+    """#12: a 4 m lane road gets the fast path, with no warning."""
+    from lfgc_opt.learned import MODEL_DIR_ENV
+
+    monkeypatch.setenv(MODEL_DIR_ENV, str(REPO_MODELS))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PredictorFallbackWarning)
+        pol, desc = default_policy(CFG, MergeRoad(lane_width=4.0), "auto")
+    assert isinstance(pol, LearnedPolicy) and desc.startswith("learned")
