@@ -109,6 +109,10 @@ NOMINAL_LANE_WIDTH = 3.7
 #: Environment variable naming a folder to load the "shipped" models from instead of the
 #: ``lfgc_opt.models`` package (e.g. freshly trained models before they are installed).
 MODEL_DIR_ENV = "LFGC_OPT_MODEL_DIR"
+#: Environment variable overriding the model files' ``exact_regions`` when the caller
+#: passes none: ``none`` (trust the networks everywhere in their domain) or a comma list
+#: of :data:`REGIONS` names, e.g. ``straddling`` (for campaigns run through ``make_policy``).
+EXACT_REGIONS_ENV = "LFGC_OPT_EXACT_REGIONS"
 
 
 class ModelFileError(LFGCInputError):
@@ -830,8 +834,9 @@ class LearnedPolicy(Policy):
     ``exact_regions``: lateral regions of k (names from :data:`REGIONS`) answered by the
     exact game even inside the domain; default: those the model file lists (training marks
     a region whose held-out first-control agreement is below
-    ``lfgc_opt.training.REGION_MIN_AGREEMENT``); ``()`` trusts the network everywhere in
-    its domain (faster, less faithful there).
+    ``lfgc_opt.training.REGION_MIN_AGREEMENT``), or the environment variable
+    ``LFGC_OPT_EXACT_REGIONS`` if set; ``()`` trusts the network everywhere in its domain
+    (faster, less faithful there).
     """
 
     name = "learned"
@@ -869,7 +874,12 @@ class LearnedPolicy(Policy):
             domain = models["leader"].get("domain") or LEGACY_DOMAIN
         self.domain = {k: [float(a), float(b)] for k, (a, b) in domain.items()}
         if exact_regions is None:
-            exact_regions = models["leader"].get("exact_regions") or ()
+            env = os.environ.get(EXACT_REGIONS_ENV)
+            if env is not None:
+                exact_regions = tuple(r.strip() for r in env.split(",")
+                                      if r.strip() and r.strip() != "none")
+            else:
+                exact_regions = models["leader"].get("exact_regions") or ()
         unknown = [r for r in exact_regions if r not in REGIONS]
         if unknown:
             raise LFGCInputError(f"unknown exact_regions {unknown}; expected names from "

@@ -625,3 +625,16 @@ def test_auto_uses_the_networks_on_4_m_lanes(monkeypatch):
         warnings.simplefilter("error", PredictorFallbackWarning)
         pol, desc = default_policy(CFG, MergeRoad(lane_width=4.0), "auto")
     assert isinstance(pol, LearnedPolicy) and desc.startswith("learned")
+
+
+def test_exact_regions_from_the_environment(monkeypatch):
+    from lfgc_opt.learned import EXACT_REGIONS_ENV
+
+    models = _constant_models(80, domain=LEGACY_DOMAIN)
+    models["leader"]["exact_regions"] = ["straddling", "acceleration lane"]
+    monkeypatch.setenv(EXACT_REGIONS_ENV, "none")
+    assert LearnedPolicy(CFG, LF_ROAD, models).exact_regions == ()
+    monkeypatch.setenv(EXACT_REGIONS_ENV, "straddling")
+    assert LearnedPolicy(CFG, LF_ROAD, models).exact_regions == ("straddling",)
+    # an explicit argument wins over the environment
+    assert LearnedPolicy(CFG, LF_ROAD, models, exact_regions=()).exact_regions == ()
