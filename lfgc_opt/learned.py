@@ -121,6 +121,14 @@ MODEL_DIR_ENV = "LFGC_OPT_MODEL_DIR"
 #: passes none: ``none`` (trust the networks everywhere in their domain) or a comma list
 #: of :data:`REGIONS` names, e.g. ``straddling`` (for campaigns run through ``make_policy``).
 EXACT_REGIONS_ENV = "LFGC_OPT_EXACT_REGIONS"
+#: The marked regions the deployed policy answers exactly by default: only ``straddling``
+#: (k over the lane marking, where the old networks predicted +2 m/s^2 in both roles and
+#: a weaving car hit the ego, issue 10). The other marked regions (acceleration lane,
+#: beyond the target lane: 81-95 % held-out top-1) are answered by the networks: on 60
+#: weaving episodes (seed 0) answering them exactly too changed no outcome and raised the
+#: step p90 from 217 to 491 ms (docs/policies.md). ``exact_regions=`` or
+#: ``LFGC_OPT_EXACT_REGIONS`` choose otherwise.
+DEFAULT_EXACT_REGIONS = ("straddling",)
 
 
 class ModelFileError(LFGCInputError):
@@ -946,9 +954,9 @@ class LearnedPolicy(Policy):
     range) and the time spent in the exact game. ``domain`` overrides the recorded one.
 
     ``exact_regions``: lateral regions of k (names from :data:`REGIONS`) answered by the
-    exact game even inside the domain; default: those the model file lists (training marks
-    a region whose held-out first-control agreement is below
-    ``lfgc_opt.training.REGION_MIN_AGREEMENT``), or the environment variable
+    exact game even inside the domain; default: those of :data:`DEFAULT_EXACT_REGIONS` that
+    the model file lists (training marks a region whose held-out first-control agreement
+    is below ``lfgc_opt.training.REGION_MIN_AGREEMENT``), or the environment variable
     ``LFGC_OPT_EXACT_REGIONS`` if set; ``()`` trusts the network everywhere in its domain
     (faster, less faithful there).
     """
@@ -993,7 +1001,8 @@ class LearnedPolicy(Policy):
                 exact_regions = tuple(r.strip() for r in env.split(",")
                                       if r.strip() and r.strip() != "none")
             else:
-                exact_regions = models["leader"].get("exact_regions") or ()
+                marked = models["leader"].get("exact_regions") or ()
+                exact_regions = tuple(r for r in marked if r in DEFAULT_EXACT_REGIONS)
         unknown = [r for r in exact_regions if r not in REGIONS]
         if unknown:
             raise LFGCInputError(f"unknown exact_regions {unknown}; expected names from "

@@ -16,6 +16,7 @@ from lfgc_opt.config import LFGCConfig, LibraryConfig, RewardConfig
 from lfgc_opt.controller import Observation, SampledLFGC
 from lfgc_opt.game import solve_pair_games
 from lfgc_opt.learned import (
+    DEFAULT_EXACT_REGIONS,
     DOMAIN_FEATURES,
     LEGACY_DOMAIN,
     MODEL_FILES,
@@ -608,7 +609,10 @@ def test_shipped_models_record_domain_checksums_and_lane_range():
     assert dom["v_k"][0] < 0.5 and dom["v_k"][1] == 35.0 and dom["v_ego"] == [0.0, 35.0]
     for w in (3.0, 3.7, 4.5):
         pol = LearnedPolicy.load(REPO_MODELS, CFG, MergeRoad(lane_width=w))
-        assert pol.feature_version == 2 and pol.exact_regions == tuple(card["exact_regions"])
+        # deployed default: the marked regions that DEFAULT_EXACT_REGIONS keeps
+        assert pol.feature_version == 2 and pol.exact_regions == tuple(
+            r for r in card["exact_regions"] if r in DEFAULT_EXACT_REGIONS)
+        assert pol.exact_regions == ("straddling",)
         row = _pair(100.0, 25.0, -20.0, 25.0, lane_y=w)  # lane centre: the network
         assert pol.in_domain(row[None])[0]
     # every region below the agreement threshold is marked for the exact game
