@@ -12,10 +12,25 @@ from dataclasses import dataclass, field
 from .dynamics import BicycleParams
 from .validation import (
     LFGCInputError,
+    check_memory,
+    fmt,
+    require_bool,
+    require_choice,
     require_in_range,
+    require_int,
     require_nonnegative,
+    require_number,
+    require_pair,
     require_positive,
+    require_sorted_unique,
 )
+
+#: Largest memory [bytes] a configuration may need per control step (see
+#: :meth:`LibraryConfig.memory_estimate`); larger ones are refused up front instead of
+#: running out of memory in the middle of a run.
+MEMORY_LIMIT = 4e9
+#: Pair states per chunk of the exact game (:func:`lfgc_opt.game.solve_pair_games`).
+_GAME_CHUNK = 64
 
 
 @dataclass(frozen=True)
@@ -39,11 +54,15 @@ class VehicleGeometry:
     def __post_init__(self):
         require_positive("VehicleGeometry.length", self.length)
         require_positive("VehicleGeometry.width", self.width)
+        # Plausible road vehicles (a 30 m road train, 5 m wide): more is a unit error.
+        require_in_range("VehicleGeometry.length", self.length, 0.1, 30.0)
+        require_in_range("VehicleGeometry.width", self.width, 0.1, 5.0)
         for name, m in (("c_margin", self.c_margin), ("s_margin", self.s_margin)):
-            if len(m) != 2:
-                raise LFGCInputError(f"VehicleGeometry.{name} must be (long, lat), got {m!r}")
+            require_pair(f"VehicleGeometry.{name}", m, "(long, lat)")
             require_nonnegative(f"VehicleGeometry.{name}[0]", m[0])
             require_nonnegative(f"VehicleGeometry.{name}[1]", m[1])
+            require_in_range(f"VehicleGeometry.{name}[0]", m[0], 0.0, 100.0)
+            require_in_range(f"VehicleGeometry.{name}[1]", m[1], 0.0, 10.0)
 
     @property
     def c_half(self) -> tuple[float, float]:
@@ -96,28 +115,51 @@ class LibraryConfig:
         require_positive("LibraryConfig.T_lc", self.T_lc)
         require_positive("LibraryConfig.T_abort", self.T_abort)
         require_positive("LibraryConfig.dt_fine", self.dt_fine)
+        # Seconds, not hours: upper bounds that catch unit errors and overflow.
+        require_in_range("LibraryConfig.dT", self.dT, 1e-3, 10.0)
+        require_in_range("LibraryConfig.T_lc", self.T_lc, 0.1, 60.0)
+        require_in_range("LibraryConfig.T_abort", self.T_abort, 0.1, 60.0)
+        if not self.dt_fine <= self.dT * (1 + 1e-9):
+            raise LFGCInputError(f"LibraryConfig.dt_fine = {fmt(self.dt_fine)} must not exceed "
+                                 f"dT = {fmt(self.dT)} (the fine grid subdivides a period)")
         require_in_range("LibraryConfig.psi_max", self.psi_max, 1e-3, 1.5)
-        if not isinstance(self.N, int) or self.N < 1:
-            raise LFGCInputError(f"LibraryConfig.N must be a positive integer, got {self.N!r}")
+        if not isinstance(self.bicycle, BicycleParams):
+            raise LFGCInputError(f"LibraryConfig.bicycle must be a BicycleParams, got "
+                                 f"{fmt(self.bicycle)}")
+        require_in_range("LibraryConfig.bicycle.l_f", self.bicycle.l_f, 0.1, 10.0)
+        require_in_range("LibraryConfig.bicycle.l_r", self.bicycle.l_r, 0.1, 10.0)
+        if isinstance(self.N, bool) or not isinstance(self.N, int) or self.N < 1:
+            raise LFGCInputError(f"LibraryConfig.N must be a positive integer, got {fmt(self.N)}")
         if self.N * self.dT < self.T_lc - 1e-9:
             raise LFGCInputError(
                 f"horizon too short for the lane change: N*dT = {self.N}*{self.dT} = "
                 f"{self.N * self.dT:g} s < T_lc = {self.T_lc:g} s (the paper needs N dT >= T_lc)"
             )
+        require_int("LibraryConfig.ego_free_steps", self.ego_free_steps)
         if not 1 <= self.ego_free_steps <= self.N:
             raise LFGCInputError(
                 f"LibraryConfig.ego_free_steps must lie in [1, N={self.N}], "
-                f"got {self.ego_free_steps!r}"
+                f"got {fmt(self.ego_free_steps)}"
             )
+        if isinstance(self.accel_levels, (str, bytes)) or not isinstance(
+                self.accel_levels, (tuple, list)):
+            raise LFGCInputError(f"LibraryConfig.accel_levels must be a tuple of accelerations "
+                                 f"[m/s^2], got {fmt(self.accel_levels)}")
         if len(self.accel_levels) < 1:
-            raise LFGCInputError("LibraryConfig.accel_levels must hold at least one level")
+            raise LFGCInputError("LibraryConfig.accel_levels must hold at least one level, "
+                                 f"got {fmt(self.accel_levels)}")
         for i, a in enumerate(self.accel_levels):
             require_in_range(f"LibraryConfig.accel_levels[{i}]", a, -20.0, 20.0)
-        for name, (lo, hi) in (
+        # Sorted and distinct: the levels index the profiles (duplicates would double
+        # candidates and tie-breaks read "slow down / keep / speed up" in that order).
+        require_sorted_unique("LibraryConfig.accel_levels", self.accel_levels)
+        for name, pair in (
             ("ego_v_limits", self.ego_v_limits),
             ("highway_v_limits", self.highway_v_limits),
         ):
+            lo, hi = require_pair(f"LibraryConfig.{name}", pair)
             require_nonnegative(f"LibraryConfig.{name}[0]", lo)
+            require_in_range(f"LibraryConfig.{name}[1]", hi, 0.0, 100.0)
             if not hi > lo:
                 raise LFGCInputError(f"LibraryConfig.{name} must have max > min, got {(lo, hi)}")
         ratio = self.dT / self.dt_fine
@@ -125,6 +167,22 @@ class LibraryConfig:
             raise LFGCInputError(
                 f"LibraryConfig.dT = {self.dT} must be a whole multiple of dt_fine = {self.dt_fine}"
             )
+        check_memory(f"LibraryConfig(N={self.N}, dT={self.dT:g}, dt_fine={self.dt_fine:g}, "
+                     f"{len(self.accel_levels)} accel_levels, ego_free_steps="
+                     f"{self.ego_free_steps})", self.memory_estimate(), MEMORY_LIMIT)
+
+    def memory_estimate(self) -> float:
+        """Bytes of the largest working arrays of one control step, a lower bound: the
+        fine ego library (K_ego x (N dT / dt_fine + 1) samples x 16 float64 fields) and a
+        chunk of the exact game (64 pair states x K_ego x K_highway x N float64, times 4
+        for its temporaries). 0.1 GB with the defaults; ``N = 20`` needs 3^20 highway
+        trajectories and ``dt_fine = 1e-5`` 400001 samples per trajectory."""
+        n_levels = len(self.accel_levels)
+        k_ego = (self.N + 2) * float(n_levels) ** self.ego_free_steps
+        k_hw = float(n_levels) ** self.N
+        fine = k_ego * (self.N * self.dT / self.dt_fine + 1) * 16 * 8
+        game = 4 * _GAME_CHUNK * k_ego * k_hw * self.N * 8
+        return max(fine, game)
 
     @property
     def substeps(self) -> int:
@@ -182,12 +240,15 @@ class RewardConfig:
     def __post_init__(self):
         for name in ("w_collision", "w_offroad", "w_target", "w_speed", "w_szone"):
             require_nonnegative(f"RewardConfig.{name}", getattr(self, name))
+            require_in_range(f"RewardConfig.{name}", getattr(self, name), 0.0, 1e9)
+        require_number("RewardConfig.discount", self.discount)
         if not self.w_collision > self.w_offroad:
             raise LFGCInputError(
                 "RewardConfig needs w_collision > w_offroad (the paper's ordering), got "
                 f"{self.w_collision} <= {self.w_offroad}"
             )
         require_nonnegative("RewardConfig.ego_desired_speed", self.ego_desired_speed)
+        require_in_range("RewardConfig.ego_desired_speed", self.ego_desired_speed, 0.0, 100.0)
         if not 0.0 < self.discount < 1.0:
             raise LFGCInputError(f"RewardConfig.discount must lie in (0, 1), got {self.discount}")
 
@@ -216,6 +277,8 @@ class EstimatorConfig:
     def __post_init__(self):
         require_positive("EstimatorConfig.sigma_x", self.sigma_x)
         require_positive("EstimatorConfig.sigma_v", self.sigma_v)
+        require_in_range("EstimatorConfig.sigma_x", self.sigma_x, 1e-6, 1e4)
+        require_in_range("EstimatorConfig.sigma_v", self.sigma_v, 1e-6, 1e4)
         require_in_range("EstimatorConfig.prior_leader", self.prior_leader, 0.0, 1.0)
         require_in_range("EstimatorConfig.switch_probability", self.switch_probability, 0.0, 1.0)
         require_in_range("EstimatorConfig.min_probability", self.min_probability, 0.0, 0.25)
@@ -229,14 +292,52 @@ class ControllerConfig:
     (0.1 s) between the control samples, the predictions interpolated with each step's
     constant acceleration. At 9 m/s closing speed a car moves more than its 8 m box in
     one 1 s control period, so checks at the control samples alone can miss a collision
-    (measured: 5 of 1000 randomised episodes). Costs ~2 ms per step.
+    (measured: 5 of 1000 randomised episodes). Costs ~2 ms per step. With it the road,
+    heading and lane-end parts of S_safe are tested on the same grid.
+
+    ``stop_before_end``: the end of the acceleration lane is a wall. A candidate is
+    feasible only if, from every one of its states whose footprint still reaches into
+    the acceleration lane, the ego could still stop before the end by braking at
+    ``emergency_decel`` (:meth:`MergeRoad.stop_overshoot`, resting point = front of the
+    c-zone); otherwise a blocked merge would leave it no way but into the barrier.
+    ``lane_end_commit`` says which states count as "still in the acceleration lane":
+    ``"centre"`` (default) -- the ego's centre is on the acceleration-lane side of the
+    marking (the lane it is in, as :meth:`MergeRoad.lane_of` assigns it); past that point
+    the ego is committed to the target lane and the plan itself must clear the barrier
+    (its c-zone is tested against it on the same grid). ``"footprint"`` -- any corner of
+    the footprint is still in the acceleration lane (stricter: at low speed the turned
+    footprint reaches back into the acceleration lane until the lane change is nearly
+    complete, and the IDM case (c) then stops 6 m before the end and cannot merge).
+    When no candidate is feasible, the fallback also considers emergency-stop candidates
+    (the lateral plans with ``emergency_decel`` held over the horizon), see
+    docs/design.md "Fallback".
+
+    ``stop_margin`` [m] (default 0): the resting point must lie that far before the
+    end. Meant to leave room for a merge from standstill; with 10 m the dense-slow
+    short-lane stress (150 episodes) merged less often (83 % vs 87 %), so it is off.
+
+    ``emergency_decel`` [m/s^2, > 0] (*choose*: 6.0): the braking the vehicle can be
+    relied on to deliver, not the library's -4 m/s^2 level (that level is locked by the
+    policy networks' fingerprint). Full ABS braking of a passenger car reaches ~8-9 m/s^2
+    on dry asphalt and ~5-6 m/s^2 on wet asphalt; 6.0 is the wet-road value, and it
+    equals the refiner's strongest commanded deceleration (``RefineConfig.a_bounds``), so
+    a refined plan can realise the emergency stops the check assumes.
     """
 
     epsilon: float = 0.1
     fine_safety_check: bool = True
+    stop_before_end: bool = True
+    emergency_decel: float = 6.0
+    lane_end_commit: str = "centre"
+    stop_margin: float = 0.0
 
     def __post_init__(self):
         require_in_range("ControllerConfig.epsilon", self.epsilon, 0.0, 1.0)
+        require_bool("ControllerConfig.fine_safety_check", self.fine_safety_check)
+        require_in_range("ControllerConfig.emergency_decel", self.emergency_decel, 0.5, 15.0)
+        require_in_range("ControllerConfig.stop_margin", self.stop_margin, 0.0, 50.0)
+        require_choice("ControllerConfig.lane_end_commit", self.lane_end_commit,
+                       ("centre", "footprint"))
 
 
 @dataclass(frozen=True)
@@ -373,3 +474,13 @@ class LFGCConfig:
     prediction: PredictionConfig = field(default_factory=PredictionConfig)
     desired_speed: DesiredSpeedConfig = field(default_factory=DesiredSpeedConfig)
     probe: RoleProbeConfig = field(default_factory=RoleProbeConfig)
+
+    def __post_init__(self):
+        for name, kind in (("library", LibraryConfig), ("reward", RewardConfig),
+                           ("geometry", VehicleGeometry), ("estimator", EstimatorConfig),
+                           ("controller", ControllerConfig), ("prediction", PredictionConfig),
+                           ("desired_speed", DesiredSpeedConfig), ("probe", RoleProbeConfig)):
+            value = getattr(self, name)
+            if not isinstance(value, kind):
+                raise LFGCInputError(f"LFGCConfig.{name} must be a {kind.__name__}, got "
+                                     f"{fmt(value)}")

@@ -12,34 +12,55 @@ At every control step:
    (for environment vehicles the s-zone term only while in the ego's lane);
 5. keep the candidates meeting the chance constraint
    sum_k sum_l P_k(l) 1[pair (i, k, l) stays safe for tau = 1..N] >= m - epsilon (eq. 23),
-   that stay on the road and clear of every environment vehicle, and take the best.
+   that stay on the road (edges, heading, clear of the end barrier), that can stop
+   before the end of the acceleration lane from every state (``stop_before_end``, at
+   ``ControllerConfig.emergency_decel``) and are clear of every environment vehicle,
+   and take the best.
 
-Fallback when no candidate is feasible (documented in docs/design.md): take the
-candidate that is safest, lexicographically (the largest probability of no collision,
-sum_k P_k(no collision) with the environment clear; then on the road; then the
-objective), and flag ``diagnostics.fallback``.
+When no library candidate is feasible and the lane end binds, the emergency-braking
+candidates (the library with its braking level at -emergency_decel) are scored too; a
+feasible one is taken as a normal plan (``diagnostics.info["emergency"]``). Fallback
+when none of either set is feasible (docs/design.md): the safest candidate,
+lexicographically -- the largest probability of no collision (sum_k P_k(no collision),
+environment and end barrier clear); the smallest stop-before-the-end violation; within
+the road edges and heading bound; the objective -- flagged ``diagnostics.fallback``.
 
-With ``ControllerConfig.fine_safety_check`` (default) the collision part of S_safe is
-also tested on the 0.1 s grid between control samples.
+With ``ControllerConfig.fine_safety_check`` (default) S_safe (collisions, road, heading,
+barrier, stop rule) is tested on the 0.1 s grid between control samples.
 """
 
 from __future__ import annotations
 
 import functools
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .config import LFGCConfig, PredictionConfig
+from .config import LFGCConfig, LibraryConfig, PredictionConfig
 from .dynamics import longitudinal_step
 from .estimator import RoleEstimator
 from .game import EGO_DIM, PAIR_DIM
 from .policies import ExactGamePolicy, Policy
 from .reward import discount_weights, overlap_interval, own_step_reward
-from .road import MergeRoad
-from .trajectories import AX, LANE, LC_ELAPSED, STATE_FIELDS, EgoLibrary, build_ego_library
-from .validation import LFGCInputError, require_finite
+from .road import MAX_ROAD_EXTENT, MergeRoad
+from .trajectories import (
+    AX,
+    LANE,
+    LC_ELAPSED,
+    STATE_FIELDS,
+    EgoLibrary,
+    acceleration_profiles,
+    build_ego_library,
+)
+from .validation import LFGCInputError, fmt, require_array, require_finite
+
+#: Tolerance [m/s] of the speed plausibility checks of :meth:`Observation.check_plausible`.
+SPEED_TOLERANCE = 1.0
+#: Other vehicles' speeds up to this factor x the highway speed limit are plausible.
+OTHER_SPEED_FACTOR = 1.5
+#: Largest plausible |acceleration| [m/s^2] of the ego's planning state (2 g).
+ACCEL_LIMIT = 20.0
 
 
 @dataclass(frozen=True)
@@ -67,16 +88,43 @@ class Observation:
     interacting_heading: np.ndarray | None = None
 
     def __post_init__(self):
+        """Structural checks (types, shapes, finiteness, ids): every error names the field
+        and the value. Arrays are never reshaped: a (3, m) ``interacting`` or a flat one is
+        refused, not read column-wise. Plausibility against the configuration (speeds,
+        lanes, road edges, directions) is :meth:`check_plausible`, run by the controller."""
+        t = self.time
+        if isinstance(t, (bool, np.bool_)) or not isinstance(t, (int, float, np.integer,
+                                                                 np.floating)) \
+                or not np.isfinite(t):
+            raise LFGCInputError(f"Observation.time must be a finite number [s], got {fmt(t)}")
+        object.__setattr__(self, "time", float(t))
         ego = require_finite("Observation.ego", self.ego)
         if ego.shape != (EGO_DIM,):
             raise LFGCInputError(f"Observation.ego must have {EGO_DIM} entries, got {ego.shape}")
-        inter = require_finite("Observation.interacting", np.reshape(self.interacting, (-1, 3)))
-        env = require_finite("Observation.environment", np.reshape(self.environment, (-1, 4)))
-        if len(self.interacting_ids) != len(inter):
+        inter = require_array("Observation.interacting", self.interacting, (None, 3),
+                              " (rows [x, y, v])")
+        env = require_array("Observation.environment", self.environment, (None, 4),
+                            " (rows [x, y, v, psi])")
+        ids = self.interacting_ids
+        if isinstance(ids, (str, bytes)) or not isinstance(ids, (tuple, list)):
+            raise LFGCInputError(f"Observation.interacting_ids must be a tuple of vehicle ids, "
+                                 f"got {fmt(ids)}")
+        ids = tuple(ids)
+        if len(ids) != len(inter):
             raise LFGCInputError(
                 f"Observation has {len(inter)} interacting vehicles but "
-                f"{len(self.interacting_ids)} ids"
+                f"{len(ids)} ids {fmt(ids)}"
             )
+        for vid in ids:
+            if isinstance(vid, (bool, np.bool_)) or not isinstance(vid, (int, np.integer, str)):
+                raise LFGCInputError(f"Observation.interacting_ids must hold int or str ids, "
+                                     f"got {fmt(vid)} in {fmt(ids)}")
+        if len(set(ids)) != len(ids):
+            dup = sorted({str(v) for v in ids if ids.count(v) > 1})
+            raise LFGCInputError(f"Observation.interacting_ids must be distinct (each vehicle "
+                                 f"has its own role estimate), got {fmt(ids)}: duplicate "
+                                 f"{', '.join(dup)}")
+        object.__setattr__(self, "interacting_ids", ids)
         object.__setattr__(self, "ego", ego)
         object.__setattr__(self, "interacting", inter)
         object.__setattr__(self, "environment", env)
@@ -84,7 +132,8 @@ class Observation:
             size = getattr(self, name)
             if size is None:
                 continue
-            size = require_finite(f"Observation.{name}", np.reshape(size, (-1, 2)))
+            size = require_array(f"Observation.{name}", size, (None, 2),
+                                 " (rows [length, width])")
             if len(size) != n or np.any(size <= 0):
                 raise LFGCInputError(
                     f"Observation.{name} must hold {n} positive [length, width] rows, "
@@ -94,14 +143,88 @@ class Observation:
         heading = self.interacting_heading
         if heading is None:
             heading = np.zeros(len(inter))
-        heading = require_finite("Observation.interacting_heading",
-                                 np.asarray(heading, dtype=float))
+        heading = require_finite("Observation.interacting_heading", heading)
         if heading.shape != (len(inter),):
             raise LFGCInputError(
                 f"Observation.interacting_heading must hold {len(inter)} angles (one per "
                 f"interacting vehicle), got shape {heading.shape}"
             )
         object.__setattr__(self, "interacting_heading", heading)
+
+    def check_plausible(self, cfg: LFGCConfig, road: MergeRoad) -> None:
+        """Physical plausibility against the configuration and the road; raise
+        :class:`LFGCInputError` naming the field and the value.
+
+        - ego: speed within ``cfg.library.ego_v_limits`` (+- ``SPEED_TOLERANCE``; the
+          library keeps planned speeds inside the limits, so more is a unit or sign error),
+          lateral position within the road edges, lane an integer index of the road,
+          ``lc_elapsed`` either -1 (keeping) or within [0, T_lc], |x| <= 1e6 m,
+          |acceleration| <= ``ACCEL_LIMIT``;
+        - other vehicles: speed within [0, OTHER_SPEED_FACTOR x the highway speed limit]
+          (-+ the tolerance; recorded traffic may exceed the simulated limit a little),
+          heading |psi| < pi/2 (a vehicle going the wrong way is outside the model: the
+          predictions move every vehicle forwards along its lane), |x| <= 1e6 m;
+          interacting vehicles at most a lane off the road edges, environment vehicles
+          |y| <= 1e6 m (recorded traffic may drive on lanes the model does not include).
+
+        Cheap (a few microseconds: one bounds test per array, the slow search for the
+        offending entry only on failure): run once per controller step.
+        """
+        lib = cfg.library
+        x, y, vx, vy, ax, ay, el, lane = self.ego.tolist()
+        tol = SPEED_TOLERANCE
+        if abs(x) > MAX_ROAD_EXTENT:
+            raise LFGCInputError(f"Observation.ego x = {x:g} m is outside +-{MAX_ROAD_EXTENT:g} m")
+        if abs(ax) > ACCEL_LIMIT or abs(ay) > ACCEL_LIMIT:
+            raise LFGCInputError(f"Observation.ego acceleration (ax, ay) = ({ax:g}, {ay:g}) "
+                                 f"m/s^2 exceeds +-{ACCEL_LIMIT:g} m/s^2")
+        lo, hi = lib.ego_v_limits
+        speed = (vx * vx + vy * vy) ** 0.5
+        if vx < lo - tol or speed > hi + tol:
+            raise LFGCInputError(
+                f"Observation.ego speed (vx, vy) = ({vx:g}, {vy:g}) m/s is outside "
+                f"LibraryConfig.ego_v_limits = ({lo:g}, {hi:g}) m/s (+-{tol:g})")
+        if not road.y_min <= y <= road.y_max:
+            raise LFGCInputError(
+                f"Observation.ego y = {y:g} m is off the road (edges {road.y_min:g} .. "
+                f"{road.y_max:g} m)")
+        if lane != round(lane) or not 0 <= lane <= road.n_main_lanes:
+            raise LFGCInputError(
+                f"Observation.ego lane = {lane:g} must be an integer lane index 0.."
+                f"{road.n_main_lanes}")
+        if el != -1.0 and not 0.0 <= el <= lib.T_lc + 1e-6:
+            raise LFGCInputError(
+                f"Observation.ego lc_elapsed = {el:g} s must be -1 (keeping a lane) or lie "
+                f"in [0, T_lc = {lib.T_lc:g}] s")
+        inter, env, heading = self.interacting, self.environment, self.interacting_heading
+        b_int, b_env, psi_max = _plausible_bounds(cfg, road)
+        if ((not len(inter) or ((inter >= b_int[0]) & (inter <= b_int[1])).all())
+                and (not len(env) or ((env >= b_env[0]) & (env <= b_env[1])).all())
+                and (not len(heading) or np.abs(heading).max() < psi_max)):
+            return
+        # Slow path: name the first offending entry.
+        names = (("interacting", ("x", "y", "speed v"), inter, b_int),
+                 ("environment", ("x", "y", "speed v", "psi"), env, b_env))
+        for name, cols, arr, (blo, bhi) in names:
+            for j, col in enumerate(cols):
+                bad = np.flatnonzero((arr[:, j] < blo[j]) | (arr[:, j] > bhi[j]))
+                if len(bad):
+                    k = int(bad[0])
+                    label = (f"Observation.{name} psi[{k}]" if col == "psi"
+                             else f"Observation.{name}[{k}] {col}")
+                    why = {"x": "outside +-1e6 m",
+                           "y": ("more than a lane off the road" if name == "interacting"
+                                 else "outside +-1e6 m"),
+                           "speed v": f"outside [0, {bhi[j]:g}] m/s ({OTHER_SPEED_FACTOR:g} x "
+                                      f"LibraryConfig.highway_v_limits[1] + {tol:g})",
+                           "psi": "|psi| >= pi/2: a vehicle going the wrong way (the model "
+                                  "needs every vehicle moving forwards)"}[col]
+                    raise LFGCInputError(f"{label} = {arr[k, j]:g} is {why} "
+                                         f"(plausible: {blo[j]:g} .. {bhi[j]:g})")
+        k = int(np.argmax(np.abs(heading)))
+        raise LFGCInputError(
+            f"Observation.interacting_heading[{k}] = {heading[k]:g} rad: |psi| >= pi/2 is a "
+            f"vehicle going the wrong way (the model needs every vehicle moving forwards)")
 
     def boxes(self, which: str, margin) -> np.ndarray:
         """Half sizes ``(n, 2)`` of footprint + ``margin`` for 'interacting'/'environment';
@@ -150,6 +273,49 @@ def lateral_plan_names(ego_state, cfg: LFGCConfig, road: MergeRoad) -> list[str]
     if round(ego_state[LANE]) == road.target_lane:
         return ["keep"] + ["-"] * (N + 1)
     return ["keep"] + [f"change@{t}" for t in range(N)] + ["nudge"]
+
+
+@dataclass
+class _Scores:
+    """Scores of the valid candidates ``vi`` of one library (arrays over ``vi``)."""
+
+    lib: EgoLibrary
+    fine: EgoLibrary | None
+    vi: np.ndarray
+    K: int
+    objective: np.ndarray
+    pair_safe: np.ndarray  # sum_k sum_l P_k(l) 1[no collision with k]
+    env_safe: np.ndarray  # clear of every environment vehicle
+    edges_ok: np.ndarray  # c-zone within the road edges, |psi| <= psi_max
+    barrier_clear: np.ndarray  # c-zone never touches the end barrier
+    overshoot: np.ndarray  # stop-before-the-end violation [m] (0: can always stop)
+    safety_prob: np.ndarray
+    feasible: np.ndarray
+    preds: np.ndarray
+    lib_cfg: LibraryConfig | None = None  # None: the controller's own library
+
+    def fallback_keys(self):
+        """Lexicographic fallback keys, most important first (docs/design.md): the
+        probability of no collision, the end barrier counted as an obstacle like a
+        vehicle; the stop-before-the-end violation (smaller is better: stopping in the
+        lane beats driving on towards the end); road edges and heading; the objective."""
+        return (self.pair_safe * self.env_safe * self.barrier_clear, -self.overshoot,
+                self.edges_ok.astype(float), self.objective)
+
+    def wall_binds(self) -> bool:
+        """Some candidate cannot stop before the lane end or touches its barrier."""
+        return bool(np.any(self.overshoot > 0.0) or not self.barrier_clear.all())
+
+    def diagnostics_arrays(self):
+        """``objective``, ``safety_probability``, ``feasible`` over the K slots."""
+        return (_scatter(self.vi, self.objective, self.K, -np.inf),
+                _scatter(self.vi, self.safety_prob, self.K, 0.0),
+                _scatter(self.vi, self.feasible, self.K, False))
+
+
+def _merged(ego, road: MergeRoad) -> bool:
+    """The ego's planning state says it is lane keeping in the target lane."""
+    return bool(ego[LC_ELAPSED] < 0 and round(ego[LANE]) == road.target_lane)
 
 
 class SampledLFGC:
@@ -288,20 +454,142 @@ class SampledLFGC:
     def step(self, obs: Observation) -> Plan:
         t0 = time.perf_counter()
         cfg, lib_cfg, road = self.cfg, self.cfg.library, self.road
-        g, w = cfg.geometry, cfg.reward
+        obs.check_plausible(cfg, road)
         beliefs = self._update_beliefs(obs)
         m = len(obs.interacting)
-        N, sub = lib_cfg.N, lib_cfg.substeps
 
         # Score on the control-period samples. With the fine safety check the library is
         # built once on the 0.1 s grid and read at the control samples; without it only
         # the chosen plan is resampled finely.
-        fine = None
         if cfg.controller.fine_safety_check:
             fine = build_ego_library(obs.ego, lib_cfg, road, dt=lib_cfg.dt_fine)
-            lib = fine.precompute("heading", "speed").subsample(sub)
+            lib = fine.precompute("heading", "speed").subsample(lib_cfg.substeps)
         else:
-            lib = build_ego_library(obs.ego, lib_cfg, road)
+            fine, lib = None, build_ego_library(obs.ego, lib_cfg, road)
+        sc = self._score(obs, beliefs, lib, fine)
+        fallback = not sc.feasible.any()
+        info = {"desired_speed": desired_speed(obs, cfg, road)}
+        if not fallback:
+            cv = int(np.argmax(np.where(sc.feasible, sc.objective, -np.inf)))
+            cv, probe = self._probe_roles(obs, beliefs, sc.preds, sc.objective, sc.feasible,
+                                          cv)
+            if probe:
+                info["probe"] = probe
+        else:
+            # No library candidate is feasible: if the lane end is what binds (some
+            # candidate cannot stop before it or touches the barrier) and the ego has not
+            # merged, add the emergency-braking candidates; take the best feasible one,
+            # else fall back (docs/design.md) to the safest of both sets, ranked
+            # lexicographically.
+            cands = [sc]
+            if sc.wall_binds() and not _merged(obs.ego, road):
+                em_lib, em_fine, em_cfg = self._emergency_library(obs.ego)
+                cands.append(self._score(obs, beliefs, em_lib, em_fine))
+                cands[1].lib_cfg = em_cfg
+            best = None
+            for j, c in enumerate(cands):
+                if c.feasible.any():  # an emergency stop that meets every constraint
+                    key = (1, 0.0, 0.0, 1, float(np.max(np.where(c.feasible, c.objective,
+                                                                 -np.inf))))
+                    i = int(np.argmax(np.where(c.feasible, c.objective, -np.inf)))
+                else:
+                    keys = c.fallback_keys()
+                    i = int(np.lexsort(keys[::-1])[-1])
+                    key = (0,) + tuple(float(k[i]) for k in keys)
+                if best is None or key > best[0]:
+                    best = (key, j, i)
+            key, j, cv = best
+            if j == 1:
+                info["emergency"] = True
+                info["library_scores"] = sc.diagnostics_arrays()
+                sc = cands[1]
+            # An emergency stop that meets every constraint is a feasible plan of the
+            # extended candidate set, not a fallback.
+            fallback = key[0] == 0
+        lib, fine = sc.lib, sc.fine
+        chosen = int(sc.vi[cv])
+
+        # Role-conditioned one-step predictions of the chosen plan feed the next update.
+        for k, vid in enumerate(obs.interacting_ids):
+            self._pending[vid] = sc.preds[k, :, cv, 1, :]
+        n_prof = lib.n_profiles
+        if fine is None:  # resample only the chosen trajectory (from its own library)
+            fine_one = build_ego_library(obs.ego, sc.lib_cfg or lib_cfg, road,
+                                         dt=lib_cfg.dt_fine, profile=chosen % n_prof)
+            traj = fine_one.take(0, chosen // n_prof)
+            plan_states = fine_one.plan_states()[0, chosen // n_prof]
+        else:
+            traj = fine.take(0, chosen)
+            plan_states = np.stack([traj[name] for name in STATE_FIELDS], axis=-1)
+        names = lateral_plan_names(obs.ego, cfg, road)
+        objective, safety_prob, feasible = sc.diagnostics_arrays()
+        diag = Diagnostics(
+            time=obs.time,
+            chosen=chosen,
+            lateral_plan=names[chosen // n_prof],
+            beliefs={vid: float(beliefs[k, 0]) for k, vid in enumerate(obs.interacting_ids)},
+            objective=objective,
+            safety_probability=safety_prob,
+            feasible=feasible,
+            fallback=fallback,
+            predictions=sc.preds[:, :, cv],
+            compute_time=0.0,
+            n_interacting=m,
+            info=info,
+        )
+        first = np.array([traj["a"][0], traj["delta"][0]])
+        diag.compute_time = time.perf_counter() - t0
+        return Plan(trajectory=traj, plan_states=plan_states, first_control=first,
+                    diagnostics=diag, library=lib)
+
+    def _emergency_library(self, ego):
+        """Emergency-braking candidates: ``ego``'s library with its strongest braking
+        level replaced by ``-ControllerConfig.emergency_decel`` (the defaults: levels
+        -6, 0, +2 m/s^2). Only the profiles that start with the emergency level are
+        valid: profile 0 holds it over the whole horizon -- the emergency stop, with
+        every lateral plan (lane keeping: the stop in the lane); the others brake hard
+        for one or two steps and then keep or regain speed (e.g. to let a car pass and
+        merge behind it). Same layout as the library
+        (lateral slot x profile), so indices and lateral-plan names carry over.
+        Returns ``(control-sample library, fine library or None, its LibraryConfig)``."""
+        lib_cfg = self.cfg.library
+        levels = list(lib_cfg.accel_levels)
+        weakest = int(np.argmin(levels))
+        levels[weakest] = min(levels[weakest], -self.cfg.controller.emergency_decel)
+        em_cfg = replace(lib_cfg, accel_levels=tuple(levels))
+        # Only the profiles that brake hard from now on are new (the others start like
+        # a library profile): those are built, then laid out in the library's slots
+        # (the other slots are invalid copies), which keeps the cost at ~1/3.
+        first = acceleration_profiles(levels, lib_cfg.N, lib_cfg.ego_free_steps)[:, 0]
+        hard = np.flatnonzero(first == levels[weakest])
+        n_prof, n_lat = len(first), lib_cfg.n_lateral_plans
+        pos = np.zeros(n_prof, dtype=np.intp)
+        pos[hard] = np.arange(len(hard))
+        src = (np.arange(n_lat)[:, None] * len(hard) + pos[None, :]).ravel()
+        ok = np.zeros(n_prof, bool)
+        ok[hard] = True
+        fine_cfg = self.cfg.controller.fine_safety_check
+        small = build_ego_library(ego, em_cfg, self.road,
+                                  dt=lib_cfg.dt_fine if fine_cfg else None, profile=hard)
+        small.precompute("heading", "speed")
+        full = EgoLibrary(times=small.times, valid=small.valid[:, src] & np.tile(ok, n_lat),
+                          n_profiles=n_prof, bicycle=small.bicycle,
+                          **{name: getattr(small, name)[:, src] for name in STATE_FIELDS})
+        for name in ("speed", "_course_and_curvature", "steering", "heading"):
+            value = small.__dict__[name]
+            full.__dict__[name] = (tuple(a[:, src] for a in value) if isinstance(value, tuple)
+                                   else value[:, src])
+        if fine_cfg:
+            return full.subsample(lib_cfg.substeps), full, em_cfg
+        return full, None, em_cfg
+
+    def _score(self, obs: Observation, beliefs, lib: EgoLibrary, fine) -> _Scores:
+        """Objective, S_safe parts and feasibility of the valid candidates of ``lib``
+        (control samples) and ``fine`` (the same library on the 0.1 s grid, or None)."""
+        cfg, lib_cfg, road = self.cfg, self.cfg.library, self.road
+        g, w = cfg.geometry, cfg.reward
+        m = len(obs.interacting)
+        N = lib_cfg.N
         valid = lib.valid[0]
         K = valid.shape[0]
         # Work on the valid candidates only (padded slots are copies; after the merge
@@ -314,25 +602,46 @@ class SampledLFGC:
         lam = discount_weights(w, N)
 
         hl, hw = g.c_half
-        on_road = road.box_on_road(ex, ey, epsi, hl, hw)
+        # S_safe's road part on the grid that is checked (the fine grid with the fine
+        # safety check: between two control samples a lane change can swing the c-zone
+        # past the lane end): the c-zone within the road edges and clear of the end
+        # barrier; kinematic feasibility |psi| <= psi_max (no sideways driving at low
+        # speed; the bound includes t = 0, where the plan's heading depends on its first
+        # command through the path curvature); the stop-before-the-end rule.
+        if fine is None:
+            gx, gy, gpsi, gv = ex, ey, epsi, ev
+        else:
+            fx, fy = fine.x[0, rows, 1:], fine.y[0, rows, 1:]
+            fpsi, fv = fine.heading[0, rows, 1:], fine.speed[0, rows, 1:]
+            gx, gy, gpsi, gv = fx, fy, fpsi, fv
+        edges, end_hit = road.box_road_status(gx, gy, gpsi, hl, hw)
+        # r2 at the control samples (every sub-th fine sample).
+        on_road = edges & ~end_hit
+        if fine is not None:
+            sub = lib_cfg.substeps
+            on_road = on_road[:, sub - 1::sub]
         v_des = desired_speed(obs, cfg, road)
         own = own_step_reward(ex, ey, ev, epsi, cfg, road, v_des, on_road=on_road)
         objective = max(m, 1) * (own @ lam)
-        # S_safe's road part, plus kinematic feasibility (no sideways driving at low speed).
-        # The heading bound includes t = 0: the plan's initial heading depends on its first
-        # command through the path curvature.
-        road_safe = on_road.all(axis=1) & (
-            np.abs(lib.heading[0, rows]) <= lib_cfg.psi_max).all(axis=1)
+        heading_ok = (np.abs(lib.heading[0, rows]) <= lib_cfg.psi_max).all(axis=1)
         if fine is not None:
-            fx, fy = fine.x[0, rows, 1:], fine.y[0, rows, 1:]
-            fpsi = fine.heading[0, rows, 1:]
-            road_safe &= (np.abs(fpsi) <= lib_cfg.psi_max).all(axis=1)
+            heading_ok &= (np.abs(fpsi) <= lib_cfg.psi_max).all(axis=1)
+        edges_ok = edges.all(axis=1) & heading_ok
+        barrier_clear = ~end_hit.any(axis=1)
+        if cfg.controller.stop_before_end:
+            body = (0.0, 0.0) if cfg.controller.lane_end_commit == "centre" else g.footprint_half
+            overshoot = road.stop_overshoot(gx, gy, gpsi, gv, cfg.controller.emergency_decel,
+                                            body, g.c_half,
+                                            margin=cfg.controller.stop_margin).max(axis=1)
+        else:
+            overshoot = np.zeros(len(edges_ok))
+        road_safe = edges_ok & barrier_clear & (overshoot <= 0.0)
 
         ego_ctrl = lib.plan_states()[0, rows]  # (Kv, N+1, 8)
         self._ego_ctrl = ego_ctrl
         lat = self.interacting_lateral(obs)  # (m, N*sub+1) y and heading
         preds = self.predict_interacting(ego_ctrl, obs.interacting,
-                                         lat[0][:, ::sub])  # (m, 2, Kv, N+1, 2)
+                                         lat[0][:, ::lib_cfg.substeps])  # (m, 2, Kv, N+1, 2)
         fine_poses = None if fine is None else (fx, fy, fpsi)
         # pair_safe = sum_k sum_l P_k(l) 1[no collision]; the chance constraint's sum also
         # needs the road part of S_safe, which does not depend on k or l.
@@ -346,50 +655,11 @@ class SampledLFGC:
         objective -= env_pen
 
         eps = cfg.controller.epsilon
-        feasible_v = road_safe & env_safe & (safety_prob >= m - eps - 1e-12)
-        fallback = not feasible_v.any()
-        probe = None
-        if fallback:
-            # Collision risk first (w_collision > w_offroad): stopping at the lane end beats
-            # merging into an occupied slot; then staying on the road; then the objective.
-            order = np.lexsort((objective, road_safe & env_safe, pair_safe * env_safe))
-            cv = int(order[-1])
-        else:
-            cv = int(np.argmax(np.where(feasible_v, objective, -np.inf)))
-            cv, probe = self._probe_roles(obs, beliefs, preds, objective, feasible_v, cv)
-        chosen = int(vi[cv])
-
-        # Role-conditioned one-step predictions of the chosen plan feed the next update.
-        for k, vid in enumerate(obs.interacting_ids):
-            self._pending[vid] = preds[k, :, cv, 1, :]
-        n_prof = lib.n_profiles
-        if fine is None:  # resample only the chosen trajectory
-            fine_one = build_ego_library(obs.ego, lib_cfg, road, dt=lib_cfg.dt_fine,
-                                         profile=chosen % n_prof)
-            traj = fine_one.take(0, chosen // n_prof)
-            plan_states = fine_one.plan_states()[0, chosen // n_prof]
-        else:
-            traj = fine.take(0, chosen)
-            plan_states = np.stack([traj[name] for name in STATE_FIELDS], axis=-1)
-        names = lateral_plan_names(obs.ego, cfg, road)
-        diag = Diagnostics(
-            time=obs.time,
-            chosen=chosen,
-            lateral_plan=names[chosen // n_prof],
-            beliefs={vid: float(beliefs[k, 0]) for k, vid in enumerate(obs.interacting_ids)},
-            objective=_scatter(vi, objective, K, -np.inf),
-            safety_probability=_scatter(vi, safety_prob, K, 0.0),
-            feasible=_scatter(vi, feasible_v, K, False),
-            fallback=fallback,
-            predictions=preds[:, :, cv],
-            compute_time=0.0,
-            n_interacting=m,
-            info={"desired_speed": v_des, **({"probe": probe} if probe else {})},
-        )
-        first = np.array([traj["a"][0], traj["delta"][0]])
-        diag.compute_time = time.perf_counter() - t0
-        return Plan(trajectory=traj, plan_states=plan_states, first_control=first,
-                    diagnostics=diag, library=lib)
+        feasible = road_safe & env_safe & (safety_prob >= m - eps - 1e-12)
+        return _Scores(lib=lib, fine=fine, vi=vi, K=K, objective=objective,
+                       pair_safe=pair_safe, env_safe=env_safe, edges_ok=edges_ok,
+                       barrier_clear=barrier_clear, overshoot=overshoot,
+                       safety_prob=safety_prob, feasible=feasible, preds=preds)
 
     def _probe_roles(self, obs, beliefs, preds, objective, feasible, cv):
         """Role ambiguity (:class:`~lfgc_opt.config.RoleProbeConfig`): if a vehicle
@@ -614,6 +884,31 @@ def desired_speed(obs: Observation, cfg: LFGCConfig, road: MergeRoad) -> float:
     if not near.any():
         return float(v_free)
     return float(min(v_free, np.median(v[near])))
+
+
+_BOUNDS_CACHE: dict = {}
+
+
+def _plausible_bounds(cfg: LFGCConfig, road: MergeRoad):
+    """Per-column [low, high] of the interacting ``(m, 3)`` and environment ``(e, 4)`` rows
+    accepted by :meth:`Observation.check_plausible`, and the heading bound; cached per
+    (cfg, road) object pair."""
+    key = (id(cfg), id(road))
+    hit = _BOUNDS_CACHE.get(key)
+    if hit is not None and hit[0] is cfg and hit[1] is road:
+        return hit[2]
+    tol = SPEED_TOLERANCE
+    v_hi = OTHER_SPEED_FACTOR * cfg.library.highway_v_limits[1] + tol
+    y_lo, y_hi = road.y_min - road.lane_width, road.y_max + road.lane_width
+    psi = 0.5 * np.pi * (1 - 1e-12)
+    b_int = (np.array([-MAX_ROAD_EXTENT, y_lo, -tol]), np.array([MAX_ROAD_EXTENT, y_hi, v_hi]))
+    b_env = (np.array([-MAX_ROAD_EXTENT, -MAX_ROAD_EXTENT, -tol, -psi]),
+             np.array([MAX_ROAD_EXTENT, MAX_ROAD_EXTENT, v_hi, psi]))
+    out = (b_int, b_env, psi)
+    if len(_BOUNDS_CACHE) > 64:
+        _BOUNDS_CACHE.clear()
+    _BOUNDS_CACHE[key] = (cfg, road, out)
+    return out
 
 
 def predict_lateral(y, vy, times, road: MergeRoad,

@@ -346,10 +346,12 @@ class TrajectoryRefiner:
     shifted; the candidate with the smaller constraint violation, then cost, is used.
 
     Fallback (``RefineResult.fallback``): solver exception, non-success status,
-    non-finite output, wall-clock time over ``time_budget``, NLP constraint violation
+    non-finite output, wall-clock time over ``time_budget`` (sqpmethod is stopped by an
+    iteration callback before it overruns, :func:`_wall_clock`), NLP constraint violation
     over ``feas_tol`` (infeasible), multiple-shooting defect over ``defect_tol``, or a
     failed numpy verification (dynamics, bounds, road, collisions, chance constraint,
-    lane-change completion; see :meth:`verify`) -> the sampled plan itself is returned.
+    lane-change completion; road, heading and stop-before-the-end are absolute; see
+    :meth:`verify`) -> the sampled plan itself is returned.
     ``stats`` counts calls, fallbacks and reasons.
     """
 
@@ -546,6 +548,7 @@ class TrajectoryRefiner:
                 "ipopt.linear_solver": "mumps",
             }
         else:
+            self._clock = _wall_clock(self.nz, self.ng, self.np_, rc.time_budget)
             lam_f = ca.SX.sym("lam_f")
             lam_g = ca.SX.sym("lam_g", g.numel())
             jr = ca.jacobian(r, z)
@@ -564,6 +567,10 @@ class TrajectoryRefiner:
                 "tol_pr": 1e-7,
                 "tol_du": 1e-4,
                 "hess_lag": hess,
+                # Wall-time budget: sqpmethod has no time limit of its own (only
+                # max_iter), so a callback after every iteration stops the solve when
+                # the next iteration would not fit in time_budget (-> fallback).
+                "iteration_callback": self._clock,
             }
             if self.qpsol == "qrqp":
                 opts["qpsol_options"] = {"print_iter": False, "print_header": False,
@@ -775,17 +782,19 @@ class TrajectoryRefiner:
         """:meth:`safety_checks` of the sampled plan (computed once per problem)."""
         if prob.sampled_checks is None:
             r = prob.ref
-            prob.sampled_checks = self.safety_checks(r[:, 0], r[:, 1], r[:, 3], prob)
+            prob.sampled_checks = self.safety_checks(r[:, 0], r[:, 1], r[:, 3], prob, v=r[:, 2])
         return prob.sampled_checks
 
     # ------------------------------------------------------------------ verification
-    def safety_checks(self, x, y, psi, prob: _Problem):
+    def safety_checks(self, x, y, psi, prob: _Problem, v=None):
         """Violation counts of fine-grid trajectories (samples 1..T-1), numpy only.
 
         Uses the sampled controller's own tests: :meth:`MergeRoad.box_on_road` and
         :func:`boxes_overlap` on the collision boxes (c-zones). ``x, y, psi``: ``(T,)``
         (returns one dict) or ``(B, T)`` (a list of B dicts). Each dict holds the road
-        count, ``inter`` (m, 2) collision counts per vehicle and role, ``env`` (e,) counts,
+        count, ``stop_overshoot`` (the stop-before-the-end violation [m] of
+        :meth:`MergeRoad.stop_overshoot`, needs the speeds ``v``; 0 without them),
+        ``inter`` (m, 2) collision counts per vehicle and role, ``env`` (e,) counts,
         ``safety_probability`` sum_k sum_l P_k(l) 1[safe] and the completion count.
         """
         ch = self.cfg.geometry.c_half
@@ -793,6 +802,14 @@ class TrajectoryRefiner:
         single = x.ndim == 1
         x, y, psi = (np.atleast_2d(a)[:, 1:] for a in (x, y, psi))  # (B, T-1)
         road_bad = (~self.road.box_on_road(x, y, psi, *ch)).sum(axis=1)
+        cc, g = self.cfg.controller, self.cfg.geometry
+        if cc.stop_before_end and v is not None:
+            body = (0.0, 0.0) if cc.lane_end_commit == "centre" else g.footprint_half
+            v = np.atleast_2d(np.asarray(v, dtype=float))[:, 1:]
+            over = self.road.stop_overshoot(x, y, psi, v, cc.emergency_decel, body,
+                                            ch, margin=cc.stop_margin).max(axis=1)
+        else:
+            over = np.zeros(len(x))
         sl = slice(1, None)
         hits = boxes_overlap(x[:, None], y[:, None], psi[:, None], ch, prob.obs_x[None, :, sl],
                              prob.obs_y[None, :, sl], prob.obs_psi[None, :, sl], ch).sum(axis=2)
@@ -802,7 +819,8 @@ class TrajectoryRefiner:
         for b in range(len(x)):
             inter = hits[b, :2 * prob.m].reshape(prob.m, 2).astype(int)
             sp = float(np.sum(prob.probs * (inter == 0))) if prob.m else 0.0
-            out.append({"road": int(road_bad[b]), "inter": inter,
+            out.append({"road": int(road_bad[b]), "stop_overshoot": float(over[b]),
+                        "inter": inter,
                         "env": hits[b, 2 * prob.m:].astype(int), "safety_probability": sp,
                         "completion": int(comp[b])})
         return out[0] if single else out
@@ -813,10 +831,17 @@ class TrajectoryRefiner:
         1. finite; 2. dynamics: ``states`` re-integrated with :func:`euler_step` from the
         initial state under ``controls`` matches to ``dyn_tol``; 3. bounds: a, delta_f,
         speed, jerk and steering rate (incl. the step from the previous control);
-        4. safety, compared with the sampled plan on the same fine grid: road, every
+        4. absolute requirements on the fine grid, whatever the sampled plan does: the
+        c-zone on the road at every sample (within the road edges and clear of the end
+        barrier), |psi| <= ``LibraryConfig.psi_max``, and the stop-before-the-end rule of
+        the sampled controller (``ControllerConfig.stop_before_end``: from every state
+        still in the acceleration lane the ego can stop before its end at
+        ``emergency_decel``). A refined plan that fails one is rejected even when the
+        sampled plan fails it too (then the sampled plan, a flagged fallback, is kept);
+        5. safety, compared with the sampled plan on the same fine grid: every
         hard-constrained role and every environment vehicle must be collision-free
         wherever the sampled plan is (and never have more violating samples), the
-        fine-grid safety probability must be >= min(sampled, m - epsilon); 5. the lane
+        fine-grid safety probability must be >= min(sampled, m - epsilon); 6. the lane
         change is complete (|y - y_target| <= lane_tol) where the plan says so.
         """
         rc = self.rc
@@ -842,10 +867,16 @@ class TrajectoryRefiner:
             bad.append("jerk")
         if np.any(np.abs(du[:, 1]) > rc.steer_rate_max + tol / self.dt):
             bad.append("steering rate")
-        checks = self.safety_checks(s[:, 0], s[:, 1], s[:, 3], prob)
+        checks = self.safety_checks(s[:, 0], s[:, 1], s[:, 3], prob, v=s[:, 2])
         checks["dynamics_residual"] = dyn
         if bad:
             return False, "bounds: " + ", ".join(bad), checks
+        if checks["road"] > 0:
+            return False, "road", checks
+        if np.any(np.abs(s[1:, 3]) > self.cfg.library.psi_max + tol):
+            return False, "heading", checks
+        if checks["stop_overshoot"] > 0.0:
+            return False, f"stop before the end ({checks['stop_overshoot']:.2f} m)", checks
         clean = (checks["road"] == 0 and not checks["inter"][prob.included].any()
                  and not checks["env"].any()
                  and checks["safety_probability"] >= prob.m - self.cfg.controller.epsilon)
@@ -859,8 +890,6 @@ class TrajectoryRefiner:
         def worse(new, old):
             return bool(np.any((new > 0) & ((old == 0) | (new > old))))
 
-        if worse(np.asarray(checks["road"]), np.asarray(ref["road"])):
-            return False, "road", checks
         inc = prob.included
         if prob.m and worse(checks["inter"][inc], ref["inter"][inc]):
             return False, "collision (interacting)", checks
@@ -959,11 +988,15 @@ class TrajectoryRefiner:
             args["lam_x0"] = lam_x0
         if lam_g0 is not None:
             args["lam_g0"] = lam_g0
+        clock = getattr(self, "_clock", None)
         t0 = time.perf_counter()
+        if clock is not None:
+            clock.start(t0)
         sol = self._solver(**args)
         elapsed = time.perf_counter() - t0
         st = self._solver.stats()
         return {
+            "stopped_by_clock": bool(clock is not None and clock.stopped),
             "z": np.asarray(sol["x"]).ravel(),
             "lam_x": np.asarray(sol["lam_x"]).ravel(),
             "lam_g": np.asarray(sol["lam_g"]).ravel(),
@@ -982,7 +1015,7 @@ class TrajectoryRefiner:
         # below); its iteration limit is its time budget: fallback unless configured.
         accepted = ["Search_Direction_Becomes_Too_Small"]
         if self.rc.accept_iteration_limit:
-            accepted.append("Maximum_Iterations_Exceeded")
+            accepted += ["Maximum_Iterations_Exceeded", "User_Requested_Stop"]
         return sol["status"] in accepted
 
     def refine(self, obs: Observation, plan: Plan) -> RefineResult:
@@ -1013,6 +1046,9 @@ class TrajectoryRefiner:
         status, iters, t_solve, z = sol["status"], sol["iterations"], sol["time"], sol["z"]
         if not np.all(np.isfinite(z)):
             return fallback("non_finite", status, iters, t_solve)
+        if sol.get("stopped_by_clock") and not self.rc.accept_iteration_limit:
+            return fallback(f"time_budget: stopped after {iters} iterations, "
+                            f"{t_solve * 1e3:.1f} ms", status, iters, t_solve, z=z)
         if not self._accepted_status(sol):
             return fallback(f"solver_status: {status}", status, iters, t_solve, z=z)
         if t_solve > self.rc.time_budget:
@@ -1080,6 +1116,59 @@ class TrajectoryRefiner:
         control = np.array([tr["a"][j - 1], tr["delta"][j - 1]], dtype=float)
         self._prev = {"ego8": np.asarray(plan.plan_states[j], float).copy(), "state": state,
                       "control": control, "z": None, "lam_x": None, "lam_g": None}
+
+
+def _wall_clock(nx: int, ng: int, np_: int, budget: float):
+    """A CasADi iteration callback that stops sqpmethod before it overruns ``budget``.
+
+    Called after every SQP iteration with the iterate (the nlpsol outputs); returns 1
+    ("stop", status ``User_Requested_Stop``) when the elapsed wall time plus the longest
+    iteration of this solve so far would exceed the budget, i.e. when the next
+    iteration would probably not fit. A single QP cannot be interrupted, so the
+    overrun is bounded by the longest iteration (measured in docs/refinement.md).
+    """
+    import casadi as ca
+
+    sizes = {"x": ca.Sparsity.dense(nx), "f": ca.Sparsity.dense(1),
+             "g": ca.Sparsity.dense(ng), "lam_x": ca.Sparsity.dense(nx),
+             "lam_g": ca.Sparsity.dense(ng), "lam_p": ca.Sparsity.dense(np_)}
+
+    class WallClock(ca.Callback):
+        def __init__(self):
+            ca.Callback.__init__(self)
+            self.budget = budget
+            self.t0 = self.last = time.perf_counter()
+            self.longest, self.stopped, self.calls = 0.0, False, 0
+            self.construct("refine_wall_clock", {})
+
+        def start(self, t0: float) -> None:
+            self.t0 = self.last = t0
+            self.longest, self.stopped, self.calls = 0.0, False, 0
+
+        def get_n_in(self):
+            return ca.nlpsol_n_out()
+
+        def get_n_out(self):
+            return 1
+
+        def get_name_in(self, i):
+            return ca.nlpsol_out(i)
+
+        def get_name_out(self, i):
+            return "stop"
+
+        def get_sparsity_in(self, i):
+            return sizes.get(ca.nlpsol_out(i), ca.Sparsity(0, 0))
+
+        def eval(self, arg):
+            now = time.perf_counter()
+            self.calls += 1
+            self.longest = max(self.longest, now - self.last)
+            self.last = now
+            self.stopped = now - self.t0 + self.longest > self.budget
+            return [1 if self.stopped else 0]
+
+    return WallClock()
 
 
 class _CaOps:

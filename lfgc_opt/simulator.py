@@ -2,14 +2,46 @@
 
 - the ego follows its planned trajectory exactly between re-plans (the paper assumes
   the plan "is accurately realized" by a lower-level controller);
-- highway vehicles move by the longitudinal model (eq. 6) integrated exactly per fine
-  step under their driver's acceleration (see :mod:`lfgc_opt.drivers`);
-- after each fine step: footprint collisions (any pair), gaps and outcome.
+- highway vehicles move by the longitudinal model (eq. 2) integrated exactly per fine
+  step under their driver's acceleration (see :mod:`lfgc_opt.drivers`), speeds within
+  [0, v_max] (the library's lower limit of 8 m/s is a prediction bound; a simulated car
+  can stop, behind a jam or before the lane end); a vehicle with a scripted lane change
+  (``VehicleSpec.lane_change_to``) moves laterally along the quintic of eq. (5);
+- after each fine step the outcome is classified from the footprints just integrated
+  (:func:`classify_step`), never from the plan's lane bookkeeping.
 
-Outcomes: ``success`` (lane change completed into the target lane, no collision),
-``fail_to_merge`` (the ego's front reached the end of the acceleration lane unmerged --
-it stops there, it does not leave the road -- or the time limit passed;
-``info["end_reason"]`` says which: 'lane_end' or 'time_limit'), ``collision``.
+Outcomes (physical, checked at every fine step, in this order; a motion no car can
+make is named as such even where it also takes the footprint off the road):
+
+- ``collision``: the ego's footprint overlaps another vehicle's (oriented rectangles,
+  separating axes), two simulated vehicles overlap, or the ego's footprint touches the
+  end of the acceleration lane (a wall: the region x > ``road.accel_lane_end`` within
+  lane 0's lateral band) -- then ``info["collided_with"] == ["barrier"]``;
+- ``infeasible_motion``: a motion no car can make: reverse motion (x decreasing by more
+  than 1 mm in a fine step), a course |psi| > ``psi_max`` + :data:`PSI_TOLERANCE`
+  (the library's bound, Sec. II-D), or a lateral displacement over a fine step larger
+  than ``tan(psi_max + PSI_TOLERANCE)`` times the forward one plus 1 mm (sideways motion
+  at low speed, where the course angle is not defined);
+- ``road_departure``: the ego's footprint leaves the drivable area
+  (:meth:`~lfgc_opt.road.MergeRoad.box_on_road` false) other than at the barrier;
+- ``success``: the ego's footprint lies wholly in the target lane (lane 1) with
+  |psi| <= :data:`MERGED_HEADING`, after a physically possible motion and no collision;
+  ``merge_time`` is the first such instant and ``merge_slot`` the number of interacting
+  vehicles ahead of the ego then; the episode runs :data:`POST_MERGE_HOLD` s more and is a
+  success only if nothing of the above happens in that time;
+- ``fail_to_merge``: the time limit passed; ``info["end_reason"]`` is
+  ``'stopped_at_lane_end'`` if the ego then stands (< 0.5 m/s) in the acceleration lane
+  within :data:`LANE_END_ZONE` of the end, else ``'time_limit'``.
+
+``info["end_reason"]`` names the detail of every outcome ('vehicle', 'vehicles' (two
+simulated vehicles), 'barrier', 'off_road', 'reverse', 'heading', 'sideways',
+'merged', ...). ``min_gap`` is the smallest distance between the ego's and another
+vehicle's oriented footprints over the episode, counted for vehicles whose footprints
+overlap the ego's laterally (their y-extents overlap; a car in the next lane does not
+count), negative (minus the penetration depth) when they overlap: a collision with a
+vehicle always has ``min_gap <= 0``. ``jerk_rms``: RMS over the fine steps of
+d a_x / dt, a_x the executed longitudinal (road-x) acceleration of the ego (planning
+state ``ax`` at every fine step, re-plan switches included).
 """
 
 from __future__ import annotations
@@ -18,15 +50,34 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .config import LFGCConfig
+from .config import LFGCConfig, VehicleGeometry
 from .controller import Observation, SampledLFGC
-from .drivers import DRIVER_KINDS, ConstantSpeedDriver, Driver, GameDriver, IDMDriver
+from .drivers import (
+    DRIVER_KINDS,
+    ConstantSpeedDriver,
+    Driver,
+    GameDriver,
+    IDMDriver,
+    IDMParams,
+)
 from .dynamics import longitudinal_step
 from .policies import ExactGamePolicy
 from .reward import boxes_overlap
-from .road import MergeRoad
-from .trajectories import LANE, LC_ELAPSED, X, Y, initial_ego_state
-from .validation import LFGCInputError, require_choice, require_finite
+from .road import MAX_ROAD_EXTENT, MergeRoad
+from .trajectories import AX, X, Y, initial_ego_state
+from .validation import LFGCInputError, fmt, is_number, require_choice, require_finite
+
+#: Tolerance [rad] on the library's heading bound ``psi_max`` before a motion counts as
+#: infeasible (the sampled course of a quintic lane change at psi_max, plus rounding).
+PSI_TOLERANCE = 0.05
+#: Largest |course angle| [rad] of a merged ego: a footprint in the target lane still
+#: turning harder than this is mid-manoeuvre, not merged.
+MERGED_HEADING = 0.1
+#: Distance [m] before the lane end within which an ego standing at the time limit
+#: counts as stopped at the lane end (``end_reason`` 'stopped_at_lane_end').
+LANE_END_ZONE = 30.0
+#: Simulated time [s] after the merge instant before an episode ends as a success.
+POST_MERGE_HOLD = 2.0
 
 
 @dataclass(frozen=True)
@@ -38,6 +89,21 @@ class VehicleSpec:
     1-D arrays ``t`` (s, from the episode start), ``x``, ``y``, ``v``, ``psi``: recorded
     traffic, non-reactive); ``T`` is the IDM time headway [s]. ``y`` defaults to the
     centre of ``lane``; ``length``/``width`` default to the configured footprint.
+    ``lane`` may be 0 (the acceleration lane: the vehicle must start before its end, and
+    IDM-driven ones stop before it).
+
+    Scripted lane change: with ``lane_change_to`` set, the vehicle moves laterally from
+    its initial y to the centre of that lane along the quintic of eq. (5) (zero lateral
+    speed and acceleration at both ends), starting at ``lane_change_at`` s and lasting
+    ``lane_change_duration`` s; its course angle is atan(v_y / v) (what
+    ``Observation.interacting_heading`` and the environment psi column report). The
+    longitudinal motion stays its driver's; an IDM driver follows the vehicle ahead in
+    its current lane and, from 1 s before the change on, in the lane it changes into.
+    The change is a driver's, not a teleport: it starts at ``lane_change_at`` or, while
+    the lane beside it is occupied, as soon as it is clear (gap acceptance, see
+    :meth:`World.start_lane_changes`), and it is dropped if it could no longer end
+    before the end of the acceleration lane. ``v0``: the IDM's desired speed [m/s]
+    (None: Table I's 32 m/s).
     """
 
     vehicle_id: int
@@ -51,25 +117,124 @@ class VehicleSpec:
     length: float | None = None
     width: float | None = None
     track: object | None = None
+    lane_change_to: int | None = None
+    lane_change_at: float = 0.0
+    lane_change_duration: float = 3.0
+    v0: float | None = None
 
     def __post_init__(self):
-        require_finite(f"vehicle {self.vehicle_id} x", self.x)
-        require_finite(f"vehicle {self.vehicle_id} v", self.v)
+        vid = self.vehicle_id
+        if isinstance(vid, (bool, np.bool_)) or not isinstance(vid, (int, np.integer, str)):
+            raise LFGCInputError(f"VehicleSpec.vehicle_id must be an int or a str, got {fmt(vid)}")
+        for name in ("x", "v", "T"):
+            val = getattr(self, name)
+            if not is_number(val):
+                raise LFGCInputError(f"vehicle {vid} {name} must be a number, got {fmt(val)}")
+        require_finite(f"vehicle {vid} x", self.x)
+        require_finite(f"vehicle {vid} v", self.v)
+        if self.v0 is not None and not (np.isfinite(self.v0) and self.v0 > 0):
+            raise LFGCInputError(f"vehicle {self.vehicle_id} IDM desired speed v0 must be "
+                                 f"> 0, got {self.v0!r}")
+        if self.lane_change_to is not None:
+            lc = self.lane_change_to
+            if isinstance(lc, bool) or not float(lc).is_integer():
+                raise LFGCInputError(f"vehicle {self.vehicle_id} lane_change_to {lc!r} is not "
+                                     f"an integer lane index")
+            if not (np.isfinite(self.lane_change_at) and self.lane_change_at >= 0):
+                raise LFGCInputError(f"vehicle {self.vehicle_id} lane_change_at must be a "
+                                     f"time >= 0 s, got {self.lane_change_at!r}")
+            if not (np.isfinite(self.lane_change_duration) and self.lane_change_duration > 0):
+                raise LFGCInputError(f"vehicle {self.vehicle_id} lane_change_duration must be "
+                                     f"> 0 s, got {self.lane_change_duration!r}")
+            if self.driver == "replay":
+                raise LFGCInputError(f"vehicle {self.vehicle_id} replays a recording; it "
+                                     f"cannot have a scripted lane change")
         require_choice("driver type", self.driver, DRIVER_KINDS)
         if self.v < 0:
-            raise LFGCInputError(f"vehicle {self.vehicle_id} speed must be >= 0, got {self.v}")
+            raise LFGCInputError(f"vehicle {vid} speed must be >= 0, got {fmt(self.v)}")
+        if self.v > MAX_SPEED:
+            raise LFGCInputError(f"vehicle {vid} speed must be <= {MAX_SPEED:g} m/s, got "
+                                 f"{fmt(self.v)}")
+        if abs(self.x) > MAX_ROAD_EXTENT:
+            raise LFGCInputError(f"vehicle {vid} x must lie within +-{MAX_ROAD_EXTENT:g} m, got "
+                                 f"{fmt(self.x)}")
         if not (np.isfinite(self.T) and self.T > 0):
-            raise LFGCInputError(f"vehicle {self.vehicle_id} IDM headway T must be > 0, "
-                                 f"got {self.T!r}")
-        if isinstance(self.lane, bool) or not float(self.lane).is_integer():
-            raise LFGCInputError(f"vehicle {self.vehicle_id} lane {self.lane!r} is not an "
+            raise LFGCInputError(f"vehicle {vid} IDM headway T must be > 0, "
+                                 f"got {fmt(self.T)}")
+        if self.T > 10.0:
+            raise LFGCInputError(f"vehicle {vid} IDM headway T must be <= 10 s, "
+                                 f"got {fmt(self.T)}")
+        if isinstance(self.lane, (bool, np.bool_)) or not is_number(self.lane) \
+                or not float(self.lane).is_integer():
+            raise LFGCInputError(f"vehicle {vid} lane {fmt(self.lane)} is not an "
                                  f"integer lane index")
-        for name in ("length", "width"):
+        if not isinstance(self.interacting, (bool, np.bool_)):
+            raise LFGCInputError(f"vehicle {vid} interacting must be True or False, got "
+                                 f"{fmt(self.interacting)}")
+        if self.y is not None and not (is_number(self.y) and np.isfinite(self.y)):
+            raise LFGCInputError(f"vehicle {vid} y must be a finite number, got {fmt(self.y)}")
+        if self.y is not None and abs(self.y) > MAX_ROAD_EXTENT:
+            raise LFGCInputError(f"vehicle {vid} y must lie within +-{MAX_ROAD_EXTENT:g} m, got "
+                                 f"{fmt(self.y)}")
+        for name, top in (("length", 30.0), ("width", 5.0)):
             val = getattr(self, name)
-            if val is not None and not (np.isfinite(val) and val > 0):
-                raise LFGCInputError(f"vehicle {self.vehicle_id} {name} must be > 0, got {val!r}")
+            if val is not None and not (is_number(val) and np.isfinite(val) and val > 0):
+                raise LFGCInputError(f"vehicle {vid} {name} must be > 0, got {fmt(val)}")
+            if val is not None and val > top:
+                raise LFGCInputError(f"vehicle {vid} {name} must be <= {top:g} m, got {fmt(val)}")
         if self.driver == "replay" and self.track is None:
-            raise LFGCInputError(f"vehicle {self.vehicle_id} has driver 'replay' but no track")
+            raise LFGCInputError(f"vehicle {vid} has driver 'replay' but no track")
+        if self.track is not None:
+            _check_track(vid, self.track)
+
+
+#: Largest plausible speed [m/s] of a scenario's vehicles (360 km/h): more is a unit error.
+MAX_SPEED = 100.0
+#: Shortest scenario duration [s]: one control period of the default configuration.
+MIN_DURATION = 1.0
+#: Longest scenario duration [s] (a merge is decided in seconds; 1e308 would loop forever).
+MAX_DURATION = 3600.0
+#: Largest |initial heading| of the ego [rad] (``LibraryConfig.psi_max`` by default): the
+#: ego starts driving along its lane, not across or against it.
+MAX_EGO_PSI = 0.5
+
+
+def _check_track(vid, track) -> None:
+    """A replay track: 1-D finite arrays t, x, y, v, psi of one length >= 1, t strictly
+    increasing (``np.interp`` would silently mis-interpolate unsorted or NaN times)."""
+    arrays = {}
+    for name in ("t", "x", "y", "v", "psi"):
+        if not hasattr(track, name):
+            raise LFGCInputError(f"vehicle {vid} track has no field {name!r}")
+        try:
+            arr = np.asarray(getattr(track, name), dtype=float)
+        except (TypeError, ValueError):
+            raise LFGCInputError(f"vehicle {vid} track.{name} must be numeric, got "
+                                 f"{fmt(getattr(track, name))}") from None
+        if arr.ndim != 1 or len(arr) == 0:
+            raise LFGCInputError(f"vehicle {vid} track.{name} must be a non-empty 1-D array, "
+                                 f"got shape {arr.shape}")
+        if not np.isfinite(arr).all():
+            k = int(np.flatnonzero(~np.isfinite(arr))[0])
+            raise LFGCInputError(f"vehicle {vid} track.{name}[{k}] must be finite, got "
+                                 f"{fmt(arr[k])}")
+        arrays[name] = arr
+    n = len(arrays["t"])
+    for name, arr in arrays.items():
+        if len(arr) != n:
+            raise LFGCInputError(f"vehicle {vid} track.{name} has {len(arr)} samples but "
+                                 f"track.t has {n}")
+    dt = np.diff(arrays["t"])
+    if (dt <= 0).any():
+        k = int(np.flatnonzero(dt <= 0)[0])
+        raise LFGCInputError(f"vehicle {vid} track.t must be strictly increasing, got "
+                             f"t[{k}] = {arrays['t'][k]:g} then t[{k + 1}] = "
+                             f"{arrays['t'][k + 1]:g}")
+    v = arrays["v"]
+    if v.min() < 0 or v.max() > MAX_SPEED:
+        k = int(np.argmax((v < 0) | (v > MAX_SPEED)))
+        raise LFGCInputError(f"vehicle {vid} track.v[{k}] = {v[k]:g} m/s is outside "
+                             f"[0, {MAX_SPEED:g}] m/s")
 
 
 @dataclass(frozen=True)
@@ -86,29 +251,92 @@ class Scenario:
     ego_psi: float = 0.0
 
     def __post_init__(self):
+        if not isinstance(self.name, str):
+            raise LFGCInputError(f"Scenario.name must be a str, got {fmt(self.name)}")
+        if not isinstance(self.road, MergeRoad):
+            raise LFGCInputError(f"scenario {self.name!r} road must be a MergeRoad, got "
+                                 f"{fmt(self.road)}")
+        for field_name in ("ego_x", "ego_v", "ego_y", "ego_psi", "duration"):
+            val = getattr(self, field_name)
+            if not is_number(val):
+                raise LFGCInputError(f"scenario {self.name!r} {field_name} must be a number, "
+                                     f"got {fmt(val)}")
         require_finite("ego x", self.ego_x)
         require_finite("ego v", self.ego_v)
         require_finite("ego y", self.ego_y)
         require_finite("ego psi", self.ego_psi)
         if not (np.isfinite(self.duration) and self.duration > 0):
             raise LFGCInputError(f"scenario {self.name!r} duration must be a finite number > 0 "
-                                 f"s, got {self.duration!r}")
+                                 f"s, got {fmt(self.duration)}")
+        if self.duration > MAX_DURATION:
+            raise LFGCInputError(f"scenario {self.name!r} duration must be <= {MAX_DURATION:g} "
+                                 f"s, got {fmt(self.duration)}")
+        if abs(self.ego_x) > MAX_ROAD_EXTENT:
+            raise LFGCInputError(f"scenario {self.name!r} ego_x must lie within "
+                                 f"+-{MAX_ROAD_EXTENT:g} m, got {fmt(self.ego_x)}")
+        if self.duration < MIN_DURATION:
+            raise LFGCInputError(f"scenario {self.name!r} duration must be >= {MIN_DURATION:g} "
+                                 f"s (one control period), got {fmt(self.duration)}")
         if self.ego_v < 0:
-            raise LFGCInputError(f"ego speed must be >= 0, got {self.ego_v}")
+            raise LFGCInputError(f"ego speed must be >= 0, got {fmt(self.ego_v)}")
+        if self.ego_v > MAX_SPEED:
+            raise LFGCInputError(f"scenario {self.name!r} ego_v must be <= {MAX_SPEED:g} m/s, "
+                                 f"got {fmt(self.ego_v)}")
+        if abs(self.ego_psi) > MAX_EGO_PSI:
+            raise LFGCInputError(f"scenario {self.name!r} ego_psi must lie in "
+                                 f"[-{MAX_EGO_PSI:g}, {MAX_EGO_PSI:g}] rad (driving along the "
+                                 f"acceleration lane), got {fmt(self.ego_psi)}")
+        # From the acceleration lane's right edge to the target-lane centre: a replayed
+        # ego may start part-way through its lane change (replay_experiment).
+        y_lo, y_hi = self.road.y_min, float(self.road.lane_center(self.road.target_lane))
+        if not y_lo <= self.ego_y <= y_hi:
+            raise LFGCInputError(f"scenario {self.name!r} ego_y must lie between the "
+                                 f"acceleration lane's right edge and the target-lane centre "
+                                 f"[{y_lo:g}, {y_hi:g}] m, got {fmt(self.ego_y)}")
         if self.ego_x >= self.road.accel_lane_end:
             raise LFGCInputError(
                 f"impossible scenario {self.name!r}: the ego starts at x = {self.ego_x} m, "
                 f"at or past the end of the acceleration lane ({self.road.accel_lane_end} m)"
             )
+        if isinstance(self.vehicles, (str, bytes)) or not isinstance(self.vehicles,
+                                                                     (tuple, list)):
+            raise LFGCInputError(f"scenario {self.name!r} vehicles must be a tuple of "
+                                 f"VehicleSpec, got {fmt(self.vehicles)}")
+        for v in self.vehicles:
+            if not isinstance(v, VehicleSpec):
+                raise LFGCInputError(f"scenario {self.name!r} vehicles must be VehicleSpec "
+                                     f"objects, got {fmt(v)}")
         ids = [v.vehicle_id for v in self.vehicles]
         if len(set(ids)) != len(ids):
             raise LFGCInputError(f"scenario {self.name!r} has duplicate vehicle ids {ids}")
+        geo = VehicleGeometry()
         for v in self.vehicles:
-            if v.y is None and not 1 <= v.lane <= self.road.n_main_lanes:
+            if v.y is None and not 0 <= v.lane <= self.road.n_main_lanes:
                 raise LFGCInputError(
-                    f"vehicle {v.vehicle_id} lane {v.lane} is not a main lane "
-                    f"(1..{self.road.n_main_lanes})"
+                    f"vehicle {v.vehicle_id} lane {v.lane} is not a lane of the road "
+                    f"(0 = acceleration lane, 1..{self.road.n_main_lanes} main lanes)"
                 )
+            if v.lane_change_to is not None and not (
+                    0 <= v.lane_change_to <= self.road.n_main_lanes
+                    and v.lane_change_to != v.lane):
+                raise LFGCInputError(
+                    f"vehicle {v.vehicle_id} lane_change_to {v.lane_change_to} must be another "
+                    f"lane of the road (0..{self.road.n_main_lanes}, not its lane {v.lane})")
+            vy = self.road.lane_center(v.lane) if v.y is None else v.y
+            if v.driver != "replay" and bool(boxes_overlap(
+                    self.ego_x, self.ego_y, self.ego_psi, geo.footprint_half, v.x, vy, 0.0,
+                    (0.5 * (v.length or geo.length), 0.5 * (v.width or geo.width)))):
+                raise LFGCInputError(
+                    f"scenario {self.name!r}: vehicle {v.vehicle_id} at (x, y) = "
+                    f"({v.x:g}, {float(vy):g}) m overlaps the ego at ({self.ego_x:g}, "
+                    f"{self.ego_y:g}) m at t = 0")
+            in_lane0 = (v.y is None and v.lane == 0) or (
+                v.y is not None and v.y < self.road.merge_boundary_y)
+            half = 0.5 * (v.length or 0.0)
+            if in_lane0 and v.driver != "replay" and v.x + half >= self.road.accel_lane_end:
+                raise LFGCInputError(
+                    f"vehicle {v.vehicle_id} starts in the acceleration lane at x = {v.x} m, "
+                    f"at or past its end ({self.road.accel_lane_end} m)")
 
 
 @dataclass
@@ -170,12 +398,103 @@ class World:
         self.lengths = np.array([v.length or g.length for v in scenario.vehicles])
         self.widths = np.array([v.width or g.width for v in scenario.vehicles])
         self.replayed = np.array([v.driver == "replay" for v in scenario.vehicles], dtype=bool)
+        # scripted lane changes: start y, end y, start time, duration (NaN: none)
+        self.lc = np.array([[self.states[i, 1],
+                             self.road.lane_center(v.lane_change_to)
+                             if v.lane_change_to is not None else np.nan,
+                             v.lane_change_at, v.lane_change_duration]
+                            for i, v in enumerate(scenario.vehicles)], dtype=float).reshape(-1, 4)
+        self.scripted = np.isfinite(self.lc[:, 1])
+        self.lc_started = np.zeros(len(self.ids), dtype=bool)
         self.ego_state = initial_ego_state(scenario.ego_x, scenario.ego_y, scenario.ego_v, lane=0)
         self.ego_state[2] = scenario.ego_v * np.cos(scenario.ego_psi)
         self.ego_state[3] = scenario.ego_v * np.sin(scenario.ego_psi)
         self.ego_psi = scenario.ego_psi
         self.t = 0.0
         self.apply_replay()
+        self.apply_lane_changes()
+
+    def apply_lane_changes(self) -> None:
+        """Lateral position and course of the vehicles with a scripted lane change at the
+        current time: quintic (eq. 5) from the start y to the target lane centre,
+        psi = atan(v_y / v)."""
+        if not self.scripted.any():
+            return
+        self.start_lane_changes()
+        i = np.flatnonzero(self.scripted & self.lc_started)
+        y0, y1, t0, T = self.lc[i].T
+        s = np.clip((self.t - t0) / T, 0.0, 1.0)
+        self.states[i, 1] = y0 + (y1 - y0) * (10 * s**3 - 15 * s**4 + 6 * s**5)
+        vy = (y1 - y0) / T * (30 * s**2 - 60 * s**3 + 30 * s**4)
+        self.psi[i] = np.arctan2(vy, np.maximum(self.states[i, 2], 1e-3))
+
+    def start_lane_changes(self) -> None:
+        """Start the scripted lane changes that are due and whose target lane is clear.
+
+        Gap acceptance of a driver: no footprint (vehicle or ego) overlapping the target
+        lane within a bumper gap of max(5 m, 0.5 s * v_own + 2 s * closing speed) ahead
+        of it or max(5 m, 1 s * v_other + 2 s * closing speed) behind it, and no faster
+        non-reactive (constant-speed or replayed) vehicle behind it at all. A due change
+        that is not clear waits (re-tested every fine step). A change into the
+        acceleration lane that could no longer end, and its IDM stop (v^2 / 6 m/s^2
+        + 10 m), before the lane end is dropped: the vehicle stays in its lane.
+        """
+        due = np.flatnonzero(self.scripted & ~self.lc_started
+                             & (self.lc[:, 2] <= self.t + 1e-9))
+        if not len(due):
+            return
+        g = self.cfg.geometry
+        w = self.road.lane_width
+        xs = np.append(self.states[:, 0], self.ego_state[X])
+        ys = np.append(self.states[:, 1], self.ego_state[Y])
+        vs = np.append(self.states[:, 2], np.hypot(self.ego_state[2], self.ego_state[3]))
+        lengths = np.append(self.lengths, g.length)
+        widths = np.append(self.widths, g.width)
+        reactive = np.append([sp.driver not in ("constant", "replay") for sp in self.specs],
+                             True)
+        for i in due:
+            x, v = self.states[i, 0], self.states[i, 2]
+            y1, T = self.lc[i, 1], self.lc[i, 3]
+            if y1 < self.road.merge_boundary_y and (
+                    x + v * T + v * v / 6.0 + 0.5 * self.lengths[i] + 10.0
+                    >= self.road.accel_lane_end):
+                self.scripted[i] = False  # too late for the acceleration lane: stay
+                continue
+            band = (ys + 0.5 * widths > y1 - 0.5 * w) & (ys - 0.5 * widths < y1 + 0.5 * w)
+            band[i] = False
+            gap = np.abs(xs - x) - 0.5 * (lengths + self.lengths[i])
+            ahead = xs >= x
+            need = np.where(ahead, np.maximum(5.0, 0.5 * v + 2.0 * np.maximum(v - vs, 0.0)),
+                            np.maximum(5.0, 1.0 * vs + 2.0 * np.maximum(vs - v, 0.0)))
+            # a non-reactive vehicle closing from behind would never brake for it
+            need = np.where(~ahead & ~reactive & (vs > v), np.inf, need)
+            if not (band & (gap < need)).any():
+                self.lc_started[i] = True
+                self.lc[i, 0] = self.states[i, 1]
+                self.lc[i, 2] = self.t
+
+    def lane_bands(self, idx: int) -> list[tuple[float, float]]:
+        """Lateral bands [y_lo, y_hi] a vehicle watches for the vehicle ahead: the lane
+        width around its current y and, from 1 s before a scripted change until it ends,
+        the lane it changes into."""
+        w = self.road.lane_width
+        y = self.states[idx, 1]
+        bands = [(y - 0.5 * w, y + 0.5 * w)]
+        if self.scripted[idx]:
+            _, y1, t0, T = self.lc[idx]
+            if t0 - 1.0 <= self.t and (not self.lc_started[idx] or self.t <= t0 + T):
+                bands.append((y1 - 0.5 * w, y1 + 0.5 * w))
+        return bands
+
+    def in_accel_lane(self, idx: int) -> bool:
+        """Whether the lane end is an obstacle for vehicle idx: it is before the end and
+        its footprint overlaps the acceleration lane, or it is about to change into it."""
+        if self.states[idx, 0] >= self.road.accel_lane_end:
+            return False
+        b = self.road.merge_boundary_y
+        if self.states[idx, 1] - 0.5 * self.widths[idx] < b:
+            return True
+        return any(lo < b - 1e-9 for lo, _ in self.lane_bands(idx)[1:])
 
     def apply_replay(self) -> None:
         """Set the replayed vehicles to their recorded state at the current time (held at
@@ -194,21 +513,31 @@ class World:
                 self.psi[i] = tr.psi[-1]
 
     def front_gap(self, idx: int):
-        """Bumper gap and closing speed to the nearest vehicle ahead in vehicle idx's lane
-        (the ego included once its body enters that lane); (inf, 0) if none."""
+        """Bumper gap and closing speed to the nearest obstacle ahead in vehicle idx's
+        lane: a vehicle whose footprint overlaps one of its :meth:`lane_bands` (the ego
+        included once its body enters that band) or, for a vehicle in the acceleration
+        lane, the lane end (a standing obstacle at ``accel_lane_end``); (inf, 0) if none."""
         g = self.cfg.geometry
-        x, y, v = self.states[idx]
+        x, _, v = self.states[idx]
         xs = np.append(self.states[:, 0], self.ego_state[X])
         ys = np.append(self.states[:, 1], self.ego_state[Y])
         vs = np.append(self.states[:, 2], np.hypot(self.ego_state[2], self.ego_state[3]))
         lengths = np.append(self.lengths, g.length)
         widths = np.append(self.widths, g.width)
-        ahead = (xs > x) & (np.abs(ys - y) < 0.5 * self.road.lane_width + 0.5 * widths)
+        lateral = np.zeros(len(xs), dtype=bool)
+        for lo, hi in self.lane_bands(idx):
+            lateral |= (ys + 0.5 * widths > lo) & (ys - 0.5 * widths < hi)
+        ahead = (xs > x) & lateral
         ahead[idx] = False
-        if not ahead.any():
-            return np.inf, 0.0
-        j = np.argmin(np.where(ahead, xs, np.inf))
-        return xs[j] - x - 0.5 * (lengths[j] + self.lengths[idx]), v - vs[j]
+        gap, dv = np.inf, 0.0
+        if ahead.any():
+            j = np.argmin(np.where(ahead, xs, np.inf))
+            gap, dv = xs[j] - x - 0.5 * (lengths[j] + self.lengths[idx]), v - vs[j]
+        if self.in_accel_lane(idx):
+            g_end = self.road.accel_lane_end - x - 0.5 * self.lengths[idx]
+            if g_end < gap:
+                gap, dv = g_end, v
+        return gap, dv
 
     def gap_to_ego(self, idx: int):
         """Bumper gap and closing speed to the ego if it is ahead, else (inf, 0)."""
@@ -226,15 +555,24 @@ def make_driver(spec: VehicleSpec, policy) -> Driver:
     if spec.driver == "constant":
         return ConstantSpeedDriver()
     if spec.driver in ("idm", "idm_yield"):
-        return IDMDriver(T=spec.T, yield_to_ego=spec.driver == "idm_yield")
+        params = IDMParams(v0=spec.v0) if spec.v0 is not None else None
+        return IDMDriver(T=spec.T, yield_to_ego=spec.driver == "idm_yield", params=params)
     if spec.driver == "replay":
         return ConstantSpeedDriver()  # states are overwritten from the recording
     raise LFGCInputError(f"unknown driver type {spec.driver!r}")
 
 
 def run_episode(scenario: Scenario, controller=None, cfg: LFGCConfig | None = None,
-                driver_policy=None, keep_diagnostics: bool = False) -> EpisodeResult:
-    """Simulate one merge and classify its outcome.
+                driver_policy=None, keep_diagnostics: bool = False,
+                post_merge: float = POST_MERGE_HOLD) -> EpisodeResult:
+    """Simulate one merge and classify its outcome from the integrated footprints.
+
+    The merge instant is the first fine step with the ego's footprint wholly in the
+    target lane (see the module docstring); the episode then runs ``post_merge`` s more
+    (default :data:`POST_MERGE_HOLD`) so that a collision right after the merge (a
+    follower that cannot brake in time, the lane change still settling) is a collision,
+    not a success. A collision, road departure or infeasible motion in that hold wins;
+    ``info["merged_at"]`` keeps the merge instant even then.
 
     ``controller``: anything with ``step(Observation) -> Plan`` and ``reset()``
     (default: :class:`SampledLFGC` with the exact game). ``driver_policy`` is the game the
@@ -264,7 +602,8 @@ def run_episode(scenario: Scenario, controller=None, cfg: LFGCConfig | None = No
     plan_states = None
     outcome, merge_time, merge_slot = None, None, None
     min_gap, min_ttc = np.inf, np.inf
-    ego_acc = []
+    ego_ax = []
+    psi_hist = [world.psi.copy()]
     collided_with = []
     end_reason = None
 
@@ -291,71 +630,64 @@ def run_episode(scenario: Scenario, controller=None, cfg: LFGCConfig | None = No
             if keep_diagnostics:
                 diags.append(d)
             plan_states = plan.plan_states
-            ego_acc.extend(plan.trajectory["a"][:sub])
             for i, drv in enumerate(drivers):
                 commanded[i] = drv.plan(world, i)
         # Advance one fine step.
         acc = np.array([drivers[i].acceleration(world, i, commanded[i]) for i in range(n)])
         if n:
             x, v = longitudinal_step(world.states[:, 0], world.states[:, 2], acc, dt,
-                                     *lib.highway_v_limits)
+                                     0.0, lib.highway_v_limits[1])
             world.states[:, 0], world.states[:, 2] = x, v
         world.t = (step + 1) * dt
         world.apply_replay()
+        world.apply_lane_changes()
         world.ego_state = plan_states[step % sub + 1].copy()
         pose = _ego_pose(world)
         world.ego_psi = pose[3]
         ts.append(world.t)
         ego_hist.append(pose)
         oth_hist.append(world.states.copy())
+        psi_hist.append(world.psi.copy())
 
-        # Collisions: ego vs others, and simulated vehicles among themselves (recorded
-        # vehicles are not checked against each other: the data are what they are).
+        prev_pose = ego_hist[-2]
+        ego_ax.append(float(world.ego_state[AX]))
+        verdict = classify_step(prev_pose, pose, world, road, cfg)
         if n:
-            hit = boxes_overlap(pose[0], pose[1], pose[3], g.footprint_half,
-                                world.states[:, 0], world.states[:, 1], world.psi,
-                                (0.5 * world.lengths, 0.5 * world.widths))
-            xs, ys = world.states[:, 0], world.states[:, 1]
-            same = np.abs(ys[:, None] - ys[None, :]) < 0.5 * (world.widths[:, None]
-                                                              + world.widths[None, :])
-            close = np.abs(xs[:, None] - xs[None, :]) < 0.5 * (world.lengths[:, None]
-                                                               + world.lengths[None, :])
-            np.fill_diagonal(close, False)
-            both_replayed = world.replayed[:, None] & world.replayed[None, :]
-            if hit.any():
-                outcome = "collision"
-                collided_with = [world.ids[i] for i in np.flatnonzero(hit)]
-            elif (same & close & ~both_replayed).any():
-                outcome = "collision"
-                i, j = np.argwhere(same & close & ~both_replayed)[0]
-                collided_with = [world.ids[i], world.ids[j]]
-            lat = np.abs(ys - pose[1]) < 0.5 * (world.widths + g.width)
+            lat, gaps = ego_gaps(pose, world, g.footprint_half)
             if lat.any():
-                gaps = np.abs(xs[lat] - pose[0]) - 0.5 * (world.lengths[lat] + g.length)
-                min_gap = min(min_gap, float(gaps.min()))
-                rel_v = np.where(xs[lat] > pose[0], pose[2] - world.states[lat, 2],
+                min_gap = min(min_gap, float(gaps[lat].min()))
+                xs = world.states[lat, 0]
+                rel_v = np.where(xs > pose[0], pose[2] - world.states[lat, 2],
                                  world.states[lat, 2] - pose[2])
                 with np.errstate(divide="ignore", invalid="ignore"):
-                    ttc = np.where(rel_v > 1e-6, np.maximum(gaps, 0) / rel_v, np.inf)
+                    ttc = np.where(rel_v > 1e-6, np.maximum(gaps[lat], 0) / rel_v, np.inf)
                 min_ttc = min(min_ttc, float(ttc.min()))
-        if outcome == "collision":
+        if verdict is not None and verdict[0] == "success":
+            if merge_time is None:
+                merge_time = world.t
+                merge_slot = int(sum(world.states[i, 0] > pose[0] for i in inter))
+            verdict = None
+        if verdict is not None:
+            outcome, end_reason, collided_with = verdict
             break
-        merged = (world.ego_state[LC_ELAPSED] < 0
-                  and round(world.ego_state[LANE]) == road.target_lane)
-        if merged:
-            outcome, merge_time = "success", world.t
-            ahead = [world.states[i, 0] > world.ego_state[X] for i in inter]
-            merge_slot = int(np.sum(ahead))
+        if merge_time is not None and world.t >= merge_time + post_merge - 1e-9:
+            outcome, end_reason = "success", "merged"
             break
-        front = world.ego_state[X] + 0.5 * g.length
-        in_merge_lane = world.ego_state[Y] < road.merge_boundary_y
-        if front >= road.accel_lane_end and in_merge_lane:
-            outcome, end_reason = "fail_to_merge", "lane_end"
-            break
+    if outcome is None and merge_time is not None:
+        outcome, end_reason = "success", "merged"  # the time limit fell in the hold
+    if outcome != "success" and merge_time is not None:
+        info_merged_at = merge_time
+        merge_time = merge_slot = None
+    else:
+        info_merged_at = merge_time
     if outcome is None:
-        outcome, end_reason = "fail_to_merge", "time_limit"
+        outcome = "fail_to_merge"
+        front = ego_hist[-1][0] + 0.5 * g.length
+        stopped = (ego_hist[-1][2] < 0.5 and ego_hist[-1][1] < road.merge_boundary_y
+                   and road.accel_lane_end - front <= LANE_END_ZONE)
+        end_reason = "stopped_at_lane_end" if stopped else "time_limit"
 
-    acc = np.asarray(ego_acc)
+    acc = np.asarray(ego_ax)
     jerk = np.diff(acc) / dt if len(acc) > 1 else np.zeros(1)
     return EpisodeResult(
         scenario=scenario.name,
@@ -376,9 +708,157 @@ def run_episode(scenario: Scenario, controller=None, cfg: LFGCConfig | None = No
         beliefs={k: np.asarray(v) for k, v in beliefs.items()},
         diagnostics=diags,
         jerk_rms=float(np.sqrt(np.mean(jerk**2))),
-        info={"collided_with": collided_with,
-              "end_reason": end_reason or outcome},
+        info={"collided_with": collided_with, "end_reason": end_reason,
+              "ego_collision": outcome == "collision" and end_reason in ("vehicle", "barrier"),
+              "merged_at": info_merged_at,
+              "other_psi": np.asarray(psi_hist).reshape(len(ts), n)},
     )
+
+
+# ------------------------------------------------------------------ classification
+def box_corners(x, y, psi, half) -> np.ndarray:
+    """Corners (..., 4, 2) of oriented rectangles, counter-clockwise (broadcasts)."""
+    x, y, psi = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (x, y, psi)))
+    hl, hw = (np.asarray(h, dtype=float) for h in half)
+    hl, hw = np.broadcast_to(hl, x.shape), np.broadcast_to(hw, x.shape)
+    c, s = np.cos(psi), np.sin(psi)
+    sl = np.array([1.0, -1.0, -1.0, 1.0])
+    sw = np.array([1.0, 1.0, -1.0, -1.0])
+    lx = sl * hl[..., None]
+    wy = sw * hw[..., None]
+    cx = x[..., None] + lx * c[..., None] - wy * s[..., None]
+    cy = y[..., None] + lx * s[..., None] + wy * c[..., None]
+    return np.stack([cx, cy], axis=-1)
+
+
+def _point_segment_distance(p, a, b) -> np.ndarray:
+    """Distance of points p (..., P, 1, 2) to segments a-b (..., 1, E, 2)."""
+    ab = b - a
+    t = np.clip(np.sum((p - a) * ab, axis=-1) / np.maximum(np.sum(ab * ab, axis=-1), 1e-12),
+                0.0, 1.0)
+    d = p - (a + t[..., None] * ab)
+    return np.hypot(d[..., 0], d[..., 1])
+
+
+def box_distance(x1, y1, psi1, half1, x2, y2, psi2, half2) -> np.ndarray:
+    """Signed distance between oriented rectangles [m] (broadcasts over poses).
+
+    Disjoint: the Euclidean distance (the smallest corner-to-edge distance of either box
+    to the other, exact for convex polygons). Overlapping: minus the penetration depth
+    (the smallest overlap of the projections over the four separating axes of
+    :func:`~lfgc_opt.reward.boxes_overlap`), so the sign agrees with that test.
+    """
+    x1, y1, psi1, x2, y2, psi2 = np.broadcast_arrays(
+        *(np.asarray(a, dtype=float) for a in (x1, y1, psi1, x2, y2, psi2)))
+    a1, b1 = half1
+    a2, b2 = half2
+    dx, dy = x2 - x1, y2 - y1
+    c1, s1, c2, s2 = np.cos(psi1), np.sin(psi1), np.cos(psi2), np.sin(psi2)
+    depth = np.full(x1.shape, np.inf)
+    for ux, uy in ((c1, s1), (-s1, c1), (c2, s2), (-s2, c2)):
+        r1 = a1 * np.abs(ux * c1 + uy * s1) + b1 * np.abs(-ux * s1 + uy * c1)
+        r2 = a2 * np.abs(ux * c2 + uy * s2) + b2 * np.abs(-ux * s2 + uy * c2)
+        depth = np.minimum(depth, r1 + r2 - np.abs(dx * ux + dy * uy))
+    k1 = box_corners(x1, y1, psi1, half1)
+    k2 = box_corners(x2, y2, psi2, half2)
+    e1, e2 = np.roll(k1, -1, axis=-2), np.roll(k2, -1, axis=-2)
+    d12 = _point_segment_distance(k1[..., :, None, :], k2[..., None, :, :], e2[..., None, :, :])
+    d21 = _point_segment_distance(k2[..., :, None, :], k1[..., None, :, :], e1[..., None, :, :])
+    dist = np.minimum(d12.min(axis=(-2, -1)), d21.min(axis=(-2, -1)))
+    return np.where(depth > 0, -depth, dist)
+
+
+def _y_extent(psi, half):
+    hl, hw = half
+    return np.asarray(hl) * np.abs(np.sin(psi)) + np.asarray(hw) * np.abs(np.cos(psi))
+
+
+def ego_gaps(pose, world: World, ego_half) -> tuple[np.ndarray, np.ndarray]:
+    """(lateral overlap mask, signed oriented-box distance) of the ego to every vehicle.
+
+    Laterally overlapping: the y-extents of the two rotated footprints overlap (the
+    min-gap rule: a vehicle in the next lane is not a gap). Overlapping footprints
+    always overlap laterally, so a collision has a gap <= 0.
+    """
+    xs, ys, psis = world.states[:, 0], world.states[:, 1], world.psi
+    halves = (0.5 * world.lengths, 0.5 * world.widths)
+    lat = np.abs(ys - pose[1]) < _y_extent(pose[3], ego_half) + _y_extent(psis, halves)
+    gaps = box_distance(pose[0], pose[1], pose[3], ego_half, xs, ys, psis, halves)
+    return lat, gaps
+
+
+def barrier_contact(road: MergeRoad, x, y, psi, half) -> np.ndarray:
+    """True where an oriented box touches the end of the acceleration lane: the region
+    x > ``accel_lane_end``, y < ``merge_boundary_y`` (the closed quadrant of
+    :meth:`~lfgc_opt.road.MergeRoad.box_on_road`; a wall, not an open field). The
+    quadrant is represented by a 10 km square with its corner at the lane end."""
+    big = 1e4
+    return boxes_overlap(x, y, psi, half, road.accel_lane_end + big,
+                         road.merge_boundary_y - big, 0.0, (big, big))
+
+
+def footprint_in_lane(road: MergeRoad, lane: int, y, psi, half) -> np.ndarray:
+    """True where an oriented box lies wholly within the lateral band of ``lane``."""
+    yc = float(road.lane_center(lane))
+    ey = _y_extent(psi, half)
+    hw = 0.5 * road.lane_width
+    return (np.asarray(y) - ey >= yc - hw - 1e-9) & (np.asarray(y) + ey <= yc + hw + 1e-9)
+
+
+def classify_step(prev_pose, pose, world: World, road: MergeRoad, cfg: LFGCConfig):
+    """Physical verdict after one fine step: ``None`` (go on) or
+    ``(outcome, end_reason, collided_with)`` (see the module docstring).
+
+    ``prev_pose``/``pose``: the ego's [x, y, v, psi] before and after the step.
+    """
+    g, lib = cfg.geometry, cfg.library
+    half = g.footprint_half
+    x, y, _, psi = pose
+    n = len(world.ids)
+    if n:
+        hit = boxes_overlap(x, y, psi, half, world.states[:, 0], world.states[:, 1],
+                            world.psi, (0.5 * world.lengths, 0.5 * world.widths))
+        if hit.any():
+            return "collision", "vehicle", [world.ids[i] for i in np.flatnonzero(hit)]
+        pair = vehicle_overlaps(world)
+        if pair is not None:
+            return "collision", "vehicles", [world.ids[pair[0]], world.ids[pair[1]]]
+    if bool(barrier_contact(road, x, y, psi, half)):
+        return "collision", "barrier", ["barrier"]
+    dx, dy = x - prev_pose[0], y - prev_pose[1]
+    bound = lib.psi_max + PSI_TOLERANCE
+    if dx < -1e-3:
+        return "infeasible_motion", "reverse", []
+    if abs(psi) > bound:
+        return "infeasible_motion", "heading", []
+    if abs(dy) > np.tan(bound) * max(dx, 0.0) + 1e-3:
+        return "infeasible_motion", "sideways", []
+    if not bool(road.box_on_road(x, y, psi, *half)):
+        return "road_departure", "off_road", []
+    if abs(psi) <= MERGED_HEADING and bool(footprint_in_lane(road, road.target_lane, y, psi,
+                                                              half)):
+        return "success", "merged", []
+    return None
+
+
+def vehicle_overlaps(world: World):
+    """First pair (i, j) of simulated vehicles whose oriented footprints overlap (pairs
+    of two replayed vehicles are not checked: the data are what they are), or None."""
+    n = len(world.ids)
+    if n < 2:
+        return None
+    xs, ys, psis = world.states[:, 0], world.states[:, 1], world.psi
+    hl, hw = 0.5 * world.lengths, 0.5 * world.widths
+    near = (np.abs(xs[:, None] - xs[None, :]) < hl[:, None] + hl[None, :] + hw[:, None]
+            + hw[None, :]) & (np.abs(ys[:, None] - ys[None, :]) < hl[:, None] + hl[None, :]
+                              + hw[:, None] + hw[None, :])
+    near &= ~(world.replayed[:, None] & world.replayed[None, :])
+    near = np.triu(near, 1)
+    for i, j in np.argwhere(near):
+        if bool(boxes_overlap(xs[i], ys[i], psis[i], (hl[i], hw[i]),
+                              xs[j], ys[j], psis[j], (hl[j], hw[j]))):
+            return int(i), int(j)
+    return None
 
 
 def _ego_pose(world: World) -> np.ndarray:

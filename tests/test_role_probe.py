@@ -72,7 +72,8 @@ def test_without_the_probe_both_wait_until_the_lane_end(results):
     r = results[False]
     assert r.outcome == "fail_to_merge" and r.merge_time is None
     assert r.info["collided_with"] == []
-    np.testing.assert_allclose(r.beliefs[2], 0.5)  # the belief never moved
+    # the belief does not move while the two wait (the first 10 s)
+    np.testing.assert_allclose(r.beliefs[2][:10], 0.5)
     assert r.ego[-1, 0] < ROAD.accel_lane_end  # stopped in its lane
 
 
