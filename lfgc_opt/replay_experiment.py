@@ -953,8 +953,11 @@ def run_replay_experiment(data_dir=None, out_dir="results/us101",
             if echo:
                 extra = ""
                 if row["outcome"] == "success":
-                    extra = (f" t_cross {row['t_cross']:.1f} s (human "
-                             f"{row['t_human']:.1f} s), min gap {row['min_gap']:.1f} m")
+                    def num(v):
+                        return "-" if v is None else f"{v:.1f}"
+
+                    extra = (f" t_cross {num(row['t_cross'])} s (human "
+                             f"{num(row['t_human'])} s), min gap {num(row['min_gap'])} m")
                 elif row.get("cause"):
                     extra = f": {row['cause']}"
                 ms = row.get("step_ms_median")
