@@ -156,7 +156,8 @@ def test_scenario_validation():
         Scenario(name="dup", ego_x=0.0, ego_v=25.0,
                  vehicles=(VehicleSpec(1, -10.0, 25.0), VehicleSpec(1, -30.0, 25.0)))
     # lane 0 (the acceleration lane) holds vehicles too, but not on top of the ego
-    with pytest.raises(LFGCInputError, match=r"vehicle 2 at \(x, y\) = \(0, 0\) m overlaps the ego"):
+    with pytest.raises(LFGCInputError,
+                       match=r"vehicle 2 at \(x, y\) = \(0, 0\) m overlaps the ego"):
         Scenario(name="s", ego_x=0.0, ego_v=25.0, vehicles=(VehicleSpec(2, 0.0, 25.0, lane=0),))
     assert Scenario(name="s", ego_x=0.0, ego_v=25.0,
                     vehicles=(VehicleSpec(2, 30.0, 20.0, lane=0),)).vehicles[0].lane == 0
