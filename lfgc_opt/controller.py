@@ -288,6 +288,12 @@ class SampledLFGC:
             fx, fy = fine.x[0, rows, 1:], fine.y[0, rows, 1:]
             fpsi = fine.heading[0, rows, 1:]
             road_safe &= (np.abs(fpsi) <= lib_cfg.psi_max).all(axis=1)
+            # The road part of S_safe on the fine grid too where a corner can be cut between
+            # control samples: a merge-start marker, or the lane end within reach (elsewhere
+            # the lateral road edges are checked on the control samples, as before).
+            if (road.merge_start_x is not None
+                    or fx.max() + np.hypot(hl, hw) > road.accel_lane_end):
+                road_safe &= road.box_on_road(fx, fy, fpsi, hl, hw).all(axis=1)
 
         ego_ctrl = lib.plan_states()[0, rows]  # (Kv, N+1, 8)
         preds = self.predict_interacting(ego_ctrl, obs.interacting)  # (m, 2, Kv, N+1, 2)

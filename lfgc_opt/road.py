@@ -4,6 +4,11 @@ Road frame: x longitudinal, y lateral (left positive). Lane 0 is the acceleratio
 centred at y = 0; main lanes 1..n are centred at y = i * lane_width. Lane 1 is the
 target lane. The acceleration lane is drivable for x <= ``accel_lane_end``; past it only
 the main lanes are. The drivable area is therefore an L-shaped polygon.
+
+Optionally (``merge_start_x``) the lane marker between the acceleration lane and the target
+lane is solid before x = ``merge_start_x``: a box straddling it there is off the road, so no
+candidate leaves the acceleration lane before that point (a ramp joining the road, e.g.
+highway-env's merge-v0 at x = 230 m).
 """
 
 from __future__ import annotations
@@ -20,12 +25,14 @@ class MergeRoad:
     """Geometry of the merge (all configurable).
 
     *choose*: lane width 3.7 m (US standard), two main lanes, acceleration lane ending at
-    x = 300 m from the scenario origin.
+    x = 300 m from the scenario origin. ``merge_start_x`` (default None: no restriction):
+    leaving the acceleration lane is allowed only from this x on (solid marker before it).
     """
 
     lane_width: float = 3.7
     n_main_lanes: int = 2
     accel_lane_end: float = 300.0
+    merge_start_x: float | None = None
 
     def __post_init__(self):
         require_positive("MergeRoad.lane_width", self.lane_width)
@@ -36,6 +43,12 @@ class MergeRoad:
         if not np.isfinite(self.accel_lane_end):
             raise LFGCInputError(
                 f"MergeRoad.accel_lane_end must be finite, got {self.accel_lane_end!r}"
+            )
+        if self.merge_start_x is not None and not (
+                np.isfinite(self.merge_start_x) and self.merge_start_x < self.accel_lane_end):
+            raise LFGCInputError(
+                f"MergeRoad.merge_start_x must be finite and < accel_lane_end = "
+                f"{self.accel_lane_end!r}, got {self.merge_start_x!r}"
             )
 
     @property
@@ -75,7 +88,9 @@ class MergeRoad:
         Exact for the L-shaped area: every corner within the lateral road edges, and the
         box disjoint from the region past the acceleration-lane end (the quadrant
         x > accel_lane_end, y < merge_boundary_y), tested with separating axes.
-        Broadcasts over arrays of poses.
+        With ``merge_start_x`` the marker before it is a road edge: a box whose world
+        extents reach x < merge_start_x and straddle the marker is off the road (exact in y,
+        conservative by the box's corner in x). Broadcasts over arrays of poses.
         """
         x, y, psi = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (x, y, psi)))
         c, s = np.cos(psi), np.sin(psi)
@@ -83,6 +98,10 @@ class MergeRoad:
         ex = half_length * np.abs(c) + half_width * np.abs(s)
         ey = half_length * np.abs(s) + half_width * np.abs(c)
         inside_edges = (y - ey >= self.y_min - 1e-9) & (y + ey <= self.y_max + 1e-9)
+        if self.merge_start_x is not None:
+            qy = self.merge_boundary_y
+            inside_edges &= ~((x - ex < self.merge_start_x) & (y - ey < qy - 1e-9)
+                              & (y + ey > qy + 1e-9))
         return inside_edges & ~self._touches_closed_quadrant(x, y, c, s, ex, ey,
                                                              half_length, half_width)
 

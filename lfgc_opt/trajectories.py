@@ -169,10 +169,18 @@ class EgoLibrary:
 
     @cached_property
     def _course_and_curvature(self):
+        """Course angle and path curvature. Where the speed is below ``V_STOP`` the course
+        is that of the last moving sample (the first moving one for a plan starting at
+        rest, 0 = the lane direction if it never moves): the lateral quintics keep a tiny
+        vy after the longitudinal profile stops, and arctan2(vy, 0) would point the
+        stopped vehicle sideways (pi/2). Below ``V_CURVATURE`` the curvature (hence the
+        steering and the slip angle) is taken as 0: it grows as 1/v^3 and a few mm/s of
+        lateral drift while braking to a stop would otherwise turn the heading by ~1.4
+        rad through the slip angle."""
         v = self.speed
-        course = np.arctan2(self.vy, self.vx)
+        course = _course_held_at_standstill(self.vx, self.vy, v)
         with np.errstate(divide="ignore", invalid="ignore"):
-            kappa = np.where(v > 0.1, (self.vx * self.ay - self.vy * self.ax) / v**3, 0.0)
+            kappa = np.where(v > V_CURVATURE, (self.vx * self.ay - self.vy * self.ax) / v**3, 0.0)
         return course, kappa
 
     @cached_property
@@ -245,6 +253,29 @@ class EgoLibrary:
             a=one.acceleration[0, 0], delta=one.steering[0, 0],
         )
         return out
+
+
+#: Speed [m/s] below which a trajectory sample counts as stopped: its course is held from
+#: the neighbouring moving samples (and its curvature, hence steering, is 0).
+V_STOP = 0.1
+#: Speed [m/s] below which the path curvature (steering, slip angle) is taken as 0.
+V_CURVATURE = 1.0
+
+
+def _course_held_at_standstill(vx, vy, v):
+    """arctan2(vy, vx) along the last axis, carried forward (then backward) over samples
+    with speed ``v < V_STOP``; 0 where a whole row is stopped."""
+    course = np.arctan2(vy, vx)
+    moving = v >= V_STOP
+    if moving.all():
+        return course
+    T = course.shape[-1]
+    idx = np.where(moving, np.arange(T), -1)
+    idx = np.maximum.accumulate(idx, axis=-1)
+    first = np.argmax(moving, axis=-1)[..., None]
+    idx = np.where(idx < 0, first, idx)
+    held = np.take_along_axis(course, idx, axis=-1)
+    return np.where(moving.any(axis=-1, keepdims=True), held, 0.0)
 
 
 #: The planning-state arrays of an :class:`EgoLibrary`, in planning-state order.

@@ -1,0 +1,58 @@
+"""Candidates that stop must not point sideways (issue 12: EgoLibrary.heading at standstill)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lfgc_opt import LFGCConfig, MergeRoad, build_ego_library
+from lfgc_opt.trajectories import V_STOP
+
+
+def test_stopping_candidates_keep_their_heading():
+    """1 m/s, 5 cm off the lane centre: the braking profiles stop after 0.25 s while the
+    lane-keeping quintic still moves sideways at a few cm/s; arctan2(vy, 0) pointed them
+    at -pi/2 (and the 1/v^3 curvature turned the slip angle by ~1.4 rad while braking),
+    so the psi_max bound rejected every stop. Now: the rows that stop for good keep the
+    heading of their last moving sample (|psi| < 0.05 when braking from the start);
+    every stopping row respects psi_max (the 5 cm correction at ~1 m/s is a genuinely
+    tight path: up to ~0.4 rad of heading there)."""
+    cfg, road = LFGCConfig(), MergeRoad()
+    ego = np.array([0.0, 0.05, 1.0, 0.0, 0.0, 0.0, -1.0, 0.0])
+    lib = build_ego_library(ego, cfg.library, road, dt=cfg.library.dt_fine)
+    lk = np.arange(lib.n_profiles)  # lane keeping: slot 0
+    v, psi = lib.speed[0, lk], lib.heading[0, lk]
+    stopped = v < V_STOP
+    stops = stopped.any(axis=1)
+    assert stops.sum() == 27 - 8  # any -4 m/s^2 step stops it: all but the 2^3 without
+    assert np.abs(lib.vy[0, lk][stopped]).max() > 0.01  # with a lateral velocity left
+    assert np.isfinite(psi).all()
+    assert np.abs(psi[stops]).max() <= cfg.library.psi_max
+    first = np.argmax(stopped, axis=1)
+    after = np.arange(psi.shape[1]) >= first[:, None]
+    for_good = stops & (stopped | ~after).all(axis=1)  # never moves again once stopped
+    assert for_good.sum() >= 6  # e.g. braking at step 0, then holding or braking
+    # Braking from the first step: stopped before the lateral quintic has turned anything.
+    assert np.abs(psi[:3]).max() < 0.05
+    for k in np.flatnonzero(for_good):
+        t = int(np.argmax(stopped[k]))
+        np.testing.assert_array_equal(psi[k, t:], psi[k, t - 1])
+
+
+def test_moving_candidates_unchanged():
+    """At speed the course is still arctan2(vy, vx)."""
+    cfg, road = LFGCConfig(), MergeRoad()
+    ego = np.array([0.0, 0.0, 25.0, 0.0, 0.0, 0.0, -1.0, 0.0])
+    lib = build_ego_library(ego, cfg.library, road, dt=cfg.library.dt_fine)
+    assert (lib.speed[0] >= V_STOP).all()
+    course, _ = lib._course_and_curvature
+    np.testing.assert_array_equal(course, np.arctan2(lib.vy, lib.vx))
+
+
+def test_never_moving_candidate_points_along_the_lane():
+    cfg, road = LFGCConfig(), MergeRoad()
+    ego = np.array([0.0, 0.05, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0])  # peak vy 1.875*0.05/2 m/s
+    lib = build_ego_library(ego, cfg.library, road, dt=cfg.library.dt_fine)
+    braking = 0  # profile 0: -4 m/s^2 throughout -> stays at rest
+    assert (lib.speed[0, braking] < V_STOP).all()
+    assert np.abs(lib.vy[0, braking]).max() > 0.01
+    np.testing.assert_array_equal(lib.heading[0, braking], 0.0)
