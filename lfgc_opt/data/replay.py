@@ -23,6 +23,7 @@ from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 
+from ..selection import select_interacting_indices
 from .tracks import MergeEvent, ReplayRoad, ReplayScenario, Track
 
 __all__ = [
@@ -186,12 +187,13 @@ def select_interacting(
     within the 2 s box, or, if none is inside the box, the nearest one behind it. The second
     and third interacting vehicles are the next ones behind the first in the target lane. The
     result (at most ``n`` tracks) is ordered front to back; vehicles entirely ahead of the box
-    are not interacting (they are environmental vehicles).
+    are not interacting (they are environmental vehicles). The rule itself is
+    :func:`lfgc_opt.selection.select_interacting_indices` (shared with the measured-state
+    interface).
     """
     if isinstance(tracks, Mapping):
         tracks = tracks.values()
     ego_state = ego_track.state_at(frame)
-    x_box = float(ego_state[0] + headway_s * max(float(ego_state[2]), 0.0))
     cands: list[Track] = []
     rears: list[float] = []
     for tr in tracks:
@@ -202,14 +204,9 @@ def select_interacting(
             continue
         cands.append(tr)
         rears.append(float(tr.x[i]) - 0.5 * tr.length)
-    if not cands or n <= 0:
-        return []
-    rear = np.asarray(rears)
-    inside = np.flatnonzero(rear <= x_box)
-    if len(inside) == 0:
-        return []
-    order = inside[np.lexsort((np.array([cands[k].vehicle_id for k in inside]), -rear[inside]))]
-    return [cands[k] for k in order[:n]]
+    order = select_interacting_indices(float(ego_state[0]), float(ego_state[2]), rears,
+                                       [tr.vehicle_id for tr in cands], headway_s, n)
+    return [cands[k] for k in order]
 
 
 # --------------------------------------------------------------------------------------
