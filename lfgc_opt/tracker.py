@@ -14,7 +14,8 @@ current time since the plan started (linear interpolation), and:
 - feedback on the measured pose, in the path frame: the cross-track error e_lat asks for a
   heading correction -atan(e_lat / (v T_lat)) and the heading error is removed with
   time constant T_psi through the yaw rate v / l_r sin(beta) ~ v delta / L; the speed error
-  and the along-track error are fed back on a.
+  and the along-track error are fed back on a (never negative at rest: no plan reverses;
+  a simulator integrating speed by Euler should also clip a >= -v / dt).
 
 The plan's own (a, delta) (``Plan.trajectory["a"/"delta"]``) are the quasi-static inverse
 of eq. (1) applied open loop; they drift by ~0.2 m over a lane change (docs/design.md),
@@ -138,4 +139,6 @@ class PlanTracker:
         delta = float(np.clip(delta, -c.max_steer, c.max_steer))
         a = r.a - c.k_v * (speed - r.v) - c.k_x * e_lon
         a = float(np.clip(a, *c.accel_range))
+        if speed < 0.1:  # at rest: braking would mean reversing, which no plan asks for
+            a = max(a, 0.0)
         return a, delta, r

@@ -169,8 +169,9 @@ class EgoLibrary:
 
     @cached_property
     def _course_and_curvature(self):
-        """Course angle and path curvature. Where the speed is below ``V_STOP`` the course
-        is that of the last moving sample (the first moving one for a plan starting at
+        """Course angle and path curvature. Where the vehicle is stopped (longitudinal speed
+        below ``V_STOP``, lateral below ``V_LAT_STOP``) the course is that of the last moving
+        sample (the first moving one for a plan starting at
         rest, 0 = the lane direction if it never moves): the lateral quintics keep a tiny
         vy after the longitudinal profile stops, and arctan2(vy, 0) would point the
         stopped vehicle sideways (pi/2). Below ``V_CURVATURE`` the curvature (hence the
@@ -258,15 +259,21 @@ class EgoLibrary:
 #: Speed [m/s] below which a trajectory sample counts as stopped: its course is held from
 #: the neighbouring moving samples (and its curvature, hence steering, is 0).
 V_STOP = 0.1
+#: Lateral speed [m/s] below which a sample with longitudinal speed < V_STOP is stopped.
+V_LAT_STOP = 0.5
 #: Speed [m/s] below which the path curvature (steering, slip angle) is taken as 0.
 V_CURVATURE = 1.0
 
 
 def _course_held_at_standstill(vx, vy, v):
-    """arctan2(vy, vx) along the last axis, carried forward (then backward) over samples
-    with speed ``v < V_STOP``; 0 where a whole row is stopped."""
+    """arctan2(vy, vx) along the last axis, carried forward (then backward) over stopped
+    samples -- longitudinal speed below ``V_STOP`` and lateral speed below ``V_LAT_STOP``
+    (the lateral quintics do not slow down with the longitudinal profile: a stopped
+    candidate still corrects a few decimetres of lateral offset at ~0.1 m/s) -- and 0 where
+    a whole row is stopped. Faster sideways motion at standstill keeps its (sideways)
+    course, which the heading bound psi_max rejects."""
     course = np.arctan2(vy, vx)
-    moving = v >= V_STOP
+    moving = (np.abs(vx) >= V_STOP) | (np.abs(vy) >= V_LAT_STOP)
     if moving.all():
         return course
     T = course.shape[-1]

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from lfgc_opt import LFGCConfig, MergeRoad, build_ego_library
-from lfgc_opt.trajectories import V_STOP
+from lfgc_opt.trajectories import V_LAT_STOP, V_STOP
 
 
 def test_stopping_candidates_keep_their_heading():
@@ -20,8 +21,8 @@ def test_stopping_candidates_keep_their_heading():
     ego = np.array([0.0, 0.05, 1.0, 0.0, 0.0, 0.0, -1.0, 0.0])
     lib = build_ego_library(ego, cfg.library, road, dt=cfg.library.dt_fine)
     lk = np.arange(lib.n_profiles)  # lane keeping: slot 0
-    v, psi = lib.speed[0, lk], lib.heading[0, lk]
-    stopped = v < V_STOP
+    psi = lib.heading[0, lk]
+    stopped = (np.abs(lib.vx[0, lk]) < V_STOP) & (np.abs(lib.vy[0, lk]) < V_LAT_STOP)
     stops = stopped.any(axis=1)
     assert stops.sum() == 27 - 8  # any -4 m/s^2 step stops it: all but the 2^3 without
     assert np.abs(lib.vy[0, lk][stopped]).max() > 0.01  # with a lateral velocity left
@@ -48,11 +49,20 @@ def test_moving_candidates_unchanged():
     np.testing.assert_array_equal(course, np.arctan2(lib.vy, lib.vx))
 
 
-def test_never_moving_candidate_points_along_the_lane():
+@pytest.mark.parametrize(("y0", "sideways"), [(0.05, False), (0.3, False), (1.0, True)])
+def test_never_moving_candidate_points_along_the_lane(y0, sideways):
+    """At rest y0 off the lane centre: lane keeping corrects it in T_abort = 2 s at a peak
+    lateral speed of 1.875 y0 / 2 (0.05, 0.28, 0.94 m/s). Below V_LAT_STOP the candidate
+    counts as stopped and points along the lane (the psi_max bound used to reject the
+    stop -- in highway-env a stopped ego 0.14 m off its lane had no feasible candidate
+    left); faster sideways motion at standstill keeps its sideways course and is rejected."""
     cfg, road = LFGCConfig(), MergeRoad()
-    ego = np.array([0.0, 0.05, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0])  # peak vy 1.875*0.05/2 m/s
+    ego = np.array([0.0, y0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0])
     lib = build_ego_library(ego, cfg.library, road, dt=cfg.library.dt_fine)
     braking = 0  # profile 0: -4 m/s^2 throughout -> stays at rest
-    assert (lib.speed[0, braking] < V_STOP).all()
-    assert np.abs(lib.vy[0, braking]).max() > 0.01
-    np.testing.assert_array_equal(lib.heading[0, braking], 0.0)
+    assert (lib.vx[0, braking] == 0).all()
+    assert np.abs(lib.vy[0, braking]).max() == pytest.approx(1.875 * y0 / 2, rel=1e-3)
+    if sideways:
+        assert np.abs(lib.heading[0, braking]).max() > cfg.library.psi_max
+    else:
+        np.testing.assert_array_equal(lib.heading[0, braking], 0.0)

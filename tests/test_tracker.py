@@ -107,3 +107,15 @@ def test_bad_input_is_named():
         TrackerConfig(T_psi=0.0)
     with pytest.raises(LFGCInputError, match="tracker measurement"):
         PlanTracker().control({"t": np.zeros(2)}, 0.0, np.nan, 0.0, 1.0, 0.0)
+
+
+def test_never_brakes_at_rest():
+    """Stopped past its stopped reference (the
+    along-track term asks to go back): the tracker does not reverse."""
+    t = np.arange(41) * 0.1
+    traj = {"t": t, "x": np.full_like(t, 100.0), "y": 0 * t, "vx": 0 * t, "vy": 0 * t,
+            "ax": 0 * t, "ay": 0 * t}
+    a, _, _ = PlanTracker().control(traj, 1.0, 100.5, 0.0, 0.0, 0.0)
+    assert a == 0.0
+    a, _, _ = PlanTracker().control(traj, 1.0, 100.5, 0.0, 1.0, 0.0)  # moving: brakes
+    assert a < 0.0

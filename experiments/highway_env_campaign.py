@@ -1,0 +1,126 @@
+"""highway-env merge-v0 campaign: the LFGC vs highway-env's own merging vehicle (issue 12).
+
+For each seed and traffic density, the same seeded traffic is run twice: once with the
+LFGC driving the merging vehicle (through :class:`lfgc_opt.interface.MergeController`,
+see :mod:`lfgc_opt.integrations.highway_env`) and once with highway-env's IDM/MOBIL
+vehicle in its place. Outcomes come from highway-env's physics only. Episodes are written
+as they finish (``episodes.jsonl``: an interrupted run keeps its episodes and ``--resume``
+continues it); the summary (Wilson 95 % intervals, step times) goes to ``summary.json``
+and ``table.md``. One worker (the machine is shared); seeds are interleaved over the
+densities so that a run cut short stays balanced.
+
+    python experiments/highway_env_campaign.py --n 200 --densities 10 20 30
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from lfgc_opt.integrations.highway_env import (
+    HIGHWAY_ENV_AVAILABLE,
+    EpisodeSpec,
+    make_controller,
+    run_episode,
+)
+from lfgc_opt.stats import wilson_interval
+
+OUTCOMES = ("success", "fail_to_merge", "collision", "road_departure")
+LABELS = {"lfgc": "LFGC (sampled, learned predictor)", "idm": "highway-env IDM/MOBIL"}
+
+
+def summarise(rows: list[dict]) -> dict:
+    out = {}
+    for key in sorted({(r["density"], r["controller"]) for r in rows}):
+        sel = [r for r in rows if (r["density"], r["controller"]) == key]
+        n = len(sel)
+        entry = {"n": n}
+        for o in OUTCOMES:
+            k = sum(r["outcome"] == o for r in sel)
+            lo, hi = wilson_interval(k, n)
+            entry[o] = {"count": k, "rate": k / n, "ci95": [lo, hi]}
+        barrier = sum("barrier" in r["collided_with"] for r in sel)
+        entry["collision_barrier"] = barrier
+        rp = [r["replan_ms_median"] for r in sel if r["replan_ms_median"] is not None]
+        st = [r["step_ms_median"] for r in sel if r["step_ms_median"] is not None]
+        entry["replan_ms_median_of_episodes"] = float(np.median(rp)) if rp else None
+        entry["call_ms_median_of_episodes"] = float(np.median(st)) if st else None
+        entry["merge_x_median"] = (float(np.median([r["merge_x"] for r in sel
+                                                    if r["merge_x"] is not None]))
+                                   if any(r["merge_x"] is not None for r in sel) else None)
+        entry["left_ramp_early"] = sum(bool(r.get("left_ramp_early")) for r in sel)
+        entry["traffic_crashes"] = sum(r["traffic_crashes"] for r in sel)
+        out[f"{key[0]:g}/{key[1]}"] = entry
+    return out
+
+
+def table(summary: dict) -> str:
+    def pct(e, o):
+        lo, hi = e[o]["ci95"]
+        return f"{100 * e[o]['rate']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"
+
+    lines = ["| density [veh/km/lane] | merging vehicle | n | success % [95 % CI] | "
+             "fail-to-merge % | collision % (barrier) | re-plan ms (median) |",
+             "|---|---|---|---|---|---|---|"]
+    for key, e in summary.items():
+        d, c = key.split("/")
+        rp = e["replan_ms_median_of_episodes"]
+        lines.append(
+            f"| {d} | {LABELS.get(c, c)} | {e['n']} | {pct(e, 'success')} | "
+            f"{pct(e, 'fail_to_merge')} | {pct(e, 'collision')} ({e['collision_barrier']}) | "
+            f"{'-' if rp is None else f'{rp:.1f}'} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=200, help="seeded episodes per density")
+    ap.add_argument("--densities", type=float, nargs="+", default=[10.0, 20.0, 30.0])
+    ap.add_argument("--seed0", type=int, default=0)
+    ap.add_argument("--out", default="results/highway_env")
+    ap.add_argument("--resume", action="store_true", help="keep the episodes already written")
+    args = ap.parse_args(argv)
+    if not HIGHWAY_ENV_AVAILABLE:
+        print('highway-env is not installed: pip install "lfgc-opt[highway]"', file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "episodes.jsonl"
+    rows = []
+    if args.resume and path.exists():
+        rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    else:
+        path.write_text("")
+    done = {(r["seed"], r["density"], r["controller"]) for r in rows}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the lateral-scaling warning, once is enough
+        mc = make_controller()
+    t_start = time.time()
+    with path.open("a") as fh:
+        for seed in range(args.seed0, args.seed0 + args.n):
+            for d in args.densities:
+                for c in ("lfgc", "idm"):
+                    if (seed, d, c) in done:
+                        continue
+                    res = run_episode(EpisodeSpec(seed=seed, density=d), c, mc)
+                    row = res.row()
+                    rows.append(row)
+                    fh.write(json.dumps(row) + "\n")
+                    fh.flush()
+            print(f"seed {seed}: {len(rows)} episodes, {time.time() - t_start:.0f} s",
+                  flush=True)
+    summary = summarise(rows)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    (out / "table.md").write_text(table(summary))
+    print(table(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""Integrations with other simulators (optional extras): :mod:`.highway_env`."""
