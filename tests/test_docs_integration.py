@@ -1,0 +1,43 @@
+"""The examples in docs/integration.md run as written (issue 12)."""
+
+from __future__ import annotations
+
+import re
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+DOC = Path(__file__).resolve().parents[1] / "docs" / "integration.md"
+
+
+def _blocks():
+    return re.findall(r"```python\n(.*?)```", DOC.read_text(), flags=re.S)
+
+
+def test_own_simulator_example_merges():
+    """The generic example: the ego merges after the merge start, re-planning every second
+    at a 10 Hz call rate, and ends in the target lane at ~25 m/s."""
+    ns: dict = {}
+    exec(compile(_blocks()[0], "docs/integration.md[0]", "exec"), ns)
+    assert [r[0] for r in ns["replans"]] == [float(k) for k in range(12)]
+    assert all(r[1] in ("initial", "period") for r in ns["replans"])
+    assert ns["state"][1] == pytest.approx(3.7, abs=0.05)
+    assert ns["state"][2] == pytest.approx(25.0, abs=0.5)
+    assert ns["why"].startswith("learned")
+
+
+def test_highway_env_example_runs():
+    pytest.importorskip("highway_env")
+    ns: dict = {}
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        exec(compile(_blocks()[1], "docs/integration.md[1]", "exec"), ns)
+    assert any("lateral coordinates scaled" in str(w.message) for w in caught)
+    res = ns["res"]
+    assert res.outcome == "success" and res.collided_with == []
+    assert 230.0 <= res.merge_x < 309.0
+    assert not res.left_ramp_early
+    assert ns["base"].outcome in ("success", "fail_to_merge", "collision", "road_departure")
+    assert np.isfinite(res.min_gap) and res.min_gap > 0

@@ -1,0 +1,66 @@
+"""highway-env integration (optional extra; skipped when highway-env is not installed).
+
+The end-to-end episode (LFGC and highway-env's own merging vehicle on one seed) is the
+documentation's example, run by tests/test_docs_integration.py; here the mapping."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("highway_env")
+
+from lfgc_opt.integrations import highway_env as H  # noqa: E402
+from lfgc_opt.interface import EgoMeasurement  # noqa: E402
+
+
+def test_ramp_is_straightened_onto_the_merge_lane():
+    _, road, _, _ = H.make_road(H.EpisodeSpec(seed=0, density=10.0))
+    for x in (50.0, 160.0, 175.0, 229.0):
+        lane = H.ramp_lane(road, x)
+        s = x - lane.start[0]  # the lanes' longitudinal coordinate runs along x
+        p = lane.position(s, 0.5)  # 0.5 m right of the ramp's centre line
+        assert p[0] == pytest.approx(x)
+        y, psi, kappa = H.straighten(road, float(p[0]), float(p[1]),
+                                     float(lane.heading_at(s)) + 0.02)
+        assert y == pytest.approx(H.MERGE_LANE_Y + 0.5, abs=1e-6)
+        assert psi == pytest.approx(0.02, abs=1e-9)
+        assert (kappa == 0.0) == (x < H.RAMP_SINE_START_X)
+    # The sine section: y = 11.25 - 3.25 sin(pi/2 + pi (x - 150) / 80) has curvature
+    # 3.25 (pi / 80)^2 = 0.0050 1/m at its ends (of opposite signs) and ~0 mid-way.
+    y151 = float(H.ramp_lane(road, 151.0).position(1.0, 0.0)[1])
+    _, _, k_start = H.straighten(road, 151.0, y151, 0.0)
+    assert abs(k_start) == pytest.approx(3.25 * (np.pi / 80) ** 2, rel=0.02)
+    assert H.straighten(road, 250.0, 7.3, 0.1) == (7.3, 0.1, 0.0)
+
+
+def test_road_facts_are_set():
+    _, road, traffic, _ = H.make_road(H.EpisodeSpec(seed=1, density=20.0))
+    limits = {lane.speed_limit for lanes in road.network.graph.values()
+              for ll in lanes.values() for lane in ll}
+    assert limits == {H.SPEED_LIMIT}
+    assert road.neighbour_vehicles_connected_lanes
+    (obstacle,) = road.objects
+    np.testing.assert_allclose(obstacle.position, [H.OBSTACLE_X, H.MERGE_LANE_Y])
+    assert all(v.position[1] in (0.0, H.TARGET_LANE_Y) for v in traffic)
+
+
+def test_traffic_density():
+    """density 20 veh/km/lane: gaps 15 m + Exp(35 m), mean 50 m -> ~9.2 vehicles per lane
+    on the 460 m road (mean over 10 seeds within +-1.5, ~3 standard errors)."""
+    counts = [len(H.make_road(H.EpisodeSpec(seed=s, density=20.0))[2]) for s in range(10)]
+    assert np.mean(counts) / 2 == pytest.approx(460 / 50, abs=1.5)
+
+
+def test_controller_mapping():
+    with pytest.warns(UserWarning, match="lateral coordinates scaled by 3.7/4"):
+        mc = H.make_controller()
+    road, frame = mc.road, mc.frame
+    assert road.merge_start_x == H.MERGE_START_X and road.accel_lane_end == H.OBSTACLE_X - 1
+    assert (frame.y0, frame.y_sign) == (H.MERGE_LANE_Y, -1)
+    assert frame.lateral_scale == pytest.approx(road.lane_width / H.LANE_WIDTH)
+    # highway lane 1 (y = 4) is the planning target lane; lane 0 (y = 0) is lane 2.
+    s = mc.planning_state(0.0, EgoMeasurement(100.0, H.TARGET_LANE_Y, 25.0))
+    assert int(road.lane_of(s[1])) == road.target_lane
+    s = mc.planning_state(0.0, EgoMeasurement(100.0, 0.0, 25.0))
+    assert int(road.lane_of(s[1])) == 2
