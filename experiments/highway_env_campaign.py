@@ -85,7 +85,17 @@ def main(argv=None) -> int:
     ap.add_argument("--seed0", type=int, default=0)
     ap.add_argument("--out", default="results/highway_env")
     ap.add_argument("--resume", action="store_true", help="keep the episodes already written")
+    ap.add_argument("--summary-only", action="store_true",
+                    help="only summarise the episodes already written (e.g. of a run cut short)")
     args = ap.parse_args(argv)
+    if args.summary_only:
+        path = Path(args.out) / "episodes.jsonl"
+        rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        summary = summarise(rows)
+        (Path(args.out) / "summary.json").write_text(json.dumps(summary, indent=2))
+        (Path(args.out) / "table.md").write_text(table(summary))
+        print(table(summary))
+        return 0
     if not HIGHWAY_ENV_AVAILABLE:
         print('highway-env is not installed: pip install "lfgc-opt[highway]"', file=sys.stderr)
         return 2
