@@ -45,7 +45,8 @@ class TrackerConfig:
     - ``k_v`` [1/s], ``k_x`` [1/s^2]: speed and along-track feedback on a;
     - ``max_heading_correction`` [rad]: bound of the heading asked by the cross-track term;
     - ``accel_range`` [m/s^2], ``max_steer`` [rad]: actuator limits of the output;
-    - ``v_min`` [m/s]: speed floor in the feedback gains (no division by a standstill).
+    - ``v_min`` [m/s]: speed floor in the feedback gains (no division by a standstill);
+      below it the steering feedback fades out linearly with the speed.
     """
 
     T_lat: float = 1.0
@@ -135,7 +136,11 @@ class PlanTracker:
         psi_des = r.psi - np.clip(np.arctan(e_lat / (v_fb * c.T_lat)),
                                   -c.max_heading_correction, c.max_heading_correction)
         e_psi = float(np.angle(np.exp(1j * (heading - psi_des))))
-        delta = r.delta - self.bicycle.wheelbase * e_psi / (v_fb * c.T_psi)
+        # Below v_min the steering feedback fades out with the speed: the yaw rate is
+        # v / L * delta, so steering a crawling car buys no heading, and the slip angle of
+        # a saturated wheel would show up as a sideways velocity in the next planning state.
+        fade = min(1.0, max(speed, 0.0) / c.v_min)
+        delta = r.delta - fade * self.bicycle.wheelbase * e_psi / (v_fb * c.T_psi)
         delta = float(np.clip(delta, -c.max_steer, c.max_steer))
         a = r.a - c.k_v * (speed - r.v) - c.k_x * e_lon
         a = float(np.clip(a, *c.accel_range))

@@ -266,13 +266,18 @@ V_CURVATURE = 1.0
 
 
 def _course_held_at_standstill(vx, vy, v):
-    """arctan2(vy, vx) along the last axis, carried forward (then backward) over stopped
-    samples -- longitudinal speed below ``V_STOP`` and lateral speed below ``V_LAT_STOP``
+    """arctan2(vy, max(vx, V_CURVATURE)) along the last axis (see below), carried forward
+    (then backward) over stopped samples -- longitudinal speed below ``V_STOP`` and lateral speed below ``V_LAT_STOP``
     (the lateral quintics do not slow down with the longitudinal profile: a stopped
     candidate still corrects a few decimetres of lateral offset at ~0.1 m/s) -- and 0 where
     a whole row is stopped. Faster sideways motion at standstill keeps its (sideways)
     course, which the heading bound psi_max rejects."""
-    course = np.arctan2(vy, vx)
+    # Slow samples (0 <= vx < V_CURVATURE): the direction of a few cm/s of lateral quintic
+    # over a crawling longitudinal speed is not a heading the car can take (nor needs: it
+    # can always stop in place); the course is read against V_CURVATURE instead, which
+    # leaves genuine sideways motion (|vy| ~ vx or more) sideways.
+    slow = (vx >= 0) & (vx < V_CURVATURE)
+    course = np.arctan2(vy, np.where(slow, V_CURVATURE, vx))
     moving = (np.abs(vx) >= V_STOP) | (np.abs(vy) >= V_LAT_STOP)
     if moving.all():
         return course

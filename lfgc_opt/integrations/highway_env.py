@@ -138,6 +138,7 @@ class EpisodeOutcome:
     traffic_crashes: int = 0  # traffic vehicles crashed without the ego (on the road)
     n_vehicles: int = 0
     left_ramp_early: bool = False  # the ego's body crossed the marker before x = 230 m
+    ego_final: tuple | None = None  # (x, y, v) of the ego when the episode ended
 
     def row(self) -> dict:
         st = np.asarray(self.step_times)
@@ -153,6 +154,7 @@ class EpisodeOutcome:
             "replan_ms_p90": float(np.percentile(rp, 90) * 1e3) if len(rp) else None,
             "traffic_crashes": self.traffic_crashes, "n_vehicles": self.n_vehicles,
             "left_ramp_early": self.left_ramp_early,
+            "ego_final": None if self.ego_final is None else [round(v, 2) for v in self.ego_final],
         }
 
 
@@ -359,8 +361,17 @@ def run_episode(spec: EpisodeSpec, controller: str = "lfgc",
         newly = {id(v) for v in traffic if v.crashed} - crashed_before
         if ego.crashed:
             out.outcome = "collision"
-            out.collided_with = ([ids.get(k, 0) for k in sorted(newly, key=ids.get)]
-                                 + ["barrier" for o in obstacles if o.crashed])
+            # highway-env marks both vehicles of a crash, but when the ego is about to
+            # hit the obstacle within dt it only pushes the ego back (``impact``) and
+            # marks the ego alone: the barrier is then recognised by the ego touching
+            # its lane within 1 m of it.
+            out.collided_with = [ids.get(k, 0) for k in sorted(newly, key=ids.get)]
+            for o in obstacles:
+                near = (abs(y - o.position[1]) < 0.5 * (ego.WIDTH + o.WIDTH)
+                        and x + 0.5 * ego.LENGTH >= o.position[0] - 0.5 * o.LENGTH - 1.0)
+                if o.crashed or (near and not newly):
+                    out.collided_with.append("barrier")
+            out.ego_final = (x, y, float(ego.speed))
             break
         crashed_before |= newly
         if not ego.on_road:
@@ -371,6 +382,8 @@ def run_episode(spec: EpisodeSpec, controller: str = "lfgc",
                 and ego.lane_index[2] in (0, 1)
             out.outcome = "success" if in_highway else "road_departure"
             break
+    if out.ego_final is None:
+        out.ego_final = (float(ego.position[0]), float(ego.position[1]), float(ego.speed))
     out.traffic_crashes = len(crashed_before)
     out.n_vehicles = inflow.n_spawned
     env.close()
