@@ -46,6 +46,8 @@ def summarise(rows: list[dict]) -> dict:
             lo, hi = wilson_interval(k, n)
             entry[o] = {"count": k, "rate": k / n, "ci95": [lo, hi]}
         barrier = sum("barrier" in r["collided_with"] for r in sel)
+        entry["collision_with_traffic"] = sum(
+            r["outcome"] == "collision" and "barrier" not in r["collided_with"] for r in sel)
         entry["collision_barrier"] = barrier
         rp = [r["replan_ms_median"] for r in sel if r["replan_ms_median"] is not None]
         st = [r["step_ms_median"] for r in sel if r["step_ms_median"] is not None]

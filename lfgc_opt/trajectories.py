@@ -267,7 +267,8 @@ V_CURVATURE = 1.0
 
 def _course_held_at_standstill(vx, vy, v):
     """arctan2(vy, max(vx, V_CURVATURE)) along the last axis (see below), carried forward
-    (then backward) over stopped samples -- longitudinal speed below ``V_STOP`` and lateral speed below ``V_LAT_STOP``
+    (then backward) over stopped samples -- longitudinal speed below ``V_STOP`` and
+    lateral speed below ``V_LAT_STOP``
     (the lateral quintics do not slow down with the longitudinal profile: a stopped
     candidate still corrects a few decimetres of lateral offset at ~0.1 m/s) -- and 0 where
     a whole row is stopped. Faster sideways motion at standstill keeps its (sideways)
