@@ -66,3 +66,16 @@ def test_never_moving_candidate_points_along_the_lane(y0, sideways):
         assert np.abs(lib.heading[0, braking]).max() > cfg.library.psi_max
     else:
         np.testing.assert_array_equal(lib.heading[0, braking], 0.0)
+
+
+def test_slow_course_is_read_against_one_metre_per_second():
+    """vx in [0, 1) m/s: course = atan2(vy, 1); faster or backwards: atan2(vy, vx); stopped
+    samples (vx < 0.1, |vy| < 0.5) carry the previous course."""
+    from lfgc_opt.trajectories import _course_held_at_standstill
+
+    vx = np.array([[5.0, 0.5, 0.05, 0.05, 0.0, 2.0]])
+    vy = np.array([[0.5, 0.1, 0.2, 0.8, 0.1, -1.0]])
+    c = _course_held_at_standstill(vx, vy, np.hypot(vx, vy))
+    np.testing.assert_allclose(c[0], [np.arctan2(0.5, 5.0), np.arctan2(0.1, 1.0),
+                                      np.arctan2(0.1, 1.0), np.arctan2(0.8, 1.0),
+                                      np.arctan2(0.8, 1.0), np.arctan2(-1.0, 2.0)])

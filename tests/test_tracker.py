@@ -119,3 +119,16 @@ def test_never_brakes_at_rest():
     assert a == 0.0
     a, _, _ = PlanTracker().control(traj, 1.0, 100.5, 0.0, 1.0, 0.0)  # moving: brakes
     assert a < 0.0
+
+
+def test_steering_feedback_fades_out_at_a_crawl():
+    """Straight reference, on the path, 0.1 rad heading error: at 4 m/s the heading loop asks
+    -L e / (v T_psi) = -5 * 0.1 / (4 * 0.3) = -0.4167 rad; at 0.5 m/s (below v_min = 2) the
+    floor v_fb = 2 gives -0.8333, faded by 0.5 / 2 -> -0.2083; at rest 0."""
+    t = np.arange(41) * 0.1
+    traj = {"t": t, "x": 0 * t, "y": 0 * t, "vx": np.full_like(t, 4.0), "vy": 0 * t,
+            "ax": 0 * t, "ay": 0 * t}
+    trk = PlanTracker()
+    assert trk.control(traj, 0.0, 0.0, 0.0, 4.0, 0.1)[1] == pytest.approx(-5 * 0.1 / 1.2)
+    assert trk.control(traj, 0.0, 0.0, 0.0, 0.5, 0.1)[1] == pytest.approx(-0.25 * 5 * 0.1 / 0.6)
+    assert trk.control(traj, 0.0, 0.0, 0.0, 0.0, 0.1)[1] == 0.0
