@@ -293,7 +293,9 @@ class SampledLFGC:
             # the lateral road edges are checked on the control samples, as before).
             if (road.merge_start_x is not None
                     or fx.max() + np.hypot(hl, hw) > road.accel_lane_end):
-                road_safe &= road.box_on_road(fx, fy, fpsi, hl, hw).all(axis=1)
+                cand = np.flatnonzero(road_safe)  # only those still in question
+                ok = road.box_on_road(fx[cand], fy[cand], fpsi[cand], hl, hw).all(axis=1)
+                road_safe[cand[~ok]] = False
 
         ego_ctrl = lib.plan_states()[0, rows]  # (Kv, N+1, 8)
         preds = self.predict_interacting(ego_ctrl, obs.interacting)  # (m, 2, Kv, N+1, 2)
