@@ -189,3 +189,21 @@ def test_bad_input_named():
         mc.step(0.5, EgoMeasurement(0.0, 0.0, 25.0), [])
     with pytest.raises(LFGCInputError, match="y_sign"):
         RoadFrame(y_sign=2)
+
+
+def test_road_frame_round_trip():
+    """highway-env-like frame: y right, merge lane at y = 8, 4 m lanes planned as 3.7 m."""
+    f = RoadFrame(x0=10.0, y0=8.0, y_sign=-1, lateral_scale=3.7 / 4.0)
+    assert f.to_plan(110.0, 4.0) == (100.0, pytest.approx(3.7))  # lane 1 centre
+    assert f.to_plan(110.0, 0.0)[1] == pytest.approx(7.4)  # lane 2 centre
+    # A course of atan(1/4) in the caller frame (1 m right per 4 m) is atan(-0.925/4).
+    assert f.angle_to_plan(math.atan(0.25)) == pytest.approx(math.atan(-0.925 / 4))
+    t = np.array([0.0, 0.1])
+    plan = {"t": t, "x": np.array([100.0, 102.0]), "y": np.array([0.0, 3.7]),
+            "vx": np.array([20.0, 20.0]), "vy": np.array([0.0, 1.85]),
+            "ax": np.zeros(2), "ay": np.array([0.0, -0.925])}
+    c = f.trajectory_to_caller(plan)
+    np.testing.assert_allclose(c["x"], [110.0, 112.0])
+    np.testing.assert_allclose(c["y"], [8.0, 4.0])
+    np.testing.assert_allclose(c["vy"], [0.0, -2.0])
+    np.testing.assert_allclose(c["ay"], [0.0, 1.0])
