@@ -79,3 +79,16 @@ def test_slow_course_is_read_against_one_metre_per_second():
     np.testing.assert_allclose(c[0], [np.arctan2(0.5, 5.0), np.arctan2(0.1, 1.0),
                                       np.arctan2(0.1, 1.0), np.arctan2(0.8, 1.0),
                                       np.arctan2(0.8, 1.0), np.arctan2(-1.0, 2.0)])
+
+
+def test_stopped_ego_off_centre_is_not_in_fallback():
+    """At rest 0.2 m off the lane centre on an empty road: before the standstill fix every
+    candidate broke psi_max (the lane-keeping correction at vx ~ 0 pointed sideways) and
+    the controller fell back; now stopping and starting candidates are feasible."""
+    from lfgc_opt import Observation, SampledLFGC
+
+    cfg, road = LFGCConfig(), MergeRoad()
+    ego = np.array([250.0, 0.2, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0])
+    d = SampledLFGC(cfg, road).step(Observation(time=0.0, ego=ego)).diagnostics
+    assert not d.fallback
+    assert d.feasible[: 27].any()  # lane keeping (stop or start) is feasible
