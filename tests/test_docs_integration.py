@@ -34,7 +34,10 @@ def test_highway_env_example_runs():
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         exec(compile(_blocks()[1], "docs/integration.md[1]", "exec"), ns)
-    assert any("lateral coordinates scaled" in str(w.message) for w in caught)
+    from test_highway_env import networks_take_4m_lanes
+
+    scaled = any("lateral coordinates scaled" in str(w.message) for w in caught)
+    assert scaled == (not networks_take_4m_lanes())
     res = ns["res"]
     assert res.outcome == "success" and res.collided_with == []
     assert 230.0 <= res.merge_x < 309.0

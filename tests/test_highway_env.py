@@ -52,10 +52,29 @@ def test_traffic_density():
     assert np.mean(counts) / 2 == pytest.approx(460 / 50, abs=1.5)
 
 
+def networks_take_4m_lanes() -> bool:
+    """Whether the shipped networks accept merge-v0's 4 m lanes (lane-normalised networks
+    do; the 3.7 m-only ones need the lateral scaling)."""
+    from lfgc_opt import LFGCConfig, MergeRoad
+    from lfgc_opt.variants import default_policy
+
+    try:
+        default_policy(LFGCConfig(), MergeRoad(lane_width=4.0), "learned")
+    except Exception:  # noqa: BLE001
+        return False
+    return True
+
+
 def test_controller_mapping():
-    with pytest.warns(UserWarning, match="lateral coordinates scaled by 3.7/4"):
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         mc = H.make_controller()
+    scaled = any("lateral coordinates scaled by 3.7/4" in str(w.message) for w in caught)
+    assert scaled == (not networks_take_4m_lanes())
     road, frame = mc.road, mc.frame
+    assert road.lane_width == (3.7 if scaled else H.LANE_WIDTH)
     assert road.merge_start_x == H.MERGE_START_X and road.accel_lane_end == H.OBSTACLE_X - 1
     assert (frame.y0, frame.y_sign) == (H.MERGE_LANE_Y, -1)
     assert frame.lateral_scale == pytest.approx(road.lane_width / H.LANE_WIDTH)
