@@ -4,6 +4,11 @@ Road frame: x longitudinal, y lateral (left positive). Lane 0 is the acceleratio
 centred at y = 0; main lanes 1..n are centred at y = i * lane_width. Lane 1 is the
 target lane. The acceleration lane is drivable for x <= ``accel_lane_end``; past it only
 the main lanes are. The drivable area is therefore an L-shaped polygon.
+
+Optionally (``merge_start_x``) the lane marker between the acceleration lane and the target
+lane is solid before x = ``merge_start_x``: a box straddling it there is off the road, so no
+candidate leaves the acceleration lane before that point (a ramp joining the road, e.g.
+highway-env's merge-v0 at x = 230 m).
 """
 
 from __future__ import annotations
@@ -31,12 +36,14 @@ class MergeRoad:
     """Geometry of the merge (all configurable).
 
     *choose*: lane width 3.7 m (US standard), two main lanes, acceleration lane ending at
-    x = 300 m from the scenario origin.
+    x = 300 m from the scenario origin. ``merge_start_x`` (default None: no restriction):
+    leaving the acceleration lane is allowed only from this x on (solid marker before it).
     """
 
     lane_width: float = 3.7
     n_main_lanes: int = 2
     accel_lane_end: float = 300.0
+    merge_start_x: float | None = None
 
     def __post_init__(self):
         require_positive("MergeRoad.lane_width", self.lane_width)
@@ -57,6 +64,12 @@ class MergeRoad:
         if abs(self.accel_lane_end) > MAX_ROAD_EXTENT:
             raise LFGCInputError(f"MergeRoad.accel_lane_end must lie in [-{MAX_ROAD_EXTENT:g}, "
                                  f"{MAX_ROAD_EXTENT:g}] m, got {fmt(self.accel_lane_end)}")
+        if self.merge_start_x is not None and not (
+                np.isfinite(self.merge_start_x) and self.merge_start_x < self.accel_lane_end):
+            raise LFGCInputError(
+                f"MergeRoad.merge_start_x must be finite and < accel_lane_end = "
+                f"{self.accel_lane_end!r}, got {self.merge_start_x!r}"
+            )
 
     @property
     def merge_lane(self) -> int:
@@ -95,7 +108,9 @@ class MergeRoad:
         Exact for the L-shaped area: every corner within the lateral road edges, and the
         box disjoint from the region past the acceleration-lane end (the quadrant
         x > accel_lane_end, y < merge_boundary_y), tested with separating axes.
-        Broadcasts over arrays of poses.
+        With ``merge_start_x`` the marker before it is a road edge: a box whose world
+        extents reach x < merge_start_x and straddle the marker is off the road (exact in y,
+        conservative by the box's corner in x). Broadcasts over arrays of poses.
         """
         inside_edges, hits_end = self.box_road_status(x, y, psi, half_length, half_width)
         return inside_edges & ~hits_end
@@ -124,6 +139,20 @@ class MergeRoad:
             ey = half_length * s + half_width * c
             inside_edges[near_edge] = (ye - ey >= self.y_min - 1e-9) & (ye + ey <= self.y_max
                                                                           + 1e-9)
+        if self.merge_start_x is not None:
+            # Before merge_start_x the marker is a road edge (a solid line): a box whose
+            # world extents reach x < merge_start_x and straddle the marker is off the
+            # road (exact in y, conservative by the box's corner in x).
+            qy = self.merge_boundary_y
+            near_mark = ((x - half_length - half_width * a < self.merge_start_x)
+                         & (y - ey_ub < qy) & (y + ey_ub > qy))
+            if near_mark.any():
+                xm, ym, pm = x[near_mark], y[near_mark], psi[near_mark]
+                c, s = np.abs(np.cos(pm)), np.abs(np.sin(pm))
+                ex = half_length * c + half_width * s
+                ey = half_length * s + half_width * c
+                inside_edges[near_mark] &= ~((xm - ex < self.merge_start_x)
+                                             & (ym - ey < qy - 1e-9) & (ym + ey > qy + 1e-9))
         near_end = ((x + half_length + half_width * a > self.accel_lane_end)
                     & (y - ey_ub < self.merge_boundary_y))
         if near_end.any():
