@@ -96,6 +96,14 @@ class LibraryConfig:
     - ``psi_max``: largest heading a candidate may reach (rad). A quintic lateral motion at
       walking speed would need the car to drive sideways; such candidates are not
       kinematically feasible and are excluded (*choose*: 0.5 rad).
+    - ``T_lc_max``: longest lane change [s]. Below the speed at which a T_lc quintic
+      keeps its course within 0.8 psi_max (~4-5 m/s), the lane change (and the
+      continuation of one under way) takes the shortest duration up to ``T_lc_max`` that
+      does (``trajectories.lane_change_durations``), so that an ego that stopped before
+      the lane end can still merge (*choose*: 6 s; ``T_lc_max <= T_lc`` turns it off).
+      Not part of the learned networks' fingerprint: at cruising speed the library is
+      unchanged, and the game's predictions of the other vehicles are not retrained for
+      the slow lane changes (docs/design.md, "Slow lane changes").
     """
 
     dT: float = 1.0
@@ -109,6 +117,7 @@ class LibraryConfig:
     dt_fine: float = 0.1
     bicycle: BicycleParams = field(default_factory=BicycleParams)
     psi_max: float = 0.5
+    T_lc_max: float = 6.0
 
     def __post_init__(self):
         require_positive("LibraryConfig.dT", self.dT)
@@ -123,6 +132,7 @@ class LibraryConfig:
             raise LFGCInputError(f"LibraryConfig.dt_fine = {fmt(self.dt_fine)} must not exceed "
                                  f"dT = {fmt(self.dT)} (the fine grid subdivides a period)")
         require_in_range("LibraryConfig.psi_max", self.psi_max, 1e-3, 1.5)
+        require_in_range("LibraryConfig.T_lc_max", self.T_lc_max, 0.1, 60.0)
         if not isinstance(self.bicycle, BicycleParams):
             raise LFGCInputError(f"LibraryConfig.bicycle must be a BicycleParams, got "
                                  f"{fmt(self.bicycle)}")

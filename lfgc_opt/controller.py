@@ -644,6 +644,14 @@ class SampledLFGC:
         heading_ok = (np.abs(heading) <= lib_cfg.psi_max).all(axis=1)
         if fine is not None:
             heading_ok &= (np.abs(fpsi) <= lib_cfg.psi_max).all(axis=1)
+            # The course between fine samples, as the simulator judges the motion: the
+            # heading of a sample below STOPPED_SPEED is held, so a (slow) lane change
+            # that brakes to walking pace would move sideways unseen by the check above.
+            # Every fine step longer than 1 mm must keep |dy| <= tan(psi_max) dx.
+            dx = np.diff(fx, axis=1, prepend=ego_ctrl[:, :1, 0])
+            dy = np.diff(fy, axis=1, prepend=ego_ctrl[:, :1, 1])
+            moving = np.hypot(dx, dy) > 1e-3
+            heading_ok &= (~moving | (np.abs(dy) <= np.tan(lib_cfg.psi_max) * dx)).all(axis=1)
         edges_ok = edges.all(axis=1) & heading_ok
         barrier_clear = ~end_hit.any(axis=1)
         if cfg.controller.stop_before_end:

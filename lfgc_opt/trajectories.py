@@ -46,6 +46,10 @@ from .validation import require_finite
 EGO_DIM = 8
 #: speed [m/s] below which a library sample counts as stopped (its heading is held)
 STOPPED_SPEED = 1.0
+#: share of ``psi_max`` the course of a slow lane change may use when its duration is
+#: chosen (:func:`lane_change_durations`); the rest is left for the slip angle (the yaw
+#: differs from the course by beta, eq. 1) and for slower profiles than the fastest one
+LC_HEADING_SHARE = 0.8
 X, Y, VX, VY, AX, AY, LC_ELAPSED, LANE = range(EGO_DIM)
 KEEPING = -1.0
 
@@ -95,6 +99,41 @@ def _segment(start, goal, duration, tau):
         np.where(done, 0.0, v),
         np.where(done, 0.0, a),
     )
+
+
+def lane_change_durations(start, goal, T_min, v_start, cfg: LibraryConfig, n_grid: int = 13,
+                          n_s: int = 21):
+    """Shortest duration in [``T_min``, ``cfg.T_lc_max``] of the quintic from the lateral
+    state ``start`` (..., 3) to rest on ``goal`` (...) whose course stays within
+    ``LC_HEADING_SHARE * psi_max`` along the fastest profile of the library (the top
+    acceleration level from ``v_start``, capped at the speed limit).
+
+    Why: the lateral plans are time-parameterised (eq. 7 in t), so a 3 s lane change at
+    walking speed needs the car to drive sideways (|psi| > psi_max) and every one is
+    excluded -- an ego that stopped before the lane end could never merge, however
+    clear the target lane. A longer quintic at low speed keeps the lateral velocity a
+    fraction of the forward one. At cruising speed the shortest duration ``T_min`` is
+    already within the bound and is returned unchanged (the library is then identical to
+    the fixed-T_lc one). Durations are tried on ``n_grid`` points, the course on ``n_s``
+    points of each quintic; if none fits, ``T_lc_max`` (scored and excluded as usual).
+    """
+    start = np.asarray(start, dtype=float)
+    goal = np.asarray(goal, dtype=float)
+    T_min = np.asarray(T_min, dtype=float)
+    T_max = np.maximum(T_min, cfg.T_lc_max)
+    frac = np.linspace(0.0, 1.0, n_grid)
+    Ts = T_min[..., None] + (T_max - T_min)[..., None] * frac  # (..., G)
+    end = np.stack([goal, np.zeros_like(goal), np.zeros_like(goal)], axis=-1)
+    coeffs = solve_quintic(start[..., None, :], end[..., None, :], Ts)  # (..., G, 6)
+    tau = Ts[..., None] * np.linspace(0.0, 1.0, n_s)  # (..., G, S)
+    _, vy, _ = eval_quintic(coeffs[..., None, :], tau)
+    v_top = max(cfg.accel_levels)
+    vx = np.minimum(np.asarray(v_start, dtype=float)[..., None, None] + v_top * tau,
+                    cfg.ego_v_limits[1])
+    bound = np.tan(LC_HEADING_SHARE * cfg.psi_max)
+    ok = (np.abs(vy) <= bound * vx + 1e-9).all(axis=-1)  # (..., G)
+    first = np.where(ok.any(axis=-1), ok.argmax(axis=-1), n_grid - 1)
+    return np.take_along_axis(Ts, first[..., None], axis=-1)[..., 0]
 
 
 def _state_at(seg_arrays, idx):
@@ -312,11 +351,16 @@ def build_ego_library(ego_states, cfg: LibraryConfig, road: MergeRoad, dt: float
     c_lane, c_target = road.lane_center(lane0), road.lane_center(np.full(B, road.target_lane))
     full = np.full(B, 1.0)
 
-    def change_mode(t_start, e_start, origin):
+    def change_mode(t_start, e_start, origin, duration):
         """lc_elapsed and lane of lane changes started at ``t_start`` ``(S,)`` with
-        ``e_start`` ``(B,)`` elapsed: ``(B, S, T)`` each."""
-        e = e_start[:, None, None] + (t_row[:, None, :] - t_start[None, :, None])
-        done = e >= cfg.T_lc - 1e-9
+        ``e_start`` ``(B,)`` elapsed and ``duration`` ``(B, S)`` [s] still to go:
+        ``(B, S, T)`` each. ``lc_elapsed`` counts nominal seconds of a T_lc lane change
+        (it stays in [0, T_lc]); a slow, longer lane change advances it at the rate
+        ``(T_lc - e_start) / duration`` (1 at the nominal duration)."""
+        since = t_row[:, None, :] - t_start[None, :, None]
+        rate = (cfg.T_lc - e_start)[:, None] / np.maximum(duration, 1e-6)
+        e = e_start[:, None, None] + rate[..., None] * since
+        done = since >= duration[..., None] - 1e-9
         pre = t_row[:, None, :] < t_start[None, :, None] - 1e-9
         el = np.where(done | pre, KEEPING, e)
         ln = np.where(done & ~pre, float(road.target_lane), origin[:, None, None])
@@ -347,11 +391,15 @@ def build_ego_library(ego_states, cfg: LibraryConfig, road: MergeRoad, dt: float
         el = np.full((B, 1, T), KEEPING)
         add([a[:, None] for a in lk], el, np.broadcast_to(lane0[:, None, None], (B, 1, T)),
             np.ones((B, 1), bool))
-        # A lane change starting at each step t (from where lane keeping is at t).
-        lcs = _segment(starts_at(lk, steps), c_target[:, None] + 0 * steps,
-                       np.full((B, N), cfg.T_lc), t_row[:, None, :] - steps[None, :, None])
+        # A lane change starting at each step t (from where lane keeping is at t); T_lc,
+        # or longer where the ego is too slow for it (lane_change_durations).
+        lk_at = starts_at(lk, steps)
+        goal = c_target[:, None] + 0 * steps
+        v_at = np.minimum(s[:, VX, None] + max(cfg.accel_levels) * steps, cfg.ego_v_limits[1])
+        T_dur = lane_change_durations(lk_at, goal, np.full((B, N), cfg.T_lc), v_at, cfg)
+        lcs = _segment(lk_at, goal, T_dur, t_row[:, None, :] - steps[None, :, None])
         lat, _ = switch(lk, lcs, steps)
-        el, ln = change_mode(steps, np.zeros(B), lane0)
+        el, ln = change_mode(steps, np.zeros(B), lane0, T_dur)
         add(lat, el, ln, np.broadcast_to(~merged[:, None], (B, N)))
         # Nudge: the lane change of t = 0 aborted after one step.
         lc0 = [a[:, 0] for a in lcs]
@@ -359,7 +407,7 @@ def build_ego_library(ego_states, cfg: LibraryConfig, road: MergeRoad, dt: float
         back = _segment(starts_at(lc0, one), c_lane[:, None], np.full((B, 1), cfg.T_abort),
                         t_row[:, None, :] - dT)
         lat, before = switch(lc0, back, one)
-        el, ln = change_mode(np.zeros(1), np.zeros(B), lane0)
+        el, ln = change_mode(np.zeros(1), np.zeros(B), lane0, T_dur[:, :1])
         el = np.where(before, el, KEEPING)
         ln = np.where(before, ln, lane0[:, None, None])
         add(lat, el, ln, ~merged[:, None])
@@ -371,9 +419,11 @@ def build_ego_library(ego_states, cfg: LibraryConfig, road: MergeRoad, dt: float
         # (2) in the middle of a lane change: continue, abort at step t.
         rows = []
         e0 = np.maximum(elapsed0, 0.0)
-        remaining = np.maximum(cfg.T_lc - e0, 1e-6)
+        # Finish in T_lc - e0, or longer where the ego is too slow for that.
+        remaining = lane_change_durations(y0, c_target, np.maximum(cfg.T_lc - e0, 1e-6),
+                                          s[:, VX], cfg)
         cont = _segment(y0, c_target, remaining, t_row)
-        el, ln = change_mode(np.zeros(1), e0, lane0)
+        el, ln = change_mode(np.zeros(1), e0, lane0, remaining[:, None])
         add([a[:, None] for a in cont], el, ln, np.ones((B, 1), bool))
         aborts = _segment(starts_at(cont, steps), c_lane[:, None] + 0 * steps,
                           np.full((B, N), cfg.T_abort), t_row[:, None, :] - steps[None, :, None])
