@@ -324,7 +324,9 @@ class ControllerConfig:
 
     ``stop_margin`` [m] (default 0): the resting point must lie that far before the
     end. Meant to leave room for a merge from standstill; with 10 m the dense-slow
-    short-lane stress (150 episodes) merged less often (83 % vs 87 %), so it is off.
+    short-lane stress (150 episodes) merged less often (83 % vs 87 %), so it is off;
+    with 15 m and the slow lane changes of ``LibraryConfig.T_lc_max``: 84.0 % vs 88.7 %
+    (150 episodes, seed 0) -- still off.
 
     ``emergency_decel`` [m/s^2, > 0] (*choose*: 6.0): the braking the vehicle can be
     relied on to deliver, not the library's -4 m/s^2 level (that level is locked by the
