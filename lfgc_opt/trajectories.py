@@ -120,6 +120,15 @@ def lane_change_durations(start, goal, T_min, v_start, cfg: LibraryConfig, n_gri
     start = np.asarray(start, dtype=float)
     goal = np.asarray(goal, dtype=float)
     T_min = np.asarray(T_min, dtype=float)
+    v_start = np.asarray(v_start, dtype=float)
+    bound = np.tan(LC_HEADING_SHARE * cfg.psi_max)
+    # Fast path (cruising speed, every control step): the quintic's lateral speed is at
+    # most 1.875 |dy| / T + |vy0| + 0.07 |ay0| T (the maxima of its three velocity basis
+    # functions on [0, T]; 0.1 is used for 0.07) and vx >= v_start on the fastest profile.
+    vy_peak = (1.875 * np.abs(goal - start[..., 0]) / T_min + np.abs(start[..., 1])
+               + 0.1 * np.abs(start[..., 2]) * T_min)
+    if np.all(vy_peak <= bound * v_start):
+        return T_min
     T_max = np.maximum(T_min, cfg.T_lc_max)
     frac = np.linspace(0.0, 1.0, n_grid)
     Ts = T_min[..., None] + (T_max - T_min)[..., None] * frac  # (..., G)
@@ -128,9 +137,7 @@ def lane_change_durations(start, goal, T_min, v_start, cfg: LibraryConfig, n_gri
     tau = Ts[..., None] * np.linspace(0.0, 1.0, n_s)  # (..., G, S)
     _, vy, _ = eval_quintic(coeffs[..., None, :], tau)
     v_top = max(cfg.accel_levels)
-    vx = np.minimum(np.asarray(v_start, dtype=float)[..., None, None] + v_top * tau,
-                    cfg.ego_v_limits[1])
-    bound = np.tan(LC_HEADING_SHARE * cfg.psi_max)
+    vx = np.minimum(v_start[..., None, None] + v_top * tau, cfg.ego_v_limits[1])
     ok = (np.abs(vy) <= bound * vx + 1e-9).all(axis=-1)  # (..., G)
     first = np.where(ok.any(axis=-1), ok.argmax(axis=-1), n_grid - 1)
     return np.take_along_axis(Ts, first[..., None], axis=-1)[..., 0]
