@@ -798,6 +798,10 @@ class SampledLFGC:
         half_self = tuple(np.where(is_c, hc, hs) for hc, hs in zip(g.c_half, g.s_half))
         # Each vehicle's lateral position and heading at the same columns.
         yk, pk = self.interacting_lateral(obs) if lat is None else lat
+        # A vehicle predicted in the acceleration lane stops at its end (the wall): its
+        # predicted x is capped there (fine grid t = 0..N dT, (m, 1, 1, T)).
+        half_len = _fill(obs.boxes("interacting", (0.0, 0.0)), g.footprint_half)[:, 0]
+        cap = self.road.lane_end_cap(yk, half_len[:, None])[:, None, None, :]
         first_cols = slice(sub, None, sub) if fine is None else slice(1, None)
         yk = np.concatenate([yk[:, first_cols], yk[:, sub::sub]], axis=1)  # (m, nc + N)
         pk = np.concatenate([pk[:, first_cols], pk[:, sub::sub]], axis=1)
@@ -821,13 +825,14 @@ class SampledLFGC:
             fx = fine[0]
             lo_f, hi_f = lo[:, :, :nc], hi[:, :, :nc]
         sel = (which, None)  # (m, 1, Kv, T) against (m, 2, Kv, T)
-        dx = preds[:, :, :, 1:, 0] - ex
+        dx = np.minimum(preds[:, :, :, 1:, 0], cap[..., sub::sub]) - ex
         coll = (dx > lo_c[sel]) & (dx < hi_c[sel])
         szone = (dx > lo_s[sel]) & (dx < hi_s[sel])
         pen = np.einsum("kr,kri->i", beliefs, (w.w_collision * coll + w.w_szone * szone) @ lam)
         hit = coll.any(axis=-1)
         if fine is not None:
-            pxf = _fine_positions(preds[..., 0], preds[..., 1], lib_cfg.dT, sub)
+            pxf = np.minimum(_fine_positions(preds[..., 0], preds[..., 1], lib_cfg.dT, sub),
+                             cap)
             dxf = pxf[..., 1:] - fx
             hit |= ((dxf > lo_f[sel]) & (dxf < hi_f[sel])).any(axis=-1)
         return np.einsum("kr,kri->i", beliefs, (~hit).astype(float)), pen
@@ -859,9 +864,11 @@ class SampledLFGC:
         if not near.any():
             return np.ones(Kv, bool), np.zeros(Kv)
         env, c_env, s_env = env[near], c_env[near], s_env[near]
+        half_len = _fill(obs.boxes("environment", (0.0, 0.0)), g.footprint_half)[near, 0]
 
         def overlaps(x, y, psi, t, half_self, half_env):
-            px, py, ppsi = (a[:, None, :] for a in predict_environment(env, t, road, thr))
+            px, py, ppsi = (a[:, None, :] for a in predict_environment(env, t, road, thr,
+                                                                       half_len))
             half = _aabb(half_env[:, 0, None, None], half_env[:, 1, None, None], ppsi)
             lo, hi = overlap_interval(py - y, psi, half_self, half)  # (e, Kv, T)
             dx = px - x
@@ -991,14 +998,16 @@ def predict_lateral(y, vy, times, road: MergeRoad,
 
 def predict_environment(env: np.ndarray, times, road: MergeRoad | None = None,
                         threshold: float = PredictionConfig().lateral_speed_threshold,
-                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                        half_length=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Environment vehicles ``(e, 4)`` rows [x, y, v, psi] predicted at ``times`` ``(T,)``:
     constant speed -- eq. (6) with zero acceleration -- at the observed longitudinal
     velocity v cos(psi); laterally :func:`predict_lateral` with the lateral velocity
     v sin(psi): held in the lane (psi = 0, the highway vehicles' model) unless it exceeds
     ``threshold``, then a lane change to the next lane centre at the observed heading,
     held there. Returns x, y, psi, each ``(e, T)``. ``road``: the lane geometry (default
-    :class:`~lfgc_opt.road.MergeRoad`).
+    :class:`~lfgc_opt.road.MergeRoad`). ``half_length`` ``(e,)``: half footprint lengths;
+    given, a vehicle predicted in the acceleration lane stops at its end (x capped by
+    :meth:`~lfgc_opt.road.MergeRoad.lane_end_cap`: the end is a wall for it too).
 
     Extrapolating every observed heading instead turns heading noise in recorded traffic
     (+-0.02 rad) into lateral drifts of ~0.3 m over a 4 s horizon (docs/us101.md); the
@@ -1007,8 +1016,10 @@ def predict_environment(env: np.ndarray, times, road: MergeRoad | None = None,
     env = np.reshape(env, (-1, 4))
     t = np.asarray(times, dtype=float)
     x = env[:, :1] + (env[:, 2] * np.cos(env[:, 3]))[:, None] * t
-    y, moving = predict_lateral(env[:, 1], env[:, 2] * np.sin(env[:, 3]), t,
-                                road or MergeRoad(), threshold)
+    road = road or MergeRoad()
+    y, moving = predict_lateral(env[:, 1], env[:, 2] * np.sin(env[:, 3]), t, road, threshold)
+    if half_length is not None:  # the acceleration lane ends at a wall (MergeRoad.lane_end_cap)
+        x = np.minimum(x, road.lane_end_cap(y, np.reshape(half_length, (-1, 1))))
     return x, y, np.where(moving, env[:, 3:4], 0.0)
 
 

@@ -195,6 +195,17 @@ class MergeRoad:
             out[cand] = np.where(in_lane, np.maximum(rest - end, 0.0), 0.0)
         return out
 
+    def lane_end_cap(self, y, half_length) -> np.ndarray:
+        """Largest centre x a vehicle at lateral position ``y`` can reach: ``accel_lane_end
+        - half_length`` while it is in the acceleration lane (``y`` below the marking: the
+        lane end is a wall for every vehicle in it, not only for the ego), +inf in the
+        main lanes. Broadcasts; used to cap the predicted x of other vehicles, which
+        their own models (the game's eq. (4) double integrator, constant speed) would
+        carry through the barrier."""
+        y = np.asarray(y, dtype=float)
+        return np.where(y < self.merge_boundary_y,
+                        self.accel_lane_end - np.asarray(half_length, dtype=float), np.inf)
+
     def _touches_closed_quadrant(self, x, y, c, s, ex, ey, hl, hw) -> np.ndarray:
         qx, qy = self.accel_lane_end, self.merge_boundary_y
         # Axis x: quadrant spans [qx, inf); separated if box max x <= qx.

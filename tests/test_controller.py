@@ -665,3 +665,34 @@ def test_desired_speed_follows_the_observed_target_lane_traffic():
     # and r4 of the objective reads it: on an open road both rules agree
     open_road = ctrl.step(Observation(2.0, ego)).diagnostics
     assert open_road.info["desired_speed"] == 25.0
+
+
+def test_lane_end_caps_the_predictions_of_vehicles_in_the_acceleration_lane():
+    """The lane end is a wall for every vehicle in the acceleration lane: a car there is
+    predicted to stop with its front at the end (centre at end - half length), a car in
+    the target lane is not capped (hand numbers)."""
+    from lfgc_opt.controller import predict_environment
+
+    road = MergeRoad(accel_lane_end=200.0)
+    cap = road.lane_end_cap(np.array([0.0, 1.8, 1.9, 3.7]), 2.5)
+    np.testing.assert_array_equal(cap, [197.5, 197.5, np.inf, np.inf])  # marking at 1.85 m
+    env = np.array([[190.0, 0.0, 10.0, 0.0], [190.0, 3.7, 10.0, 0.0]])
+    x, _, _ = predict_environment(env, [0.0, 0.5, 2.0], road, half_length=[2.5, 2.5])
+    np.testing.assert_allclose(x, [[190.0, 195.0, 197.5], [190.0, 195.0, 210.0]])
+
+
+def test_weaver_stopping_at_the_lane_end_ahead_is_not_rear_ended():
+    """Weaving campaign seed 0, episode 359 (issue 10): a target-lane car changes into the
+    acceleration lane ahead of the ego and stops before its end; predicted at constant
+    speed / by the game through the barrier, it was rear-ended by the ego braking too
+    late. With the lane-end cap the episode ends without a collision."""
+    from lfgc_opt.campaign_episode import get_policy
+    from lfgc_opt.generator import ScenarioRanges, generate_scenario
+    from lfgc_opt.simulator import run_episode
+
+    cfg = LFGCConfig()
+    sc = generate_scenario(2126593324216366694, ScenarioRanges.preset("weaving"), cfg=cfg)
+    ctrl = SampledLFGC(cfg, sc.road, get_policy("auto", cfg, sc.road))
+    res = run_episode(sc, ctrl, cfg, driver_policy=get_policy("exact", cfg, sc.road))
+    assert res.outcome != "collision", res.info
+    assert res.outcome == "success"
