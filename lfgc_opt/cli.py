@@ -48,8 +48,9 @@ def _cmd_run(args) -> int:
         flag = "  (fallback)" if d.fallback else ""
         print(f"  {d.time:5.1f}  {d.lateral_plan:<11}  {b:<30}  {d.compute_time * 1e3:8.1f}{flag}")
     s = result.summary()
+    t_merge = "-" if s["merge_time"] is None else f"{s['merge_time']:.1f}"
     print(f"\noutcome: {s['outcome']}; merged with {s['merge_slot']} interacting vehicle(s) "
-          f"ahead (the paper's expectation: {expected}) at t = {s['merge_time']} s; "
+          f"ahead (the paper's expectation: {expected}) at t = {t_merge} s; "
           f"minimum gap {s['min_gap']:.1f} m")
     print(f"compute time per step: median {s['step_time_median'] * 1e3:.1f} ms, "
           f"p90 {s['step_time_p90'] * 1e3:.1f} ms over {s['steps']} steps")
