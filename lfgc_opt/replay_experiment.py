@@ -65,9 +65,7 @@ so an interruption keeps the finished results).
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
 import math
 import re
 import time
@@ -82,7 +80,7 @@ from .config import LFGCConfig
 from .controller import Observation, SampledLFGC
 from .data.replay import OUTCOMES, format_statistics_table, statistics_table
 from .data.tracks import ReplayScenario, Track
-from .reporting import format_table, write_json, write_text
+from .reporting import csv_text, format_table, write_json, write_text
 from .road import MergeRoad
 from .simulator import EpisodeResult, Scenario, VehicleSpec, run_episode
 from .trajectories import LANE, LC_ELAPSED
@@ -809,22 +807,7 @@ def load_replays(data_dir=None, ngsim: Sequence | None = None
 
 
 def _csv_text(rows: list[dict]) -> str:
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=CSV_COLUMNS, extrasaction="ignore")
-    w.writeheader()
-    for r in rows:
-        out = {}
-        for k in CSV_COLUMNS:
-            v = r.get(k)
-            if isinstance(v, (list, tuple)):
-                v = " ".join(str(x) for x in v)
-            elif isinstance(v, float):
-                v = "" if not math.isfinite(v) else f"{v:.4g}"
-            elif v is None:
-                v = ""
-            out[k] = v
-        w.writerow(out)
-    return buf.getvalue()
+    return csv_text(rows, CSV_COLUMNS)
 
 
 def _statistics(rows: list[dict], controllers: Iterable[str]) -> dict:

@@ -65,3 +65,31 @@ def format_table(rows: list[dict], columns: list[tuple[str, str]]) -> str:
     out = [line, "  ".join("-" * w for w in widths)]
     out += ["  ".join(c.ljust(w) for c, w in zip(row, widths)) for row in cells]
     return "\n".join(out)
+
+
+def csv_cell(v):
+    """One value as a CSV cell: lists joined by spaces (strings by " | "), dicts as
+    ``key=value`` pairs, floats to 4 significant digits, None / non-finite as empty."""
+    if isinstance(v, (list, tuple)):
+        return " ".join(str(x) for x in v) if not v or not isinstance(v[0], str) \
+            else " | ".join(v)
+    if isinstance(v, dict):
+        return " ".join(f"{a}={b}" for a, b in v.items())
+    if isinstance(v, float):
+        return "" if not math.isfinite(v) else f"{v:.4g}"
+    return "" if v is None else v
+
+
+def csv_text(rows, columns) -> str:
+    """``rows`` (dicts) as CSV text with the header ``columns`` (other keys ignored,
+    missing ones empty), every value through :func:`csv_cell`."""
+    import csv
+    import io
+
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(columns), extrasaction="ignore")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: csv_cell(r.get(k)) for k in columns})
+    return buf.getvalue()
+

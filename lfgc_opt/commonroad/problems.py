@@ -27,9 +27,6 @@ disagreements between the two judges are listed in the row (``disagreements``).
 
 from __future__ import annotations
 
-import csv
-import io
-import math
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -39,6 +36,7 @@ import numpy as np
 from ..config import LFGCConfig
 from ..data.replay import cut_track, select_interacting
 from ..data.tracks import ReplayScenario, Track
+from ..reporting import csv_text as _csv_table
 from ..reporting import write_json, write_text
 
 __all__ = [
@@ -286,26 +284,7 @@ def _flat(row: dict) -> dict:
 
 
 def csv_text(rows: list[dict], columns: Sequence[str] = CSV_COLUMNS) -> str:
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=list(columns), extrasaction="ignore")
-    w.writeheader()
-    for r in rows:
-        out = {}
-        for k, v in _flat(r).items():
-            if k not in columns:
-                continue
-            if isinstance(v, (list, tuple)):
-                v = " ".join(str(x) for x in v) if not v or not isinstance(v[0], str) \
-                    else " | ".join(v)
-            elif isinstance(v, dict):
-                v = " ".join(f"{a}={b}" for a, b in v.items())
-            elif isinstance(v, float):
-                v = "" if not math.isfinite(v) else f"{v:.4g}"
-            elif v is None:
-                v = ""
-            out[k] = v
-        w.writerow(out)
-    return buf.getvalue()
+    return _csv_table([_flat(r) for r in rows], columns)
 
 
 _DROP = ("replay", "planning_problem", "step_log", "traceback")
