@@ -16,7 +16,6 @@ median <= 50 ms.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -26,6 +25,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_refine import _pct, _scenarios  # noqa: E402
+
+from lfgc_opt.reporting import write_json  # noqa: E402
 
 TARGET_MEDIAN_MS = 50.0
 
@@ -141,10 +142,7 @@ def main(argv=None) -> int:
     out = {"benchmark": "optimised", "solver": args.solver, "summary": summary,
            "episodes": episodes, "steps": steps, "target_median_ms": TARGET_MEDIAN_MS,
            "loadavg": [load0, os.getloadavg()]}
-    path = Path(args.out)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=2, default=float))
-    print(f"wrote {path}")
+    print(f"wrote {write_json(args.out, out)}")
     return 0
 
 

@@ -29,7 +29,6 @@ Prints a table per suite and solver and writes JSON (``--out``, default
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import sys
@@ -38,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lfgc_opt.reporting import write_json
 from lfgc_opt.validation import (
     ArgumentParser,
     nonnegative_int,
@@ -343,10 +343,7 @@ def _main(argv) -> int:
         out["machine"]["casadi"] = casadi.__version__
     except ImportError:  # pragma: no cover
         pass
-    path = Path(args.out)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(out, indent=2, default=float))
-    print(f"wrote {path}")
+    print(f"wrote {write_json(args.out, out)}")
     return 0
 
 
