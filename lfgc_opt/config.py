@@ -334,6 +334,23 @@ class ControllerConfig:
     on dry asphalt and ~5-6 m/s^2 on wet asphalt; 6.0 is the wet-road value, and it
     equals the refiner's strongest commanded deceleration (``RefineConfig.a_bounds``), so
     a refined plan can realise the emergency stops the check assumes.
+
+    ``hard_braking`` [m/s^2, > 0, or None to switch it off] (*choose*: 4.5): a vehicle
+    whose measured longitudinal acceleration (``Observation.interacting_accel`` /
+    ``environment_accel``) is below ``-hard_braking`` is braking harder than any action
+    of the game (the library's strongest level is -4 m/s^2), i.e. for a reason the
+    leader-follower model does not see (a car cutting in ahead of it, a jam). Whatever
+    its role, it is then also predicted to keep its measured deceleration until it
+    stops, and every candidate must stay clear of that prediction too (a hard part of
+    S_safe, like an environment vehicle; no comfort term). Measured on the weaving
+    stress family: target-lane cars braking at 8 m/s^2 in front of the merging ego
+    were predicted at +2 m/s^2 by both roles, and the ego rear-ended them.
+
+    ``replan_on_hard_braking`` (default True): the simulator (and
+    :class:`~lfgc_opt.interface.MergeController`) re-plan at the next 0.1 s step when a
+    vehicle starts braking harder than ``hard_braking`` between two control steps,
+    instead of holding the plan until the next period: with dT = 1 s, a second of
+    reaction time at highway speed costs ~25 m, more than the gaps of dense traffic.
     """
 
     epsilon: float = 0.1
@@ -342,6 +359,8 @@ class ControllerConfig:
     emergency_decel: float = 6.0
     lane_end_commit: str = "centre"
     stop_margin: float = 0.0
+    hard_braking: float | None = 4.5
+    replan_on_hard_braking: bool = True
 
     def __post_init__(self):
         require_in_range("ControllerConfig.epsilon", self.epsilon, 0.0, 1.0)
@@ -350,6 +369,9 @@ class ControllerConfig:
         require_in_range("ControllerConfig.stop_margin", self.stop_margin, 0.0, 50.0)
         require_choice("ControllerConfig.lane_end_commit", self.lane_end_commit,
                        ("centre", "footprint"))
+        if self.hard_braking is not None:
+            require_in_range("ControllerConfig.hard_braking", self.hard_braking, 0.1, 20.0)
+        require_bool("ControllerConfig.replan_on_hard_braking", self.replan_on_hard_braking)
 
 
 @dataclass(frozen=True)

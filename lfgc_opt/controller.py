@@ -75,7 +75,10 @@ class Observation:
     its footprint plus the configured margins (a truck gets a truck-sized box).
     ``interacting_heading``: optional ``(m,)`` course angle [rad] of each interacting
     vehicle relative to the road's x axis (its lateral velocity is v sin(psi)); default 0,
-    i.e. moving along its lane.
+    i.e. moving along its lane. ``interacting_accel`` / ``environment_accel``: optional
+    ``(m,)`` / ``(e,)`` measured longitudinal accelerations [m/s^2] (None: not measured);
+    a vehicle braking harder than ``ControllerConfig.hard_braking`` is also predicted to
+    keep braking to a stop (:func:`braking_hypotheses`).
     """
 
     time: float
@@ -86,6 +89,8 @@ class Observation:
     interacting_size: np.ndarray | None = None
     environment_size: np.ndarray | None = None
     interacting_heading: np.ndarray | None = None
+    interacting_accel: np.ndarray | None = None
+    environment_accel: np.ndarray | None = None
 
     def __post_init__(self):
         """Structural checks (types, shapes, finiteness, ids): every error names the field
@@ -150,6 +155,15 @@ class Observation:
                 f"interacting vehicle), got shape {heading.shape}"
             )
         object.__setattr__(self, "interacting_heading", heading)
+        for name, n in (("interacting_accel", len(inter)), ("environment_accel", len(env))):
+            acc = getattr(self, name)
+            if acc is None:
+                continue
+            acc = require_finite(f"Observation.{name}", acc)
+            if acc.shape != (n,):
+                raise LFGCInputError(f"Observation.{name} must hold {n} accelerations [m/s^2] "
+                                     f"(one per vehicle), got shape {acc.shape}")
+            object.__setattr__(self, name, acc)
 
     def check_plausible(self, cfg: LFGCConfig, road: MergeRoad) -> None:
         """Physical plausibility against the configuration and the road; raise
@@ -196,6 +210,12 @@ class Observation:
             raise LFGCInputError(
                 f"Observation.ego lc_elapsed = {el:g} s must be -1 (keeping a lane) or lie "
                 f"in [0, T_lc = {lib.T_lc:g}] s")
+        for name in ("interacting_accel", "environment_accel"):
+            acc = getattr(self, name)
+            if acc is not None and len(acc) and np.abs(acc).max() > ACCEL_LIMIT:
+                k = int(np.argmax(np.abs(acc)))
+                raise LFGCInputError(f"Observation.{name}[{k}] = {acc[k]:g} m/s^2 exceeds "
+                                     f"+-{ACCEL_LIMIT:g} m/s^2")
         inter, env, heading = self.interacting, self.environment, self.interacting_heading
         b_int, b_env, psi_max = _plausible_bounds(cfg, road)
         if ((not len(inter) or ((inter >= b_int[0]) & (inter <= b_int[1])).all())
@@ -293,15 +313,42 @@ class _Scores:
     feasible: np.ndarray
     preds: np.ndarray
     desired_speed: float = float("nan")  # v_des of r4 this step (DesiredSpeedConfig)
+    first_conflict: np.ndarray | None = None  # [s] earliest predicted c-zone contact, inf: none
     lib_cfg: LibraryConfig | None = None  # None: the controller's own library
 
-    def fallback_keys(self):
-        """Lexicographic fallback keys, most important first (docs/design.md): the
-        probability of no collision, the end barrier counted as an obstacle like a
-        vehicle; the stop-before-the-end violation (smaller is better: stopping in the
-        lane beats driving on towards the end); road edges and heading; the objective."""
-        return (self.pair_safe * self.env_safe * self.barrier_clear, -self.overshoot,
+    def no_contact(self) -> np.ndarray:
+        """Probability of no contact: sum_k P_k(no collision) x [environment clear] x
+        [end barrier clear] (the barrier counts as an obstacle like a vehicle)."""
+        return self.pair_safe * self.env_safe * self.barrier_clear
+
+    def fallback_keys(self, physical: _Scores | None = None):
+        """Lexicographic fallback keys, most important first (docs/design.md).
+
+        ``physical``: the same candidates scored with the footprints as collision boxes
+        (no c-zone margins). Then first the probability of no *footprint* contact: a
+        stop 7 m behind a car standing at the lane end overlaps its c-zone like driving
+        into it does, and only the footprints tell the two apart. Then the probability
+        of no c-zone contact; the stop-before-the-end violation (smaller is better:
+        stopping in the lane beats driving on towards the end); the time of the earliest
+        predicted contact (footprints first, then c-zones) with any vehicle under any
+        hypothesis of positive probability (later is better: the contact a braking plan
+        postpones may be avoided by the next plans, e.g. behind a car that brakes harder
+        than the ego can); road edges and heading; the objective."""
+        n = len(self.objective)
+        inf = np.full(n, np.inf)
+        first = inf if self.first_conflict is None else self.first_conflict
+        if physical is None:
+            no_touch, first_touch = np.ones(n), inf
+        else:
+            no_touch = physical.no_contact()
+            first_touch = inf if physical.first_conflict is None else physical.first_conflict
+        return (no_touch, self.no_contact(), -self.overshoot, first_touch, first,
                 self.edges_ok.astype(float), self.objective)
+
+    def collision_binds(self) -> bool:
+        """Every candidate has a predicted contact with some vehicle (of positive
+        probability): braking harder than the library can may be the way out."""
+        return bool(self.first_conflict is not None and np.isfinite(self.first_conflict).all())
 
     def wall_binds(self) -> bool:
         """Some candidate cannot stop before the lane end or touches its barrier."""
@@ -482,18 +529,18 @@ class SampledLFGC:
             # else fall back (docs/design.md) to the safest of both sets, ranked
             # lexicographically.
             cands = [sc]
-            if sc.wall_binds() and not _merged(obs.ego, road):
+            if (sc.wall_binds() and not _merged(obs.ego, road)) or sc.collision_binds():
                 em_lib, em_fine, em_cfg = self._emergency_library(obs.ego)
                 cands.append(self._score(obs, beliefs, em_lib, em_fine))
                 cands[1].lib_cfg = em_cfg
             best = None
             for j, c in enumerate(cands):
                 if c.feasible.any():  # an emergency stop that meets every constraint
-                    key = (1, 0.0, 0.0, 1, float(np.max(np.where(c.feasible, c.objective,
-                                                                 -np.inf))))
+                    key = (1, 1.0, 0.0, 0.0, np.inf, np.inf, 1,
+                           float(np.max(np.where(c.feasible, c.objective, -np.inf))))
                     i = int(np.argmax(np.where(c.feasible, c.objective, -np.inf)))
                 else:
-                    keys = c.fallback_keys()
+                    keys = c.fallback_keys(self._physical()._score(obs, beliefs, c.lib, c.fine))
                     i = int(np.lexsort(keys[::-1])[-1])
                     key = (0,) + tuple(float(k[i]) for k in keys)
                 if best is None or key > best[0]:
@@ -541,6 +588,19 @@ class SampledLFGC:
         diag.compute_time = time.perf_counter() - t0
         return Plan(trajectory=traj, plan_states=plan_states, first_control=first,
                     diagnostics=diag, library=lib)
+
+    def _physical(self) -> SampledLFGC:
+        """This controller with the footprints as collision boxes (c-zone margins 0):
+        scores the fallback's physical-contact keys (:meth:`_Scores.fallback_keys`).
+        Shares the policy and the road; its own (unused) role estimators."""
+        cached = getattr(self, "_physical_ctrl", None)
+        if cached is None or cached[0] is not self.cfg or cached[1] is not self.policy \
+                or cached[2].road is not self.road:
+            g = self.cfg.geometry
+            cfg = replace(self.cfg, geometry=replace(g, c_margin=(0.0, 0.0)))
+            cached = self._physical_ctrl = (self.cfg, self.policy,
+                                            SampledLFGC(cfg, self.road, self.policy))
+        return cached[2]
 
     def _emergency_library(self, ego):
         """Emergency-braking candidates: ``ego``'s library with its strongest braking
@@ -670,11 +730,11 @@ class SampledLFGC:
         fine_poses = None if fine is None else (fx, fy, fpsi)
         # pair_safe = sum_k sum_l P_k(l) 1[no collision]; the chance constraint's sum also
         # needs the road part of S_safe, which does not depend on k or l.
-        pair_safe, pen = self._interacting_safety(obs, beliefs, preds, ex, ey, epsi,
-                                                  fine_poses, lat)
+        pair_safe, pen, first_pair = self._interacting_safety(obs, beliefs, preds, ex, ey,
+                                                              epsi, fine_poses, lat)
         safety_prob = pair_safe * road_safe
         objective -= pen
-        env_safe, env_pen = self._environment_safety(
+        env_safe, env_pen, first_env = self._environment_safety(
             obs, ex, ey, epsi, np.asarray(times)[after],
             None if fine is None else (fx, fy, fpsi, ft))
         objective -= env_pen
@@ -684,7 +744,7 @@ class SampledLFGC:
         return dict(objective=objective, pair_safe=pair_safe, env_safe=env_safe,
                     edges_ok=edges_ok, barrier_clear=barrier_clear, overshoot=overshoot,
                     safety_prob=safety_prob, feasible=feasible, preds=preds,
-                    desired_speed=v_des)
+                    desired_speed=v_des, first_conflict=np.minimum(first_pair, first_env))
 
     def _probe_roles(self, obs, beliefs, preds, objective, feasible, cv):
         """Role ambiguity (:class:`~lfgc_opt.config.RoleProbeConfig`): if a vehicle
@@ -781,7 +841,7 @@ class SampledLFGC:
         g, w, lib_cfg = cfg.geometry, cfg.reward, cfg.library
         m, Kv = preds.shape[0], ex.shape[0]
         if m == 0:
-            return np.zeros(Kv), np.zeros(Kv)
+            return np.zeros(Kv), np.zeros(Kv), np.full(Kv, np.inf)
         lam = discount_weights(w, lib_cfg.N)
         sub = lib_cfg.substeps
         c_oth = _fill(obs.boxes("interacting", g.c_margin), g.c_half)
@@ -830,12 +890,19 @@ class SampledLFGC:
         szone = (dx > lo_s[sel]) & (dx < hi_s[sel])
         pen = np.einsum("kr,kri->i", beliefs, (w.w_collision * coll + w.w_szone * szone) @ lam)
         hit = coll.any(axis=-1)
+        possible = beliefs > 0.0  # (m, 2): hypotheses of positive probability
+        contact = coll[possible].any(axis=0)  # (Kv, N) at the control samples
+        t_contact = lib_cfg.dT * np.arange(1, N + 1)
         if fine is not None:
             pxf = np.minimum(_fine_positions(preds[..., 0], preds[..., 1], lib_cfg.dT, sub),
                              cap)
             dxf = pxf[..., 1:] - fx
-            hit |= ((dxf > lo_f[sel]) & (dxf < hi_f[sel])).any(axis=-1)
-        return np.einsum("kr,kri->i", beliefs, (~hit).astype(float)), pen
+            coll_f = (dxf > lo_f[sel]) & (dxf < hi_f[sel])
+            hit |= coll_f.any(axis=-1)
+            contact = coll_f[possible].any(axis=0)  # (Kv, T), the control samples included
+            t_contact = lib_cfg.dt_fine * np.arange(1, contact.shape[1] + 1)
+        return (np.einsum("kr,kri->i", beliefs, (~hit).astype(float)), pen,
+                _first_time(contact, t_contact))
 
     def _environment_safety(self, obs, ex, ey, epsi, times, fine):
         """Environment vehicles (:func:`predict_environment`): (clear of every one on the
@@ -846,29 +913,41 @@ class SampledLFGC:
         lane, e.g. once it has entered the acceleration lane behind the ego."""
         g, w = self.cfg.geometry, self.cfg.reward
         Kv = ex.shape[0]
-        env = obs.environment
+        none = np.ones(Kv, bool), np.zeros(Kv), np.full(Kv, np.inf)
+        # The environment vehicles at constant speed, and the braking hypotheses of the
+        # vehicles measured braking hard (ControllerConfig.hard_braking): hard
+        # constraints only (no comfort term; an interacting one has its penalty already).
+        hyp = braking_hypotheses(obs, self.cfg.controller.hard_braking)
+        env = np.concatenate([obs.environment, hyp.rows])
         if len(env) == 0:
-            return np.ones(Kv, bool), np.zeros(Kv)
+            return none
+        accel = np.concatenate([np.zeros(len(obs.environment)), hyp.accel])
+        comfort = np.arange(len(env)) < len(obs.environment)
         lam = discount_weights(w, self.cfg.library.N)
         thr = self.cfg.prediction.lateral_speed_threshold
         road = self.road
-        c_env = _fill(obs.boxes("environment", g.c_margin), g.c_half)
-        s_env = _fill(obs.boxes("environment", g.s_margin), g.s_half)
+
+        def boxes(margin, default):
+            return _fill(np.concatenate([obs.boxes("environment", margin),
+                                         hyp.boxes(obs, margin)]), default)
+
+        c_env, s_env = boxes(g.c_margin, g.c_half), boxes(g.s_margin, g.s_half)
         # Exact culling: a vehicle whose boxes cannot reach any candidate's boxes at any
         # time of the horizon changes nothing (recorded traffic has dozens of them).
         ego_x, ego_y = (ex, ey) if fine is None else fine[:2]
         t_end = (times if fine is None else fine[3])[-1]
         near = environment_in_reach(env, np.maximum(c_env, s_env),
                                     (ego_x.min(), ego_x.max()), (ego_y.min(), ego_y.max()),
-                                    t_end, np.maximum(g.c_half, g.s_half), road, thr)
+                                    t_end, np.maximum(g.c_half, g.s_half), road, thr, accel)
         if not near.any():
-            return np.ones(Kv, bool), np.zeros(Kv)
+            return none
         env, c_env, s_env = env[near], c_env[near], s_env[near]
-        half_len = _fill(obs.boxes("environment", (0.0, 0.0)), g.footprint_half)[near, 0]
+        accel, comfort = accel[near], comfort[near]
+        half_len = boxes((0.0, 0.0), g.footprint_half)[near, 0]
 
         def overlaps(x, y, psi, t, half_self, half_env):
             px, py, ppsi = (a[:, None, :] for a in predict_environment(env, t, road, thr,
-                                                                       half_len))
+                                                                       half_len, accel))
             half = _aabb(half_env[:, 0, None, None], half_env[:, 1, None, None], ppsi)
             lo, hi = overlap_interval(py - y, psi, half_self, half)  # (e, Kv, T)
             dx = px - x
@@ -879,19 +958,22 @@ class SampledLFGC:
         # The comfort (s-zone) term counts against vehicles in the lane the ego is in at
         # that sample; vehicles in other lanes constrain only through the hard collision
         # test (a wide truck one lane over must not forbid the target lane).
-        s &= road.lane_of(ey)[None] == road.lane_of(py)
-        pen = ((w.w_collision * c + w.w_szone * s) @ lam).sum(axis=0)
-        clear = ~c.any(axis=(0, 2))
+        s &= (road.lane_of(ey)[None] == road.lane_of(py)) & comfort[:, None, None]
+        pen = ((w.w_collision * c * comfort[:, None, None] + w.w_szone * s) @ lam).sum(axis=0)
+        contact, t_contact = c.any(axis=0), np.asarray(times, dtype=float)  # (Kv, N)
+        clear = ~contact.any(axis=1)
         if fine is not None:
             fx, fy, fpsi, ft = fine
-            clear &= ~overlaps(fx, fy, fpsi, ft, g.c_half, c_env)[0].any(axis=(0, 2))
-        return clear, pen
+            contact = overlaps(fx, fy, fpsi, ft, g.c_half, c_env)[0].any(axis=0)  # (Kv, T)
+            t_contact = np.asarray(ft, dtype=float)
+            clear &= ~contact.any(axis=1)
+        return clear, pen, _first_time(contact, t_contact)
 
 
 def environment_in_reach(env: np.ndarray, env_half: np.ndarray, x_range, y_range,
                          t_end: float, ego_half, road: MergeRoad | None = None,
                          threshold: float = PredictionConfig().lateral_speed_threshold,
-                         ) -> np.ndarray:
+                         accel=None) -> np.ndarray:
     """Exact culling of environment vehicles: ``(e,)`` bool, False for a vehicle whose box
     cannot touch an ego box with its centre in ``x_range`` x ``y_range`` (any heading) at
     any time in [0, ``t_end``] of its prediction (:func:`predict_environment`, monotone in
@@ -903,9 +985,11 @@ def environment_in_reach(env: np.ndarray, env_half: np.ndarray, x_range, y_range
     ``ego_half``: the ego's largest half [length, width] (its circumradius is used). Shared
     by the sampled controller (the ranges of all candidates) and the refinement NLP (the
     ego's reachable set), so both drop exactly the vehicles that cannot matter.
+    ``accel``: braking hypotheses (:func:`predict_environment`), also monotone in time.
     """
     env = np.reshape(env, (-1, 4))
-    x_env, y_env, psi_env = predict_environment(env, [0.0, t_end], road, threshold)  # (e, 2)
+    x_env, y_env, psi_env = predict_environment(env, [0.0, t_end], road, threshold,
+                                                accel=accel)  # (e, 2)
     r_ego = float(np.hypot(*ego_half))
     hx, hy = np.asarray(env_half, dtype=float).reshape(-1, 2).T
     sin = np.abs(np.sin(psi_env[:, 0]))
@@ -998,7 +1082,8 @@ def predict_lateral(y, vy, times, road: MergeRoad,
 
 def predict_environment(env: np.ndarray, times, road: MergeRoad | None = None,
                         threshold: float = PredictionConfig().lateral_speed_threshold,
-                        half_length=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                        half_length=None, accel=None,
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Environment vehicles ``(e, 4)`` rows [x, y, v, psi] predicted at ``times`` ``(T,)``:
     constant speed -- eq. (6) with zero acceleration -- at the observed longitudinal
     velocity v cos(psi); laterally :func:`predict_lateral` with the lateral velocity
@@ -1012,15 +1097,84 @@ def predict_environment(env: np.ndarray, times, road: MergeRoad | None = None,
     Extrapolating every observed heading instead turns heading noise in recorded traffic
     (+-0.02 rad) into lateral drifts of ~0.3 m over a 4 s horizon (docs/us101.md); the
     threshold keeps that noise out (:class:`~lfgc_opt.config.PredictionConfig`).
+
+    ``accel`` ``(e,)`` [m/s^2]: a braking deceleration (values > 0 count as 0) held until
+    the vehicle stops (eq. (4) `eqn:double_int` with a constant command and the speed
+    floor at 0): x = x0 + vx t' + a t'^2 / 2, t' = min(t, vx / -a). The braking
+    hypotheses of :func:`braking_hypotheses`.
     """
     env = np.reshape(env, (-1, 4))
     t = np.asarray(times, dtype=float)
-    x = env[:, :1] + (env[:, 2] * np.cos(env[:, 3]))[:, None] * t
+    vx = env[:, 2] * np.cos(env[:, 3])
+    if accel is None:
+        x = env[:, :1] + vx[:, None] * t
+    else:
+        a = np.minimum(np.reshape(np.asarray(accel, dtype=float), -1), 0.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_stop = np.where(a < 0, vx / np.where(a < 0, -a, 1.0), np.inf)
+        tt = np.minimum(t[None, :], t_stop[:, None])
+        x = env[:, :1] + vx[:, None] * tt + 0.5 * a[:, None] * tt * tt
     road = road or MergeRoad()
     y, moving = predict_lateral(env[:, 1], env[:, 2] * np.sin(env[:, 3]), t, road, threshold)
     if half_length is not None:  # the acceleration lane ends at a wall (MergeRoad.lane_end_cap)
         x = np.minimum(x, road.lane_end_cap(y, np.reshape(half_length, (-1, 1))))
     return x, y, np.where(moving, env[:, 3:4], 0.0)
+
+
+@dataclass(frozen=True)
+class BrakingHypotheses:
+    """Vehicles measured braking hard, as environment-style rows (see
+    :func:`braking_hypotheses`): ``rows`` ``(b, 4)`` [x, y, v, psi], ``accel`` ``(b,)``
+    [m/s^2, < 0], and where each came from (``which`` 'interacting'/'environment',
+    ``index`` into that array) to look up its footprint."""
+
+    rows: np.ndarray
+    accel: np.ndarray
+    which: tuple = ()
+    index: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.intp))
+
+    def boxes(self, obs: Observation, margin) -> np.ndarray:
+        """Half sizes ``(b, 2)`` of footprint + ``margin`` (NaN: the configured one)."""
+        out = np.full((len(self.rows), 2), np.nan)
+        for name in ("interacting", "environment"):
+            sel = np.array([w == name for w in self.which], dtype=bool)
+            if sel.any():
+                out[sel] = obs.boxes(name, margin)[self.index[sel]]
+        return out
+
+
+def braking_hypotheses(obs: Observation, threshold: float | None) -> BrakingHypotheses:
+    """The vehicles of ``obs`` whose measured longitudinal acceleration is below
+    ``-threshold`` (``ControllerConfig.hard_braking``; None: none), each predicted to
+    keep its measured deceleration until it stops (:func:`predict_environment` with
+    ``accel``). An interacting vehicle keeps its observed heading as its course.
+    Vehicles without a measured acceleration (``Observation.*_accel`` None) give none."""
+    rows, accel, which, index = [np.zeros((0, 4))], [np.zeros(0)], [], []
+    if threshold is not None:
+        for name, acc in (("interacting", obs.interacting_accel),
+                          ("environment", obs.environment_accel)):
+            if acc is None:
+                continue
+            k = np.flatnonzero(acc < -threshold)
+            if not len(k):
+                continue
+            if name == "interacting":
+                rows.append(np.column_stack([obs.interacting[k], obs.interacting_heading[k]]))
+            else:
+                rows.append(obs.environment[k])
+            accel.append(acc[k])
+            which += [name] * len(k)
+            index.append(k)
+    return BrakingHypotheses(np.concatenate(rows), np.concatenate(accel), tuple(which),
+                             np.concatenate(index).astype(np.intp) if index
+                             else np.zeros(0, dtype=np.intp))
+
+
+def _first_time(contact: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """``(Kv,)`` time of the first True column of ``contact`` ``(Kv, T)`` (inf if none)."""
+    if contact.shape[1] == 0:
+        return np.full(contact.shape[0], np.inf)
+    return np.where(contact.any(axis=1), np.asarray(times)[np.argmax(contact, axis=1)], np.inf)
 
 
 def _aabb(half_long, half_lat, psi):

@@ -553,7 +553,8 @@ class NoisyObservations:
 
     Before every ``step`` the x and v of each interacting and environment vehicle in the
     :class:`~lfgc_opt.controller.Observation` are perturbed by N(0, sigma_x^2) and
-    N(0, sigma_v^2) (speeds kept >= 0); the ego's own state is exact. The noise comes
+    N(0, sigma_v^2) (speeds kept >= 0), measured accelerations by N(0, (sigma_v / 1 s)^2);
+    the ego's own state is exact. The noise comes
     from ``numpy.random.default_rng(seed)``, restarted by :meth:`reset`, so an episode
     is reproducible. ``step`` returns the wrapped controller's plan; its
     ``compute_time`` includes the wrapper.
@@ -567,11 +568,13 @@ class NoisyObservations:
         self.sigma_x, self.sigma_v = float(sigma_x), float(sigma_v)
         self.seed = seed
         self.rng = np.random.default_rng(seed)
+        self.accel_rng = np.random.default_rng([seed, 1])
         self.name = getattr(controller, "name", type(controller).__name__)
         self.cfg = getattr(controller, "cfg", None)
 
     def reset(self) -> None:
         self.rng = np.random.default_rng(self.seed)
+        self.accel_rng = np.random.default_rng([self.seed, 1])
         self.controller.reset()
 
     def perturb(self, obs: Observation) -> Observation:
@@ -583,7 +586,14 @@ class NoisyObservations:
                 arr[:, 0] += self.rng.normal(0.0, self.sigma_x, n)
             if n and self.sigma_v > 0:
                 arr[:, 2] = np.maximum(arr[:, 2] + self.rng.normal(0.0, self.sigma_v, n), 0.0)
-        return replace(obs, interacting=inter, environment=env)
+        # Measured accelerations get N(0, (sigma_v / 1 s)^2) from a stream of their own,
+        # so the x / v noise is the same with or without them.
+        accel = {}
+        for name in ("interacting_accel", "environment_accel"):
+            acc = getattr(obs, name)
+            if acc is not None and len(acc) and self.sigma_v > 0:
+                accel[name] = acc + self.accel_rng.normal(0.0, self.sigma_v, len(acc))
+        return replace(obs, interacting=inter, environment=env, **accel)
 
     def step(self, obs: Observation):
         t0 = time.perf_counter()

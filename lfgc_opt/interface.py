@@ -78,8 +78,10 @@ class EgoMeasurement:
 @dataclass(frozen=True)
 class VehicleMeasurement:
     """Another vehicle as measured, in the caller's frame: id (any hashable, stable over
-    calls), CG position, speed, heading (course; lateral velocity = speed sin(heading)) and
-    footprint (None: the configured ``VehicleGeometry``)."""
+    calls), CG position, speed, heading (course; lateral velocity = speed sin(heading)),
+    footprint (None: the configured ``VehicleGeometry``) and optional measured longitudinal
+    acceleration [m/s^2] (None: not measured; a vehicle braking harder than
+    ``ControllerConfig.hard_braking`` is also predicted to brake to a stop)."""
 
     vehicle_id: Hashable
     x: float
@@ -88,6 +90,7 @@ class VehicleMeasurement:
     heading: float = 0.0
     length: float | None = None
     width: float | None = None
+    accel: float | None = None
 
     def __post_init__(self):
         require_finite(f"VehicleMeasurement {self.vehicle_id!r} [x, y, speed, heading]",
@@ -95,6 +98,8 @@ class VehicleMeasurement:
         if self.speed < 0:
             raise LFGCInputError(f"VehicleMeasurement {self.vehicle_id!r} speed must be >= 0, "
                                  f"got {self.speed!r}")
+        if self.accel is not None:
+            require_finite(f"VehicleMeasurement {self.vehicle_id!r} accel", self.accel)
         for name in ("length", "width"):
             v = getattr(self, name)
             if v is not None and not (np.isfinite(v) and v > 0):
@@ -132,13 +137,17 @@ class ReplanRule:
       call time and restart the schedule;
     - earlier when the measured position is more than ``max_tracking_error`` m from the
       plan (None: never), or, with ``on_new_vehicle``, when a vehicle not interacting at the
-      last re-plan becomes interacting.
+      last re-plan becomes interacting, or, with ``on_hard_braking``, when a vehicle ahead
+      starts braking harder than ``ControllerConfig.hard_braking`` (measured
+      ``VehicleMeasurement.accel``; the controller's braking hypothesis needs a plan
+      made after it started).
     """
 
     period: float | None = None
     max_lag: float = 0.3
     max_tracking_error: float | None = 1.0
     on_new_vehicle: bool = True
+    on_hard_braking: bool = True
     time_tolerance: float = 1e-6
 
     def __post_init__(self):
@@ -241,6 +250,7 @@ class MergeController:
         self._last_time = -np.inf
         self._last_u = (0.0, 0.0)
         self._inter_ids: tuple = ()
+        self._braking: set = set()
 
     @property
     def plan(self) -> Plan | None:
@@ -325,13 +335,29 @@ class MergeController:
             return np.array([[others[k].length or g.length, others[k].width or g.width]
                              for k in idx]).reshape(-1, 2)
 
+        def accels(idx):  # None when no vehicle reports one; unmeasured ones count as 0
+            if all(o.accel is None for o in others):
+                return None
+            return np.array([others[k].accel or 0.0 for k in idx], dtype=float)
+
         ri, re = rows(inter), rows(env)
         return Observation(
             time=t - lag, ego=state,
             interacting=ri[:, :3], interacting_ids=tuple(others[k].vehicle_id for k in inter),
             interacting_heading=ri[:, 3], environment=re,
             interacting_size=sizes(inter), environment_size=sizes(env),
+            interacting_accel=accels(inter), environment_accel=accels(env),
         )
+
+    def _braking_ahead(self, ego: EgoMeasurement, others) -> set:
+        """Ids of the vehicles ahead of the ego (along the road) measured braking harder
+        than ``ControllerConfig.hard_braking``."""
+        thr = self.cfg.controller.hard_braking
+        if thr is None:
+            return set()
+        ex, _ = self.frame.to_plan(ego.x, ego.y)
+        return {o.vehicle_id for o in others if o.accel is not None and o.accel < -thr
+                and self.frame.to_plan(o.x, o.y)[0] > ex}
 
     # -------------------------------------------------------------------- step
     def step(self, t: float, ego: EgoMeasurement,
@@ -359,6 +385,8 @@ class MergeController:
                 reason = "period"
             elif rule.max_tracking_error is not None and err > rule.max_tracking_error:
                 reason = "tracking_error"
+            elif rule.on_hard_braking and self._braking_ahead(ego, others) - self._braking:
+                reason = "hard_braking"
             elif rule.on_new_vehicle:
                 new = {others[k].vehicle_id for k in self.select(ego, others)}
                 if new - set(self._inter_ids):
@@ -372,6 +400,7 @@ class MergeController:
             self._plan_t0 = obs.time
             self._next_time = obs.time + self.period
             self._inter_ids = tuple(obs.interacting_ids)
+            self._braking = self._braking_ahead(ego, others)
             self._traj_caller = self.frame.trajectory_to_caller(self._plan.trajectory)
         a, delta, ref = self.tracker.control(self._traj_caller, t - self._plan_t0,
                                              ego.x, ego.y, ego.speed, ego.heading)

@@ -75,6 +75,7 @@ from .controller import (
     Diagnostics,
     Observation,
     Plan,
+    braking_hypotheses,
     environment_in_reach,
     predict_environment,
     predict_lateral,
@@ -726,7 +727,12 @@ class TrajectoryRefiner:
         # Obstacles on the fine grid, one row each: the interacting vehicles under each
         # role (k, r) in order, then the environment vehicles (constant speed).
         t = np.arange(T) * self.dt
-        env = self._environment_in_reach(obs.environment, s0, ref)
+        # Environment vehicles at constant speed, then the braking hypotheses of the
+        # vehicles measured braking hard (ControllerConfig.hard_braking), as obstacles.
+        hyp = braking_hypotheses(obs, cfg.controller.hard_braking)
+        env, env_accel = self._environment_in_reach(
+            np.concatenate([obs.environment, hyp.rows]), s0, ref,
+            np.concatenate([np.zeros(len(obs.environment)), hyp.accel]))
         n_obs = 2 * m + len(env)
         ox, oy, opsi = np.zeros((n_obs, T)), np.zeros((n_obs, T)), np.zeros((n_obs, T))
         if m:
@@ -742,7 +748,7 @@ class TrajectoryRefiner:
                                      2, axis=0)
         if len(env):
             ox[2 * m:], oy[2 * m:], opsi[2 * m:] = predict_environment(
-                env, t, road, cfg.prediction.lateral_speed_threshold)
+                env, t, road, cfg.prediction.lateral_speed_threshold, accel=env_accel)
         use = np.concatenate([included.ravel(), np.ones(len(env), bool)])
 
         # Path-row bounds from the reference.
@@ -820,17 +826,18 @@ class TrajectoryRefiner:
                         completion=completion, sampled_checks=None, m=m)
         return prob
 
-    def _environment_in_reach(self, env, s0, ref) -> np.ndarray:
+    def _environment_in_reach(self, env, s0, ref, accel) -> tuple[np.ndarray, np.ndarray]:
         """The environment vehicles that can touch the ego's c-zone within the horizon
         (:func:`lfgc_opt.controller.environment_in_reach`, the sampled controller's exact
         culling), against the ego's reachable set: x from x_0 (the heading bound keeps
         x non-decreasing) to the exact integral of a_max under the speed limit (which
         bounds the Euler rollout), y anywhere on the road or on the reference. A vehicle
         dropped here can neither constrain the NLP nor fail the verification; recorded
-        traffic has dozens of them."""
+        traffic has dozens of them. ``accel``: each row's braking hypothesis
+        (:func:`lfgc_opt.controller.predict_environment`); returns the kept rows and theirs."""
         env = np.reshape(env, (-1, 4))
         if len(env) == 0:
-            return env
+            return env, np.zeros(0)
         ch = self.cfg.geometry.c_half
         t_end = (self.n_fine - 1) * self.dt
         x_hi = float(longitudinal_step(s0[0], s0[2], self.rc.a_bounds[1], t_end,
@@ -840,8 +847,8 @@ class TrajectoryRefiner:
         keep = environment_in_reach(env, np.tile(ch, (len(env), 1)),
                                     (s0[0] - 1.0, x_hi + 1.0), (y_lo - 1.0, y_hi + 1.0),
                                     t_end, ch, self.road,
-                                    self.cfg.prediction.lateral_speed_threshold)
-        return env[keep]
+                                    self.cfg.prediction.lateral_speed_threshold, accel)
+        return env[keep], np.asarray(accel)[keep]
 
     def sampled_safety(self, prob: _Problem) -> dict:
         """:meth:`safety_checks` of the sampled plan (computed once per problem)."""

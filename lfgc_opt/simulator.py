@@ -606,9 +606,25 @@ def run_episode(scenario: Scenario, controller=None, cfg: LFGCConfig | None = No
     psi_hist = [world.psi.copy()]
     collided_with = []
     end_reason = None
+    # Measured longitudinal accelerations of the other vehicles (the last fine step's
+    # change of speed, replayed vehicles included), handed to the controller; a vehicle
+    # ahead of the ego that starts braking harder than ControllerConfig.hard_braking
+    # between two control steps triggers a re-plan at once (the ego's schedule then
+    # restarts from there).
+    accel = np.zeros(n)
+    hard_brake = cfg.controller.hard_braking
+    replan_on_braking = cfg.controller.replan_on_hard_braking and hard_brake is not None
+    braking_at_plan = np.zeros(n, dtype=bool)
+    since_plan, off_cycle = sub, 0
 
     for step in range(n_steps):
-        if step % sub == 0:
+        # Only a vehicle ahead of the ego's centre can be run into by braking.
+        braking = ((accel < -hard_brake) & (world.states[:, 0] > world.ego_state[X])
+                   if hard_brake is not None else np.zeros(n, dtype=bool))
+        new_braking = replan_on_braking and bool(np.any(braking & ~braking_at_plan))
+        if since_plan >= sub or new_braking:
+            off_cycle += int(since_plan < sub)
+            since_plan, braking_at_plan = 0, braking
             obs = Observation(
                 time=world.t,
                 ego=world.ego_state.copy(),
@@ -619,6 +635,8 @@ def run_episode(scenario: Scenario, controller=None, cfg: LFGCConfig | None = No
                 if env else np.zeros((0, 4)),
                 interacting_size=np.column_stack([world.lengths[inter], world.widths[inter]]),
                 environment_size=np.column_stack([world.lengths[env], world.widths[env]]),
+                interacting_accel=accel[inter].copy(),
+                environment_accel=accel[env].copy(),
             )
             plan = controller.step(obs)
             d = plan.diagnostics
@@ -630,9 +648,11 @@ def run_episode(scenario: Scenario, controller=None, cfg: LFGCConfig | None = No
             if keep_diagnostics:
                 diags.append(d)
             plan_states = plan.plan_states
+        if step % sub == 0:  # the other drivers keep their own control period
             for i, drv in enumerate(drivers):
                 commanded[i] = drv.plan(world, i)
         # Advance one fine step.
+        v_before = world.states[:, 2].copy()
         acc = np.array([drivers[i].acceleration(world, i, commanded[i]) for i in range(n)])
         if n:
             x, v = longitudinal_step(world.states[:, 0], world.states[:, 2], acc, dt,
@@ -641,7 +661,9 @@ def run_episode(scenario: Scenario, controller=None, cfg: LFGCConfig | None = No
         world.t = (step + 1) * dt
         world.apply_replay()
         world.apply_lane_changes()
-        world.ego_state = plan_states[step % sub + 1].copy()
+        accel = (world.states[:, 2] - v_before) / dt
+        since_plan += 1
+        world.ego_state = plan_states[since_plan].copy()
         pose = _ego_pose(world)
         world.ego_psi = pose[3]
         ts.append(world.t)
@@ -710,7 +732,7 @@ def run_episode(scenario: Scenario, controller=None, cfg: LFGCConfig | None = No
         jerk_rms=float(np.sqrt(np.mean(jerk**2))),
         info={"collided_with": collided_with, "end_reason": end_reason,
               "ego_collision": outcome == "collision" and end_reason in ("vehicle", "barrier"),
-              "merged_at": info_merged_at,
+              "merged_at": info_merged_at, "off_cycle_replans": off_cycle,
               "other_psi": np.asarray(psi_hist).reshape(len(ts), n)},
     )
 

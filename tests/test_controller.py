@@ -525,7 +525,7 @@ def test_environment_check_matches_a_box_by_box_reference():
                     [600.0, 0.0, 25.0, 0.0]])  # far away
     sizes = np.array([[4.5, 1.8], [5.0, 2.0], [16.0, 2.6], [4.0, 1.7], [9.8, 2.6], [5.0, 2.0]])
     obs = Observation(0.0, ego, environment=env, environment_size=sizes)
-    clear, pen = ctrl._environment_safety(obs, ex, ey, epsi, lib.times[sub::sub],
+    clear, pen, _ = ctrl._environment_safety(obs, ex, ey, epsi, lib.times[sub::sub],
                                           (fx, fy, fpsi, lib.times[1:]))
     g, w = CFG.geometry, CFG.reward
     c_env = 0.5 * (sizes + np.asarray(g.c_margin))

@@ -136,6 +136,25 @@ def test_new_interacting_vehicle_triggers_a_replan():
     assert c.replanned and c.reason == "new_vehicle" and set(c.interacting_ids) == {1, 2, 3}
 
 
+def test_hard_braking_ahead_triggers_a_replan_and_reaches_the_controller():
+    mc = MergeController(_controller(), replan=ReplanRule(max_tracking_error=None))
+    ahead = [VehicleMeasurement(1, 30.0, 3.7, 25.0, accel=0.0),
+             VehicleMeasurement(2, -20.0, 3.7, 25.0, accel=-8.0)]  # behind: harmless
+    mc.step(0.0, EgoMeasurement(0.0, 0.0, 25.0), ahead)
+    c = mc.step(0.1, EgoMeasurement(2.5, 0.0, 25.0),
+                [VehicleMeasurement(1, 32.5, 3.7, 25.0, accel=-3.0), ahead[1]])
+    assert not c.replanned  # -3 m/s^2 is within the game's actions
+    c = mc.step(0.2, EgoMeasurement(5.0, 0.0, 25.0),
+                [VehicleMeasurement(1, 35.0, 3.7, 24.2, accel=-8.0), ahead[1]])
+    assert c.replanned and c.reason == "hard_braking" and c.plan_time == 0.2
+    obs = mc.observation(0.2, EgoMeasurement(5.0, 0.0, 25.0),
+                         [VehicleMeasurement(1, 35.0, 3.7, 24.2, accel=-8.0), ahead[1]])
+    assert sorted(np.concatenate([obs.interacting_accel, obs.environment_accel])) == [-8.0, -8.0]
+    # Without measured accelerations the observation says so (None, not zeros).
+    obs = mc.observation(0.3, EgoMeasurement(7.5, 0.0, 25.0), _traffic(0.3))
+    assert obs.interacting_accel is None and obs.environment_accel is None
+
+
 def test_selection_is_the_papers_rule():
     """Box end x_box = x_ego + 2 s * v = 50 m: vehicle 4 (rear 57.5 m) is ahead of it and is
     environment, vehicle 9 (merge lane) too; the first interacting one is the front-most

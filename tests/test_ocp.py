@@ -111,13 +111,14 @@ def test_refine_environment_culling_is_exact(monkeypatch):
     run_episode(sc, Rec(), driver_policy=pol)
     a = TrajectoryRefiner(CFG, LF_ROAD, solver="sqpmethod", refine_cfg=RC)
     b = TrajectoryRefiner(CFG, LF_ROAD, solver="sqpmethod", refine_cfg=RC)
-    monkeypatch.setattr(b, "_environment_in_reach", lambda env, s0, ref: env)
+    monkeypatch.setattr(b, "_environment_in_reach", lambda env, s0, ref, accel: (env, accel))
     for obs, plan in log:
         assert len(obs.environment) == 24
-        kept = a._environment_in_reach(obs.environment, np.array([obs.ego[0], obs.ego[1],
-                                                                  24.0, 0.0]),
-                                       np.column_stack([plan.trajectory[k] for k in
-                                                        ("x", "y", "v", "psi")]))
+        kept, _ = a._environment_in_reach(obs.environment, np.array([obs.ego[0], obs.ego[1],
+                                                                     24.0, 0.0]),
+                                          np.column_stack([plan.trajectory[k] for k in
+                                                           ("x", "y", "v", "psi")]),
+                                          np.zeros(len(obs.environment)))
         assert 0 < len(kept) < 12
         ra, rb = a.refine(obs, plan), b.refine(obs, plan)
         assert ra.fallback == rb.fallback and ra.reason == rb.reason

@@ -1,0 +1,147 @@
+"""Vehicles that brake harder than the game can explain (ControllerConfig.hard_braking).
+
+The leader-follower game predicts each interacting vehicle within the library's actions
+(-4 .. +2 m/s^2); on the weaving stress family target-lane cars braked at 8 m/s^2 in
+front of the merging ego and were rear-ended (issue 10). The controller now also
+predicts every vehicle measured braking harder than 4.5 m/s^2 to keep braking to a stop,
+as a hard constraint, and the simulator re-plans at the next 0.1 s step when one starts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from lfgc_opt.config import LFGCConfig
+from lfgc_opt.controller import (
+    Observation,
+    SampledLFGC,
+    braking_hypotheses,
+    predict_environment,
+)
+from lfgc_opt.road import MergeRoad
+from lfgc_opt.trajectories import initial_ego_state
+
+W = 3.7
+
+
+def test_braking_prediction_by_hand():
+    # 20 m/s at -8 m/s^2 stops after 2.5 s, 25 m on: x(1) = 20 - 4, x(2) = 40 - 16.
+    x, y, psi = predict_environment(np.array([[0.0, W, 20.0, 0.0]]), [0.0, 1.0, 2.0, 3.0, 4.0],
+                                    MergeRoad(), accel=[-8.0])
+    np.testing.assert_allclose(x[0], [0.0, 16.0, 24.0, 25.0, 25.0])
+    np.testing.assert_allclose(y[0], W)
+    # No acceleration, or a positive one (a braking hypothesis only), is constant speed.
+    for accel in (None, [0.0], [3.0]):
+        x, _, _ = predict_environment(np.array([[5.0, W, 20.0, 0.0]]), [0.0, 2.0],
+                                      MergeRoad(), accel=accel)
+        np.testing.assert_allclose(x[0], [5.0, 45.0])
+
+
+def test_hypotheses_are_the_hard_brakers_only():
+    obs = Observation(time=0.0, ego=initial_ego_state(0.0, 0.0, 20.0),
+                      interacting=np.array([[10.0, W, 20.0], [-20.0, W, 20.0]]),
+                      interacting_ids=(1, 2), interacting_accel=np.array([-5.0, -4.0]),
+                      interacting_size=np.array([[4.5, 1.8], [12.0, 2.5]]),
+                      environment=np.array([[60.0, 2 * W, 25.0, 0.0]]),
+                      environment_accel=np.array([-9.0]))
+    hyp = braking_hypotheses(obs, 4.5)
+    np.testing.assert_allclose(hyp.rows, [[10.0, W, 20.0, 0.0], [60.0, 2 * W, 25.0, 0.0]])
+    np.testing.assert_allclose(hyp.accel, [-5.0, -9.0])
+    assert hyp.which == ("interacting", "environment")
+    boxes = hyp.boxes(obs, (1.0, 0.5))
+    np.testing.assert_allclose(boxes[0], [2.75, 1.15])  # (4.5 + 1) / 2, (1.8 + 0.5) / 2
+    assert np.isnan(boxes[1]).all()  # no size given: the configured footprint
+    assert len(braking_hypotheses(obs, None).rows) == 0
+    assert len(braking_hypotheses(obs, 10.0).rows) == 0
+    assert len(braking_hypotheses(replace(obs, interacting_accel=None,
+                                          environment_accel=None), 4.5).rows) == 0
+
+
+def _merged_ego_behind_a_braking_car(gap: float, accel):
+    """Ego merged (lane 1) at 22 m/s; a car ``gap`` m ahead (centres) at 22 m/s measured
+    at ``accel``; the road far from the lane end."""
+    cfg = LFGCConfig()
+    road = MergeRoad(accel_lane_end=2000.0)
+    ctrl = SampledLFGC(cfg, road)
+    obs = Observation(time=0.0, ego=initial_ego_state(100.0, W, 22.0, lane=1),
+                      environment=np.array([[100.0 + gap, W, 22.0, 0.0]]),
+                      environment_accel=None if accel is None else np.array([accel]))
+    return cfg, road, ctrl, obs
+
+
+def test_an_avoidable_hard_brake_ahead_gets_an_emergency_stop():
+    # The car ahead (25 m, centres) brakes at 8 m/s^2: it stops 25 + 22^2/16 = 55.25 m
+    # ahead. The library's -4 m/s^2 stops the ego after 60.5 m (contact); the emergency
+    # level -6 after 40.3 m (clear): a feasible emergency plan, not a fallback.
+    _, _, ctrl, obs = _merged_ego_behind_a_braking_car(25.0, -8.0)
+    plan = ctrl.step(obs)
+    d = plan.diagnostics
+    assert not d.fallback and d.info.get("emergency")
+    assert plan.first_control[0] == pytest.approx(-6.0)
+    x = plan.trajectory["x"]
+    lead, _, _ = predict_environment(obs.environment, plan.trajectory["t"], MergeRoad(),
+                                     accel=[-8.0])
+    assert np.all(lead[0] - x > 4.0)  # at least a car length between the centres
+    # Without the measured acceleration the car is predicted at constant speed and the
+    # controller keeps going (what rear-ended the braking cars of the weaving family).
+    _, _, ctrl, obs = _merged_ego_behind_a_braking_car(25.0, None)
+    assert ctrl.step(obs).first_control[0] > -4.0
+
+
+def test_an_unavoidable_contact_is_postponed_by_the_hardest_braking():
+    # 12 m behind a car braking at 8 m/s^2 even the emergency stop (40.3 m vs the car's
+    # stop at 12 + 30.25 m) touches it: fallback, and the latest first contact -- the
+    # hardest braking -- wins over the objective (which would keep speed).
+    _, _, ctrl, obs = _merged_ego_behind_a_braking_car(12.0, -8.0)
+    plan = ctrl.step(obs)
+    assert plan.diagnostics.fallback
+    assert plan.first_control[0] == pytest.approx(-6.0)
+
+
+def test_mild_braking_changes_nothing():
+    # -3 m/s^2 is within the game's actions: no hypothesis, the same plan as unmeasured.
+    _, _, ctrl, obs = _merged_ego_behind_a_braking_car(40.0, -3.0)
+    a = ctrl.step(obs)
+    _, _, ctrl, obs = _merged_ego_behind_a_braking_car(40.0, None)
+    b = ctrl.step(obs)
+    assert a.diagnostics.chosen == b.diagnostics.chosen
+    np.testing.assert_array_equal(a.diagnostics.objective, b.diagnostics.objective)
+
+
+def _weaving_869(**controller):
+    """Weaving campaign seed 0, episode 869: target-lane car 1 brakes from 28 to 6 m/s
+    at 8 m/s^2 (its IDM reacts to a slow car it is changing lanes behind) just ahead
+    of the merging ego; it was rear-ended before."""
+    from lfgc_opt.campaign_episode import get_policy
+    from lfgc_opt.generator import ScenarioRanges, generate_scenario
+    from lfgc_opt.simulator import run_episode
+
+    cfg = LFGCConfig()
+    cfg = replace(cfg, controller=replace(cfg.controller, **controller))
+    sc = generate_scenario(1363609836517818291, ScenarioRanges.preset("weaving"), cfg=cfg)
+    ctrl = SampledLFGC(cfg, sc.road, get_policy("auto", cfg, sc.road))
+    return run_episode(sc, ctrl, cfg, driver_policy=get_policy("exact", cfg, sc.road),
+                       keep_diagnostics=True)
+
+
+def test_weaving_rear_end_is_avoided_with_off_cycle_replanning():
+    res = _weaving_869()
+    assert res.outcome == "success", res.info
+    assert res.info["off_cycle_replans"] >= 1
+    times = np.array([d.time for d in res.diagnostics])
+    off = np.abs(times - np.round(times)) > 1e-6
+    assert off.any()  # re-planned between the 1 s control instants
+    # The schedule restarts at an off-cycle plan: the next one follows 1 s later.
+    i = int(np.flatnonzero(off)[0])
+    if i + 1 < len(times) and not (np.abs(times[i + 1] - times[i] - 1.0) < 1e-6):
+        assert times[i + 1] - times[i] < 1.0  # or another off-cycle plan came earlier
+
+
+def test_without_the_braking_hypothesis_the_weaving_car_is_rear_ended():
+    # The regression this guards against: the pre-fix controller on the same episode.
+    res = _weaving_869(hard_braking=None)
+    assert res.outcome == "collision" and res.info["collided_with"] == [1]
+    assert res.info["off_cycle_replans"] == 0
