@@ -145,3 +145,29 @@ def test_without_the_braking_hypothesis_the_weaving_car_is_rear_ended():
     res = _weaving_869(hard_braking=None)
     assert res.outcome == "collision" and res.info["collided_with"] == [1]
     assert res.info["off_cycle_replans"] == 0
+
+
+def test_stopped_behind_a_standing_car_the_fallback_does_not_drive_into_it():
+    """Weaving seed 0, episode 158 (issue 10): the ego stopped just behind a car standing
+    at the lane end; with their 8 m c-zones touching for every candidate, every candidate
+    "collided" and the objective (speed) chose +2 m/s^2 into the car. The fallback now
+    ranks physical (footprint) contact first: the ego stays put. Here 7 m between the
+    centres: c-zones overlap (7 < 8), footprints do not (7 > 5)."""
+    from lfgc_opt.reward import boxes_overlap
+
+    cfg = LFGCConfig()
+    road = MergeRoad(accel_lane_end=320.0)
+    ctrl = SampledLFGC(cfg, road)
+    # Target lane: a wall of cars alongside (no merge possible), the car ahead at rest.
+    obs = Observation(time=0.0, ego=initial_ego_state(300.86, 0.0, 0.0),
+                      interacting=np.array([[300.86, W, 0.0]]), interacting_ids=(1,),
+                      environment=np.array([[307.86, 0.0, 0.0, 0.0]]))
+    plan = ctrl.step(obs)
+    assert plan.diagnostics.fallback
+    assert plan.first_control[0] <= 0.0
+    tr = plan.trajectory
+    g = cfg.geometry
+    touch = boxes_overlap(tr["x"], tr["y"], tr["psi"], g.footprint_half,
+                          np.full_like(tr["x"], 307.86), np.zeros_like(tr["x"]),
+                          np.zeros_like(tr["x"]), g.footprint_half)
+    assert not np.any(touch)
