@@ -459,6 +459,7 @@ class FeatureMap:
         T = np.tile(np.arange(1, N + 1) * dT, 2)
         acc = np.repeat([a_lo, a_hi], N).astype(float)
         self.T, self.acc = T, acc
+        self.half_acc = 0.5 * acc
         self.lim = np.where(acc > 0, ev_hi, ev_lo)
         self.free = acc == 0
         self.inv_acc = np.where(self.free, 0.0, 1.0 / np.where(self.free, 1.0, acc))
@@ -472,23 +473,37 @@ class FeatureMap:
     def __call__(self, pair_states, out=None) -> np.ndarray:
         ps = np.asarray(pair_states, dtype=float)
         f = np.empty((ps.shape[0], self.n), np.float32) if out is None else out
+        # The same operations in the same order as the readable version (bitwise the same
+        # features), with the clips as maximum/minimum in place and the reach-gap
+        # temporaries reused: this runs on every policy call of the controller.
         lin = ps @ self.A_lin
         lin += self.b_lin
-        np.clip(lin, self.lo, self.hi, out=lin)
+        np.maximum(lin, self.lo, out=lin)
+        np.minimum(lin, self.hi, out=lin)
         nl, ni = len(self.lin_cols), len(self.ind_cols)
         f[:, :nl] = lin
         ind = ps @ self.A_ind
         ind += self.b_ind
         np.greater_equal(ind, 0.0, out=f[:, nl:nl + ni])
         vx = ps[:, VX:VX + 1]
-        th = (self.lim - vx) * self.inv_acc  # time to reach the speed limit
-        np.clip(th, 0.0, self.T, out=th)
+        th = self.lim - vx
+        th *= self.inv_acc  # time to reach the speed limit
+        np.maximum(th, 0.0, out=th)
+        np.minimum(th, self.T, out=th)
         if self.free.any():
             th[:, self.free] = self.T[self.free]
-        disp = vx * th + 0.5 * self.acc * th * th + self.lim * (self.T - th)
+        # disp = vx th + (a / 2) th^2 + v_lim (T - th), evaluated left to right
+        disp = vx * th
+        tmp = self.half_acc * th
+        tmp *= th
+        disp += tmp
+        np.subtract(self.T, th, out=tmp)
+        tmp *= self.lim
+        disp += tmp
         r = ps @ self.A_r
         r -= disp
-        np.clip(r, -150.0, 150.0, out=r)
+        np.maximum(r, -150.0, out=r)
+        np.minimum(r, 150.0, out=r)
         r *= 1.0 / 20.0
         f[:, nl + ni:] = r
         return f
@@ -1014,6 +1029,14 @@ class LearnedPolicy(Policy):
         self._half_width = 0.5 * cfg.geometry.width
         self._dom_A, self._dom_b = _domain_affine(road)
         self._dom_lo, self._dom_hi = _domain_bounds(self.domain)
+        # The per-call check needs only the quantities with a finite bound (a finite row
+        # is always within an infinite one); each is one product of a pair-state entry or
+        # a difference of two, so the narrower product gives the same values bitwise.
+        cols = np.flatnonzero(np.isfinite(self._dom_lo) | np.isfinite(self._dom_hi))
+        self._chk_A = np.ascontiguousarray(self._dom_A[:, cols])
+        self._chk_b = self._dom_b[cols] if np.any(self._dom_b[cols]) else None
+        self._chk_lo, self._chk_hi = self._dom_lo[cols], self._dom_hi[cols]
+        self._exact_table = np.isin(np.arange(len(REGIONS)), self._exact_idx)
         lw_lo, lw_hi = self.domain.get("lane_width", [-np.inf, np.inf])
         #: the road's lane width itself is outside the domain: every row goes to the game
         self._road_outside = not lw_lo - 1e-9 <= road.lane_width <= lw_hi + 1e-9
@@ -1029,20 +1052,29 @@ class LearnedPolicy(Policy):
 
     # ------------------------------------------------------------ domain check
     def in_domain(self, pair_states) -> np.ndarray:
-        """Boolean mask of the rows inside the recorded training domain."""
+        """Boolean mask of the rows inside the recorded training domain (a row with a
+        non-finite entry is outside)."""
         ps = np.asarray(pair_states, dtype=float)
+        return np.isfinite(ps).all(axis=1) & ~self._outside(ps)
+
+    def _outside(self, ps: np.ndarray) -> np.ndarray:
+        """Rows of the finite pair states ``ps`` outside the domain or in an exact region
+        (the hot path: ``first_controls`` / ``choose`` have checked finiteness)."""
         if self._road_outside:
-            return np.zeros(len(ps), bool)
-        v = ps @ self._dom_A
-        v += self._dom_b
-        ok = ((v >= self._dom_lo) & (v <= self._dom_hi)).all(axis=1)
+            return np.ones(len(ps), bool)
+        if len(self._chk_lo):
+            v = ps @ self._chk_A
+            if self._chk_b is not None:
+                v += self._chk_b
+            out = ((v < self._chk_lo) | (v > self._chk_hi)).any(axis=1)
+        else:
+            out = np.zeros(len(ps), bool)
         if len(self._exact_idx):
-            ok &= ~self._in_exact_region(ps)
-        return ok
+            out |= self._in_exact_region(ps)
+        return out
 
     def _in_exact_region(self, ps: np.ndarray) -> np.ndarray:
-        reg = region_of(ps, np.full(len(ps), self.road.lane_width), self._half_width)
-        return np.isin(reg, self._exact_idx)
+        return self._exact_table[region_of(ps, self.road.lane_width, self._half_width)]
 
     def _exact_choice(self, ps: np.ndarray, out: np.ndarray, role: int) -> np.ndarray:
         """Rows ``out`` of ``ps`` answered by the exact game (counted)."""
@@ -1082,7 +1114,7 @@ class LearnedPolicy(Policy):
         self.diagnostics["rows"] += len(ps)
         if self.ood == "network" or len(ps) == 0:
             return choice
-        out = ~self.in_domain(ps)
+        out = self._outside(ps)
         if out.any():
             choice = np.array(choice, copy=True)
             choice[out] = self._exact_choice(ps, out, role)
@@ -1174,17 +1206,27 @@ class LearnedPolicy(Policy):
         return self._first[self.choose(pair_states, role)]
 
     def first_controls(self, leader_pairs, follower_pairs):
-        """Both roles in one batched forward pass (no de-duplication: the controller
-        passes distinct rows; repeated rows are merely computed twice)."""
+        """Both roles in one batched forward pass and one domain check (no
+        de-duplication: the controller passes distinct histories; a repeated row is merely
+        computed twice)."""
         pl, pf = self._check(leader_pairs), self._check(follower_pairs)
         n = len(pl)
         if len(pf) != n:  # the stacked pass needs equal row counts
             return super().first_controls(pl, pf)
-        feats = self._features(np.concatenate([pl, pf])).reshape(2, n, self._nf)
-        choice = self._both.argmax(feats)
-        cl = self._apply_fallback(pl, choice[0], 0)
-        cf = self._apply_fallback(pf, choice[1], 1)
-        return self._first[cl], self._first[cf]
+        both = np.concatenate([pl, pf])
+        feats = self._features(both).reshape(2, n, self._nf)
+        choice = self._both.argmax(feats).reshape(-1)
+        self.diagnostics["rows"] += 2 * n
+        if self.ood == "exact" and n:
+            out = self._outside(both)
+            if out.any():
+                for r in (0, 1):  # per role, as _apply_fallback does
+                    rows = slice(r * n, (r + 1) * n)
+                    o = out[rows]
+                    if o.any():
+                        choice[rows][o] = self._exact_choice(both[rows], o, r)
+        first = self._first[choice]
+        return first[:n], first[n:]
 
     def logits(self, pair_states, role) -> np.ndarray:
         """Raw scores ``(B, 81)`` (numpy backend weights; for diagnostics)."""
