@@ -1054,6 +1054,12 @@ def _history_classes(ego_states: np.ndarray, n_steps: int, use_ax: bool):
 
     A random projection of the cumulated history groups the rows; the grouping is then
     verified exactly, and a projection collision falls back to ``np.unique`` on the rows.
+    The classes are those of ``np.unique(proj[:, tau], return_index=True,
+    return_inverse=True)`` (ascending projection, first occurrence), computed with one
+    stable argsort for all steps. Verification by induction over tau: the members of a
+    class at tau share its history iff they share their class at tau - 1 and their state
+    at tau, tested for all steps at once against each class's first member; only if that
+    fails is each step checked on its own, comparing full histories as before.
     """
     K = ego_states.shape[0]
     h = ego_states[:, :n_steps]
@@ -1061,16 +1067,41 @@ def _history_classes(ego_states: np.ndarray, n_steps: int, use_ax: bool):
         h = h.copy()
         h[..., AX] = 0.0
     proj = np.einsum("ktd,td->kt", h, _hash_weights(*h.shape[1:])).cumsum(axis=1)
+    # np.unique's sort-based path, for every column at once: a stable sort (mergesort,
+    # as np.unique uses with return_index), the first of each run, the run numbers.
+    perm = np.argsort(proj, axis=0, kind="stable")
+    cols = np.arange(n_steps)
+    aux = proj[perm, cols]
+    new_run = np.empty(proj.shape, bool)
+    new_run[:1] = True
+    np.not_equal(aux[1:], aux[:-1], out=new_run[1:])
+    runs = np.cumsum(new_run, axis=0)
+    runs -= 1
+    inverses = np.empty(proj.shape, np.intp)
+    inverses[perm, cols] = runs
+    firsts = [perm[new_run[:, tau], tau] for tau in range(n_steps)]
+    # All steps verified at once (the common case): each candidate against the first
+    # member of its class, in its state at tau and its class at tau - 1.
+    start = np.maximum.accumulate(np.where(new_run, np.arange(K)[:, None], 0), axis=0)
+    rep = np.empty(proj.shape, np.intp)
+    rep[perm, cols] = perm[start, cols]
+    if (np.array_equal(h[rep, cols], h)
+            and np.array_equal(inverses[rep[:, 1:], cols[:-1]], inverses[:, :-1])):
+        return [(firsts[tau], inverses[:, tau]) for tau in range(n_steps)]
     out = []
+    inv_prev = np.zeros(K, np.intp)  # one class before the first step
     for tau in range(n_steps):
-        _, first, inverse = np.unique(proj[:, tau], return_index=True, return_inverse=True)
-        inverse = inverse.reshape(-1)
-        hist = h[:, : tau + 1]
-        if not np.array_equal(hist[first][inverse], hist):  # collision: exact fallback
-            _, first, inverse = np.unique(hist.reshape(K, -1), axis=0, return_index=True,
-                                          return_inverse=True)
-            inverse = inverse.reshape(-1)
+        first, inverse = firsts[tau], inverses[:, tau]
+        cur = h[:, tau]
+        if not (np.array_equal(inv_prev[first][inverse], inv_prev)
+                and np.array_equal(cur[first][inverse], cur)):
+            hist = h[:, : tau + 1]
+            if not np.array_equal(hist[first][inverse], hist):  # collision: exact fallback
+                _, first, inverse = np.unique(hist.reshape(K, -1), axis=0, return_index=True,
+                                              return_inverse=True)
+                inverse = inverse.reshape(-1)
         out.append((first, inverse))
+        inv_prev = inverse
     return out
 
 

@@ -130,11 +130,15 @@ def longitudinal_step(x, v, a, dt: float, v_min: float, v_max: float):
     a = np.asarray(a, dtype=float)
     v_free = v + a * dt
     up, down = a > 0, a < 0
-    hits = up & (v_free > v_max) | down & (v_free < v_min)
+    hits = up & (v_free > v_max)
+    hits |= down & (v_free < v_min)
     if not hits.any():  # the common case: no limit reached within dt
-        return x + v * dt + 0.5 * a * dt**2, v_free
+        # a (dt^2 / 2) is (a / 2) dt^2 bitwise (halving is exact) with one array op less;
+        # this runs ~20 times per controller step (library rollout, predictions)
+        return x + v * dt + a * (0.5 * dt**2), v_free
     limit = np.where(up, v_max, v_min)
-    t_hit = np.where(hits, np.clip((limit - v) / np.where(a == 0, 1.0, a), 0.0, dt), dt)
+    t_hit = np.where(hits, np.minimum(np.maximum((limit - v) / np.where(a == 0, 1.0, a), 0.0),
+                                      dt), dt)
     v_next = np.where(hits, limit, v_free)
     x_next = x + v * t_hit + 0.5 * a * t_hit**2 + np.where(hits, limit * (dt - t_hit), 0.0)
     return x_next, v_next

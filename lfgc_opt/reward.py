@@ -62,14 +62,21 @@ def overlap_interval(dy, psi, half_self, half_other):
     ry = a1 * as_ + b1 * ac + b2
     ru = a1 + a2 * ac + b2 * as_
     rn = b1 + a2 * as_ + b2 * ac
-    lo = np.maximum(-rx, (-ru - dy * s) / c)
-    hi = np.minimum(rx, (ru - dy * s) / c)
+    # Each product / quotient once (this runs on every candidate sample of every vehicle
+    # box at each controller step); the same operations as the four conditions above.
+    dys, dyc = dy * s, dy * c
+    lo = np.maximum(-rx, (-ru - dys) / c)
+    hi = np.minimum(rx, (ru - dys) / c)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        l4 = np.where(s > 0, (dy * c - rn) / s, (dy * c + rn) / s)
-        h4 = np.where(s > 0, (dy * c + rn) / s, (dy * c - rn) / s)
+        below, above = (dyc - rn) / s, (dyc + rn) / s
+    pos = s > 0
+    l4 = np.where(pos, below, above)
+    h4 = np.where(pos, above, below)
     flat = s == 0
-    l4 = np.where(flat, np.where(np.abs(dy * c) < rn, -np.inf, np.inf), l4)
-    h4 = np.where(flat, np.where(np.abs(dy * c) < rn, np.inf, -np.inf), h4)
+    if flat.any():  # psi = 0: the normal axis is the y axis, dx plays no part
+        inside = np.abs(dyc) < rn
+        l4 = np.where(flat, np.where(inside, -np.inf, np.inf), l4)
+        h4 = np.where(flat, np.where(inside, np.inf, -np.inf), h4)
     lo = np.maximum(lo, l4)
     hi = np.minimum(hi, h4)
     empty = np.abs(dy) >= ry
