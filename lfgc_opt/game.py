@@ -59,10 +59,11 @@ class GameSolution:
     k_first_accel: np.ndarray
 
 
-def reward_matrices(pair_states, cfg: LFGCConfig, road: MergeRoad):
+def reward_matrices(pair_states, cfg: LFGCConfig, road: MergeRoad, own_ego: bool = True):
     """Own rewards and the pair penalty matrix for a batch of pair states.
 
-    Returns ``own_ego (B, 162)`` (-inf for padded trajectories), ``own_k (B, 81)``,
+    Returns ``own_ego (B, 162)`` (-inf for padded trajectories; None with
+    ``own_ego=False``, for callers that only need k's side), ``own_k (B, 81)``,
     ``penalty (B, 162, 81)`` (>= 0), ``valid (B, 162)`` and k's library.
     """
     ps = np.asarray(pair_states, dtype=float)
@@ -71,8 +72,11 @@ def reward_matrices(pair_states, cfg: LFGCConfig, road: MergeRoad):
     oth = build_highway_library(ps[:, EGO_DIM:], lib_cfg)
     lam = discount_weights(cfg.reward, lib_cfg.N)
     sl = slice(1, None)  # the states after each step, tau = 0..N-1
-    ex, ey, epsi, ev = ego.x[..., sl], ego.y[..., sl], ego.heading[..., sl], ego.speed[..., sl]
-    own_e = own_step_reward(ex, ey, ev, epsi, cfg, road, cfg.reward.ego_desired_speed) @ lam
+    ex, ey, epsi = ego.x[..., sl], ego.y[..., sl], ego.heading[..., sl]
+    own_e = None
+    if own_ego:
+        own_e = own_step_reward(ex, ey, ego.speed[..., sl], epsi, cfg, road,
+                                cfg.reward.ego_desired_speed) @ lam
     zeros = np.zeros_like(oth.x[..., sl])
     own_k = own_step_reward(oth.x[..., sl], oth.y[:, None, None] + zeros, oth.v[..., sl], zeros,
                             cfg, road, lib_cfg.highway_v_limits[1]) @ lam
@@ -81,19 +85,35 @@ def reward_matrices(pair_states, cfg: LFGCConfig, road: MergeRoad):
     lo_c, hi_c = overlap_interval(dy, epsi, g.c_half, g.c_half)
     lo_s, hi_s = overlap_interval(dy, epsi, g.s_half, g.s_half)
     # k's state after step tau depends only on its first tau levels (profiles are ordered
-    # lexicographically, step 0 most significant), so only 3^tau of the 81 positions are
-    # distinct: test those and repeat, instead of testing all 81 at every step.
+    # lexicographically, step 0 most significant), so only 3^(tau+1) of the 81 positions
+    # are distinct: test those. The discounted sum over tau is accumulated coarse to fine
+    # (the sum of steps 0..tau repeated 3 times, plus step tau + 1): the same additions in
+    # the same order as repeating every step to all 81 and summing, bitwise, with one
+    # full-size pass instead of N. The per-step operands are made contiguous first.
     w = cfg.reward
     n_levels, N = len(lib_cfg.accel_levels), lib_cfg.N
-    penalty = np.zeros((ps.shape[0], ex.shape[1], oth.x.shape[1]))
+
+    def per_step(a):  # (B, K, N) -> (N, B, K, 1) contiguous
+        return np.ascontiguousarray(np.moveaxis(a, 2, 0))[..., None]
+
+    ex_t, lo_ct, hi_ct, lo_st, hi_st = (per_step(a) for a in (ex, lo_c, hi_c, lo_s, hi_s))
+    penalty = None
     for tau in range(N):
         stride = n_levels ** (N - 1 - tau)
-        dx = oth.x[:, None, ::stride, tau + 1] - ex[:, :, tau, None]  # (B, K, 3^(tau+1))
-        c = (dx > lo_c[:, :, tau, None]) & (dx < hi_c[:, :, tau, None])
-        s = (dx > lo_s[:, :, tau, None]) & (dx < hi_s[:, :, tau, None])
-        step_pen = (lam[tau] * w.w_collision) * c + (lam[tau] * w.w_szone) * s
-        penalty += np.repeat(step_pen, stride, axis=2)
-    own_e = np.where(ego.valid, own_e, -np.inf)
+        dx = np.ascontiguousarray(oth.x[:, ::stride, tau + 1])[:, None, :] - ex_t[tau]
+        c = dx > lo_ct[tau]  # (B, K, 3^(tau+1))
+        c &= dx < hi_ct[tau]
+        s_ = dx > lo_st[tau]
+        s_ &= dx < hi_st[tau]
+        step_pen = np.multiply(c, lam[tau] * w.w_collision)
+        step_pen += np.multiply(s_, lam[tau] * w.w_szone)
+        if penalty is None:
+            penalty = step_pen
+        else:
+            penalty = np.repeat(penalty, n_levels, axis=2)
+            penalty += step_pen
+    if own_e is not None:
+        own_e = np.where(ego.valid, own_e, -np.inf)
     return own_e, own_k, penalty, ego.valid, oth
 
 
@@ -119,10 +139,10 @@ def solve_pair_games(pair_states, role, cfg: LFGCConfig, road: MergeRoad,
 
 def _solve_chunk(ps, r, cfg, road):
     own_e, own_k, pen, valid, oth = reward_matrices(ps, cfg, road)
-    pen_valid = np.where(valid[:, :, None], pen, -np.inf)  # padded ego rows never bind a min
     if r == FOLLOWER:
-        # k is the follower: worst case over every ego trajectory (eq. 12).
-        q_k = own_k - pen_valid.max(axis=1)
+        # k is the follower: worst case over every ego trajectory (eq. 12); padded ego
+        # rows never bind the min.
+        q_k = own_k - np.where(valid[:, :, None], pen, -np.inf).max(axis=1)
         k_choice = _argmax_first(q_k)
         best_k = _optimal_set(q_k)
         q_e = own_e - np.where(best_k[:, None, :], pen, -np.inf).max(axis=2)
@@ -136,6 +156,27 @@ def _solve_chunk(ps, r, cfg, road):
         k_choice = _argmax_first(q_k)
     first = oth.profiles[k_choice, 0]
     return k_choice, ego_choice, q_k, q_e, first
+
+
+def k_choices(pair_states, role, cfg: LFGCConfig, road: MergeRoad, chunk: int = 16):
+    """Only ``solve_pair_games(...).k_choice`` (what a predictor needs), the same values:
+    k as the follower needs neither the ego's own rewards nor the ego's reply. Chunks of
+    16 pair states keep the (chunk, 162, 81) tensors in the cache (the per-state results
+    do not depend on the chunk)."""
+    r = role_index(role)
+    ps = np.atleast_2d(np.asarray(pair_states, dtype=float))
+    out = []
+    for i in range(0, len(ps), chunk):
+        part = ps[i:i + chunk]
+        if r == FOLLOWER:
+            _, own_k, pen, valid, _ = reward_matrices(part, cfg, road, own_ego=False)
+            q_k = own_k - np.where(valid[:, :, None], pen, -np.inf).max(axis=1)
+        else:
+            own_e, own_k, pen, valid, _ = reward_matrices(part, cfg, road)
+            best_e = _optimal_set(own_e - pen.max(axis=2)) & valid
+            q_k = own_k - np.where(best_e[:, :, None], pen, -np.inf).max(axis=1)
+        out.append(_argmax_first(q_k))
+    return np.concatenate(out) if out else np.zeros(0, np.intp)
 
 
 def _optimal_set(q):

@@ -14,7 +14,7 @@ from abc import ABC, abstractmethod
 import numpy as np
 
 from .config import LFGCConfig
-from .game import PAIR_DIM, role_index, solve_pair_games
+from .game import PAIR_DIM, k_choices, role_index
 from .road import MergeRoad
 from .trajectories import highway_profiles
 from .validation import require_finite
@@ -92,5 +92,4 @@ class ExactGamePolicy(Policy):
     def choose(self, pair_states, role) -> np.ndarray:
         ps = self._check(pair_states)
         uniq, inverse = np.unique(ps, axis=0, return_inverse=True)
-        sol = solve_pair_games(uniq, role_index(role), self.cfg, self.road)
-        return sol.k_choice[inverse.reshape(-1)]
+        return k_choices(uniq, role_index(role), self.cfg, self.road)[inverse.reshape(-1)]

@@ -221,6 +221,17 @@ def test_results_invariant_to_chunk_size_and_batch_composition(role):
         np.testing.assert_array_equal(one.q_k[0], ref.q_k[i])
 
 
+@pytest.mark.parametrize("role", [LEADER, FOLLOWER])
+def test_k_choices_are_the_games_choices(role):
+    """The predictor's shortcut (k's side only: no ego reply, and for a follower k no
+    ego own rewards) gives solve_pair_games' choices for any chunk size."""
+    ps = _batch()
+    ref = solve_pair_games(ps, role, CFG, ROAD).k_choice
+    assert len(set(ref.tolist())) > 1  # the rows do not all agree
+    for chunk in (1, 4, 16):
+        np.testing.assert_array_equal(game.k_choices(ps, role, CFG, ROAD, chunk=chunk), ref)
+
+
 @pytest.mark.parametrize("role", ["leader", "follower", LEADER, FOLLOWER])
 def test_exact_policy_dedup_equals_solving_every_row(role):
     base = _batch()
