@@ -10,11 +10,14 @@ Measures, in one run:
 3. the exact-game predictor (``ExactGamePolicy``) on a subset of the same m = 3
    observations, and the ratio exact / learned;
 4. for reference, the policy calls alone (both backends) and the controller step with a
-   free constant-speed predictor (the controller's own cost, the floor for any policy).
+   free constant-speed predictor (the controller's own cost, the floor for any policy);
+5. with ``--breakdown``: where the time of a step goes (:func:`step_breakdown`), the
+   exclusive CPU time of each part per step on the random m = 3 observations.
 
 Prints a table and writes JSON (``--out``, default ``results/bench_controller.json``).
 
-    python experiments/bench_controller.py [--steps 240] [--exact-steps 20] [--out PATH]
+    python experiments/bench_controller.py [--steps 240] [--exact-steps 20] [--breakdown]
+                                           [--out PATH]
 """
 
 from __future__ import annotations
@@ -64,18 +67,94 @@ def random_observations(n: int, m: int, rng, cfg, road):
     return out
 
 
-def time_steps(controller, observations, warmup: int = 3):
-    """Wall time of ``controller.step`` for each observation (fresh beliefs each time)."""
+def time_steps(controller, observations, warmup: int = 3, cpu: list | None = None):
+    """Wall time of ``controller.step`` for each observation (fresh beliefs each time);
+    the CPU time of the calling thread of each step is appended to ``cpu`` if given (on
+    a shared machine the wall clock also counts the time spent waiting for a core)."""
     for obs in observations[:warmup]:
         controller.reset()
         controller.step(obs)
     ts = []
     for obs in observations:
         controller.reset()
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         controller.step(obs)
         ts.append(time.perf_counter() - t0)
+        if cpu is not None:
+            cpu.append(time.thread_time() - c0)
     return ts
+
+
+#: Parts of a controller step for ``--breakdown``: (label, module, owner, attribute). The
+#: time of a part excludes the parts it calls (a stack of timers).
+BREAKDOWN_PARTS = (
+    ("library build (fine grid)", "controller", None, "build_ego_library"),
+    ("library heading / speed", "trajectories", "EgoLibrary", "precompute"),
+    ("scoring: road, stop rule, reward", "controller", "SampledLFGC", "score_candidates"),
+    ("predictions: bookkeeping", "controller", "SampledLFGC", "predict_interacting"),
+    ("predictions: history classes", "controller", None, "_history_classes"),
+    ("policy: network", "learned", "_NumpyMLP", "argmax"),
+    ("policy: features", "learned", "LearnedPolicy", "_features"),
+    ("policy: domain check", "learned", "LearnedPolicy", "_outside"),
+    ("policy: exact-game rows", "learned", "LearnedPolicy", "_exact_choice"),
+    ("policy: checks, batching", "learned", "LearnedPolicy", "first_controls"),
+    ("safety: interacting vehicles", "controller", "SampledLFGC", "_interacting_safety"),
+    ("safety: environment vehicles", "controller", "SampledLFGC", "_environment_safety"),
+    ("emergency library", "controller", "SampledLFGC", "_emergency_library"),
+    ("rest of the step", "controller", "SampledLFGC", "step"),
+)
+
+
+def step_breakdown(controller, observations, clock=time.thread_time) -> dict:
+    """Exclusive time of each :data:`BREAKDOWN_PARTS` part per step (``{label: stats}``
+    in ms, plus ``"total"``), by wrapping the parts with timers for the duration of the
+    call. CPU time of the calling thread by default: on a shared machine it leaves out
+    the time the process waits for a core (wall-clock medians move with the load)."""
+    import importlib
+
+    acc: dict = {}
+    stack: list = []
+    patched = []
+
+    def timed(fn, label):
+        def wrapper(*a, **k):
+            stack.append(0.0)
+            t0 = clock()
+            try:
+                return fn(*a, **k)
+            finally:
+                dt = clock() - t0
+                inner = stack.pop()
+                acc[label] = acc.get(label, 0.0) + dt - inner
+                if stack:
+                    stack[-1] += dt
+        return wrapper
+
+    for label, mod, owner, attr in BREAKDOWN_PARTS:
+        target = importlib.import_module(f"lfgc_opt.{mod}")
+        target = getattr(target, owner) if owner else target
+        fn = target.__dict__.get(attr) if owner else getattr(target, attr, None)
+        if fn is None:
+            continue
+        patched.append((target, attr, fn))
+        setattr(target, attr, timed(fn, label))
+    per_step = []
+    try:
+        for obs in observations:
+            controller.reset()
+            acc.clear()
+            controller.step(obs)
+            per_step.append(dict(acc))
+    finally:
+        for target, attr, fn in reversed(patched):
+            setattr(target, attr, fn)
+    out = {}
+    for label, *_ in BREAKDOWN_PARTS:
+        v = [d.get(label, 0.0) for d in per_step]
+        out[label] = {"median_ms": float(np.median(v) * 1e3), "mean_ms": float(np.mean(v) * 1e3)}
+    tot = [sum(d.values()) for d in per_step]
+    out["total"] = {"median_ms": float(np.median(tot) * 1e3), "mean_ms": float(np.mean(tot) * 1e3)}
+    return out
 
 
 def main(argv=None) -> int:
@@ -95,6 +174,9 @@ def _main(argv) -> int:
     p.add_argument("--exact-steps", type=positive_int, default=20,
                    help="m=3 observations for the exact-game predictor")
     p.add_argument("--seed", type=nonnegative_int, default=0)
+    p.add_argument("--breakdown", action="store_true",
+                   help="also report the CPU time per part of a step (m = 3, random "
+                        "observations)")
     p.add_argument("--out", type=Path, default=Path("results/bench_controller.json"))
     p.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     args = p.parse_args(argv)
@@ -134,7 +216,8 @@ def _main(argv) -> int:
             sc = random_scenario(rng, cfg, road, name=f"bench-{i}")
         ep_times.extend(run_episode(sc, ctrl["numpy"], cfg=cfg).step_times)
     obs3 = random_observations(args.steps, 3, rng, cfg, road)
-    rand_times = {b: time_steps(c, obs3) for b, c in ctrl.items()}
+    rand_cpu: dict = {b: [] for b in ctrl}
+    rand_times = {b: time_steps(c, obs3, cpu=rand_cpu[b]) for b, c in ctrl.items()}
     all3 = list(case_times) + list(ep_times) + list(rand_times["numpy"])
     report["m3"] = {
         "all": _pct(all3),
@@ -142,6 +225,7 @@ def _main(argv) -> int:
         "random_merges": _pct(ep_times),
         "random_observations_numpy": _pct(rand_times["numpy"]),
         "random_observations_torch": _pct(rand_times["torch"]),
+        "random_observations_numpy_cpu": _pct(rand_cpu["numpy"]),
         "cases": cases,
     }
 
@@ -211,7 +295,8 @@ def _main(argv) -> int:
     for key, label in (("all", "all m=3 steps"), ("paper_cases", "paper cases a-d"),
                        ("random_merges", "random merges"),
                        ("random_observations_numpy", "random observations (numpy)"),
-                       ("random_observations_torch", "random observations (torch)")):
+                       ("random_observations_torch", "random observations (torch)"),
+                       ("random_observations_numpy_cpu", "random observations, CPU time")):
         v = a[key]
         print(f"{label:32s} {v['n']:5d} {v['median_ms']:10.2f} {v['p90_ms']:8.2f}")
     for b, v in pol_only.items():
@@ -234,6 +319,16 @@ def _main(argv) -> int:
     print("paper cases with the learned policy: " + ", ".join(
         f"{k}: {v['outcome']} slot {v['merge_slot']} (expected {v['expected_slot']})"
         for k, v in cases.items()))
+
+    if args.breakdown:
+        bd = step_breakdown(ctrl["numpy"], obs3)
+        report["breakdown_m3_cpu"] = bd
+        print()
+        print(f"CPU time per part of a step (m = 3, {len(obs3)} random observations; "
+              f"exclusive, ms)")
+        print(f"{'part':34s} {'median':>8s} {'mean':>8s}")
+        for label, v in bd.items():
+            print(f"{label:34s} {v['median_ms']:8.3f} {v['mean_ms']:8.3f}")
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2) + "\n")
