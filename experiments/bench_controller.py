@@ -96,6 +96,7 @@ BREAKDOWN_PARTS = (
     ("policy: network", "learned", "_NumpyMLP", "argmax"),
     ("policy: features", "learned", "LearnedPolicy", "_features"),
     ("policy: domain check", "learned", "LearnedPolicy", "_outside"),
+    ("policy: domain check", "learned", "LearnedPolicy", "in_domain"),  # older versions
     ("policy: exact-game rows", "learned", "LearnedPolicy", "_exact_choice"),
     ("policy: checks, batching", "learned", "LearnedPolicy", "first_controls"),
     ("safety: interacting vehicles", "controller", "SampledLFGC", "_interacting_safety"),
@@ -149,7 +150,7 @@ def step_breakdown(controller, observations, clock=time.thread_time) -> dict:
         for target, attr, fn in reversed(patched):
             setattr(target, attr, fn)
     out = {}
-    for label, *_ in BREAKDOWN_PARTS:
+    for label in dict.fromkeys(label for label, *_ in BREAKDOWN_PARTS):
         v = [d.get(label, 0.0) for d in per_step]
         out[label] = {"median_ms": float(np.median(v) * 1e3), "mean_ms": float(np.mean(v) * 1e3)}
     tot = [sum(d.values()) for d in per_step]
