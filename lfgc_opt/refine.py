@@ -80,6 +80,7 @@ from .controller import (
     predict_lateral,
 )
 from .dynamics import euler_step, longitudinal_step, slip_angle
+from .motion import ego_poses, first_motion_violation
 from .reward import boxes_overlap
 from .road import MergeRoad
 from .solvers import qpsol_options
@@ -247,6 +248,7 @@ class _Problem:
     completion: np.ndarray  # (T,) bool, samples pinned to the target lane
     sampled_checks: dict | None
     m: int
+    ego0: np.ndarray | None = None  # the planning state at the plan start (obs.ego)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -817,7 +819,8 @@ class TrajectoryRefiner:
         prob = _Problem(s0=s0, u_prev=u_prev, ref=ref, ref_u=ref_u, p=p, lbx=lbx, ubx=ubx,
                         lbg=lbg, ubg=ubg, obs_x=ox, obs_y=oy, obs_psi=opsi, included=included,
                         probs=probs,
-                        completion=completion, sampled_checks=None, m=m)
+                        completion=completion, sampled_checks=None, m=m,
+                        ego0=np.asarray(obs.ego, dtype=float).copy())
         return prob
 
     def _environment_in_reach(self, env, s0, ref) -> np.ndarray:
@@ -898,7 +901,10 @@ class TrajectoryRefiner:
         speed, jerk and steering rate (incl. the step from the previous control);
         4. absolute requirements on the fine grid, whatever the sampled plan does: the
         c-zone on the road at every sample (within the road edges and clear of the end
-        barrier), |psi| <= ``LibraryConfig.psi_max``, and the stop-before-the-end rule of
+        barrier), |psi| <= ``LibraryConfig.psi_max``, a motion the simulator's outcome
+        classifier accepts (:func:`lfgc_opt.motion.first_motion_violation` on the planning
+        states handed to the simulator, from the current state ``prob.ego0`` on: no
+        reverse, course or sideways violation), and the stop-before-the-end rule of
         the sampled controller (``ControllerConfig.stop_before_end``: from every state
         still in the acceleration lane the ego can stop before its end at
         ``emergency_decel``). A refined plan that fails one is rejected even when the
@@ -940,6 +946,17 @@ class TrajectoryRefiner:
             return False, "road", checks
         if np.any(np.abs(s[1:, 3]) > self.cfg.library.psi_max + tol):
             return False, "heading", checks
+        # The motion as the simulator's outcome classifier judges it (lfgc_opt.motion,
+        # one definition): the planning states this plan hands to the simulator, from the
+        # current state on (the course psi + beta can exceed psi_max where the yaw does
+        # not; sideways or reverse motion at a crawl).
+        if prob.ego0 is not None:
+            ps = bicycle_to_planning(s, u, self.dt, self.params, np.zeros((len(s), 2)))
+            i, why = first_motion_violation(ego_poses(prob.ego0), ego_poses(ps[1:]),
+                                            self.cfg.library.psi_max)
+            checks["motion"] = why
+            if why is not None:
+                return False, f"motion: {why} at t = {(i + 1) * self.dt:.1f} s", checks
         if checks["stop_overshoot"] > 0.0:
             return False, f"stop before the end ({checks['stop_overshoot']:.2f} m)", checks
         clean = (checks["road"] == 0 and not checks["inter"][prob.included].any()

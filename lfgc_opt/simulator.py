@@ -17,11 +17,12 @@ make is named as such even where it also takes the footprint off the road):
   separating axes), two simulated vehicles overlap, or the ego's footprint touches the
   end of the acceleration lane (a wall: the region x > ``road.accel_lane_end`` within
   lane 0's lateral band) -- then ``info["collided_with"] == ["barrier"]``;
-- ``infeasible_motion``: a motion no car can make: reverse motion (x decreasing by more
-  than 1 mm in a fine step), a course |psi| > ``psi_max`` + :data:`PSI_TOLERANCE`
-  (the library's bound, Sec. II-D), or a lateral displacement over a fine step larger
-  than ``tan(psi_max + PSI_TOLERANCE)`` times the forward one plus 1 mm (sideways motion
-  at low speed, where the course angle is not defined);
+- ``infeasible_motion``: a motion no car can make (:mod:`lfgc_opt.motion`, shared with
+  the refiner's verification): reverse motion (x decreasing by more than 1 mm in a fine
+  step), a course |psi| > ``psi_max`` + :data:`PSI_TOLERANCE` (the library's bound,
+  Sec. II-D), or a lateral displacement over a fine step larger than
+  ``tan(psi_max + PSI_TOLERANCE)`` times the forward one plus 1 mm (sideways motion at
+  low speed, where the course angle is not defined);
 - ``road_departure``: the ego's footprint leaves the drivable area
   (:meth:`~lfgc_opt.road.MergeRoad.box_on_road` false) other than at the barrier;
 - ``success``: the ego's footprint lies wholly in the target lane (lane 1) with
@@ -61,15 +62,18 @@ from .drivers import (
     IDMParams,
 )
 from .dynamics import longitudinal_step
+from .motion import (
+    MOTION_REASONS,
+    PSI_TOLERANCE,  # noqa: F401 -- re-exported (the docstring names it)
+    ego_poses,
+    motion_violation,
+)
 from .policies import ExactGamePolicy
 from .reward import boxes_overlap
 from .road import MAX_ROAD_EXTENT, MergeRoad
 from .trajectories import AX, X, Y, initial_ego_state
 from .validation import LFGCInputError, fmt, is_number, require_choice, require_finite
 
-#: Tolerance [rad] on the library's heading bound ``psi_max`` before a motion counts as
-#: infeasible (the sampled course of a quintic lane change at psi_max, plus rounding).
-PSI_TOLERANCE = 0.05
 #: Largest |course angle| [rad] of a merged ego: a footprint in the target lane still
 #: turning harder than this is mid-manoeuvre, not merged.
 MERGED_HEADING = 0.1
@@ -825,14 +829,9 @@ def classify_step(prev_pose, pose, world: World, road: MergeRoad, cfg: LFGCConfi
             return "collision", "vehicles", [world.ids[pair[0]], world.ids[pair[1]]]
     if bool(barrier_contact(road, x, y, psi, half)):
         return "collision", "barrier", ["barrier"]
-    dx, dy = x - prev_pose[0], y - prev_pose[1]
-    bound = lib.psi_max + PSI_TOLERANCE
-    if dx < -1e-3:
-        return "infeasible_motion", "reverse", []
-    if abs(psi) > bound:
-        return "infeasible_motion", "heading", []
-    if abs(dy) > np.tan(bound) * max(dx, 0.0) + 1e-3:
-        return "infeasible_motion", "sideways", []
+    code = int(motion_violation(prev_pose, pose, lib.psi_max))
+    if code:  # lfgc_opt.motion: one definition with the refiner's verification
+        return "infeasible_motion", MOTION_REASONS[code], []
     if not bool(road.box_on_road(x, y, psi, *half)):
         return "road_departure", "off_road", []
     if abs(psi) <= MERGED_HEADING and bool(footprint_in_lane(road, road.target_lane, y, psi,
@@ -863,7 +862,4 @@ def vehicle_overlaps(world: World):
 
 def _ego_pose(world: World) -> np.ndarray:
     """[x, y, v, psi] of the ego (psi from the planned velocity direction)."""
-    s = world.ego_state
-    v = float(np.hypot(s[2], s[3]))
-    psi = float(np.arctan2(s[3], s[2])) if v > 0.1 else 0.0
-    return np.array([s[X], s[Y], v, psi])
+    return ego_poses(world.ego_state)

@@ -52,6 +52,12 @@ STOPPED_SPEED = 1.0
 LC_HEADING_SHARE = 0.8
 X, Y, VX, VY, AX, AY, LC_ELAPSED, LANE = range(EGO_DIM)
 KEEPING = -1.0
+#: "never" for the switch and bookkeeping times of :class:`_LateralPlans` [s] (finite, so
+#: that differences stay finite)
+_NEVER = 1e9
+#: reference speed [m/s] below which a lateral plan is not tied to the travelled distance
+#: (a plan that does not move laterally at all; see :func:`_progress_time`)
+_MIN_REFERENCE_SPEED = 1e-9
 
 
 # --------------------------------------------------------------------------- quintic (eq. 7)
@@ -85,20 +91,26 @@ def eval_quintic(coeffs, t):
     return p, v, a
 
 
-def _segment(start, goal, duration, tau):
-    """Quintic from lateral state ``start`` (y, vy, ay) to rest at ``goal`` in ``duration``,
-    evaluated at time ``tau`` since the segment began; at rest on ``goal`` afterwards."""
-    duration = np.maximum(duration, 1e-6)
+def _piece_eval(coeffs, duration, goal, tau):
+    """A quintic piece (coefficients ``(..., 6)``, ``duration``, ``goal`` shaped ``(...)``)
+    evaluated at ``tau`` ``(..., *extra)`` since the piece began: the quintic, clamped to
+    its start before 0 and at rest on ``goal`` from ``duration`` on."""
+    extra = (1,) * (tau.ndim - duration.ndim)
+    d = duration.reshape(duration.shape + extra)
+    g = goal.reshape(goal.shape + extra)
+    c = coeffs.reshape(duration.shape + extra + (6,))
+    p, v, a = eval_quintic(c, np.clip(tau, 0.0, d))
+    done = tau >= d
+    return np.where(done, g, p), np.where(done, 0.0, v), np.where(done, 0.0, a)
+
+
+def _piece(start, goal, duration):
+    """(coefficients, duration, goal) of the quintic from lateral state ``start``
+    (..., 3) to rest on ``goal`` in ``duration`` (eq. 7)."""
+    duration = np.maximum(np.asarray(duration, dtype=float), 1e-6)
+    goal = np.asarray(goal, dtype=float)
     end = np.stack([goal, np.zeros_like(goal), np.zeros_like(goal)], axis=-1)
-    coeffs = solve_quintic(start, end, duration)
-    tau_c = np.clip(tau, 0.0, duration[..., None])
-    p, v, a = eval_quintic(coeffs[..., None, :], tau_c)
-    done = tau >= duration[..., None]
-    return (
-        np.where(done, goal[..., None], p),
-        np.where(done, 0.0, v),
-        np.where(done, 0.0, a),
-    )
+    return solve_quintic(start, end, duration), duration, goal
 
 
 def lane_change_durations(start, goal, T_min, v_start, cfg: LibraryConfig, n_grid: int = 13,
@@ -143,9 +155,118 @@ def lane_change_durations(start, goal, T_min, v_start, cfg: LibraryConfig, n_gri
     return np.take_along_axis(Ts, first[..., None], axis=-1)[..., 0]
 
 
-def _state_at(seg_arrays, idx):
-    """(y, vy, ay) of a segment evaluated on one time index -> (..., 3)."""
-    return np.stack([arr[..., idx] for arr in seg_arrays], axis=-1)
+@dataclass
+class _LateralPlans:
+    """Lateral plans of S slots for B states, each ``(B, S)`` (coefficients ``(B, S, 6)``),
+    as functions of the plan's progress time tau (:func:`_progress_time`).
+
+    Piece ``a`` runs from tau = 0, piece ``b`` from ``t_switch`` on (``inf``: a single
+    piece, :data:`_NEVER`). Bookkeeping: a lane change under way from ``lc_start`` (tau) with
+    ``lc_elapsed = e_start + rate (tau - lc_start)`` until ``lc_start + lc_duration``
+    (then lane = target); from ``t_keep`` on the slot is lane keeping in the origin lane
+    again (an abort or the nudge)."""
+
+    a: tuple
+    b: tuple
+    t_switch: np.ndarray
+    lc_start: np.ndarray
+    e_start: np.ndarray
+    rate: np.ndarray
+    lc_duration: np.ndarray
+    t_keep: np.ndarray
+    ok: np.ndarray
+
+    @staticmethod
+    def stack(parts):
+        """Concatenate slot groups along S."""
+        def cat(vals):
+            if isinstance(vals[0], tuple):
+                return tuple(np.concatenate(v, axis=1) for v in zip(*vals))
+            return np.concatenate(vals, axis=1)
+        names = _LateralPlans.__dataclass_fields__
+        return _LateralPlans(**{n: cat([getattr(p, n) for p in parts]) for n in names})
+
+    def select(self, mask, other):
+        """Per state: ``self`` where ``mask`` ``(B,)``, else ``other``."""
+        def pick(x, y):
+            if isinstance(x, tuple):
+                return tuple(pick(u, v) for u, v in zip(x, y))
+            m = mask.reshape((-1,) + (1,) * (x.ndim - 1))
+            return np.where(m, x, y)
+        names = _LateralPlans.__dataclass_fields__
+        return _LateralPlans(**{n: pick(getattr(self, n), getattr(other, n)) for n in names})
+
+    def lateral(self, tau):
+        """(y, dy/dtau, d2y/dtau2) at progress times ``tau`` ``(B, S, *extra)``."""
+        extra = (1,) * (tau.ndim - 2)
+        ts = self.t_switch.reshape(self.t_switch.shape + extra)
+        pa = _piece_eval(*self.a, tau)
+        pb = _piece_eval(*self.b, tau - ts)
+        before = tau < ts - 1e-9
+        return [np.where(before, u, v) for u, v in zip(pa, pb)]
+
+    def speed_bound(self, horizon: float) -> np.ndarray:
+        """Upper bound ``(B, S)`` of |dy/dtau| over the horizon: per piece
+        1.875 |dy| / T + |vy0| + 0.1 |ay0| T, the maxima of the quintic's three velocity
+        basis functions on [0, T] (0.1 for 0.07); piece ``b`` only if it starts in time."""
+        def bound(piece):
+            c, d, g = piece
+            return (1.875 * np.abs(g - c[..., 0]) / d + np.abs(c[..., 1])
+                    + 0.2 * np.abs(c[..., 2]) * d)
+        return np.maximum(bound(self.a), np.where(self.t_switch < horizon, bound(self.b), 0.0))
+
+    def bookkeeping(self, tau, lane0, target):
+        """(lc_elapsed, lane) at progress times ``tau`` ``(B, S, *extra)``."""
+        extra = (1,) * (tau.ndim - 2)
+
+        def e(x):
+            return x.reshape(x.shape + extra)
+
+        lane0 = lane0.reshape((-1, 1) + extra)
+        since = tau - e(self.lc_start)
+        pre = since < -1e-9
+        done = since >= e(self.lc_duration) - 1e-9
+        keep = tau >= e(self.t_keep) - 1e-9
+        el = np.where(pre | done | keep, KEEPING, e(self.e_start) + e(self.rate) * since)
+        ln = np.where(done & ~pre & ~keep, float(target), lane0 + 0.0 * tau)
+        return el, ln
+
+
+def _clipped_ramp_integral(u0, a, s, lo, hi):
+    """Exact integral over [0, s] of clip(u0 + a t, lo, hi) (broadcasts).
+
+    clip(u, lo, hi) = lo + relu(u - lo) - relu(u - hi), and the integral of
+    relu(c + a t) is (relu(c + a s)^2 - relu(c)^2) / (2 a) (s relu(c) for a = 0)."""
+    a_safe = np.where(a == 0.0, 1.0, a)
+
+    def ramp(c):
+        r = (np.maximum(c + a * s, 0.0) ** 2 - np.maximum(c, 0.0) ** 2) / (2.0 * a_safe)
+        return np.where(a == 0.0, s * np.maximum(c, 0.0), r)
+
+    return lo * s + ramp(u0 - lo) - ramp(u0 - hi)
+
+
+def _progress_time(v_bounds, profiles, dT: float, times, v_ref, v_limits):
+    """Progress time tau(t) = int_0^t min(1, vx(s) / v_ref) ds of each lateral slot under
+    each longitudinal profile, exact: ``(B, S, P, T)``.
+
+    ``v_bounds`` ``(B, P, N+1)``: the speeds at the step boundaries; within step k the
+    speed is clip(v_k + a_k s, v_min, v_max) (eq. 6 with limits), so min(vx, v_ref) is the
+    clip of the same ramp to [min(v_min, v_ref), min(v_max, v_ref)] and its integral has a
+    closed form (:func:`_clipped_ramp_integral`) -- the same tau on every sampling grid.
+    ``v_ref`` ``(B, S, P, 1)``.
+    """
+    n_steps = profiles.shape[1]
+    V = v_ref
+    lo, hi = np.minimum(v_limits[0], V), np.minimum(v_limits[1], V)
+    vb = v_bounds[:, None]  # (B, 1, P, N+1)
+    full = _clipped_ramp_integral(vb[..., :n_steps], profiles, dT, lo, hi)  # (B, S, P, N)
+    cum = np.concatenate([np.zeros(full.shape[:-1] + (1,)), np.cumsum(full, axis=-1)],
+                         axis=-1)
+    times = np.asarray(times, dtype=float)
+    k = np.minimum((times / dT + 1e-9).astype(int), n_steps - 1)
+    part = _clipped_ramp_integral(vb[..., k], profiles[:, k], times - k * dT, lo, hi)
+    return (cum[..., k] + part) / V
 
 
 # ------------------------------------------------------------------ longitudinal (eq. 6)
@@ -159,12 +280,14 @@ def acceleration_profiles(levels, n_steps: int, n_free: int | None = None) -> np
     return np.asarray(rows, dtype=float)
 
 
-def longitudinal_rollout(x0, v0, profiles, dT: float, times, v_limits):
+def longitudinal_rollout(x0, v0, profiles, dT: float, times, v_limits,
+                         boundaries: bool = False):
     """Exact states of eq. (6) under piecewise-constant accelerations.
 
     ``x0``, ``v0``: ``(B,)``; ``profiles``: ``(P, N)``; ``times``: ``(T,)`` in [0, N dT].
     Returns ``x, v, a`` shaped ``(B, P, T)`` (``a`` is the applied acceleration, 0 while
-    the speed sits on a limit).
+    the speed sits on a limit), and with ``boundaries`` also the speeds at the step
+    boundaries ``(B, P, N+1)``.
     """
     x0 = np.asarray(x0, dtype=float)[:, None]
     v0 = np.asarray(v0, dtype=float)[:, None]
@@ -184,6 +307,8 @@ def longitudinal_rollout(x0, v0, profiles, dT: float, times, v_limits):
     acc = profiles[None, :, k]
     x, v = longitudinal_step(xb[..., k], vb[..., k], acc, tau, v_min, v_max)
     free = (acc > 0) & (v < v_max - 1e-9) | (acc < 0) & (v > v_min + 1e-9)
+    if boundaries:
+        return x, v, np.where(free, acc, 0.0), vb
     return x, v, np.where(free, acc, 0.0)
 
 
@@ -346,127 +471,150 @@ def build_ego_library(ego_states, cfg: LibraryConfig, road: MergeRoad, dt: float
     profiles = acceleration_profiles(cfg.accel_levels, N, cfg.ego_free_steps)
     if profile is not None:
         profiles = profiles[np.atleast_1d(profile)]
-    lx, lvx, lax = longitudinal_rollout(s[:, X], s[:, VX], profiles, dT, times, cfg.ego_v_limits)
+    lx, lvx, lax, vb = longitudinal_rollout(s[:, X], s[:, VX], profiles, dT, times,
+                                            cfg.ego_v_limits, boundaries=True)
 
-    # Lateral part (B, L, T) for each of the three modes, then selected per batch element.
+    # Lateral plans (B, L) as functions of the progress time, per mode, then selected
+    # per batch element.
     y0 = s[:, [Y, VY, AY]]
     elapsed0 = s[:, LC_ELAPSED]
     lane0 = np.rint(s[:, LANE])
     changing = elapsed0 >= 0
     merged = ~changing & (lane0 == road.target_lane)
-    t_row = np.broadcast_to(times, (B, T))
     c_lane, c_target = road.lane_center(lane0), road.lane_center(np.full(B, road.target_lane))
-    full = np.full(B, 1.0)
+    steps = np.broadcast_to(np.arange(N) * dT, (B, N))  # the step starts 0, dT, .., (N-1) dT
+    zeros, never = np.zeros((B, 1)), np.full((B, 1), _NEVER)
 
-    def change_mode(t_start, e_start, origin, duration):
-        """lc_elapsed and lane of lane changes started at ``t_start`` ``(S,)`` with
-        ``e_start`` ``(B,)`` elapsed and ``duration`` ``(B, S)`` [s] still to go:
-        ``(B, S, T)`` each. ``lc_elapsed`` counts nominal seconds of a T_lc lane change
-        (it stays in [0, T_lc]); a slow, longer lane change advances it at the rate
-        ``(T_lc - e_start) / duration`` (1 at the nominal duration)."""
-        since = t_row[:, None, :] - t_start[None, :, None]
-        rate = (cfg.T_lc - e_start)[:, None] / np.maximum(duration, 1e-6)
-        e = e_start[:, None, None] + rate[..., None] * since
-        done = since >= duration[..., None] - 1e-9
-        pre = t_row[:, None, :] < t_start[None, :, None] - 1e-9
-        el = np.where(done | pre, KEEPING, e)
-        ln = np.where(done & ~pre, float(road.target_lane), origin[:, None, None])
-        return el, ln
+    def column(piece, n=1):
+        return tuple(np.repeat(a[:, None], n, axis=1) for a in piece)
 
-    def switch(first, then, t_switch):
-        """``first`` (B, T) before ``t_switch`` (S,), ``then`` (B, S, T) from it on."""
-        before = t_row[:, None, :] < t_switch[None, :, None] - 1e-9
-        return [np.where(before, a[:, None, :], b) for a, b in zip(first, then)], before
+    def state_at(piece, tau):
+        """(y, vy, ay) of a piece ``(B, S)`` at ``tau`` ``(B, S)`` -> (B, S, 3)."""
+        return np.stack(_piece_eval(*piece, tau), axis=-1)
 
-    def starts_at(seg, t_s):
-        """(y, vy, ay) of a segment at the sample times ``t_s`` -> (B, S, 3)."""
-        idx = np.rint(t_s / dt).astype(int)
-        return np.stack([a[:, idx] for a in seg], axis=-1)
-
-    steps = np.arange(N) * dT  # the step starts t = 0, dT, ..., (N-1) dT
-    rows = []  # per lateral slot: (y, vy, ay, lc_elapsed, lane) each (B, T), valid (B,)
-
-    def add(lat, el, ln, ok):
-        for j in range(el.shape[1]):
-            rows.append(([a[:, j] for a in lat] + [el[:, j], ln[:, j]], ok[:, j]))
-
-    # Only the modes present in the batch are built (a single state needs one).
-    keep_sets = change_sets = None
+    keep = change = None
     if not changing.all():
         # (1) lane keeping in the merge lane (LK, LC@t, nudge) -- also serves "merged" slot 0.
-        lk = _segment(y0, c_lane, full * cfg.T_abort, t_row)
-        el = np.full((B, 1, T), KEEPING)
-        add([a[:, None] for a in lk], el, np.broadcast_to(lane0[:, None, None], (B, 1, T)),
-            np.ones((B, 1), bool))
+        lk = column(_piece(y0, c_lane, np.full(B, cfg.T_abort)))
+        groups = [_LateralPlans(a=lk, b=lk, t_switch=never, lc_start=never, e_start=zeros,
+                                rate=zeros, lc_duration=zeros, t_keep=never,
+                                ok=np.ones((B, 1), bool))]
         # A lane change starting at each step t (from where lane keeping is at t); T_lc,
         # or longer where the ego is too slow for it (lane_change_durations).
-        lk_at = starts_at(lk, steps)
+        lk_n = tuple(np.repeat(a, N, axis=1) for a in lk)
+        lk_at = state_at(lk_n, steps)
         goal = c_target[:, None] + 0 * steps
         v_at = np.minimum(s[:, VX, None] + max(cfg.accel_levels) * steps, cfg.ego_v_limits[1])
         T_dur = lane_change_durations(lk_at, goal, np.full((B, N), cfg.T_lc), v_at, cfg)
-        lcs = _segment(lk_at, goal, T_dur, t_row[:, None, :] - steps[None, :, None])
-        lat, _ = switch(lk, lcs, steps)
-        el, ln = change_mode(steps, np.zeros(B), lane0, T_dur)
-        add(lat, el, ln, np.broadcast_to(~merged[:, None], (B, N)))
+        lcs = _piece(lk_at, goal, T_dur)
+        rate = cfg.T_lc / lcs[1]  # nominal seconds of lc_elapsed per second (1 at T_lc)
+        groups.append(_LateralPlans(a=lk_n, b=lcs, t_switch=steps, lc_start=steps,
+                                    e_start=np.zeros((B, N)), rate=rate, lc_duration=lcs[1],
+                                    t_keep=np.full((B, N), _NEVER),
+                                    ok=np.repeat(~merged[:, None], N, axis=1)))
         # Nudge: the lane change of t = 0 aborted after one step.
-        lc0 = [a[:, 0] for a in lcs]
-        one = np.array([dT])
-        back = _segment(starts_at(lc0, one), c_lane[:, None], np.full((B, 1), cfg.T_abort),
-                        t_row[:, None, :] - dT)
-        lat, before = switch(lc0, back, one)
-        el, ln = change_mode(np.zeros(1), np.zeros(B), lane0, T_dur[:, :1])
-        el = np.where(before, el, KEEPING)
-        ln = np.where(before, ln, lane0[:, None, None])
-        add(lat, el, ln, ~merged[:, None])
-        keep_sets = [np.stack(a, axis=1) for a in zip(*(r[0] for r in rows))]
-        keep_ok = np.stack([r[1] for r in rows], axis=1)
-        keep_ok[merged, 1:] = False
+        lc0 = tuple(a[:, :1] for a in lcs)
+        one = np.full((B, 1), dT)
+        back = _piece(state_at(lc0, one), c_lane[:, None], np.full((B, 1), cfg.T_abort))
+        groups.append(_LateralPlans(a=lc0, b=back, t_switch=one, lc_start=zeros,
+                                    e_start=zeros, rate=rate[:, :1], lc_duration=lc0[1],
+                                    t_keep=one, ok=~merged[:, None]))
+        keep = _LateralPlans.stack(groups)
 
     if changing.any():
         # (2) in the middle of a lane change: continue, abort at step t.
-        rows = []
         e0 = np.maximum(elapsed0, 0.0)
         # Finish in T_lc - e0, or longer where the ego is too slow for that.
         remaining = lane_change_durations(y0, c_target, np.maximum(cfg.T_lc - e0, 1e-6),
                                           s[:, VX], cfg)
-        cont = _segment(y0, c_target, remaining, t_row)
-        el, ln = change_mode(np.zeros(1), e0, lane0, remaining[:, None])
-        add([a[:, None] for a in cont], el, ln, np.ones((B, 1), bool))
-        aborts = _segment(starts_at(cont, steps), c_lane[:, None] + 0 * steps,
-                          np.full((B, N), cfg.T_abort), t_row[:, None, :] - steps[None, :, None])
-        lat, before = switch(cont, aborts, steps)
-        el = np.where(before, el, KEEPING)
-        ln = np.where(before, ln, lane0[:, None, None])
-        add(lat, el, ln, steps[None, :] < remaining[:, None] - 1e-9)
-        while len(rows) < L:  # unused slots: copies of "continue", invalid
-            rows.append((rows[0][0], np.zeros(B, bool)))
-        change_sets = [np.stack(a, axis=1) for a in zip(*(r[0] for r in rows))]
-        change_ok = np.stack([r[1] for r in rows], axis=1)
+        cont = _piece(y0, c_target, remaining)
+        rate = ((cfg.T_lc - e0) / np.maximum(remaining, 1e-6))[:, None]
+        groups = [_LateralPlans(a=column(cont), b=column(cont), t_switch=never,
+                                lc_start=zeros, e_start=e0[:, None], rate=rate,
+                                lc_duration=cont[1][:, None], t_keep=never,
+                                ok=np.ones((B, 1), bool))]
+        cont_n = column(cont, N)
+        aborts = _piece(state_at(cont_n, steps), c_lane[:, None] + 0 * steps,
+                        np.full((B, N), cfg.T_abort))
+        rep = np.ones((1, N))
+        groups.append(_LateralPlans(a=cont_n, b=aborts, t_switch=steps, lc_start=zeros * rep,
+                                    e_start=e0[:, None] * rep, rate=rate * rep,
+                                    lc_duration=cont_n[1], t_keep=steps,
+                                    ok=steps < remaining[:, None] - 1e-9))
+        n_pad = L - 1 - N  # unused slots: copies of "continue", invalid
+        if n_pad > 0:
+            pad = groups[0]
+            groups.append(_LateralPlans.stack([pad] * n_pad))
+            groups[-1].ok = np.zeros((B, n_pad), bool)
+        change = _LateralPlans.stack(groups)
 
-    if keep_sets is None:
-        lat, lat_ok = change_sets, change_ok
-    elif change_sets is None:
-        lat, lat_ok = keep_sets, keep_ok
+    if keep is None:
+        plans = change
+    elif change is None:
+        plans = keep
     else:
-        sel = changing[:, None, None]
-        lat = [np.where(sel, c, k) for c, k in zip(change_sets, keep_sets)]
-        lat_ok = np.where(changing[:, None], change_ok, keep_ok)
+        plans = change.select(changing, keep)
+
+    # Progress time (docs/design.md, "Lateral motion tied to the travelled distance"):
+    # a lateral plan y = Y(t) whose lateral speed exceeds tan(LC_HEADING_SHARE psi_max)
+    # times the forward speed of a profile somewhere (checked every 0.05 s) is followed
+    # at the progress time tau, dtau/dt = min(1, vx / v_ref) with v_ref = max |dY/dtau| /
+    # tan(LC_HEADING_SHARE psi_max): below v_ref the lateral motion is a fixed path over
+    # the travelled distance, so a car at rest does not move sideways and
+    # |vy| <= tan(LC_HEADING_SHARE psi_max) vx throughout. Plans within the bound (all of
+    # them at cruising speed) keep tau = t. The plan starts at the current state:
+    # v_ref <= vx0 unless the ego has no lateral velocity and acceleration (at rest).
+    P = profiles.shape[0]
+    horizon = N * dT
+    bound = np.tan(LC_HEADING_SHARE * cfg.psi_max)
+    vx_min = lvx.min(axis=(1, 2))[:, None]  # (B, 1)
+    # Only the plans that end in the lane being kept are tied to the distance: lane
+    # keeping (slot 0 while not changing lanes: the settle onto the lane centre) and the
+    # aborts of a lane change under way (slots 1..N). A lane change tied to it would turn
+    # "brake to a stop while changing lanes" into a feasible candidate that stops across
+    # the lane marking; lane changes (and the nudge) keep tau = t (stretched by
+    # lane_change_durations at low speed) and are excluded by S_safe's course check
+    # where they would drive sideways.
+    slot = np.arange(L)[None, :]
+    tied = np.where(changing[:, None], (slot >= 1) & (slot <= N), slot == 0)
+    need = (plans.speed_bound(horizon) > bound * vx_min) & tied
+    if need.any():
+        g_t = np.linspace(0.0, horizon, 20 * N + 1)
+        g_dy = np.abs(plans.lateral(np.broadcast_to(g_t, (B, L, len(g_t))))[1])  # (B, L, G)
+        _, g_vx, _ = longitudinal_rollout(s[:, X], s[:, VX], profiles, dT, g_t,
+                                          cfg.ego_v_limits)  # (B, P, G)
+        v_ref = g_dy.max(axis=-1) / bound
+        at_rest = (y0[:, 1] == 0.0) & (y0[:, 2] == 0.0)
+        v_ref = np.where(at_rest[:, None], v_ref, np.minimum(v_ref, s[:, VX, None]))
+        need = ((need & (v_ref > np.maximum(vx_min, _MIN_REFERENCE_SPEED)))[..., None]
+                & (g_dy[:, :, None] > bound * g_vx[:, None] + 1e-12).any(axis=-1))  # (B,L,P)
+    if need.any():
+        V = np.where(need, v_ref[..., None], 1.0)[..., None]  # (B, L, P, 1)
+        warp = need[..., None]
+        tau = np.where(warp, _progress_time(vb, profiles, dT, times, V, cfg.ego_v_limits),
+                       times)
+        vx4, ax4 = lvx[:, None], lax[:, None]
+        w = np.where(warp, np.minimum(1.0, vx4 / V), 1.0)  # dtau/dt
+        # (0 at rest: a stopped car has no lateral acceleration; it starts with slope * ax)
+        w_dot = np.where(warp & (vx4 < V) & (vx4 > 0.0), ax4 / V, 0.0)
+        ly, dy, ddy = plans.lateral(tau)
+        el, ln = plans.bookkeeping(tau, lane0, road.target_lane)
+        lat = [ly, dy * w, ddy * w * w + dy * w_dot, el, ln]
+        lat = [np.broadcast_to(a, (B, L, P, T)).reshape(B, L * P, T) for a in lat]
+    else:
+        tau = np.broadcast_to(times, (B, L, T))
+        lat = list(plans.lateral(tau)) + list(plans.bookkeeping(tau, lane0, road.target_lane))
+        lat = [np.broadcast_to(a[:, :, None], (B, L, P, T)).reshape(B, L * P, T) for a in lat]
 
     # Outer product: (B, L, P, T) -> (B, L*P, T).
-    P = profiles.shape[0]
-
     def outer_lon(a):
         return np.broadcast_to(a[:, None], (B, L, P, T)).reshape(B, L * P, T)
 
-    def outer_lat(a):
-        return np.broadcast_to(a[:, :, None], (B, L, P, T)).reshape(B, L * P, T)
-
-    valid = np.broadcast_to(lat_ok[:, :, None], (B, L, P)).reshape(B, L * P)
+    valid = np.broadcast_to(plans.ok[:, :, None], (B, L, P)).reshape(B, L * P)
     return EgoLibrary(
         times=times,
         x=outer_lon(lx), vx=outer_lon(lvx), ax=outer_lon(lax),
-        y=outer_lat(lat[0]), vy=outer_lat(lat[1]), ay=outer_lat(lat[2]),
-        lc_elapsed=outer_lat(lat[3]), lane=outer_lat(lat[4]),
+        y=lat[0], vy=lat[1], ay=lat[2], lc_elapsed=lat[3], lane=lat[4],
         valid=valid.copy(), n_profiles=P, bicycle=cfg.bicycle,
     )
 

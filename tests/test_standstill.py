@@ -5,7 +5,6 @@ test_low_speed_merge.py)."""
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from lfgc_opt import LFGCConfig, MergeRoad, build_ego_library
 from lfgc_opt.trajectories import STOPPED_SPEED
@@ -21,16 +20,12 @@ def test_moving_candidates_unchanged():
     np.testing.assert_array_equal(course, np.arctan2(lib.vy, lib.vx))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "open (issue 10/12 interplay): since S_safe also checks the course between fine samples "
-    "(tests/test_low_speed_merge.py), the lane-keeping candidates of an ego at rest 0.2 m off "
-    "its lane centre correct y sideways at vx ~ 0 and are rejected, so the step falls back "
-    "(the ego stays stopped, safe); a lane-keeping settle stretched at low speed like the "
-    "lane changes would make them feasible again"))
 def test_stopped_ego_off_centre_is_not_in_fallback():
-    """At rest 0.2 m off the lane centre on an empty road: before the standstill fix every
-    candidate broke psi_max (the lane-keeping correction at vx ~ 0 pointed sideways) and
-    the controller fell back; now stopping and starting candidates are feasible."""
+    """At rest 0.2 m off the lane centre on an empty road: with time-parameterised lateral
+    plans every lane-keeping candidate corrected y sideways at vx ~ 0 (rejected by the
+    course check between fine samples) and the controller fell back; with the lateral
+    plan tied to the travelled distance (progress time) stopping and starting candidates
+    are feasible."""
     from lfgc_opt import Observation, SampledLFGC
 
     cfg, road = LFGCConfig(), MergeRoad()
