@@ -205,6 +205,13 @@ class _LateralPlans:
         before = tau < ts - 1e-9
         return [np.where(before, u, v) for u, v in zip(pa, pb)]
 
+    def take(self, slots) -> _LateralPlans:
+        """The plans of the slot indices ``slots`` only."""
+        def pick(x):
+            return tuple(pick(u) for u in x) if isinstance(x, tuple) else x[:, slots]
+        names = _LateralPlans.__dataclass_fields__
+        return _LateralPlans(**{n: pick(getattr(self, n)) for n in names})
+
     def speed_bound(self, horizon: float) -> np.ndarray:
         """Upper bound ``(B, S)`` of |dy/dtau| over the horizon: per piece
         1.875 |dy| / T + |vy0| + 0.1 |ay0| T, the maxima of the quintic's three velocity
@@ -580,7 +587,10 @@ def build_ego_library(ego_states, cfg: LibraryConfig, road: MergeRoad, dt: float
     need = (plans.speed_bound(horizon) > bound * vx_min) & tied
     if need.any():
         g_t = np.linspace(0.0, horizon, 20 * N + 1)
-        g_dy = np.abs(plans.lateral(np.broadcast_to(g_t, (B, L, len(g_t))))[1])  # (B, L, G)
+        g_dy = np.zeros((B, L, len(g_t)))  # (B, L, G), only the candidate slots evaluated
+        Jn = np.flatnonzero(need.any(axis=0))
+        g_dy[:, Jn] = np.abs(plans.take(Jn).lateral(
+            np.broadcast_to(g_t, (B, len(Jn), len(g_t))))[1])
         _, g_vx, _ = longitudinal_rollout(s[:, X], s[:, VX], profiles, dT, g_t,
                                           cfg.ego_v_limits)  # (B, P, G)
         v_ref = g_dy.max(axis=-1) / bound
@@ -588,23 +598,29 @@ def build_ego_library(ego_states, cfg: LibraryConfig, road: MergeRoad, dt: float
         v_ref = np.where(at_rest[:, None], v_ref, np.minimum(v_ref, s[:, VX, None]))
         need = ((need & (v_ref > np.maximum(vx_min, _MIN_REFERENCE_SPEED)))[..., None]
                 & (g_dy[:, :, None] > bound * g_vx[:, None] + 1e-12).any(axis=-1))  # (B,L,P)
+    tau = np.broadcast_to(times, (B, L, T))
+    lat = list(plans.lateral(tau)) + list(plans.bookkeeping(tau, lane0, road.target_lane))
+    lat = [np.broadcast_to(a[:, :, None], (B, L, P, T)) for a in lat]
     if need.any():
-        V = np.where(need, v_ref[..., None], 1.0)[..., None]  # (B, L, P, 1)
-        warp = need[..., None]
+        # Only the slots with a candidate to stretch (1 of 6 at most in lane keeping).
+        J = np.flatnonzero(need.any(axis=(0, 2)))
+        sub = plans.take(J)
+        nJ = need[:, J]
+        V = np.where(nJ, v_ref[:, J, None], 1.0)[..., None]  # (B, J, P, 1)
+        warp = nJ[..., None]
         tau = np.where(warp, _progress_time(vb, profiles, dT, times, V, cfg.ego_v_limits),
                        times)
         vx4, ax4 = lvx[:, None], lax[:, None]
-        w = np.where(warp, np.minimum(1.0, vx4 / V), 1.0)  # dtau/dt
+        w = np.minimum(1.0, vx4 / V)  # dtau/dt
         # (0 at rest: a stopped car has no lateral acceleration; it starts with slope * ax)
-        w_dot = np.where(warp & (vx4 < V) & (vx4 > 0.0), ax4 / V, 0.0)
-        ly, dy, ddy = plans.lateral(tau)
-        el, ln = plans.bookkeeping(tau, lane0, road.target_lane)
-        lat = [ly, dy * w, ddy * w * w + dy * w_dot, el, ln]
-        lat = [np.broadcast_to(a, (B, L, P, T)).reshape(B, L * P, T) for a in lat]
-    else:
-        tau = np.broadcast_to(times, (B, L, T))
-        lat = list(plans.lateral(tau)) + list(plans.bookkeeping(tau, lane0, road.target_lane))
-        lat = [np.broadcast_to(a[:, :, None], (B, L, P, T)).reshape(B, L * P, T) for a in lat]
+        w_dot = np.where((vx4 < V) & (vx4 > 0.0), ax4 / V, 0.0)
+        ly, dy, ddy = sub.lateral(tau)
+        el, ln = sub.bookkeeping(tau, lane0, road.target_lane)
+        warped = [ly, dy * w, ddy * w * w + dy * w_dot, el, ln]
+        lat = [a.copy() for a in lat]
+        for a, u in zip(lat, warped):
+            a[:, J] = np.where(warp, u, a[:, J])
+    lat = [a.reshape(B, L * P, T) for a in lat]
 
     # Outer product: (B, L, P, T) -> (B, L*P, T).
     def outer_lon(a):
