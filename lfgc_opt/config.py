@@ -95,7 +95,9 @@ class LibraryConfig:
     - speed limits for the ego and the highway vehicles;
     - ``psi_max``: largest heading a candidate may reach (rad). A quintic lateral motion at
       walking speed would need the car to drive sideways; such candidates are not
-      kinematically feasible and are excluded (*choose*: 0.5 rad).
+      kinematically feasible and are excluded (*choose*: 0.5 rad). Lane keeping and
+      aborts are instead tied to the travelled distance below the speed they need
+      (``trajectories._progress_time``, docs/design.md).
     - ``T_lc_max``: longest lane change [s]. Below the speed at which a T_lc quintic
       keeps its course within 0.8 psi_max (~4-5 m/s), the lane change (and the
       continuation of one under way) takes the shortest duration up to ``T_lc_max`` that

@@ -24,6 +24,13 @@ polynomials (eq. 7) glued together. With the defaults (N = 4):
 Libraries are padded to the fixed size with a ``valid`` mask so that batches of states in
 different modes stay rectangular.
 
+At a crawl, lane keeping (the settle onto the lane centre) and the aborts of a lane
+change under way are tied to the travelled distance: where the time-parameterised quintic
+would move sideways faster than tan(0.8 psi_max) times the forward speed, it is followed
+at the progress time tau, dtau/dt = min(1, vx / v_ref) (:func:`_progress_time`), so that
+a car at rest does not move sideways (docs/design.md, "Lateral motion tied to the
+travelled distance"). At cruising speed tau = t and the library is unchanged.
+
 The ego planning state is the 8-vector ``[x, y, vx, vy, ax, ay, lc_elapsed, lane]``:
 position, velocity and acceleration per axis (the quintic boundary conditions), the time
 since the current lane change started (-1 when lane keeping) and the lane being kept (the
