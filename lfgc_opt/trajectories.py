@@ -598,8 +598,9 @@ def build_ego_library(ego_states, cfg: LibraryConfig, road: MergeRoad, dt: float
         Jn = np.flatnonzero(need.any(axis=0))
         g_dy[:, Jn] = np.abs(plans.take(Jn).lateral(
             np.broadcast_to(g_t, (B, len(Jn), len(g_t))))[1])
-        _, g_vx, _ = longitudinal_rollout(s[:, X], s[:, VX], profiles, dT, g_t,
-                                          cfg.ego_v_limits)  # (B, P, G)
+        g_k = np.minimum((g_t / dT + 1e-9).astype(int), N - 1)  # speeds on the grid (eq. 6)
+        g_vx = np.clip(vb[..., g_k] + profiles[:, g_k] * (g_t - g_k * dT),
+                       *cfg.ego_v_limits)  # (B, P, G)
         v_ref = g_dy.max(axis=-1) / bound
         at_rest = (y0[:, 1] == 0.0) & (y0[:, 2] == 0.0)
         v_ref = np.where(at_rest[:, None], v_ref, np.minimum(v_ref, s[:, VX, None]))
