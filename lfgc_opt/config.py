@@ -391,13 +391,31 @@ class PredictionConfig:
     speed (finite difference of y) below 0.1 m/s have |v sin(psi)| below 0.31 m/s in 99 %
     and below 0.50 m/s in 99.9 % of the samples (recorded heading noise of +-0.02 rad at
     11-25 m/s); a lane change moves at ~1 m/s (3.7 m in 3-4 s).
+
+    ``car_following`` (default False, beyond the paper): the game is played per pair
+    (ego, k) and does not see the vehicle ahead of k; its leader role predicts k at up to
+    +2 m/s^2 even with a car a few metres ahead of it, and the ego then finds no safe
+    slot behind k that k could not take itself (measured in the outside simulator of
+    docs/integration.md and on the default campaign family). With it, k's predicted
+    acceleration of each step is capped by the car-following guard of the simulated game
+    drivers (:class:`lfgc_opt.drivers.GameDriver`: IDM with ``car_following_T``, s0 = 2 m,
+    no desired speed, applied when it brakes) towards the nearest observed vehicle ahead
+    of k in k's lane (other than the ego, which the game handles), predicted at constant
+    speed. Off because it did not pay on the campaign families (1000 episodes, seed 0,
+    sampled, session 4): default 97.3 % vs 97.7 % success, dense_slow 87.6 % vs 89.0 %,
+    weaving 98.1 % with 1 collision vs 99.1 % with none -- the slots it opens behind k
+    are also the ones k's own leader closes, which the constant-speed leader misses.
     """
 
     lateral_speed_threshold: float = 0.5
+    car_following: bool = False
+    car_following_T: float = 0.5
 
     def __post_init__(self):
         require_nonnegative("PredictionConfig.lateral_speed_threshold",
                             self.lateral_speed_threshold)
+        require_bool("PredictionConfig.car_following", self.car_following)
+        require_in_range("PredictionConfig.car_following_T", self.car_following_T, 0.0, 10.0)
 
 
 @dataclass(frozen=True)

@@ -38,6 +38,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .config import LFGCConfig, LibraryConfig, PredictionConfig
+from .drivers import IDMParams, idm_acceleration
 from .dynamics import longitudinal_step
 from .estimator import RoleEstimator
 from .game import EGO_DIM, PAIR_DIM
@@ -435,15 +436,47 @@ class SampledLFGC:
         return beliefs
 
     # -------------------------------------------------------------- predictions
+    def vehicles_ahead(self, obs: Observation):
+        """For each interacting vehicle k, the nearest observed vehicle ahead of it in its
+        lane (interacting or environment, not the ego): ``(x0, v, gap_offset)`` each
+        ``(m,)`` with x0 = inf where there is none; ``gap_offset`` = the two half lengths
+        (bumper gap = x_ahead - x_k - gap_offset). None when
+        ``PredictionConfig.car_following`` is off (:meth:`predict_interacting`)."""
+        if not self.cfg.prediction.car_following:
+            return None
+        g = self.cfg.geometry
+        inter, env = obs.interacting, obs.environment
+        m = len(inter)
+        x = np.concatenate([inter[:, 0], env[:, 0]])
+        v = np.concatenate([inter[:, 2] * np.cos(obs.interacting_heading),
+                            env[:, 2] * np.cos(env[:, 3])])
+        # Unclipped lane index: recorded traffic on lanes the road does not model must
+        # not become the vehicle ahead of one in its outermost lane.
+        lane = np.floor(np.concatenate([inter[:, 1], env[:, 1]]) / self.road.lane_width
+                        + 0.5)
+        half = np.concatenate([
+            _fill(obs.boxes("interacting", (0.0, 0.0)), g.footprint_half)[:, 0],
+            _fill(obs.boxes("environment", (0.0, 0.0)), g.footprint_half)[:, 0]])
+        ahead = (lane[None, :] == lane[:m, None]) & (x[None, :] > x[:m, None])
+        ahead[np.arange(m), np.arange(m)] = False
+        dist = np.where(ahead, x[None, :] - x[:m, None], np.inf)
+        j = np.argmin(dist, axis=1) if len(x) else np.zeros(m, dtype=np.intp)
+        some = np.isfinite(dist[np.arange(m), j]) if len(x) else np.zeros(m, bool)
+        return (np.where(some, x[j], np.inf), np.where(some, v[j], 0.0),
+                np.where(some, half[:m] + half[j], 0.0))
+
     def predict_interacting(self, ego_states: np.ndarray, others: np.ndarray,
-                            y_pred: np.ndarray | None = None) -> np.ndarray:
+                            y_pred: np.ndarray | None = None, ahead=None) -> np.ndarray:
         """Closed-loop predictions under each role.
 
         ``ego_states``: ``(K, N+1, 8)`` candidate plans at the control samples;
         ``others``: ``(m, 3)``; ``y_pred``: ``(m, N+1)`` predicted lateral positions at the
         control samples (:meth:`interacting_lateral`; default: held at the observed y, the
         paper's eq. 6). The policy sees the predicted y of step tau in the pair state of
-        step tau. Returns ``(m, 2, K, N+1, 2)`` predicted [x, v].
+        step tau. ``ahead``: :meth:`vehicles_ahead` (None: no car-following cap); each
+        step's predicted acceleration is capped by the car-following guard towards that
+        vehicle at constant speed when the guard brakes
+        (``PredictionConfig.car_following``). Returns ``(m, 2, K, N+1, 2)`` predicted [x, v].
 
         Vehicle k's predicted state at step tau depends on the ego plan only through its
         history up to tau - 1, and the candidates share histories (all start at the
@@ -457,6 +490,9 @@ class SampledLFGC:
         if m == 0 or K == 0:
             return out
         classes = _history_classes(ego_states, N, self.policy.uses_ego_ax)
+        guard = None
+        if ahead is not None and np.isfinite(ahead[0]).any():
+            guard = IDMParams(v0=np.inf, T=self.cfg.prediction.car_following_T)
         # Per role and vehicle, the state of each history class at the current tau.
         x = np.broadcast_to(others[None, :, None, 0], (2, m, 1)).copy()
         v = np.broadcast_to(others[None, :, None, 2], (2, m, 1)).copy()
@@ -478,6 +514,11 @@ class SampledLFGC:
             acc_l, acc_f = self.policy.first_controls(pair[0].reshape(-1, PAIR_DIM),
                                                       pair[1].reshape(-1, PAIR_DIM))
             acc = np.stack([acc_l, acc_f]).reshape(2, m, C)
+            if guard is not None:  # car following: the guard of the simulated game drivers
+                xa = ahead[0][None, :, None] + ahead[1][None, :, None] * (tau * lib.dT)
+                gap = xa - x - ahead[2][None, :, None]
+                a_guard = idm_acceleration(v, gap, v - ahead[1][None, :, None], guard)
+                acc = np.where(a_guard < 0, np.minimum(acc, a_guard), acc)
             x, v = longitudinal_step(x, v, acc, lib.dT, *lib.highway_v_limits)
             # (2, m, C) -> (m, 2, K): every candidate reads its class.
             out[:, :, :, tau + 1, 0] = x[:, :, inv].transpose(1, 0, 2)
@@ -725,8 +766,8 @@ class SampledLFGC:
 
         self._ego_ctrl = ego_ctrl
         lat = self.interacting_lateral(obs)  # (m, N*sub+1) y and heading
-        preds = self.predict_interacting(ego_ctrl, obs.interacting,
-                                         lat[0][:, ::sub])  # (m, 2, Kv, N+1, 2)
+        preds = self.predict_interacting(ego_ctrl, obs.interacting, lat[0][:, ::sub],
+                                         self.vehicles_ahead(obs))  # (m, 2, Kv, N+1, 2)
         fine_poses = None if fine is None else (fx, fy, fpsi)
         # pair_safe = sum_k sum_l P_k(l) 1[no collision]; the chance constraint's sum also
         # needs the road part of S_safe, which does not depend on k or l.

@@ -171,3 +171,31 @@ def test_stopped_behind_a_standing_car_the_fallback_does_not_drive_into_it():
                           np.full_like(tr["x"], 307.86), np.zeros_like(tr["x"]),
                           np.zeros_like(tr["x"]), g.footprint_half)
     assert not np.any(touch)
+
+
+def test_car_following_cap_on_the_predictions_by_hand():
+    """PredictionConfig.car_following (off by default): an interacting car 15 m behind a
+    car standing in its lane (bumper gap 10 m) at 20 m/s. The guard of the simulated game
+    drivers (IDM, T = 0.5 s, s0 = 2 m, no desired speed): s* = 2 + 20 * 0.5 + 20 * 20 /
+    (2 sqrt(4 * 3)) = 69.7 m, (s*/10)^2 = 48.6, so 4 (1 - 48.6) -> clipped to -8 m/s^2:
+    both roles are predicted braking at -8 m/s^2 in the first period."""
+    from lfgc_opt.config import PredictionConfig
+    from lfgc_opt.dynamics import longitudinal_step
+
+    base = LFGCConfig()
+    cfg = replace(base, prediction=PredictionConfig(car_following=True))
+    road = MergeRoad(accel_lane_end=2000.0)
+    obs = Observation(time=0.0, ego=initial_ego_state(-60.0, 0.0, 20.0),
+                      interacting=np.array([[0.0, W, 20.0]]), interacting_ids=(1,),
+                      environment=np.array([[15.0, W, 0.0, 0.0]]))
+    ctrl = SampledLFGC(cfg, road)
+    ahead = ctrl.vehicles_ahead(obs)
+    np.testing.assert_allclose([a[0] for a in ahead], [15.0, 0.0, 5.0])  # x, v, half lengths
+    lib = ctrl.cfg.library
+    ego = np.repeat(obs.ego[None, None, :], lib.N + 1, axis=1)
+    capped = ctrl.predict_interacting(ego, obs.interacting, None, ahead)
+    free = SampledLFGC(base, road).predict_interacting(ego, obs.interacting)
+    x1, v1 = longitudinal_step(0.0, 20.0, -8.0, lib.dT, *lib.highway_v_limits)
+    np.testing.assert_allclose(capped[0, :, 0, 1], [[x1, v1], [x1, v1]])
+    assert np.all(free[0, :, 0, 1, 1] > v1)  # the game alone does not brake that hard
+    assert SampledLFGC(base, road).vehicles_ahead(obs) is None  # off by default
