@@ -290,7 +290,10 @@ class MergeController:
         k = int(np.clip(round(tau / self.cfg.library.dt_fine), 0, len(ps) - 1))
         ay, lc, lane = ps[k, AY], ps[k, LC_ELAPSED], ps[k, LANE]
         if lc >= 0:
-            lc = lc + (tau - k * self.cfg.library.dt_fine)
+            # Time since the fine sample k (|.| <= dt_fine / 2); a lane change that starts
+            # at sample k counts from 0 (a call a float rounding before it would give
+            # lc_elapsed = -4e-16, which is neither keeping nor changing).
+            lc = max(lc + (tau - k * self.cfg.library.dt_fine), 0.0)
             if lc >= self.cfg.library.T_lc:  # finished between two fine samples
                 lc, lane = KEEPING, float(self.road.target_lane)
         elif round(lane) != lane_meas:

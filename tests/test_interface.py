@@ -175,6 +175,30 @@ def test_planning_state_bookkeeping_carried_over():
     assert s[3] == pytest.approx(25.0 * math.sin(0.1))
 
 
+
+def test_lane_change_start_is_not_a_negative_elapsed_time():
+    """A plan that starts a lane change at its fine sample 10 (1 s), made at t = 33 * 0.1 s
+    and read at t = 43 * 0.1 s (a 10 Hz caller's clock): tau = 0.9999999999999996 s rounds
+    to sample 10, where
+    lc_elapsed = 0; the 4e-16 s before it must not make lc_elapsed negative (it was
+    -4.4e-16: neither keeping (-1) nor changing, rejected by the observation check; seen in
+    the highway-env campaign, seed 10 at 20 veh/km/lane). Half a fine step later
+    (tau = 1.05 s, still sample 10) it is 0.05 s."""
+    from types import SimpleNamespace
+
+    from lfgc_opt.trajectories import LANE, LC_ELAPSED
+
+    mc = MergeController(_controller())
+    ps = np.zeros((41, 8))
+    ps[:, LC_ELAPSED] = np.where(np.arange(41) < 10, KEEPING, (np.arange(41) - 10) * 0.1)
+    ps[:, LANE] = 0.0
+    mc._plan, mc._plan_t0 = SimpleNamespace(plan_states=ps), 33 * 0.1
+    assert 43 * 0.1 - 33 * 0.1 - 10 * 0.1 < 0.0  # the float rounding this test is about
+    s = mc.planning_state(43 * 0.1, EgoMeasurement(0.0, 0.0, 25.0))
+    assert s[LC_ELAPSED] == 0.0 and s[LANE] == 0.0
+    s = mc.planning_state(33 * 0.1 + 1.05, EgoMeasurement(0.0, 0.0, 25.0))
+    assert s[LC_ELAPSED] == pytest.approx(0.05)
+
 def test_bad_input_named():
     mc = MergeController(_controller())
     with pytest.raises(LFGCInputError, match="speed"):

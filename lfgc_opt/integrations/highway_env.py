@@ -150,6 +150,7 @@ class EpisodeOutcome:
             "collided_with": self.collided_with,
             "min_gap": None if not np.isfinite(self.min_gap) else round(self.min_gap, 3),
             "step_ms_median": float(np.median(st) * 1e3) if len(st) else None,
+            "step_ms_p90": float(np.percentile(st, 90) * 1e3) if len(st) else None,
             "replan_ms_median": float(np.median(rp) * 1e3) if len(rp) else None,
             "replan_ms_p90": float(np.percentile(rp, 90) * 1e3) if len(rp) else None,
             "traffic_crashes": self.traffic_crashes, "n_vehicles": self.n_vehicles,
