@@ -83,3 +83,21 @@ def test_controller_mapping():
     assert int(road.lane_of(s[1])) == road.target_lane
     s = mc.planning_state(0.0, EgoMeasurement(100.0, 0.0, 25.0))
     assert int(road.lane_of(s[1])) == 2
+
+
+def test_controller_mismatch_other_than_lane_width_is_reported_once():
+    """Networks that refuse the configuration for another reason than the lane width
+    (here the s-zone weight 30 instead of the trained 100) are not retried on 3.7 m
+    lanes: one error naming the mismatch, not a second one raised while handling it."""
+    from dataclasses import replace
+
+    from lfgc_opt import LFGCConfig
+    from lfgc_opt.learned import ModelFileError
+
+    cfg = LFGCConfig()
+    cfg = replace(cfg, reward=replace(cfg.reward, w_szone=30.0))
+    if not networks_take_4m_lanes():
+        pytest.skip("3.7 m-only networks: the lane width is part of the mismatch")
+    with pytest.raises(ModelFileError, match="reward.weights") as err:
+        H.make_controller(cfg=cfg)
+    assert err.value.__context__ is None

@@ -273,6 +273,11 @@ def make_controller(policy: str = "auto", cfg: LFGCConfig | None = None,
         except Exception as exc:  # noqa: BLE001 -- the networks refuse the 4 m road
             from ..learned import LearnedPolicy
 
+            if "lane_width" not in str(exc):
+                # Another mismatch (e.g. reward weights, geometry): scaling the lanes
+                # would not help; say what it is instead of failing again on 3.7 m.
+                raise
+
             road = MergeRoad(lane_width=3.7, n_main_lanes=2, accel_lane_end=OBSTACLE_X - 1.0,
                              merge_start_x=MERGE_START_X)
             scale = 3.7 / LANE_WIDTH
