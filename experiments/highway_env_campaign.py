@@ -49,10 +49,14 @@ def summarise(rows: list[dict]) -> dict:
         entry["collision_with_traffic"] = sum(
             r["outcome"] == "collision" and "barrier" not in r["collided_with"] for r in sel)
         entry["collision_barrier"] = barrier
-        rp = [r["replan_ms_median"] for r in sel if r["replan_ms_median"] is not None]
-        st = [r["step_ms_median"] for r in sel if r["step_ms_median"] is not None]
-        entry["replan_ms_median_of_episodes"] = float(np.median(rp)) if rp else None
-        entry["call_ms_median_of_episodes"] = float(np.median(st)) if st else None
+        # Step times: the median over episodes of each episode's median / 90th percentile
+        # (re-planning calls, and all calls incl. the tracking ones between re-plans).
+        for name, field in (("replan_ms_median", "replan_ms_median"),
+                            ("replan_ms_p90", "replan_ms_p90"),
+                            ("call_ms_median", "step_ms_median"),
+                            ("call_ms_p90", "step_ms_p90")):
+            vals = [r[field] for r in sel if r.get(field) is not None]
+            entry[f"{name}_of_episodes"] = float(np.median(vals)) if vals else None
         entry["merge_x_median"] = (float(np.median([r["merge_x"] for r in sel
                                                     if r["merge_x"] is not None]))
                                    if any(r["merge_x"] is not None for r in sel) else None)
@@ -67,16 +71,22 @@ def table(summary: dict) -> str:
         lo, hi = e[o]["ci95"]
         return f"{100 * e[o]['rate']:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]"
 
+    def ms(e, name):
+        a, b = e.get(f"{name}_median_of_episodes"), e.get(f"{name}_p90_of_episodes")
+        return "-" if a is None else f"{a:.1f} / {'-' if b is None else f'{b:.1f}'}"
+
     lines = ["| density [veh/km/lane] | merging vehicle | n | success % [95 % CI] | "
-             "fail-to-merge % | collision % (barrier) | re-plan ms (median) |",
-             "|---|---|---|---|---|---|---|"]
+             "fail-to-merge % [95 % CI] | collision % [95 % CI] | of which barrier | "
+             "median merge x [m] | re-plan ms median / p90 | call ms median / p90 |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for key, e in summary.items():
         d, c = key.split("/")
-        rp = e["replan_ms_median_of_episodes"]
+        mx = e["merge_x_median"]
         lines.append(
             f"| {d} | {LABELS.get(c, c)} | {e['n']} | {pct(e, 'success')} | "
-            f"{pct(e, 'fail_to_merge')} | {pct(e, 'collision')} ({e['collision_barrier']}) | "
-            f"{'-' if rp is None else f'{rp:.1f}'} |")
+            f"{pct(e, 'fail_to_merge')} | {pct(e, 'collision')} | {e['collision_barrier']} | "
+            f"{'-' if mx is None else f'{mx:.0f}'} | {ms(e, 'replan_ms')} | "
+            f"{ms(e, 'call_ms')} |")
     return "\n".join(lines) + "\n"
 
 
