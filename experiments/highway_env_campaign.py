@@ -25,6 +25,7 @@ import numpy as np
 
 from lfgc_opt.integrations.highway_env import (
     HIGHWAY_ENV_AVAILABLE,
+    PREDICTIONS,
     EpisodeSpec,
     make_controller,
     run_episode,
@@ -60,6 +61,9 @@ def summarise(rows: list[dict]) -> dict:
         entry["merge_x_median"] = (float(np.median([r["merge_x"] for r in sel
                                                     if r["merge_x"] is not None]))
                                    if any(r["merge_x"] is not None for r in sel) else None)
+        preds = {r.get("prediction", "game") for r in sel if r["controller"] == "lfgc"}
+        if preds:
+            entry["prediction"] = ",".join(sorted(preds))
         entry["left_ramp_early"] = sum(bool(r.get("left_ramp_early")) for r in sel)
         entry["traffic_crashes"] = sum(r["traffic_crashes"] for r in sel)
         out[f"{key[0]:g}/{key[1]}"] = entry
@@ -82,8 +86,11 @@ def table(summary: dict) -> str:
     for key, e in summary.items():
         d, c = key.split("/")
         mx = e["merge_x_median"]
+        label = LABELS.get(c, c)
+        if e.get("prediction", "game") != "game":
+            label += f", {e['prediction']} predictions"
         lines.append(
-            f"| {d} | {LABELS.get(c, c)} | {e['n']} | {pct(e, 'success')} | "
+            f"| {d} | {label} | {e['n']} | {pct(e, 'success')} | "
             f"{pct(e, 'fail_to_merge')} | {pct(e, 'collision')} | {e['collision_barrier']} | "
             f"{'-' if mx is None else f'{mx:.0f}'} | {ms(e, 'replan_ms')} | "
             f"{ms(e, 'call_ms')} |")
@@ -96,6 +103,10 @@ def main(argv=None) -> int:
     ap.add_argument("--densities", type=float, nargs="+", default=[10.0, 20.0, 30.0])
     ap.add_argument("--seed0", type=int, default=0)
     ap.add_argument("--out", default="results/highway_env")
+    ap.add_argument("--prediction", choices=PREDICTIONS, default="game",
+                    help="the LFGC's predictions of the interacting drivers: 'game' (the "
+                         "paper's) or the diagnostic 'no-accel' (capped at 0 m/s^2; "
+                         "docs/integration.md); use its own --out")
     ap.add_argument("--resume", action="store_true", help="keep the episodes already written")
     ap.add_argument("--summary-only", action="store_true",
                     help="only summarise the episodes already written (e.g. of a run cut short)")
@@ -122,7 +133,7 @@ def main(argv=None) -> int:
     done = {(r["seed"], r["density"], r["controller"]) for r in rows}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the lateral-scaling warning, once is enough
-        mc = make_controller()
+        mc = make_controller(prediction=args.prediction)
     t_start = time.time()
     with path.open("a") as fh:
         for seed in range(args.seed0, args.seed0 + args.n):
@@ -132,6 +143,8 @@ def main(argv=None) -> int:
                         continue
                     res = run_episode(EpisodeSpec(seed=seed, density=d), c, mc)
                     row = res.row()
+                    if c == "lfgc":
+                        row["prediction"] = args.prediction
                     rows.append(row)
                     fh.write(json.dumps(row) + "\n")
                     fh.flush()

@@ -101,3 +101,42 @@ def test_controller_mismatch_other_than_lane_width_is_reported_once():
     with pytest.raises(ModelFileError, match="reward.weights") as err:
         H.make_controller(cfg=cfg)
     assert err.value.__context__ is None
+
+
+def test_no_accel_predictions_cap_the_wrapped_policy_at_zero():
+    """NoAccelerationPolicy: min(base, 0) for both roles (a stub base answering -4, 0, +2
+    gives -4, 0, 0); make_controller wraps the learned predictor with it on request and
+    names a bad choice."""
+    from lfgc_opt.game import PAIR_DIM
+    from lfgc_opt.policies import Policy
+
+    class Stub(Policy):
+        def choose(self, pair_states, role):
+            return np.zeros(len(pair_states), dtype=int)
+
+        def first_controls(self, leader_pairs, follower_pairs):
+            return np.array([-4.0, 0.0, 2.0]), np.array([2.0, -4.0, 0.0])
+
+    mc = H.make_controller()
+    wrapped = H.NoAccelerationPolicy(Stub(mc.cfg, mc.road))
+    a_l, a_f = wrapped.first_controls(np.zeros((3, PAIR_DIM)), np.zeros((3, PAIR_DIM)))
+    np.testing.assert_array_equal(a_l, [-4.0, 0.0, 0.0])
+    np.testing.assert_array_equal(a_f, [0.0, -4.0, 0.0])
+    mc2 = H.make_controller(prediction="no-accel")
+    assert isinstance(mc2.controller.policy, H.NoAccelerationPolicy)
+    with pytest.raises(H.LFGCInputError, match="'constant'"):
+        H.make_controller(prediction="constant")
+
+
+def test_doc_example_merges_when_drivers_are_not_predicted_to_accelerate():
+    """The diagnosis of the documentation example's fail_to_merge (docs/integration.md):
+    seed 0 at 20 veh/km/lane with the game's predictions stops before the barrier; with
+    the interacting drivers' predicted accelerations capped at 0 -- highway-env's IDM
+    drivers follow their leaders at ~18 m/s instead of accelerating as the game's drivers
+    do -- the same episode merges in the merge section, with no crash and a positive
+    bumper gap to every vehicle in the ego's lane."""
+    res = H.run_episode(H.EpisodeSpec(seed=0, density=20.0), "lfgc",
+                        H.make_controller(prediction="no-accel"))
+    assert res.outcome == "success" and res.collided_with == []
+    assert H.MERGE_START_X <= res.merge_x < H.OBSTACLE_X - 1.0
+    assert not res.left_ramp_early and res.min_gap > 0

@@ -60,6 +60,7 @@ from ..interface import (
     RoadFrame,
     VehicleMeasurement,
 )
+from ..policies import Policy
 from ..road import MergeRoad
 from ..tracker import PlanTracker
 from ..validation import LFGCInputError
@@ -253,12 +254,50 @@ def straighten(road, x: float, y: float, heading: float):
 
 
 # ------------------------------------------------------------------- the controller
+PREDICTIONS = ("game", "no-accel")
+
+
+class NoAccelerationPolicy(Policy):
+    """Diagnostic predictor (off by default): ``base``'s role-conditioned first
+    accelerations capped at 0 -- an interacting driver is predicted to keep its speed or
+    brake, never to accelerate.
+
+    Why it exists: the game (and the networks trained on it) model a highway driver that
+    wants the speed limit (r4, eq. 3), so in a slow stream both roles predict it
+    accelerating (~+2 m/s^2 at 18 m/s), while highway-env's IDM drivers follow their own
+    leaders at that speed (the pair game does not see them). docs/integration.md measures
+    what this does to the merge; it is not the paper's predictor."""
+
+    name = "no-accel"
+
+    def __init__(self, base: Policy):
+        super().__init__(base.cfg, base.road)
+        self.base = base
+        self.uses_ego_ax = base.uses_ego_ax
+
+    def choose(self, pair_states, role):
+        return self.base.choose(pair_states, role)
+
+    def first_control(self, pair_states, role):
+        return np.minimum(self.base.first_control(pair_states, role), 0.0)
+
+    def first_controls(self, leader_pairs, follower_pairs):
+        a_l, a_f = self.base.first_controls(leader_pairs, follower_pairs)
+        return np.minimum(a_l, 0.0), np.minimum(a_f, 0.0)
+
+
 def make_controller(policy: str = "auto", cfg: LFGCConfig | None = None,
-                    replan: ReplanRule | None = None) -> MergeController:
+                    replan: ReplanRule | None = None,
+                    prediction: str = "game") -> MergeController:
     """The LFGC for merge-v0 behind the measured-state interface (see the module doc for
     the lane-width choice). ``policy``: 'auto' (learned networks, lateral scaling if they
-    need it), 'exact' (exact game on the true 4 m road)."""
+    need it), 'exact' (exact game on the true 4 m road). ``prediction``: 'game' (the
+    paper's role-conditioned predictions) or 'no-accel' (the diagnostic
+    :class:`NoAccelerationPolicy` around them)."""
     from ..variants import default_policy
+
+    if prediction not in PREDICTIONS:
+        raise LFGCInputError(f"unknown prediction {prediction!r}; expected one of {PREDICTIONS}")
 
     cfg = cfg or LFGCConfig()
     true_road = MergeRoad(lane_width=LANE_WIDTH, n_main_lanes=2,
@@ -289,6 +328,8 @@ def make_controller(policy: str = "auto", cfg: LFGCConfig | None = None,
                 f"the true road, ~100x slower)", stacklevel=2)
     else:
         raise LFGCInputError(f"unknown policy {policy!r}; expected 'auto' or 'exact'")
+    if prediction == "no-accel":
+        pol = NoAccelerationPolicy(pol)
     frame = RoadFrame(x0=0.0, y0=MERGE_LANE_Y, y_sign=-1, lateral_scale=scale)
     # highway-env's kinematic bicycle: l_f = l_r = LENGTH / 2 = 2.5 m (BicycleParams()).
     tracker = PlanTracker(cfg.library.bicycle)
