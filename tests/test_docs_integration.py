@@ -29,10 +29,16 @@ def test_own_simulator_example_merges():
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "open: with the lane-end wall (stop-before-the-end at 6 m/s^2) and the lane-normalised "
-    "networks on the true 4 m lanes, the LFGC stops before merge-v0's barrier in this "
-    "seed-0 / 20 veh/km example (fail_to_merge, no collision); the highway-env campaign "
-    "table in docs/integration.md predates these changes"))
+    "library, not glue (docs/integration.md 'Why the example does not merge'): the "
+    "game's role-conditioned predictions have target-lane driver 13 accelerating at "
+    "~+2 m/s^2 (both roles) while highway-env's IDM driver follows its leader at "
+    "18.3 m/s (a = -0.07..+0.17 m/s^2 over 5.3-7.3 s); the lane change planned at "
+    "t = 5.3 s behind it is s-zone free only under that prediction, and once started "
+    "(t = 6.3 s, x = 235 m) its continuation overlaps 13's s-zone at the first sample "
+    "(continue -115.0 vs abort@0 -45.4): abort; later changes break the "
+    "stop-before-the-end rule and the ego stops at x = 304 m. With the predictions "
+    "capped at 0 m/s^2 the same episode merges (test_highway_env.py::"
+    "test_doc_example_merges_when_drivers_are_not_predicted_to_accelerate)"))
 def test_highway_env_example_runs():
     pytest.importorskip("highway_env")
     ns: dict = {}
