@@ -14,8 +14,10 @@ current time since the plan started (linear interpolation), and:
 - feedback on the measured pose, in the path frame: the cross-track error e_lat asks for a
   heading correction -atan(e_lat / (v T_lat)) and the heading error is removed with
   time constant T_psi through the yaw rate v / l_r sin(beta) ~ v delta / L; the speed error
-  and the along-track error are fed back on a (never negative at rest: no plan reverses;
-  a simulator integrating speed by Euler should also clip a >= -v / dt).
+  and the along-track error, both taken along the car's heading (a plan moving sideways
+  asks for no forward speed), are fed back on a (never negative at rest: no plan
+  reverses; a simulator integrating speed by Euler should also clip a >= -v / dt); the
+  path curvature is clamped to what ``TrackerConfig.max_steer`` can drive.
 
 The plan's own (a, delta) (``Plan.trajectory["a"/"delta"]``) are the quasi-static inverse
 of eq. (1) applied open loop; they drift by ~0.2 m over a lane change (docs/design.md),
@@ -84,10 +86,16 @@ class Reference:
     delta: float
 
 
-def path_reference(traj: dict, tau: float, bicycle: BicycleParams) -> Reference:
+def path_reference(traj: dict, tau: float, bicycle: BicycleParams,
+                   max_steer: float | None = None) -> Reference:
     """The plan ``traj`` (arrays ``TRACK_FIELDS`` on its time grid ``t``, from 0) at time
     ``tau`` since it started, for a vehicle with ``bicycle`` geometry (see module doc).
-    Beyond the plan's end its last sample is held."""
+    Beyond the plan's end its last sample is held. ``max_steer``: the curvature is
+    clamped to what that steering angle can drive (|beta| <= atan(l_r / L tan
+    max_steer)); a crawling plan with a sharp lateral correction would otherwise ask for
+    a slip angle near 90 degrees and a yaw reference the car cannot take (measured in
+    highway-env: a 2.1 rad reference, full lock the wrong way, a road departure at
+    1.5 m/s)."""
     t = traj["t"]
     tau = float(np.clip(tau, t[0], t[-1]))
     x, y, vx, vy, ax, ay = (float(np.interp(tau, t, traj[k])) for k in TRACK_FIELDS[1:])
@@ -105,6 +113,9 @@ def path_reference(traj: dict, tau: float, bicycle: BicycleParams) -> Reference:
     kappa = (vx * ay - vy * ax) / v**3
     a = (vx * ax + vy * ay) / v
     beta = float(np.arcsin(np.clip(bicycle.l_r * kappa, -0.99, 0.99)))
+    if max_steer is not None:
+        b_max = float(np.arctan(bicycle.l_r / bicycle.wheelbase * np.tan(max_steer)))
+        beta = float(np.clip(beta, -b_max, b_max))
     delta = float(np.arctan(bicycle.wheelbase / bicycle.l_r * np.tan(beta)))
     return Reference(x, y, v, course - beta, course, float(a), delta)
 
@@ -119,7 +130,7 @@ class PlanTracker:
     config: TrackerConfig = field(default_factory=TrackerConfig)
 
     def reference(self, traj: dict, tau: float) -> Reference:
-        return path_reference(traj, tau, self.bicycle)
+        return path_reference(traj, tau, self.bicycle, self.config.max_steer)
 
     def control(self, traj: dict, tau: float, x: float, y: float, speed: float,
                 heading: float) -> tuple[float, float, Reference]:
@@ -130,7 +141,6 @@ class PlanTracker:
         r = self.reference(traj, tau)
         dx, dy = x - r.x, y - r.y
         cc, sc = np.cos(r.course), np.sin(r.course)
-        e_lon = cc * dx + sc * dy
         e_lat = -sc * dx + cc * dy
         v_fb = max(speed, c.v_min)
         psi_des = r.psi - np.clip(np.arctan(e_lat / (v_fb * c.T_lat)),
@@ -142,7 +152,16 @@ class PlanTracker:
         fade = min(1.0, max(speed, 0.0) / c.v_min)
         delta = r.delta - fade * self.bicycle.wheelbase * e_psi / (v_fb * c.T_psi)
         delta = float(np.clip(delta, -c.max_steer, c.max_steer))
-        a = r.a - c.k_v * (speed - r.v) - c.k_x * e_lon
+        # Speed and along-track errors along the car's heading: a plan moving sideways at
+        # a crawl (its course far from the heading) must not become forward acceleration
+        # (measured in highway-env: +0.03..+0.29 m/s^2 from a 0.2 m/s sideways reference,
+        # a creep into the end barrier). For a plan along the heading this is the path's
+        # own speed and along-track error (cos of the slip angle ~ 1).
+        ch, sh = np.cos(heading), np.sin(heading)
+        v_ref = r.v * max(float(np.cos(r.course - heading)), 0.0)
+        e_fwd = ch * dx + sh * dy
+        a = r.a * max(float(np.cos(r.course - heading)), 0.0) - c.k_v * (speed - v_ref) \
+            - c.k_x * e_fwd
         a = float(np.clip(a, *c.accel_range))
         if speed < 0.1:  # at rest: braking would mean reversing, which no plan asks for
             a = max(a, 0.0)

@@ -132,3 +132,38 @@ def test_steering_feedback_fades_out_at_a_crawl():
     assert trk.control(traj, 0.0, 0.0, 0.0, 4.0, 0.1)[1] == pytest.approx(-5 * 0.1 / 1.2)
     assert trk.control(traj, 0.0, 0.0, 0.0, 0.5, 0.1)[1] == pytest.approx(-0.25 * 5 * 0.1 / 0.6)
     assert trk.control(traj, 0.0, 0.0, 0.0, 0.0, 0.1)[1] == 0.0
+
+
+def _crawl_sideways_plan(vy=0.2, n=11, dt=0.1):
+    """A plan that moves only sideways at ``vy`` (the lateral settle of a stopped car)."""
+    t = np.arange(n) * dt
+    return {"t": t, "x": np.full(n, 300.0), "y": 0.5 + vy * t, "vx": np.zeros(n),
+            "vy": np.full(n, vy), "ax": np.zeros(n), "ay": np.zeros(n)}
+
+
+def test_a_sideways_plan_at_a_crawl_is_no_forward_acceleration():
+    # highway-env (docs/integration.md): a 0.2 m/s sideways reference at rest became
+    # +0.03..+0.29 m/s^2 of forward acceleration and a creep into the end barrier. Along
+    # the car's heading the plan asks for no speed and no progress: a = 0 at rest.
+    tr = PlanTracker()
+    a, _, _ = tr.control(_crawl_sideways_plan(), 0.3, 300.0, 0.56, 0.0, 0.0)
+    assert a == pytest.approx(0.0, abs=1e-12)  # cos(pi / 2) in floats
+    # Rolling at 0.3 m/s the speed error along the heading brakes it (k_v = 1: -0.3).
+    a, _, _ = tr.control(_crawl_sideways_plan(), 0.3, 300.0, 0.56, 0.3, 0.0)
+    assert a == pytest.approx(-0.3)
+
+
+def test_curvature_beyond_the_steering_limit_is_clamped():
+    # An arc of radius 1 m (kappa = 1): l_r kappa = 2.5 would ask for beta ~ 81 degrees;
+    # with max_steer = 0.6 rad, beta <= atan(l_r / L tan 0.6) = atan(0.5 * 0.684) = 0.3293.
+    t = np.arange(5) * 0.1
+    v = 1.0
+    traj = {"t": t, "x": np.sin(t), "y": 1 - np.cos(t), "vx": v * np.cos(t),
+            "vy": v * np.sin(t), "ax": -np.sin(t), "ay": np.cos(t)}
+    tr = PlanTracker()
+    r = tr.reference(traj, 0.0)
+    assert r.course == pytest.approx(0.0)
+    assert r.psi == pytest.approx(-np.arctan(0.5 * np.tan(0.6)), abs=1e-9)
+    assert r.delta == pytest.approx(0.6, abs=1e-9)
+    # Without the limit (the function's default) the path's own slip angle is used.
+    assert path_reference(traj, 0.0, tr.bicycle).psi < -1.0
