@@ -315,6 +315,7 @@ class _Scores:
     preds: np.ndarray
     desired_speed: float = float("nan")  # v_des of r4 this step (DesiredSpeedConfig)
     first_conflict: np.ndarray | None = None  # [s] earliest predicted c-zone contact, inf: none
+    motion_ok: np.ndarray | None = None  # drivable: |psi| <= psi_max, course between samples
     lib_cfg: LibraryConfig | None = None  # None: the controller's own library
 
     def no_contact(self) -> np.ndarray:
@@ -343,7 +344,8 @@ class _Scores:
         else:
             no_touch = physical.no_contact()
             first_touch = inf if physical.first_conflict is None else physical.first_conflict
-        return (no_touch, self.no_contact(), -self.overshoot, first_touch, first,
+        motion = np.ones(n) if self.motion_ok is None else self.motion_ok.astype(float)
+        return (no_touch, motion, self.no_contact(), -self.overshoot, first_touch, first,
                 self.edges_ok.astype(float), self.objective)
 
     def collision_binds(self) -> bool:
@@ -577,7 +579,7 @@ class SampledLFGC:
             best = None
             for j, c in enumerate(cands):
                 if c.feasible.any():  # an emergency stop that meets every constraint
-                    key = (1, 1.0, 0.0, 0.0, np.inf, np.inf, 1,
+                    key = (1, 1.0, 1.0, 0.0, 0.0, np.inf, np.inf, 1,
                            float(np.max(np.where(c.feasible, c.objective, -np.inf))))
                     i = int(np.argmax(np.where(c.feasible, c.objective, -np.inf)))
                 else:
@@ -785,7 +787,8 @@ class SampledLFGC:
         return dict(objective=objective, pair_safe=pair_safe, env_safe=env_safe,
                     edges_ok=edges_ok, barrier_clear=barrier_clear, overshoot=overshoot,
                     safety_prob=safety_prob, feasible=feasible, preds=preds,
-                    desired_speed=v_des, first_conflict=np.minimum(first_pair, first_env))
+                    desired_speed=v_des, first_conflict=np.minimum(first_pair, first_env),
+                    motion_ok=heading_ok)
 
     def _probe_roles(self, obs, beliefs, preds, objective, feasible, cv):
         """Role ambiguity (:class:`~lfgc_opt.config.RoleProbeConfig`): if a vehicle
