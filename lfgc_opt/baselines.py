@@ -64,8 +64,9 @@ class FrozenBeliefLFGC(SampledLFGC):
     """The LFGC without role estimation: P(leader) stays at the prior for every vehicle.
 
     Identical to :class:`~lfgc_opt.controller.SampledLFGC` (game predictions, chance
-    constraint, objective) except that eqs. (15)-(18) are never applied: each
-    interacting vehicle's belief is ``cfg.estimator.prior_leader`` (0.5) at every step.
+    constraint, objective) except that eqs. (17)-(19)
+    `eq:belief_update_orignal`-`eq:belief_update` are never applied: each interacting
+    vehicle's belief is ``cfg.estimator.prior_leader`` (0.5) at every step.
     """
 
     name = "frozen-belief"
@@ -94,9 +95,9 @@ class RuleBasedConfig:
       must hold now and at every ``check_dt`` up to T_lc with all vehicles extrapolated
       at constant speed (the ego with its commanded acceleration);
     - like a car, not a crab: no lane change starts below ``min_lc_speed`` (8 m/s) or
-      when the course angle of the lane change (the library's quintic over T_lc, eq. (5),
-      at the current speed) would exceed the library's ``psi_max``; during a lane change
-      the ego does not slow below ``lc_speed_floor`` (5 m/s: the quintic's peak lateral
+      when the course angle of the lane change (the library's quintic over T_lc, eq. (5)
+      `eqn:5th_order_poly`, at the current speed) would exceed the library's ``psi_max``; during a
+      lane change the ego does not slow below ``lc_speed_floor`` (5 m/s: the quintic's peak lateral
       speed 1.875 * 3.7 m / 3 s = 2.3 m/s then keeps the course below 0.43 rad < psi_max)
       -- its IDM braking is floored for the rest of the change (the gap test made the
       new leader safe at constant speeds);

@@ -223,7 +223,7 @@ class LibraryConfig:
 
 @dataclass(frozen=True)
 class RewardConfig:
-    """Reward R = w^T r, r = [r1..r5] (eq. 3) and the discount lambda.
+    """Reward R = w^T r, r = [r1..r5] (eq. (3) `eq:reward`) and the discount lambda.
 
     - r1 = -1 if the collision boxes overlap (safety);
     - r2 = -1 if the own collision box leaves the drivable area (safety);
@@ -271,7 +271,7 @@ class RewardConfig:
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """Role estimation (eqs. 15-18).
+    """Role estimation (eqs. (17)-(19) `eq:belief_update_orignal`-`eq:belief_update`).
 
     The residual is taken on the interacting vehicle's [x, v] (its y and psi are fixed by
     the longitudinal model, and the ego's own state is known exactly), with covariance
@@ -298,7 +298,7 @@ class EstimatorConfig:
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    """Chance-constrained MPC (eq. 20): epsilon (*paper*: 0.1).
+    """Chance-constrained MPC (eq. (22) `eq:opt_expect_reward`): epsilon (*paper*: 0.1).
 
     ``fine_safety_check``: also test the collision boxes of S_safe on the fine grid
     (0.1 s) between the control samples, the predictions interpolated with each step's
@@ -380,9 +380,9 @@ class ControllerConfig:
 class PredictionConfig:
     """Lateral motion of the other vehicles in the controller's predictions.
 
-    The paper's highway vehicles keep their lateral position (eq. 6). A vehicle whose
-    observed lateral velocity |v sin(psi)| exceeds ``lateral_speed_threshold`` is
-    predicted to be changing lanes: it keeps that lateral velocity until it reaches the
+    The paper's highway vehicles keep their lateral position (eq. (4) `eqn:double_int`). A
+    vehicle whose observed lateral velocity |v sin(psi)| exceeds ``lateral_speed_threshold``
+    is predicted to be changing lanes: it keeps that lateral velocity until it reaches the
     centre of the next lane in its direction of motion and is held there
     (:func:`lfgc_opt.controller.predict_lateral`); below the threshold its lateral
     position is held as in the paper.
@@ -483,7 +483,7 @@ DESIRED_SPEED_RULES = ("traffic", "fixed")
 
 @dataclass(frozen=True)
 class DesiredSpeedConfig:
-    """The ego's desired speed v_des in r4 of its own objective (eq. 3), set at every
+    """The ego's desired speed v_des in r4 of its own objective (eq. (3) `eq:reward`), set at every
     control step from what the ego observes (:func:`lfgc_opt.controller.desired_speed`).
 
     - ``rule = "traffic"`` (default): v_des = min(v_free, v_traffic), with v_free =

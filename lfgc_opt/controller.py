@@ -1,17 +1,21 @@
-"""The sampled Leader-Follower Game Controller: chance-constrained MPC (Sec. IV-B, eq. 20).
+"""The sampled Leader-Follower Game Controller: chance-constrained MPC (Sec. IV-B, eq. (22)
+`eq:opt_expect_reward`).
 
 At every control step:
 
-1. update each interacting vehicle's role belief from its observed state (eqs. 15-18);
+1. update each interacting vehicle's role belief from its observed state (eqs. (17)-(19)
+   `eq:belief_update_orignal`-`eq:belief_update`);
 2. build the ego library Gamma^0 (162 trajectories, Sec. II-D);
 3. for every candidate, predict each interacting vehicle k under each role l in closed
-   loop: the policy's first control re-applied at each predicted step (eqs. 21-22);
+   loop: the policy's first control re-applied at each predicted step (eq. (24));
    environment vehicles are predicted at constant speed along their lane;
-4. score each candidate by the expected discounted reward summed over pairs (eq. 20-21):
+4. score each candidate by the expected discounted reward summed over pairs (eqs. (22)
+   `eq:opt_expect_reward` and (23)):
    max(m, 1) * own(i) - sum_k sum_l P_k(l) penalty(i, k, l) - sum_env penalty(i, env)
    (for environment vehicles the s-zone term only while in the ego's lane);
 5. keep the candidates meeting the chance constraint
-   sum_k sum_l P_k(l) 1[pair (i, k, l) stays safe for tau = 1..N] >= m - epsilon (eq. 23),
+   sum_k sum_l P_k(l) 1[pair (i, k, l) stays safe for tau = 1..N] >= m - epsilon (the
+   constraint of eq. (22) `eq:opt_expect_reward`, evaluated by eq. (25)),
    that stay on the road (edges, heading, clear of the end barrier), that can stop
    before the end of the acceleration lane from every state (``stop_before_end``, at
    ``ControllerConfig.emergency_decel``) and are clear of every environment vehicle,
@@ -368,7 +372,8 @@ def _merged(ego, road: MergeRoad) -> bool:
 
 
 class SampledLFGC:
-    """The paper's controller: pick the best of the sampled ego trajectories (eq. 20).
+    """The paper's controller: pick the best of the sampled ego trajectories (eq. (22)
+    `eq:opt_expect_reward`).
 
     ``policy`` predicts the interacting vehicles (default: the exact game; the learned
     networks of :mod:`lfgc_opt.learned` are the fast alternative).
@@ -405,9 +410,10 @@ class SampledLFGC:
 
     # ------------------------------------------------------------------ beliefs
     def _update_beliefs(self, obs: Observation) -> np.ndarray:
-        """Eqs. (15)-(18). The role-conditioned predictions are for one control period
-        after the previous step; if this observation is not one period later (a skipped
-        or irregular call), the stale predictions are dropped instead of compared."""
+        """Eqs. (17)-(19) `eq:belief_update_orignal`-`eq:belief_update`. The role-conditioned
+        predictions are for one control period after the previous step; if this observation is not
+        one period later (a skipped or irregular call), the stale predictions are dropped instead of
+        compared."""
         ids = list(obs.interacting_ids)
         if self._last_time is not None and abs(obs.time - self._last_time
                                                - self.cfg.library.dT) > 1e-6:
@@ -472,8 +478,8 @@ class SampledLFGC:
         ``ego_states``: ``(K, N+1, 8)`` candidate plans at the control samples;
         ``others``: ``(m, 3)``; ``y_pred``: ``(m, N+1)`` predicted lateral positions at the
         control samples (:meth:`interacting_lateral`; default: held at the observed y, the
-        paper's eq. 6). The policy sees the predicted y of step tau in the pair state of
-        step tau. ``ahead``: :meth:`vehicles_ahead` (None: no car-following cap); each
+        paper's eq. (4) `eqn:double_int`). The policy sees the predicted y of step tau in the pair
+        state of step tau. ``ahead``: :meth:`vehicles_ahead` (None: no car-following cap); each
         step's predicted acceleration is capped by the car-following guard towards that
         vehicle at constant speed when the guard brakes
         (``PredictionConfig.car_following``). Returns ``(m, 2, K, N+1, 2)`` predicted [x, v].
@@ -868,7 +874,7 @@ class SampledLFGC:
         return best, info
 
     def _interacting_safety(self, obs, beliefs, preds, ex, ey, epsi, fine, lat=None):
-        """Eq. (21)-(23) terms of the interacting vehicles for the candidates ``(Kv, N)``.
+        """Eqs. (23)-(25) terms of the interacting vehicles for the candidates ``(Kv, N)``.
 
         Returns ``pair_safe`` = sum_k sum_l P_k(l) 1[the c-zones never overlap] and the
         expected discounted penalty sum_k sum_l P_k(l) sum_tau lambda^tau (w1 r1 + w5 r5).
@@ -1069,7 +1075,7 @@ def _plausible_bounds(cfg: LFGCConfig, road: MergeRoad):
 
 
 def desired_speed(obs: Observation, cfg: LFGCConfig, road: MergeRoad) -> float:
-    """The ego's desired speed v_des of this step (r4 of eq. 3), by the rule of
+    """The ego's desired speed v_des of this step (r4 of eq. (3) `eq:reward`), by the rule of
     :class:`~lfgc_opt.config.DesiredSpeedConfig`: with ``rule = "traffic"``,
     min(v_free, median v cos(psi) of the vehicles observed in the target lane within
     ``traffic_range`` of the ego), v_free = ``RewardConfig.ego_desired_speed`` if no
@@ -1096,8 +1102,8 @@ def predict_lateral(y, vy, times, road: MergeRoad,
     moving sideways at ``vy`` ``(n,)`` [m/s], and a mask ``(n, T)`` of the samples at which
     each is still moving sideways.
 
-    A vehicle with |vy| <= ``threshold`` keeps its lateral position (eq. 6, the paper's
-    highway vehicles). Above it the vehicle is changing lanes: it moves at the observed
+    A vehicle with |vy| <= ``threshold`` keeps its lateral position (eq. (4) `eqn:double_int`, the
+    paper's highway vehicles). Above it the vehicle is changing lanes: it moves at the observed
     lateral velocity until it reaches the centre of the next lane in its direction of
     motion (from y = 1.0 m moving left: lane 1, from exactly a lane centre: the lane
     beside it), then it is held there. Target lanes are clipped to the road's lanes
@@ -1126,8 +1132,8 @@ def predict_environment(env: np.ndarray, times, road: MergeRoad | None = None,
                         half_length=None, accel=None,
                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Environment vehicles ``(e, 4)`` rows [x, y, v, psi] predicted at ``times`` ``(T,)``:
-    constant speed -- eq. (6) with zero acceleration -- at the observed longitudinal
-    velocity v cos(psi); laterally :func:`predict_lateral` with the lateral velocity
+    constant speed -- eq. (4) `eqn:double_int` with zero acceleration -- at the observed
+    longitudinal velocity v cos(psi); laterally :func:`predict_lateral` with the lateral velocity
     v sin(psi): held in the lane (psi = 0, the highway vehicles' model) unless it exceeds
     ``threshold``, then a lane change to the next lane centre at the observed heading,
     held there. Returns x, y, psi, each ``(e, T)``. ``road``: the lane geometry (default

@@ -9,9 +9,9 @@ Car-following guard (how a game-playing driver avoids the vehicle ahead in its l
 the pairwise game only models (ego, k), so a leader/follower driver could otherwise drive
 into the vehicle ahead of it. At every fine step the applied acceleration is
 ``min(game acceleration, IDM acceleration towards the vehicle ahead)`` whenever the gap
-is below the IDM's desired gap (eqs. 21-23 with time headway 0.5 s, s0 = 2 m, no
-desired-speed term), i.e. whenever the IDM would brake. "Ahead in its lane" means ahead and
-laterally overlapping its *current* lane (a lane width around its y; the ego counts once
+is below the IDM's desired gap (eqs. (27)-(29) `eq:IDM_1`-`eq:IDM_3` with time headway 0.5 s,
+s0 = 2 m, no desired-speed term), i.e. whenever the IDM would brake. "Ahead in its lane" means ahead
+and laterally overlapping its *current* lane (a lane width around its y; the ego counts once
 its body enters it; a vehicle with a scripted lane change also watches the lane it changes
 into, from 1 s before the change) -- :meth:`lfgc_opt.simulator.World.front_gap`. For a
 vehicle in the acceleration lane the lane end is a standing obstacle at
@@ -19,7 +19,8 @@ vehicle in the acceleration lane the lane end is a standing obstacle at
 the game's acceleration, so on an open road the driver is exactly the game's leader or
 follower.
 
-IDM equations: (27)-(29) of the paper (older code comments call them 21-23).
+IDM equations: eqs. (27)-(29) `eq:IDM_1`-`eq:IDM_3` of the paper (acceleration (28), desired
+gap (29) `eq:IDM_3`).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from .validation import LFGCInputError
 
 @dataclass(frozen=True)
 class IDMParams:
-    """Intelligent driver model (eqs. 21-23), the paper's Table I."""
+    """Intelligent driver model (eqs. (27)-(29) `eq:IDM_1`-`eq:IDM_3`), the paper's Table I."""
 
     v0: float = 32.0  # desired speed [m/s]
     s0: float = 2.0  # minimum spacing [m]
@@ -45,7 +46,7 @@ class IDMParams:
 
 
 def idm_acceleration(v, gap, dv, p: IDMParams):
-    """IDM acceleration, eq. (22) with the desired gap of eq. (23).
+    """IDM acceleration, eq. (28) with the desired gap of eq. (29) `eq:IDM_3`.
 
     ``gap``: bumper-to-bumper distance to the target vehicle (inf if none), ``dv``:
     v - v_target (closing speed). Clipped to [a_min, a_max].
@@ -101,7 +102,8 @@ class GameDriver(Driver):
 
 
 class IDMDriver(Driver):
-    """IDM (eqs. 21-23) following its front vehicle, or the ego when ``yield_to_ego``.
+    """IDM (eqs. (27)-(29) `eq:IDM_1`-`eq:IDM_3`) following its front vehicle, or the ego when
+    ``yield_to_ego``.
 
     A yielding driver treats the ego as its target vehicle as soon as the ego is ahead of
     it (the paper: "follow the ego vehicle with time headway T"), and the vehicle ahead in

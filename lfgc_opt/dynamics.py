@@ -1,4 +1,5 @@
-"""Vehicle models (paper Sec. II-A, eqs. 1, 2 and 6).
+"""Vehicle models (paper Sec. II-A, II-B, II-D: eqs. (1) `eq:kinematic_bicycle`, (2) `eq:sys_dyn`
+and (4) `eqn:double_int`).
 
 One definition of the kinematic bicycle serves both numpy (batched, arrays shaped
 ``(..., 4)`` / ``(..., 2)``) and CasADi (symbolic ``SX``/``MX`` column vectors), so the
@@ -75,12 +76,12 @@ def _ops_for(z):
 
 
 def slip_angle(delta_f, params: BicycleParams, ops=_NumpyOps):
-    """beta = atan(l_r / (l_f + l_r) * tan(delta_f)), eq. (1)."""
+    """beta = atan(l_r / (l_f + l_r) * tan(delta_f)), eq. (1) `eq:kinematic_bicycle`."""
     return ops.arctan(params.l_r / params.wheelbase * ops.tan(delta_f))
 
 
 def bicycle_rhs(state, control, params: BicycleParams = BicycleParams()):
-    """Continuous-time kinematic bicycle with front steering, eq. (1).
+    """Continuous-time kinematic bicycle with front steering, eq. (1) `eq:kinematic_bicycle`.
 
     Works on numpy arrays ``(..., 4)``/``(..., 2)`` and on CasADi column vectors.
     Returns ``ds/dt`` with the same layout as ``state``.
@@ -100,12 +101,14 @@ def bicycle_rhs(state, control, params: BicycleParams = BicycleParams()):
 
 
 def euler_step(state, control, dt: float, params: BicycleParams = BicycleParams()):
-    """Forward-Euler discretisation of eq. (1) with period ``dt`` (eq. 2)."""
+    """Forward-Euler discretisation of eq. (1) `eq:kinematic_bicycle` with period ``dt`` (eq. (2)
+    `eq:sys_dyn`)."""
     return state + dt * bicycle_rhs(state, control, params)
 
 
 def integrate_bicycle(state0, controls, dt: float, params: BicycleParams = BicycleParams()):
-    """Roll eq. (2) forward under a control sequence ``(..., T, 2)``; returns ``(..., T+1, 4)``."""
+    """Roll eq. (2) `eq:sys_dyn` forward under a control sequence ``(..., T, 2)``; returns
+    ``(..., T+1, 4)``."""
     state = np.asarray(state0, dtype=float)
     controls = np.asarray(controls, dtype=float)
     out = [state]
@@ -116,12 +119,13 @@ def integrate_bicycle(state0, controls, dt: float, params: BicycleParams = Bicyc
 
 
 def longitudinal_step(x, v, a, dt: float, v_min: float, v_max: float):
-    """Exact zero-order-hold integration of the longitudinal model, eq. (6), with speed limits.
+    """Exact zero-order-hold integration of the longitudinal model, eq. (4) `eqn:double_int`,
+    with speed limits.
 
-    Eq. (6) is the bicycle with psi = delta_f = 0: x' = v, v' = a. The acceleration ``a`` is
-    held over ``dt`` until the speed reaches ``v_min`` or ``v_max``, after which the speed
-    stays there (the 81-profile library of Sec. II-D "enforces the speed limits"). Exact
-    rather than Euler integration is used because at dT = 1 s Euler's position error
+    Eq. (4) `eqn:double_int` is the bicycle with psi = delta_f = 0: x' = v, v' = a. The
+    acceleration ``a`` is held over ``dt`` until the speed reaches ``v_min`` or ``v_max``, after
+    which the speed stays there (the 81-profile library of Sec. II-D "enforces the speed limits").
+    Exact rather than Euler integration is used because at dT = 1 s Euler's position error
     a dT^2 / 2 (2 m at 4 m/s^2) is as large as the residuals the role estimator reads.
     Broadcasts over arrays; returns ``(x_next, v_next)``.
     """

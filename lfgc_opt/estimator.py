@@ -1,4 +1,5 @@
-"""Online estimation of an interacting vehicle's role (Sec. IV-A, eqs. 15-18).
+"""Online estimation of an interacting vehicle's role (Sec. IV-A, eqs. (17)-(19)
+`eq:belief_update_orignal`-`eq:belief_update`).
 
 A two-mode, IMM-like Bayesian filter with filterpy's conventions: ``mu`` holds the mode
 probabilities [P(leader), P(follower)], ``M`` the row-stochastic mode transition matrix
@@ -6,9 +7,11 @@ probabilities [P(leader), P(follower)], ``M`` the row-stochastic mode transition
 
     predict(x_pred):  store the state predicted under each role for the next
                       observation, f(s_{t-1}, u^0_{t-1}, u*_l(s_{t-1})), and mix
-                      mu <- M^T mu (the sum over pi_lk of eq. 16);
-    update(z):        r_l = z - x_pred[l] (eq. 17),
-                      mu_l <- N(r_l; 0, W) mu_l / c (eq. 16, or eq. 18 with M = I).
+                      mu <- M^T mu (the sum over pi_lk of eq. (17)
+                      `eq:belief_update_orignal`);
+    update(z):        r_l = z - x_pred[l] (eq. (18)),
+                      mu_l <- N(r_l; 0, W) mu_l / c (eq. (17) `eq:belief_update_orignal`,
+                      or eq. (19) `eq:belief_update` with M = I).
 
 Everything is computed in log space, so an extreme residual can neither produce NaN nor
 push a probability to exactly 0 or 1; a floor ``min_probability`` keeps a role that

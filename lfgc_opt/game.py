@@ -1,14 +1,16 @@
-"""The exact leader-follower game for a pair (ego, interacting vehicle k), eqs. (9)-(12).
+"""The exact leader-follower game for a pair (ego, interacting vehicle k), eqs. (8)-(11)
+`eq:lf_leader_opt_act`-`eq:lf_Q_follower`.
 
 For a pair state the ego has its library Gamma^0 (162 trajectories) and vehicle k its 81.
-With cumulative rewards R_sigma = sum_tau lambda^tau R_sigma(s_{t+tau+1}) (eq. 8):
+With cumulative rewards R_sigma = sum_tau lambda^tau R_sigma(s_{t+tau+1}) (eq. (7)):
 
-    follower:  Q_f(g_f) = min_{g_l} R_f(g_l, g_f),            g_f* in argmax Q_f   (10, 12)
-    leader:    Q_l(g_l) = min_{g_f in Gamma_f*} R_l(g_l, g_f), g_l* in argmax Q_l   (9, 11)
+    follower:  Q_f(g_f) = min_{g_l} R_f(g_l, g_f),            g_f* in argmax Q_f   (9), (11)
+    leader:    Q_l(g_l) = min_{g_f in Gamma_f*} R_l(g_l, g_f), g_l* in argmax Q_l   (8), (10)
 
-where Gamma_f* is the follower's set of max-min optimal trajectories. Each player's reward
-is its own terms (r2..r4) plus the shared pair penalty (r1, r5), so the reward matrices
-are ``own_ego[:, None] - P`` and ``own_k[None, :] - P`` with ``P`` the (162 x 81) pair
+((8) `eq:lf_leader_opt_act`, (9) `eq:lf_follower_opt_act`, (10) `eq:lf_Q_leader`, (11)
+`eq:lf_Q_follower`), where Gamma_f* is the follower's set of max-min optimal trajectories. Each
+player's reward is its own terms (r2..r4) plus the shared pair penalty (r1, r5), so the reward
+matrices are ``own_ego[:, None] - P`` and ``own_k[None, :] - P`` with ``P`` the (162 x 81) pair
 penalty matrix; everything is vectorised over a batch of pair states.
 
 A pair state is the 11-vector ``[ego planning state (8), x_k, y_k, v_k]``.
@@ -48,7 +50,8 @@ class GameSolution:
     """Solutions for a batch of pair games with vehicle k in role ``role``.
 
     ``k_choice``: index into k's 81 trajectories; ``ego_choice``: the ego's optimal
-    trajectory in the same game; ``q_k``/``q_ego``: the Q values of eqs. (11)/(12).
+    trajectory in the same game; ``q_k``/``q_ego``: the Q values of eqs. (10) `eq:lf_Q_leader` /
+    (11) `eq:lf_Q_follower`.
     """
 
     role: int
@@ -123,7 +126,8 @@ def _argmax_first(q):
 
 def solve_pair_games(pair_states, role, cfg: LFGCConfig, road: MergeRoad,
                      chunk: int = 64) -> GameSolution:
-    """Solve the leader-follower game (eqs. 9-12) for each pair state, k in ``role``.
+    """Solve the leader-follower game (eqs. (8)-(11) `eq:lf_leader_opt_act`-`eq:lf_Q_follower`)
+    for each pair state, k in ``role``.
 
     Ties are broken by the first index (profiles are ordered with the strongest braking
     first, so ties resolve towards the cautious choice). Works in chunks of ``chunk``
@@ -140,15 +144,16 @@ def solve_pair_games(pair_states, role, cfg: LFGCConfig, road: MergeRoad,
 def _solve_chunk(ps, r, cfg, road):
     own_e, own_k, pen, valid, oth = reward_matrices(ps, cfg, road)
     if r == FOLLOWER:
-        # k is the follower: worst case over every ego trajectory (eq. 12); padded ego
-        # rows never bind the min.
+        # k is the follower: worst case over every ego trajectory (eq. (11)
+        # `eq:lf_Q_follower`); padded ego rows never bind the min.
         q_k = own_k - np.where(valid[:, :, None], pen, -np.inf).max(axis=1)
         k_choice = _argmax_first(q_k)
         best_k = _optimal_set(q_k)
         q_e = own_e - np.where(best_k[:, None, :], pen, -np.inf).max(axis=2)
         ego_choice = _argmax_first(q_e)
     else:
-        # The ego is the follower: its max-min set, then k's best reply against it (eq. 11).
+        # The ego is the follower: its max-min set, then k's best reply against it (eq. (10)
+        # `eq:lf_Q_leader`).
         q_e = own_e - pen.max(axis=2)
         ego_choice = _argmax_first(q_e)
         best_e = _optimal_set(q_e) & valid

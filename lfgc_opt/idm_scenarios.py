@@ -4,9 +4,9 @@ Three interacting vehicles (numbered front to back) drive in the target lane beh
 fourth, constant-speed vehicle that the ego treats as an environment vehicle
 (``interacting=False``, predicted at constant speed). Each interacting vehicle follows
 either its front vehicle (``'idm'``) or, if it yields, the ego (``'idm_yield'``) with the
-IDM of eqs. (21)-(23) (:mod:`lfgc_opt.drivers`, parameters of Table I) and a time headway
-``T``. The four cases of Fig. 7 and the slot the ego merges into (number of interacting
-vehicles ahead of it after the merge):
+IDM of eqs. (27)-(29) `eq:IDM_1`-`eq:IDM_3` (:mod:`lfgc_opt.drivers`, parameters of Table I)
+and a time headway ``T``. The four cases of Fig. 7 and the slot the ego merges into (number of
+interacting vehicles ahead of it after the merge):
 
 ====  =====================================================  ============================
 case  drivers (vehicle 1, 2, 3)                              expected merge

@@ -8,7 +8,7 @@ wraps a controller (:class:`~lfgc_opt.controller.SampledLFGC` or a refined varia
 1. builds the planning state from the measurement, carrying the library's own
    bookkeeping (``ay``, ``lc_elapsed``, ``lane``) over from its current plan at the
    matching time, and the course angle from the heading plus the slip angle of the
-   measured (or last commanded) steering (eq. 1);
+   measured (or last commanded) steering (eq. (1) `eq:kinematic_bicycle`);
 2. selects the interacting vehicles by the paper's rule
    (:func:`lfgc_opt.selection.select_interacting_indices`, configurable in
    :class:`SelectionRule`); all others are environment vehicles;
@@ -19,11 +19,11 @@ wraps a controller (:class:`~lfgc_opt.controller.SampledLFGC` or a refined varia
    the measured state.
 
 The role estimator and dT. ``SampledLFGC`` compares each observation with the
-role-conditioned predictions made one control period dT earlier (eqs. 14-19) and drops
-them for any other interval. The scheduled re-plans are therefore dT apart *in the
-observations handed to the controller*: a call that comes after the scheduled time by
-less than ``ReplanRule.max_lag`` is handed over as an observation at the scheduled time,
-every vehicle moved back along its velocity by the lag (constant-velocity, error ~a lag^2/2),
+role-conditioned predictions made one control period dT earlier (eqs. (14)-(19)
+`eq:sys_dyn_lf`-`eq:belief_update`) and drops them for any other interval. The scheduled re-plans
+are therefore dT apart *in the observations handed to the controller*: a call that comes after the
+scheduled time by less than ``ReplanRule.max_lag`` is handed over as an observation at the scheduled
+time, every vehicle moved back along its velocity by the lag (constant-velocity, error ~a lag^2/2),
 and the new plan is read from that time on. A triggered (early) re-plan restarts the
 schedule; the estimator then skips one update (documented in docs/integration.md).
 
@@ -276,10 +276,10 @@ class MergeController:
 
     def planning_state(self, t: float, ego: EgoMeasurement) -> np.ndarray:
         """The 8-entry planning state of the measured ego at ``t``: position and velocity
-        from the measurement (course = heading + slip angle of the steering, eq. 1), ``ax``
-        from the measured (or last commanded) acceleration, and ``ay``, ``lc_elapsed``,
-        ``lane`` carried over from the current plan at ``t`` (a lane the measurement
-        contradicts -- the ego kept by the plan in one lane but measured in another --
+        from the measurement (course = heading + slip angle of the steering, eq. (1)
+        `eq:kinematic_bicycle`), ``ax`` from the measured (or last commanded) acceleration, and
+        ``ay``, ``lc_elapsed``, ``lane`` carried over from the current plan at ``t`` (a lane the
+        measurement contradicts -- the ego kept by the plan in one lane but measured in another --
         resets them to lane keeping in the measured lane)."""
         frame = self.frame
         x, y = frame.to_plan(ego.x, ego.y)

@@ -1,13 +1,16 @@
-"""Gap-choosing optimised MPC: the continuous counterpart of eq. (22) (issue 15, item 2).
+"""Gap-choosing optimised MPC: the continuous counterpart of eq. (22)
+`eq:opt_expect_reward` (issue 15, item 2).
 
 The sampled LFGC (:class:`~lfgc_opt.controller.SampledLFGC`) maximises the expected
-discounted reward of eq. (22) ``eq:opt_expect_reward`` over 162 library trajectories
-under the chance constraint (23)-(26). :class:`OptimisedLFGC` optimises the ego's
-controls on the fine grid instead, once per *candidate outcome*, and applies the best:
+discounted reward of eq. (22) `eq:opt_expect_reward` over 162 library trajectories
+under its chance constraint (the expectation, role-conditioned predictions and per-pair
+safety probabilities of eqs. (23)-(25); the constraint implies eq. (26) `eq:multi_veh_const`).
+:class:`OptimisedLFGC` optimises the ego's controls on the fine grid instead, once per
+*candidate outcome*, and applies the best:
 
-1. the sampled step runs first (belief update eqs. (15)-(19), library, closed-loop game
-   predictions, chance-constrained choice): its plan is the fallback and its
-   diagnostics give the beliefs;
+1. the sampled step runs first (belief update eqs. (17)-(19)
+   `eq:belief_update_orignal`-`eq:belief_update`, library, closed-loop game predictions,
+   chance-constrained choice): its plan is the fallback and its diagnostics give the beliefs;
 2. **outcomes**: every chance-feasible library candidate is labelled with the merge slot
    it ends in (:func:`merge_gap`: the number of interacting vehicles ahead of the ego
    when its centre crosses the merge boundary, expected over the roles; ``STAY`` if it
@@ -19,9 +22,9 @@ controls on the fine grid instead, once per *candidate outcome*, and applies the
    :mod:`lfgc_opt.refine` with another cost), over the ego's controls on the fine grid:
 
    - cost: minus the continuous expected reward, per fine sample with the discount
-     lambda^(t/dT - 1) of eq. (22) and the weight dt/dT: ``max(m, 1)`` x the ego's own
-     terms -- target-lane distance (r3) and desired speed (r4), their absolute values
-     smoothed (sqrt(e^2 + d^2)) and written as least-squares residuals -- plus the
+     lambda^(t/dT - 1) of eq. (22) `eq:opt_expect_reward` and the weight dt/dT: ``max(m, 1)``
+     x the ego's own terms -- target-lane distance (r3) and desired speed (r4), their absolute
+     values smoothed (sqrt(e^2 + d^2)) and written as least-squares residuals -- plus the
      belief-weighted s-zone term of each interacting vehicle under each role,
      ``sum_k sum_l P_k(l) w5 (intrusion / length)^2`` with the intrusion into its
      s-zone along the side the outcome fixes; plus the refinement's comfort terms and a
@@ -34,8 +37,8 @@ controls on the fine grid instead, once per *candidate outcome*, and applies the
 4. each solution that passes the refinement's numpy verification is **re-scored by the
    sampled controller itself** (:meth:`OptimisedLFGC.score_plan`): the policy predicts
    the interacting vehicles' responses *to the optimised trajectory*, then the sampled
-   controller's own reward (eq. 22) and safety test (road, environment, chance
-   constraint on the control samples and the fine grid) are evaluated. Only plans that
+   controller's own reward (eq. (22) `eq:opt_expect_reward`) and safety test (road, environment,
+   chance constraint on the control samples and the fine grid) are evaluated. Only plans that
    pass that test are candidates; the one with the highest expected reward is applied;
 5. fallback: the sampled plan, when the sampled plan itself is the sampled
    controller's fallback, or when no outcome gives an accepted plan (the reasons are
@@ -63,10 +66,10 @@ from .variants import FallbackCounter, fallback_reason_key
 
 STAY = -1  #: outcome label of the candidates that do not cross the merge boundary
 #: (longitudinal, lateral) length [m] over which the s-zone term of the gap NLP ramps from
-#: 0 to the full weight of eq. (3)'s overlap indicator r5, ending at the s-zone edge (a
-#: ramp ending beyond the edge made small overlaps cheap: the NLP optimum sat just inside
-#: the s-zone, which the indicator charges in full; shorter ramps, or no saturation, made
-#: sqpmethod stall at its iteration limit).
+#: 0 to the full weight of the overlap indicator r5 of eq. (3) `eq:reward`, ending at the
+#: s-zone edge (a ramp ending beyond the edge made small overlaps cheap: the NLP optimum sat
+#: just inside the s-zone, which the indicator charges in full; shorter ramps, or no
+#: saturation, made sqpmethod stall at its iteration limit).
 SZONE_RAMP = (1.0, 0.3)
 #: smoothing of |e| in the own-reward terms (in units of lane width / v_max)
 OWN_SMOOTHING = 0.02
@@ -76,9 +79,9 @@ def _gap_refine_config() -> RefineConfig:
     """The refinement settings of the gap NLP: no tracking of the reference's x and v
     (position and speed come from the expected reward), light lateral tracking (the
     outcome's lane-change timing), no progress term (r4 is the liveness term), comfort
-    weights at 1/10 of the refinement's (eq. 22 has none; at the refinement's weights
-    the comfort terms outweighed r4 and the NLP would not accelerate towards v_des; the
-    hard jerk and steering-rate bounds keep the plan smooth)."""
+    weights at 1/10 of the refinement's (eq. (22) `eq:opt_expect_reward` has none; at the
+    refinement's weights the comfort terms outweighed r4 and the NLP would not accelerate towards
+    v_des; the hard jerk and steering-rate bounds keep the plan smooth)."""
     return RefineConfig(w_x=0.0, w_y=0.3, w_v=0.0, w_psi=3.0, w_progress=0.0,
                         w_acc=0.01, w_jerk=0.03, w_steer=0.1, w_steer_rate=5.0,
                         w_lat_acc=0.05, w_lat_jerk=0.03,
@@ -94,8 +97,8 @@ class OptimisedConfig:
     gap NLPs, whose s-zone terms are only piecewise smooth); ``max_gaps``: outcomes
     solved per step (the best by the sampled objective); ``objective_margin``: only
     outcomes whose reference is within this much of the best reference's objective
-    (eq. 22 units) are solved; ``max_vehicles``: interacting vehicles whose s-zone terms
-    enter the cost (the NLP has a fixed size; extra vehicles still enter as hard
+    (units of eq. (22) `eq:opt_expect_reward`) are solved; ``max_vehicles``: interacting vehicles
+    whose s-zone terms enter the cost (the NLP has a fixed size; extra vehicles still enter as hard
     constraints and in the re-scoring); ``refine_cfg``: the NLP's grid, bounds, comfort
     weights and
     budgets (default :func:`_gap_refine_config`).
@@ -143,8 +146,9 @@ class GapNLP(TrajectoryRefiner):
         return ca.SX.sym("gap", 1 + 3 * R * T + 2 * R)
 
     def _time_weights(self) -> np.ndarray:
-        """lambda^(t/dT - 1) dt/dT on the fine samples: the discount of eq. (22) (the
-        reward after step tau weighs lambda^tau), spread over the fine samples."""
+        """lambda^(t/dT - 1) dt/dT on the fine samples: the discount of eq. (22)
+        `eq:opt_expect_reward` (the reward after step tau weighs lambda^tau), spread over the
+        fine samples."""
         lib = self.cfg.library
         t = np.arange(self.n_fine) * self.dt
         return self.cfg.reward.discount ** (t / lib.dT - 1.0) * (self.dt / lib.dT)
@@ -161,9 +165,9 @@ class GapNLP(TrajectoryRefiner):
         res = []
         d2 = OWN_SMOOTHING ** 2
         for i in range(1, T):
-            # r^2 = c sqrt(e^2 + d^2) ~ c |e|: the absolute values of r3 and r4 (eq. 3),
-            # smoothed, as least-squares residuals (a pseudo-Huber; Gauss-Newton keeps
-            # every QP convex).
+            # r^2 = c sqrt(e^2 + d^2) ~ c |e|: the absolute values of r3 and r4 (eq. (3)
+            # `eq:reward`), smoothed, as least-squares residuals (a pseudo-Huber; Gauss-Newton
+            # keeps every QP convex).
             c = np.sqrt(tw[i])
             ey = (F[i][1] - yt) / road.lane_width
             ev = (F[i][2] - v_des) / v_max
@@ -206,7 +210,7 @@ class GapNLP(TrajectoryRefiner):
         fp = fine_predictions(plan.diagnostics.predictions, cfg, T)[..., 0]  # (m, 2, T)
         tw = self._time_weights()
         # Spread over the knots (a gradient everywhere) and, at the control samples where
-        # eq. (22) reads r5, topped up to its full weight lambda^(tau-1).
+        # eq. (22) `eq:opt_expect_reward` reads r5, topped up to its full weight lambda^(tau-1).
         wt = tw * self.sub
         ctrl = np.arange(cfg.library.substeps, T, cfg.library.substeps)
         wt[ctrl] = np.maximum(wt[ctrl], tw[ctrl] * cfg.library.dT / self.dt)
@@ -307,7 +311,8 @@ class OptimisedLFGC:
     # --------------------------------------------------------------- scoring
     def score_plan(self, obs: Observation, beliefs: np.ndarray, plan_states: np.ndarray,
                    psi: np.ndarray, v: np.ndarray) -> PlanScore:
-        """Eq. (22) objective and S_safe of one fine-grid plan, by the sampled controller.
+        """Eq. (22) `eq:opt_expect_reward` objective and S_safe of one fine-grid plan, by the
+        sampled controller.
 
         ``plan_states`` ``(T, 8)``, yaw ``psi`` and speed ``v`` ``(T,)`` on the fine grid.
         The interacting vehicles' responses to this plan are predicted by the policy

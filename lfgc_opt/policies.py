@@ -81,7 +81,8 @@ class Policy(ABC):
 
 
 class ExactGamePolicy(Policy):
-    """The expert: solves eqs. (9)-(12) for every distinct pair state in the batch.
+    """The expert: solves eqs. (8)-(11) `eq:lf_leader_opt_act`-`eq:lf_Q_follower` for every
+    distinct pair state in the batch.
 
     Closed-loop predictions repeat pair states a lot (all 162 candidates share the
     current state, and many share their first steps), so duplicates are solved once.

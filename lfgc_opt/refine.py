@@ -58,7 +58,8 @@ recovered per control step (the acceleration level, or (v_{tau+1} - v_tau)/dT, t
 reproduces the next predicted state) and integrated exactly with
 :func:`lfgc_opt.dynamics.longitudinal_step`. Roles with probability > epsilon / m are
 hard constraints: the dropped probability mass is at most epsilon, so a plan meeting them
-meets the chance constraint of eq. (20). Environment vehicles move at constant speed.
+meets the chance constraint of eq. (22) `eq:opt_expect_reward`. Environment vehicles move at
+constant speed.
 
 Warm starts, solvers, fallback: see :class:`TrajectoryRefiner` and docs/refinement.md.
 """
@@ -254,7 +255,8 @@ class _Problem:
 
 # --------------------------------------------------------------------------- helpers
 def steering_from_planning_state(ego, params) -> tuple[float, float, float, float]:
-    """(v, course, delta_f, a) of an 8-vector planning state (inverse of eq. 1)."""
+    """(v, course, delta_f, a) of an 8-vector planning state (inverse of eq. (1)
+    `eq:kinematic_bicycle`)."""
     vx, vy, ax, ay = float(ego[2]), float(ego[3]), float(ego[4]), float(ego[5])
     v = float(np.hypot(vx, vy))
     if v > 0.1:
@@ -303,9 +305,9 @@ def fine_predictions(predictions, cfg: LFGCConfig, n_fine: int) -> np.ndarray:
     ``(m, 2, n_fine, 2)`` on the fine grid.
 
     Per control step the applied acceleration is recovered as the library level (or the
-    average (v_{tau+1} - v_tau) / dT) whose exact integration (eq. 6 with the speed limits,
-    :func:`longitudinal_step`) best reproduces the next predicted [x, v]; the fine samples
-    are then integrated exactly from the step's start.
+    average (v_{tau+1} - v_tau) / dT) whose exact integration (eq. (4) `eqn:double_int` with the
+    speed limits, :func:`longitudinal_step`) best reproduces the next predicted [x, v]; the fine
+    samples are then integrated exactly from the step's start.
     """
     lib = cfg.library
     pr = np.asarray(predictions, dtype=float)

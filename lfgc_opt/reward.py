@@ -1,4 +1,5 @@
-"""Reward of eq. (3), R = w^T r with r = [r1..r5], and the safe set S_safe (Sec. II-C, II-E).
+"""Reward of eq. (3) `eq:reward`, R = w^T r with r = [r1..r5], and the safe set S_safe (Sec.
+II-C, II-E).
 
 Features (weights in :class:`~lfgc_opt.config.RewardConfig`):
 
@@ -13,7 +14,7 @@ Features (weights in :class:`~lfgc_opt.config.RewardConfig`):
 r2..r4 depend on one vehicle only ("own" terms); r1 and r5 on the pair, and are the same
 for both vehicles of a pair. Boxes are oriented rectangles. Everything broadcasts over
 batches of trajectories; the heavy pairwise test uses :func:`overlap_interval`, exact for
-an axis-aligned partner (interacting vehicles keep psi = 0, eq. 6).
+an axis-aligned partner (interacting vehicles keep psi = 0, eq. (4) `eqn:double_int`).
 """
 
 from __future__ import annotations

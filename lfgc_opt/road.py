@@ -200,8 +200,8 @@ class MergeRoad:
         - half_length`` while it is in the acceleration lane (``y`` below the marking: the
         lane end is a wall for every vehicle in it, not only for the ego), +inf in the
         main lanes. Broadcasts; used to cap the predicted x of other vehicles, which
-        their own models (the game's eq. (4) double integrator, constant speed) would
-        carry through the barrier."""
+        their own models (the game's eq. (4) `eqn:double_int` double integrator, constant speed)
+        would carry through the barrier."""
         y = np.asarray(y, dtype=float)
         return np.where(y < self.merge_boundary_y,
                         self.accel_lane_end - np.asarray(half_length, dtype=float), np.inf)

@@ -2,11 +2,12 @@
 
 - the ego follows its planned trajectory exactly between re-plans (the paper assumes
   the plan "is accurately realized" by a lower-level controller);
-- highway vehicles move by the longitudinal model (eq. 2) integrated exactly per fine
-  step under their driver's acceleration (see :mod:`lfgc_opt.drivers`), speeds within
-  [0, v_max] (the library's lower limit of 8 m/s is a prediction bound; a simulated car
+- highway vehicles move by the longitudinal model (eq. (4) `eqn:double_int`) integrated
+  exactly per fine step under their driver's acceleration (see :mod:`lfgc_opt.drivers`), speeds
+  within [0, v_max] (the library's lower limit of 8 m/s is a prediction bound; a simulated car
   can stop, behind a jam or before the lane end); a vehicle with a scripted lane change
-  (``VehicleSpec.lane_change_to``) moves laterally along the quintic of eq. (5);
+  (``VehicleSpec.lane_change_to``) moves laterally along the quintic of eq. (5)
+  `eqn:5th_order_poly`;
 - after each fine step the outcome is classified from the footprints just integrated
   (:func:`classify_step`), never from the plan's lane bookkeeping.
 
@@ -97,8 +98,8 @@ class VehicleSpec:
     IDM-driven ones stop before it).
 
     Scripted lane change: with ``lane_change_to`` set, the vehicle moves laterally from
-    its initial y to the centre of that lane along the quintic of eq. (5) (zero lateral
-    speed and acceleration at both ends), starting at ``lane_change_at`` s and lasting
+    its initial y to the centre of that lane along the quintic of eq. (5) `eqn:5th_order_poly` (zero
+    lateral speed and acceleration at both ends), starting at ``lane_change_at`` s and lasting
     ``lane_change_duration`` s; its course angle is atan(v_y / v) (what
     ``Observation.interacting_heading`` and the environment psi column report). The
     longitudinal motion stays its driver's; an IDM driver follows the vehicle ahead in
@@ -420,8 +421,8 @@ class World:
 
     def apply_lane_changes(self) -> None:
         """Lateral position and course of the vehicles with a scripted lane change at the
-        current time: quintic (eq. 5) from the start y to the target lane centre,
-        psi = atan(v_y / v)."""
+        current time: quintic (eq. (5) `eqn:5th_order_poly`) from the start y to the target lane
+        centre, psi = atan(v_y / v)."""
         if not self.scripted.any():
             return
         self.start_lane_changes()

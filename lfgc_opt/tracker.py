@@ -1,13 +1,13 @@
 """Plan tracker: the chosen plan -> (a, delta_f) at the caller's rate (issue 12, item 3).
 
 The controller assumes its plan "is accurately realized" by a lower-level controller
-(Sec. II); this module is that controller for a kinematic bicycle (eq. 1). The plan's
-fine-grid trajectory (x, y, vx, vy, ax, ay of the centre of gravity) is read at the
-current time since the plan started (linear interpolation), and:
+(Sec. II); this module is that controller for a kinematic bicycle (eq. (1)
+`eq:kinematic_bicycle`). The plan's fine-grid trajectory (x, y, vx, vy, ax, ay of the centre of
+gravity) is read at the current time since the plan started (linear interpolation), and:
 
 - feed-forward from the plan's path: course c = atan2(vy, vx), curvature
   kappa = (vx ay - vy ax) / v^3, acceleration along the path a_r. For the CG path of
-  eq. (1) the slip angle is constant on an arc of curvature kappa when
+  eq. (1) `eq:kinematic_bicycle` the slip angle is constant on an arc of curvature kappa when
   sin(beta) = l_r kappa, the steering tan(delta) = (l_f + l_r) / l_r tan(beta) and the yaw
   psi_r = c - beta -- computed with the *tracker's* bicycle, so a caller's own vehicle
   (other l_f, l_r) gets its own steering and yaw reference from the same path;
@@ -20,8 +20,8 @@ current time since the plan started (linear interpolation), and:
   path curvature is clamped to what ``TrackerConfig.max_steer`` can drive.
 
 The plan's own (a, delta) (``Plan.trajectory["a"/"delta"]``) are the quasi-static inverse
-of eq. (1) applied open loop; they drift by ~0.2 m over a lane change (docs/design.md),
-which the feedback removes.
+of eq. (1) `eq:kinematic_bicycle` applied open loop; they drift by ~0.2 m over a lane change
+(docs/design.md), which the feedback removes.
 """
 
 from __future__ import annotations

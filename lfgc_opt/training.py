@@ -375,8 +375,9 @@ class Labels:
 
 def solve_both_roles(pair_states, cfg: LFGCConfig, road: MergeRoad, chunk: int = 16):
     """k's expert choice and Q values in both roles from one evaluation of the reward
-    matrices (eqs. 9-12, the logic of :func:`lfgc_opt.game.solve_pair_games`, whose
-    results it reproduces exactly -- tested); returns ``{role: (choice, q_k)}``.
+    matrices (eqs. (8)-(11) `eq:lf_leader_opt_act`-`eq:lf_Q_follower`, the logic of
+    :func:`lfgc_opt.game.solve_pair_games`, whose results it reproduces exactly -- tested); returns
+    ``{role: (choice, q_k)}``.
 
     Labelling both roles at once costs about 60 % of two separate solves.
     """
@@ -385,9 +386,10 @@ def solve_both_roles(pair_states, cfg: LFGCConfig, road: MergeRoad, chunk: int =
     out = {r: (np.empty(n, np.int64), np.empty((n, K))) for r in (0, 1)}
     for i in range(0, n, chunk):
         own_e, own_k, pen, valid, _ = reward_matrices(ps[i:i + chunk], cfg, road)
-        # k follower: worst case over every valid ego trajectory (eq. 12).
+        # k follower: worst case over every valid ego trajectory (eq. (11) `eq:lf_Q_follower`).
         q_f = own_k - np.where(valid[:, :, None], pen, -np.inf).max(axis=1)
-        # k leader: best reply to the ego's (follower's) max-min optimal set (eq. 11).
+        # k leader: best reply to the ego's (follower's) max-min optimal set (eq. (10)
+        # `eq:lf_Q_leader`).
         q_e = own_e - pen.max(axis=2)
         best_e = _optimal_set(q_e) & valid
         q_l = own_k - np.where(best_e[:, :, None], pen, -np.inf).max(axis=1)
@@ -956,7 +958,9 @@ def model_card_markdown(m: dict) -> str:
     lines = [
         "# Model card: LFGC leader / follower policy networks",
         "",
-        "Imitation of the exact leader-follower game (eqs. 9-12 of the paper) by DAgger",
+        "Imitation of the exact leader-follower game (eqs. (8)-(11) "
+        "`eq:lf_leader_opt_act`-`eq:lf_Q_follower` of the paper) by DAgger (eqs. (12)-(13) "
+        "`eq:dataset_aggregation`)",
         "(`lfgc_opt/training.py`); one MLP per role, "
         f"{m['n_features']} relative features -> {' -> '.join(map(str, m['hidden']))} (ReLU)"
         " -> 81 logits (vehicle k's trajectories). Files: `leader.pt`, `follower.pt`.",

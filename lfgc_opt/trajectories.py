@@ -1,11 +1,12 @@
-"""Trajectory libraries: the vehicles' action sets (Sec. II-D, eqs. 6 and 7).
+"""Trajectory libraries: the vehicles' action sets (Sec. II-D, eqs. (4) `eqn:double_int` and
+(5) `eqn:5th_order_poly`).
 
 Interacting (highway) vehicles: 81 = 3^N piecewise-constant acceleration profiles of the
-longitudinal model (eq. 6), speeds clipped to the limits.
+longitudinal model (eq. (4) `eqn:double_int`), speeds clipped to the limits.
 
 Ego: an outer product of longitudinal profiles and lateral plans. The longitudinal part is
 again a piecewise-constant acceleration profile; the lateral part is built from quintic
-polynomials (eq. 7) glued together. With the defaults (N = 4):
+polynomials (eq. (5) `eqn:5th_order_poly`) glued together. With the defaults (N = 4):
 
     162 = 27 longitudinal profiles x 6 lateral plans
 
@@ -55,7 +56,8 @@ EGO_DIM = 8
 STOPPED_SPEED = 1.0
 #: share of ``psi_max`` the course of a slow lane change may use when its duration is
 #: chosen (:func:`lane_change_durations`); the rest is left for the slip angle (the yaw
-#: differs from the course by beta, eq. 1) and for slower profiles than the fastest one
+#: differs from the course by beta, eq. (1) `eq:kinematic_bicycle`) and for slower profiles
+#: than the fastest one
 LC_HEADING_SHARE = 0.8
 X, Y, VX, VY, AX, AY, LC_ELAPSED, LANE = range(EGO_DIM)
 KEEPING = -1.0
@@ -67,13 +69,13 @@ _NEVER = 1e9
 _MIN_REFERENCE_SPEED = 1e-9
 
 
-# --------------------------------------------------------------------------- quintic (eq. 7)
+# ------------------------------------------------------- quintic (eq. (5) `eqn:5th_order_poly`)
 def solve_quintic(start, end, duration):
     """Coefficients c0..c5 of p(t) = sum c_k t^k matching position, velocity and
     acceleration at t = 0 (``start[..., :3]``) and at t = ``duration`` (``end[..., :3]``).
 
-    This is the boundary-value problem of eq. (7) for one axis, solved in closed form
-    (the 6 x 6 linear system has an explicit inverse). Broadcasts; returns ``(..., 6)``.
+    This is the boundary-value problem of eq. (5) `eqn:5th_order_poly` for one axis, solved in
+    closed form (the 6 x 6 linear system has an explicit inverse). Broadcasts; returns ``(..., 6)``.
     """
     start = np.asarray(start, dtype=float)
     end = np.asarray(end, dtype=float)
@@ -113,7 +115,7 @@ def _piece_eval(coeffs, duration, goal, tau):
 
 def _piece(start, goal, duration):
     """(coefficients, duration, goal) of the quintic from lateral state ``start``
-    (..., 3) to rest on ``goal`` in ``duration`` (eq. 7)."""
+    (..., 3) to rest on ``goal`` in ``duration`` (eq. (5) `eqn:5th_order_poly`)."""
     duration = np.maximum(np.asarray(duration, dtype=float), 1e-6)
     goal = np.asarray(goal, dtype=float)
     end = np.stack([goal, np.zeros_like(goal), np.zeros_like(goal)], axis=-1)
@@ -127,8 +129,8 @@ def lane_change_durations(start, goal, T_min, v_start, cfg: LibraryConfig, n_gri
     ``LC_HEADING_SHARE * psi_max`` along the fastest profile of the library (the top
     acceleration level from ``v_start``, capped at the speed limit).
 
-    Why: the lateral plans are time-parameterised (eq. 7 in t), so a 3 s lane change at
-    walking speed needs the car to drive sideways (|psi| > psi_max) and every one is
+    Why: the lateral plans are time-parameterised (eq. (5) `eqn:5th_order_poly` in t), so a 3 s lane
+    change at walking speed needs the car to drive sideways (|psi| > psi_max) and every one is
     excluded -- an ego that stopped before the lane end could never merge, however
     clear the target lane. A longer quintic at low speed keeps the lateral velocity a
     fraction of the forward one. At cruising speed the shortest duration ``T_min`` is
@@ -265,10 +267,10 @@ def _progress_time(v_bounds, profiles, dT: float, times, v_ref, v_limits):
     each longitudinal profile, exact: ``(B, S, P, T)``.
 
     ``v_bounds`` ``(B, P, N+1)``: the speeds at the step boundaries; within step k the
-    speed is clip(v_k + a_k s, v_min, v_max) (eq. 6 with limits), so min(vx, v_ref) is the
-    clip of the same ramp to [min(v_min, v_ref), min(v_max, v_ref)] and its integral has a
-    closed form (:func:`_clipped_ramp_integral`) -- the same tau on every sampling grid.
-    ``v_ref`` ``(B, S, P, 1)``.
+    speed is clip(v_k + a_k s, v_min, v_max) (eq. (4) `eqn:double_int` with limits), so
+    min(vx, v_ref) is the clip of the same ramp to [min(v_min, v_ref), min(v_max, v_ref)] and its
+    integral has a closed form (:func:`_clipped_ramp_integral`) -- the same tau on every sampling
+    grid. ``v_ref`` ``(B, S, P, 1)``.
     """
     n_steps = profiles.shape[1]
     V = v_ref
@@ -283,7 +285,7 @@ def _progress_time(v_bounds, profiles, dT: float, times, v_ref, v_limits):
     return (cum[..., k] + part) / V
 
 
-# ------------------------------------------------------------------ longitudinal (eq. 6)
+# ---------------------------------------------------- longitudinal (eq. (4) `eqn:double_int`)
 def acceleration_profiles(levels, n_steps: int, n_free: int | None = None) -> np.ndarray:
     """All level sequences: ``levels^n_free`` rows of ``n_steps`` accelerations, the last
     free level held over the remaining steps. Row order is lexicographic (step 0 first)."""
@@ -296,7 +298,7 @@ def acceleration_profiles(levels, n_steps: int, n_free: int | None = None) -> np
 
 def longitudinal_rollout(x0, v0, profiles, dT: float, times, v_limits,
                          boundaries: bool = False):
-    """Exact states of eq. (6) under piecewise-constant accelerations.
+    """Exact states of eq. (4) `eqn:double_int` under piecewise-constant accelerations.
 
     ``x0``, ``v0``: ``(B,)``; ``profiles``: ``(P, N)``; ``times``: ``(T,)`` in [0, N dT].
     Returns ``x, v, a`` shaped ``(B, P, T)`` (``a`` is the applied acceleration, 0 while
@@ -379,14 +381,15 @@ class EgoLibrary:
     @cached_property
     def steering(self) -> np.ndarray:
         """Front steering angle delta_f realising the path curvature: the quasi-static
-        inverse of eq. (1) (slip-angle rate neglected; re-integrating eq. 1 open loop with
-        these inputs drifts by ~0.2 m over a lane change -- see docs/design.md)."""
+        inverse of eq. (1) `eq:kinematic_bicycle` (slip-angle rate neglected; re-integrating eq. (1)
+        `eq:kinematic_bicycle` open loop with these inputs drifts by ~0.2 m over a lane change --
+        see docs/design.md)."""
         _, kappa = self._course_and_curvature
         return np.arctan(self.bicycle.wheelbase * kappa)
 
     @cached_property
     def heading(self) -> np.ndarray:
-        """Yaw psi = course - slip angle beta (eq. 1)."""
+        """Yaw psi = course - slip angle beta (eq. (1) `eq:kinematic_bicycle`)."""
         course, _ = self._course_and_curvature
         beta = np.arctan(self.bicycle.l_r / self.bicycle.wheelbase * np.tan(self.steering))
         return course - beta
@@ -598,7 +601,8 @@ def build_ego_library(ego_states, cfg: LibraryConfig, road: MergeRoad, dt: float
         Jn = np.flatnonzero(need.any(axis=0))
         g_dy[:, Jn] = np.abs(plans.take(Jn).lateral(
             np.broadcast_to(g_t, (B, len(Jn), len(g_t))))[1])
-        g_k = np.minimum((g_t / dT + 1e-9).astype(int), N - 1)  # speeds on the grid (eq. 6)
+        # speeds on the grid (eq. (4) `eqn:double_int`)
+        g_k = np.minimum((g_t / dT + 1e-9).astype(int), N - 1)
         g_vx = np.clip(vb[..., g_k] + profiles[:, g_k] * (g_t - g_k * dT),
                        *cfg.ego_v_limits)  # (B, P, G)
         v_ref = g_dy.max(axis=-1) / bound
@@ -657,7 +661,8 @@ class HighwayLibrary:
 
 
 def build_highway_library(states, cfg: LibraryConfig, dt: float | None = None) -> HighwayLibrary:
-    """The 81 trajectories of eq. (6) for each highway state ``[x, y, v]`` in ``(B, 3)``."""
+    """The 81 trajectories of eq. (4) `eqn:double_int` for each highway state ``[x, y, v]``
+    in ``(B, 3)``."""
     s = require_finite("highway vehicle state", states)
     if s.ndim == 1:
         s = s[None]

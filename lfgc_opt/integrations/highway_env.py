@@ -263,7 +263,7 @@ class NoAccelerationPolicy(Policy):
     brake, never to accelerate.
 
     Why it exists: the game (and the networks trained on it) model a highway driver that
-    wants the speed limit (r4, eq. 3), so in a slow stream both roles predict it
+    wants the speed limit (r4 of eq. (3) `eq:reward`), so in a slow stream both roles predict it
     accelerating (~+2 m/s^2 at 18 m/s), while highway-env's IDM drivers follow their own
     leaders at that speed (the pair game does not see them). docs/integration.md measures
     what this does to the merge; it is not the paper's predictor."""
