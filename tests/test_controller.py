@@ -1,4 +1,5 @@
-"""Tests of lfgc_opt.controller: the sampled chance-constrained MPC (eq. 20).
+"""Tests of lfgc_opt.controller: the sampled chance-constrained MPC (eq. (22)
+`eq:opt_expect_reward`).
 
 Most tests use a fixed-response policy (leader: full throttle, follower: full braking) so
 that predictions are known in closed form and the tests are fast; two use the exact game

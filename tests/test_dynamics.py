@@ -1,4 +1,5 @@
-"""Tests of lfgc_opt.dynamics: kinematic bicycle (eqs. 1-2) and the longitudinal model (eq. 6)."""
+"""Tests of lfgc_opt.dynamics: kinematic bicycle (eqs. (1) `eq:kinematic_bicycle`, (2)
+`eq:sys_dyn`) and the longitudinal model (eq. (4) `eqn:double_int`)."""
 
 from __future__ import annotations
 
@@ -156,7 +157,7 @@ def test_bicycle_params_validation():
         BicycleParams(l_r=0)
 
 
-# ------------------------------------------------------------------ longitudinal (eq. 6)
+# ---------------------------------------------------- longitudinal (eq. (4) `eqn:double_int`)
 @pytest.mark.parametrize(
     ("x", "v", "a", "dt", "expected"),
     [

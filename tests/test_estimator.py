@@ -1,4 +1,5 @@
-"""Tests of lfgc_opt.estimator: the two-mode role filter (eqs. 15-18)."""
+"""Tests of lfgc_opt.estimator: the two-mode role filter (eqs. (17)-(19)
+`eq:belief_update_orignal`-`eq:belief_update`)."""
 
 from __future__ import annotations
 

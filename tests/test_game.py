@@ -1,4 +1,5 @@
-"""Tests of lfgc_opt.game and lfgc_opt.policies: the exact leader-follower game (eqs. 9-12)."""
+"""Tests of lfgc_opt.game and lfgc_opt.policies: the exact leader-follower game (eqs. (8)-(11)
+`eq:lf_leader_opt_act`-`eq:lf_Q_follower`)."""
 
 from __future__ import annotations
 
@@ -87,7 +88,8 @@ def test_solution_fields_and_argmax_consistency():
 
 # ------------------------------------------------------------------ reward matrices
 def test_reward_matrices_against_general_box_penalty():
-    """The interval shortcut of the game equals the oriented-box penalty of eq. (3)."""
+    """The interval shortcut of the game equals the oriented-box penalty of eq. (3)
+    `eq:reward`."""
     ps = np.stack([pair(-6.0), pair(3.0, v=22.0), pair(-20.0, y=2 * W)])
     own_e, own_k, pen, valid, oth = reward_matrices(ps, CFG, ROAD)
     assert own_e.shape == (3, 162) and own_k.shape == (3, 81) and pen.shape == (3, 162, 81)

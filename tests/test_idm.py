@@ -1,4 +1,5 @@
-"""The IDM (eqs. 21-23, Table I) by hand, and the paper's IDM cases (Sec. V-B) end to end."""
+"""The IDM (eqs. (27)-(29) `eq:IDM_1`-`eq:IDM_3`, Table I) by hand, and the paper's IDM cases
+(Sec. V-B) end to end."""
 
 from __future__ import annotations
 

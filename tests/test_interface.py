@@ -174,7 +174,8 @@ def test_selection_is_the_papers_rule():
 
 def test_planning_state_bookkeeping_carried_over():
     """Mid lane change the planning state carries lc_elapsed and the origin lane from the
-    plan; the course is the heading plus the slip angle of the steering (eq. 1)."""
+    plan; the course is the heading plus the slip angle of the steering (eq. (1)
+    `eq:kinematic_bicycle`)."""
     mc = MergeController(_controller())
     c = mc.step(0.0, EgoMeasurement(0.0, 0.0, 25.0), [])
     assert c.plan.diagnostics.lateral_plan == "change@0"

@@ -1,6 +1,6 @@
 """Merging from (near) standstill before the lane end (issue 10, dense-slow family).
 
-The lateral plans are time-parameterised quintics (eq. 7, `eqn:5th_order_poly` (5)); a
+The lateral plans are time-parameterised quintics (eq. (5) `eqn:5th_order_poly`); a
 T_lc = 3 s lane change at walking pace would need the car to drive sideways, so below a
 few m/s the library stretches the lane change (``LibraryConfig.T_lc_max``,
 ``trajectories.lane_change_durations``). These tests judge the executed poses.

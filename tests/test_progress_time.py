@@ -1,6 +1,6 @@
 """Lateral motion tied to the travelled distance (issue 10, "infeasible motion at a crawl").
 
-The lane-keeping plan (the quintic settle onto the lane centre, eq. 5
+The lane-keeping plan (the quintic settle onto the lane centre, eq. (5)
 `eqn:5th_order_poly`) is followed at the progress time tau, dtau/dt = min(1, vx / v_ref),
 v_ref = max |dY/dtau| / tan(LC_HEADING_SHARE psi_max), wherever it would otherwise move
 sideways faster than the car moves forward (docs/design.md). The refiner's verification

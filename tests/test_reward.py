@@ -1,4 +1,4 @@
-"""Tests of lfgc_opt.reward: box overlap, the interval form, rewards of eq. (3)."""
+"""Tests of lfgc_opt.reward: box overlap, the interval form, rewards of eq. (3) `eq:reward`."""
 
 from __future__ import annotations
 

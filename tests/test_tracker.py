@@ -43,9 +43,9 @@ def _follow(traj, bicycle, dt, s0, horizon=4.0, tracker=None):
 @pytest.mark.parametrize("bicycle", [BicycleParams(), BicycleParams(l_f=1.2, l_r=1.6)],
                          ids=["project", "own"])
 def test_follows_a_lane_change_within_20_cm(lane_change_plan, dt, bicycle):
-    """Eq. (1) integrated (Euler, eq. 2) at 10 Hz or finer: the CG stays within 0.2 m of
-    the plan over the whole lane change, for the project's bicycle and for a caller's own
-    geometry (the reference yaw and steering are recomputed for it)."""
+    """Eq. (1) `eq:kinematic_bicycle` integrated (Euler, eq. (2) `eq:sys_dyn`) at 10 Hz or finer:
+    the CG stays within 0.2 m of the plan over the whole lane change, for the project's bicycle and
+    for a caller's own geometry (the reference yaw and steering are recomputed for it)."""
     errs, s = _follow(lane_change_plan, bicycle, dt, [0.0, 0.0, 25.0, 0.0])
     assert errs.max() < 0.2
     assert s[1] == pytest.approx(3.7, abs=0.1)  # in the target lane at the end

@@ -1,4 +1,5 @@
-"""Tests of lfgc_opt.trajectories: quintics (eq. 7) and the trajectory libraries (Sec. II-D)."""
+"""Tests of lfgc_opt.trajectories: quintics (eq. (5) `eqn:5th_order_poly`) and the trajectory
+libraries (Sec. II-D)."""
 
 from __future__ import annotations
 
@@ -47,7 +48,7 @@ def _mid_change_state(elapsed, y=1.2, vy=1.1, ay=0.3, x=50.0, vx=24.0):
     return s
 
 
-# ------------------------------------------------------------------------ quintic (eq. 7)
+# ------------------------------------------------------- quintic (eq. (5) `eqn:5th_order_poly`)
 def _quintic_matrix(T):
     return np.array(
         [
@@ -416,13 +417,15 @@ def test_straight_lane_keeping_heading_and_steering_are_zero():
 @pytest.mark.xfail(
     strict=True,
     reason="BUG: trajectories.EgoLibrary.heading/steering are not a consistent inverse of "
-    "eq. 1: steering = atan(L kappa) (rear-axle convention) but heading = course - beta (CG "
-    "convention); integrating eq. 1 under the library's (a, delta) gives psi ~= course, not "
-    "course - beta (error ~beta ~0.01 rad) and the CG path drifts ~0.2 m laterally",
+    "eq. (1) `eq:kinematic_bicycle`: steering = atan(L kappa) (rear-axle convention) but heading "
+    "= course - beta (CG convention); integrating eq. (1) `eq:kinematic_bicycle` under the "
+    "library's (a, delta) gives psi ~= course, not course - beta (error ~beta ~0.01 rad) and the "
+    "CG path drifts ~0.2 m laterally",
 )
 def test_library_kinematics_agree_with_bicycle_model():
-    """Heading/steering/acceleration derived by the library drive the bicycle (eq. 1) along
-    the planned path: integrating them finely reproduces the quintic lane change."""
+    """Heading/steering/acceleration derived by the library drive the bicycle (eq. (1)
+    `eq:kinematic_bicycle`) along the planned path: integrating them finely reproduces the quintic
+    lane change."""
     from lfgc_opt.dynamics import integrate_bicycle
 
     lib = build_ego_library(initial_ego_state(0.0, 0.0, 25.0), CFG, ROAD, dt=0.01)
@@ -432,7 +435,8 @@ def test_library_kinematics_agree_with_bicycle_model():
     traj = integrate_bicycle(s0, np.stack([a[:-1], delta[:-1]], axis=-1), 0.01, lib.bicycle)
     np.testing.assert_allclose(traj[:, 0], lib.x[0, k], atol=0.05)
     np.testing.assert_allclose(traj[:, 2], lib.speed[0, k], atol=0.01)
-    # yaw of eq. 1 vs the library's heading (peak heading ~0.09 rad; tolerance 2e-3 rad)
+    # yaw of eq. (1) `eq:kinematic_bicycle` vs the library's heading (peak heading ~0.09 rad;
+    # tolerance 2e-3 rad)
     np.testing.assert_allclose(traj[:, 3], lib.heading[0, k], atol=2e-3)
     np.testing.assert_allclose(traj[:, 1], lib.y[0, k], atol=0.05)
 
