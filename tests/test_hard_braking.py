@@ -199,3 +199,20 @@ def test_car_following_cap_on_the_predictions_by_hand():
     np.testing.assert_allclose(capped[0, :, 0, 1], [[x1, v1], [x1, v1]])
     assert np.all(free[0, :, 0, 1, 1] > v1)  # the game alone does not brake that hard
     assert SampledLFGC(base, road).vehicles_ahead(obs) is None  # off by default
+
+
+def test_fallback_prefers_a_drivable_plan_over_a_sideways_crawl():
+    """Weaving seed 0, episode 851 (issue 10): braking to a crawl while still sliding
+    back towards the lane centre after an abort, the fallback took a plan whose course
+    exceeded psi_max at 2 m/s (`infeasible_motion`). Drivability now ranks right after
+    physical contact in the fallback: the episode ends without infeasible motion or
+    contact (it stops before the lane end)."""
+    from lfgc_opt.campaign_episode import get_policy
+    from lfgc_opt.generator import ScenarioRanges, generate_scenario
+    from lfgc_opt.simulator import run_episode
+
+    cfg = LFGCConfig()
+    sc = generate_scenario(5378821509967880041, ScenarioRanges.preset("weaving"), cfg=cfg)
+    ctrl = SampledLFGC(cfg, sc.road, get_policy("auto", cfg, sc.road))
+    res = run_episode(sc, ctrl, cfg, driver_policy=get_policy("exact", cfg, sc.road))
+    assert res.outcome not in ("infeasible_motion", "collision", "road_departure"), res.info
