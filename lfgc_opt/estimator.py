@@ -1,9 +1,11 @@
 """Online estimation of an interacting vehicle's role (Sec. IV-A, eqs. (17)-(19)
 `eq:belief_update_orignal`-`eq:belief_update`).
 
-A two-mode, IMM-like Bayesian filter with filterpy's conventions: ``mu`` holds the mode
-probabilities [P(leader), P(follower)], ``M`` the row-stochastic mode transition matrix
-(``M[i, j]`` = P(i -> j); identity in the paper), ``likelihood`` the last likelihoods.
+A two-mode, IMM-like Bayesian filter with filterpy's names (filterpy itself is not used:
+a filterpy IMM was measured and not adopted, docs/design.md "filterpy"): ``mu`` holds the
+mode probabilities [P(leader), P(follower)], ``M`` the row-stochastic mode transition
+matrix (``M[i, j]`` = P(i -> j); identity in the paper), ``likelihood`` the last
+likelihoods.
 
     predict(x_pred):  store the state predicted under each role for the next
                       observation, f(s_{t-1}, u^0_{t-1}, u*_l(s_{t-1})), and mix
