@@ -1167,19 +1167,7 @@ def predict_environment(env: np.ndarray, times, road: MergeRoad | None = None,
     road = road or MergeRoad()
     y, moving = predict_lateral(env[:, 1], env[:, 2] * np.sin(env[:, 3]), t, road, threshold)
     if half_length is not None:  # the acceleration lane ends at a wall (MergeRoad.lane_end_cap)
-        cap = road.lane_end_cap(y, np.reshape(half_length, (-1, 1)))
-        # A vehicle in the acceleration lane brakes for the wall: no further, at any time,
-        # than braking uniformly from now to stop at it (a car following it must not count
-        # on it driving at full speed up to the wall and stopping there at once).
-        dist = cap - env[:, :1]
-        vx0 = np.maximum(vx, 0.0)[:, None]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t_stop = np.where(np.isfinite(dist) & (dist > 0) & (vx0 > 0),
-                              2.0 * dist / np.where(vx0 > 0, vx0, 1.0), np.inf)
-            tt = np.minimum(t[None, :], t_stop)
-            x_brake = np.where(np.isfinite(t_stop),
-                               env[:, :1] + vx0 * tt - 0.5 * vx0 / t_stop * tt * tt, np.inf)
-        x = np.minimum(np.minimum(x, cap), x_brake)
+        x = np.minimum(x, road.lane_end_cap(y, np.reshape(half_length, (-1, 1))))
     return x, y, np.where(moving, env[:, 3:4], 0.0)
 
 

@@ -670,10 +670,8 @@ def test_desired_speed_follows_the_observed_target_lane_traffic():
 
 def test_lane_end_caps_the_predictions_of_vehicles_in_the_acceleration_lane():
     """The lane end is a wall for every vehicle in the acceleration lane: a car there is
-    predicted to stop with its front at the end (centre at end - half length), braking
-    uniformly from now (7.5 m to its stop at 10 m/s: t_stop = 2 * 7.5 / 10 = 1.5 s,
-    a = 10 / 1.5 m/s^2, x(0.5) = 190 + 5 - 0.5 * a * 0.25 = 194.1667); a car in the
-    target lane is not capped (hand numbers)."""
+    predicted to stop with its front at the end (centre at end - half length), a car in
+    the target lane is not capped (hand numbers)."""
     from lfgc_opt.controller import predict_environment
 
     road = MergeRoad(accel_lane_end=200.0)
@@ -681,8 +679,7 @@ def test_lane_end_caps_the_predictions_of_vehicles_in_the_acceleration_lane():
     np.testing.assert_array_equal(cap, [197.5, 197.5, np.inf, np.inf])  # marking at 1.85 m
     env = np.array([[190.0, 0.0, 10.0, 0.0], [190.0, 3.7, 10.0, 0.0]])
     x, _, _ = predict_environment(env, [0.0, 0.5, 2.0], road, half_length=[2.5, 2.5])
-    np.testing.assert_allclose(x, [[190.0, 195.0 - 0.125 * 10.0 / 1.5, 197.5],
-                                   [190.0, 195.0, 210.0]])
+    np.testing.assert_allclose(x, [[190.0, 195.0, 197.5], [190.0, 195.0, 210.0]])
 
 
 def test_weaver_stopping_at_the_lane_end_ahead_is_not_rear_ended():
