@@ -353,6 +353,18 @@ class ControllerConfig:
     vehicle starts braking harder than ``hard_braking`` between two control steps,
     instead of holding the plan until the next period: with dT = 1 s, a second of
     reaction time at highway speed costs ~25 m, more than the gaps of dense traffic.
+
+    ``lane_end_braking`` (default False, an option): every environment vehicle in the acceleration
+    lane also gets the hypothesis of braking uniformly from now to stop at the end
+    (:func:`~lfgc_opt.controller.braking_hypotheses`), beside its constant-speed
+    prediction capped at the wall. Measured (refined-ipopt, weaving, seed 0): an ego
+    following such a car mid lane change rear-ended it twice in 1000 episodes; replacing
+    the constant-speed prediction by the braking one instead removed those but had a
+    recorded car behind the ego (US-101 18:352) predicted too slow and hit the ego. As
+    an added hypothesis it removes both weaving collisions, keeps US-101 12/12 for the
+    sampled controller, but on US-101 25:441 refined-ipopt then stops before the end and
+    refined-sqp is hit by the target-lane car behind after merging (session 4): off
+    until that is understood.
     """
 
     epsilon: float = 0.1
@@ -363,6 +375,7 @@ class ControllerConfig:
     stop_margin: float = 0.0
     hard_braking: float | None = 4.5
     replan_on_hard_braking: bool = True
+    lane_end_braking: bool = False
 
     def __post_init__(self):
         require_in_range("ControllerConfig.epsilon", self.epsilon, 0.0, 1.0)
@@ -374,6 +387,7 @@ class ControllerConfig:
         if self.hard_braking is not None:
             require_in_range("ControllerConfig.hard_braking", self.hard_braking, 0.1, 20.0)
         require_bool("ControllerConfig.replan_on_hard_braking", self.replan_on_hard_braking)
+        require_bool("ControllerConfig.lane_end_braking", self.lane_end_braking)
 
 
 @dataclass(frozen=True)

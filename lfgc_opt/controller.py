@@ -967,7 +967,10 @@ class SampledLFGC:
         # The environment vehicles at constant speed, and the braking hypotheses of the
         # vehicles measured braking hard (ControllerConfig.hard_braking): hard
         # constraints only (no comfort term; an interacting one has its penalty already).
-        hyp = braking_hypotheses(obs, self.cfg.controller.hard_braking)
+        cc = self.cfg.controller
+        hyp = braking_hypotheses(obs, cc.hard_braking,
+                                 self.road if cc.lane_end_braking else None,
+                                 g.footprint_half[0])
         env = np.concatenate([obs.environment, hyp.rows])
         if len(env) == 0:
             return none
@@ -1193,13 +1196,34 @@ class BrakingHypotheses:
         return out
 
 
-def braking_hypotheses(obs: Observation, threshold: float | None) -> BrakingHypotheses:
+def braking_hypotheses(obs: Observation, threshold: float | None,
+                       road: MergeRoad | None = None,
+                       default_half_length: float = 2.5) -> BrakingHypotheses:
     """The vehicles of ``obs`` whose measured longitudinal acceleration is below
     ``-threshold`` (``ControllerConfig.hard_braking``; None: none), each predicted to
     keep its measured deceleration until it stops (:func:`predict_environment` with
     ``accel``). An interacting vehicle keeps its observed heading as its course.
-    Vehicles without a measured acceleration (``Observation.*_accel`` None) give none."""
+    Vehicles without a measured acceleration (``Observation.*_accel`` None) give none.
+
+    With ``road`` (``ControllerConfig.lane_end_braking``), also every environment vehicle
+    in the acceleration lane heading for its end: braking uniformly from now to stop with
+    its front at the end (a = -v^2 / (2 D), D from its centre to its resting point,
+    ``default_half_length`` where no footprint is given). Its constant-speed prediction,
+    capped at the wall, stays; this one adds where an IDM driver braking for the end is
+    earlier than that (a car following it mid lane change rear-ended it)."""
     rows, accel, which, index = [np.zeros((0, 4))], [np.zeros(0)], [], []
+    env = obs.environment
+    if road is not None and len(env):
+        half = _fill(obs.boxes("environment", (0.0, 0.0)),
+                     (default_half_length, 0.0))[:, 0]
+        vx = env[:, 2] * np.cos(env[:, 3])
+        dist = road.accel_lane_end - half - env[:, 0]
+        k = np.flatnonzero((env[:, 1] < road.merge_boundary_y) & (vx > 0.1) & (dist > 0.0))
+        if len(k):
+            rows.append(env[k])
+            accel.append(-vx[k] ** 2 / (2.0 * dist[k]))
+            which += ["environment"] * len(k)
+            index.append(k)
     if threshold is not None:
         for name, acc in (("interacting", obs.interacting_accel),
                           ("environment", obs.environment_accel)):

@@ -733,7 +733,9 @@ class TrajectoryRefiner:
         t = np.arange(T) * self.dt
         # Environment vehicles at constant speed, then the braking hypotheses of the
         # vehicles measured braking hard (ControllerConfig.hard_braking), as obstacles.
-        hyp = braking_hypotheses(obs, cfg.controller.hard_braking)
+        hyp = braking_hypotheses(obs, cfg.controller.hard_braking,
+                                 road if cfg.controller.lane_end_braking else None,
+                                 cfg.geometry.footprint_half[0])
         env, env_accel = self._environment_in_reach(
             np.concatenate([obs.environment, hyp.rows]), s0, ref,
             np.concatenate([np.zeros(len(obs.environment)), hyp.accel]))

@@ -216,3 +216,20 @@ def test_fallback_prefers_a_drivable_plan_over_a_sideways_crawl():
     ctrl = SampledLFGC(cfg, sc.road, get_policy("auto", cfg, sc.road))
     res = run_episode(sc, ctrl, cfg, driver_policy=get_policy("exact", cfg, sc.road))
     assert res.outcome not in ("infeasible_motion", "collision", "road_departure"), res.info
+
+
+def test_lane_end_braking_hypothesis_by_hand():
+    """ControllerConfig.lane_end_braking (off by default): a car in the acceleration lane
+    7.5 m before its resting point (end 200 m, half length 2.5 m, centre at 190 m) at
+    10 m/s gets a = -10^2 / (2 * 7.5) = -6.667 m/s^2; one in the target lane gets none."""
+    road = MergeRoad(accel_lane_end=200.0)
+    obs = Observation(time=0.0, ego=initial_ego_state(100.0, 0.0, 20.0),
+                      environment=np.array([[190.0, 0.0, 10.0, 0.0], [190.0, W, 10.0, 0.0]]))
+    hyp = braking_hypotheses(obs, 4.5, road, 2.5)
+    np.testing.assert_allclose(hyp.rows, [[190.0, 0.0, 10.0, 0.0]])
+    np.testing.assert_allclose(hyp.accel, [-100.0 / 15.0])
+    x, _, _ = predict_environment(hyp.rows, [0.0, 1.5, 3.0], road, half_length=[2.5],
+                                  accel=hyp.accel)
+    np.testing.assert_allclose(x[0], [190.0, 197.5, 197.5])  # stops at the resting point
+    assert len(braking_hypotheses(obs, 4.5).rows) == 0  # without the road: none
+    assert not LFGCConfig().controller.lane_end_braking
