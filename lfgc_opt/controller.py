@@ -1196,6 +1196,18 @@ class BrakingHypotheses:
         return out
 
 
+def braking_ahead(x, accel, ego_x: float, threshold: float | None) -> np.ndarray:
+    """Mask of the vehicles at ``x`` (along the road) ahead of the ego's centre whose
+    measured ``accel`` is below ``-threshold`` (``ControllerConfig.hard_braking``; None:
+    none): the vehicles whose onset of braking triggers an off-cycle re-plan (simulator,
+    :class:`~lfgc_opt.interface.MergeController`). Only a vehicle ahead can be run into
+    by braking."""
+    x = np.asarray(x, dtype=float)
+    if threshold is None:
+        return np.zeros(x.shape, dtype=bool)
+    return (np.asarray(accel, dtype=float) < -threshold) & (x > ego_x)
+
+
 def braking_hypotheses(obs: Observation, threshold: float | None,
                        road: MergeRoad | None = None,
                        default_half_length: float = 2.5) -> BrakingHypotheses:

@@ -43,7 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .controller import Observation, Plan
+from .controller import Observation, Plan, braking_ahead
 from .dynamics import slip_angle
 from .selection import select_interacting_indices
 from .tracker import PlanTracker, Reference
@@ -355,12 +355,14 @@ class MergeController:
     def _braking_ahead(self, ego: EgoMeasurement, others) -> set:
         """Ids of the vehicles ahead of the ego (along the road) measured braking harder
         than ``ControllerConfig.hard_braking``."""
-        thr = self.cfg.controller.hard_braking
-        if thr is None:
+        measured = [o for o in others if o.accel is not None]
+        if not measured:
             return set()
         ex, _ = self.frame.to_plan(ego.x, ego.y)
-        return {o.vehicle_id for o in others if o.accel is not None and o.accel < -thr
-                and self.frame.to_plan(o.x, o.y)[0] > ex}
+        x = [self.frame.to_plan(o.x, o.y)[0] for o in measured]
+        mask = braking_ahead(x, [o.accel for o in measured], ex,
+                             self.cfg.controller.hard_braking)
+        return {o.vehicle_id for o, b in zip(measured, mask) if b}
 
     # -------------------------------------------------------------------- step
     def step(self, t: float, ego: EgoMeasurement,

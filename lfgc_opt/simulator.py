@@ -53,7 +53,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .config import LFGCConfig, VehicleGeometry
-from .controller import Observation, SampledLFGC
+from .controller import Observation, SampledLFGC, braking_ahead
 from .drivers import (
     DRIVER_KINDS,
     ConstantSpeedDriver,
@@ -623,9 +623,7 @@ def run_episode(scenario: Scenario, controller=None, cfg: LFGCConfig | None = No
     since_plan, off_cycle = sub, 0
 
     for step in range(n_steps):
-        # Only a vehicle ahead of the ego's centre can be run into by braking.
-        braking = ((accel < -hard_brake) & (world.states[:, 0] > world.ego_state[X])
-                   if hard_brake is not None else np.zeros(n, dtype=bool))
+        braking = braking_ahead(world.states[:, 0], accel, world.ego_state[X], hard_brake)
         new_braking = replan_on_braking and bool(np.any(braking & ~braking_at_plan))
         if since_plan >= sub or new_braking:
             off_cycle += int(since_plan < sub)

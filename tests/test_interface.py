@@ -225,6 +225,8 @@ def test_bad_input_named():
         EgoMeasurement(0.0, 0.0, -1.0)
     with pytest.raises(LFGCInputError, match="VehicleMeasurement 3"):
         VehicleMeasurement(3, 0.0, float("nan"), 1.0)
+    with pytest.raises(LFGCInputError, match="VehicleMeasurement 4 accel.*nan"):
+        VehicleMeasurement(4, 0.0, 3.7, 20.0, accel=float("nan"))
     with pytest.raises(LFGCInputError, match="duplicate"):
         mc.step(0.0, EgoMeasurement(0.0, 0.0, 25.0),
                 [VehicleMeasurement(1, 5.0, 3.7, 20.0), VehicleMeasurement(1, 9.0, 3.7, 20.0)])
