@@ -106,6 +106,11 @@ class LibraryConfig:
       Not part of the learned networks' fingerprint: at cruising speed the library is
       unchanged, and the game's predictions of the other vehicles are not retrained for
       the slow lane changes (docs/design.md, "Slow lane changes").
+    - ``ay_max``: largest lateral acceleration [m/s^2] of a lane change or of the
+      continuation of one under way; a longer duration is taken where the shortest
+      would exceed it (``trajectories.lane_change_durations``; *choose*: 4 m/s^2, above
+      the nominal 2.4 m/s^2 of a 3.7 m lane change in 3 s, so the paper's library is
+      unchanged). Not part of the networks' fingerprint, like ``T_lc_max``.
     """
 
     dT: float = 1.0
@@ -120,6 +125,7 @@ class LibraryConfig:
     bicycle: BicycleParams = field(default_factory=BicycleParams)
     psi_max: float = 0.5
     T_lc_max: float = 6.0
+    ay_max: float = 4.0
 
     def __post_init__(self):
         require_positive("LibraryConfig.dT", self.dT)
@@ -135,6 +141,7 @@ class LibraryConfig:
                                  f"dT = {fmt(self.dT)} (the fine grid subdivides a period)")
         require_in_range("LibraryConfig.psi_max", self.psi_max, 1e-3, 1.5)
         require_in_range("LibraryConfig.T_lc_max", self.T_lc_max, 0.1, 60.0)
+        require_in_range("LibraryConfig.ay_max", self.ay_max, 0.1, 20.0)
         if not isinstance(self.bicycle, BicycleParams):
             raise LFGCInputError(f"LibraryConfig.bicycle must be a BicycleParams, got "
                                  f"{fmt(self.bicycle)}")
@@ -354,6 +361,15 @@ class ControllerConfig:
     instead of holding the plan until the next period: with dT = 1 s, a second of
     reaction time at highway speed costs ~25 m, more than the gaps of dense traffic.
 
+    ``replan_on_lane_change`` (default True): likewise when a vehicle within the ego's
+    reach (``lane_changes_near`` in controller.py: along the road within the distance the
+    ego covers in the horizon at its speed, plus 20 m) starts moving laterally faster than
+    ``PredictionConfig.lateral_speed_threshold``: its prediction follows an observed lane
+    change only once observed. Measured (sampled, weaving seed 1, episode 134): a slower
+    car 24 m ahead in the acceleration lane started changing into the target lane 0.1 s
+    after the ego's plan; the next plan, 1 s later, found it 9 m ahead closing at 8 m/s,
+    and the ego hit it.
+
     ``lane_end_braking`` (default False, an option): every environment vehicle in the acceleration
     lane also gets the hypothesis of braking uniformly from now to stop at the end
     (:func:`~lfgc_opt.controller.braking_hypotheses`), beside its constant-speed
@@ -375,6 +391,7 @@ class ControllerConfig:
     stop_margin: float = 0.0
     hard_braking: float | None = 4.5
     replan_on_hard_braking: bool = True
+    replan_on_lane_change: bool = True
     lane_end_braking: bool = False
 
     def __post_init__(self):
@@ -387,6 +404,7 @@ class ControllerConfig:
         if self.hard_braking is not None:
             require_in_range("ControllerConfig.hard_braking", self.hard_braking, 0.1, 20.0)
         require_bool("ControllerConfig.replan_on_hard_braking", self.replan_on_hard_braking)
+        require_bool("ControllerConfig.replan_on_lane_change", self.replan_on_lane_change)
         require_bool("ControllerConfig.lane_end_braking", self.lane_end_braking)
 
 

@@ -1208,6 +1208,19 @@ def braking_ahead(x, accel, ego_x: float, threshold: float | None) -> np.ndarray
     return (np.asarray(accel, dtype=float) < -threshold) & (x > ego_x)
 
 
+def lane_changes_near(x, vy, ego_x: float, ego_v: float, threshold: float,
+                      horizon: float, margin: float = 20.0) -> np.ndarray:
+    """Mask of the vehicles at ``x`` (along the road) within ``ego_v * horizon + margin``
+    of the ego's centre, ahead or behind, whose lateral velocity ``vy`` exceeds
+    ``threshold`` (``PredictionConfig.lateral_speed_threshold``, the speed from which
+    their predictions follow the lane change): the vehicles whose onset of a lane change
+    triggers an off-cycle re-plan (``ControllerConfig.replan_on_lane_change``; simulator,
+    :class:`~lfgc_opt.interface.MergeController`)."""
+    x = np.asarray(x, dtype=float)
+    reach = max(float(ego_v), 0.0) * horizon + margin
+    return (np.abs(np.asarray(vy, dtype=float)) > threshold) & (np.abs(x - ego_x) <= reach)
+
+
 def braking_hypotheses(obs: Observation, threshold: float | None,
                        road: MergeRoad | None = None,
                        default_half_length: float = 2.5) -> BrakingHypotheses:

@@ -30,7 +30,9 @@ make is named as such even where it also takes the footprint off the road):
   |psi| <= :data:`MERGED_HEADING`, after a physically possible motion and no collision;
   ``merge_time`` is the first such instant and ``merge_slot`` the number of interacting
   vehicles ahead of the ego then; the episode runs :data:`POST_MERGE_HOLD` s more and is a
-  success only if nothing of the above happens in that time;
+  success only if nothing of the above happens in that time and the footprint stays
+  wholly in the target lane (one that leaves it, e.g. an abort back after a car cut in
+  ahead, has not merged: the merge instant is the next one that holds);
 - ``fail_to_merge``: the time limit passed; ``info["end_reason"]`` is
   ``'stopped_at_lane_end'`` if the ego then stands (< 0.5 m/s) in the acceleration lane
   within :data:`LANE_END_ZONE` of the end, else ``'time_limit'``.
@@ -53,7 +55,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .config import LFGCConfig, VehicleGeometry
-from .controller import Observation, SampledLFGC, braking_ahead
+from .controller import Observation, SampledLFGC, braking_ahead, lane_changes_near
 from .drivers import (
     DRIVER_KINDS,
     ConstantSpeedDriver,
@@ -622,9 +624,17 @@ def run_episode(scenario: Scenario, controller=None, cfg: LFGCConfig | None = No
     braking_at_plan = np.zeros(n, dtype=bool)
     since_plan, off_cycle = sub, 0
 
+    lc_thr = cfg.prediction.lateral_speed_threshold
+    horizon = cfg.library.N * cfg.library.dT
     for step in range(n_steps):
         braking = braking_ahead(world.states[:, 0], accel, world.ego_state[X], hard_brake)
         new_braking = replan_on_braking and bool(np.any(braking & ~braking_at_plan))
+        if cfg.controller.replan_on_lane_change:
+            # ... and likewise a vehicle near the ego starting a lane change.
+            braking = braking | lane_changes_near(
+                world.states[:, 0], world.states[:, 2] * np.sin(world.psi),
+                world.ego_state[X], world.ego_state[2], lc_thr, horizon)
+            new_braking = bool(np.any(braking & ~braking_at_plan))
         if since_plan >= sub or new_braking:
             off_cycle += int(since_plan < sub)
             since_plan, braking_at_plan = 0, braking
@@ -692,6 +702,11 @@ def run_episode(scenario: Scenario, controller=None, cfg: LFGCConfig | None = No
                 merge_time = world.t
                 merge_slot = int(sum(world.states[i, 0] > pose[0] for i in inter))
             verdict = None
+        elif merge_time is not None and not bool(footprint_in_lane(
+                road, road.target_lane, pose[1], pose[3], g.footprint_half)):
+            # The footprint left the target lane within the hold (an abort back, an
+            # evasive swerve): that merge did not hold; the next one counts.
+            merge_time = merge_slot = None
         if verdict is not None:
             outcome, end_reason, collided_with = verdict
             break

@@ -137,6 +137,15 @@ def lane_change_durations(start, goal, T_min, v_start, cfg: LibraryConfig, n_gri
     already within the bound and is returned unchanged (the library is then identical to
     the fixed-T_lc one). Durations are tried on ``n_grid`` points, the course on ``n_s``
     points of each quintic; if none fits, ``T_lc_max`` (scored and excluded as usual).
+
+    The quintic's lateral acceleration must also stay within ``cfg.ay_max``: the
+    continuation of a lane change under way finishes in ``T_lc - lc_elapsed``, which is
+    right for a state on the nominal quintic but not for one that lags or leads it (a
+    refined or tracked plan, a measured state). Measured: refined-ipopt, dense_slow
+    seed 1, episode 541 -- 0.12 s left from y = 3.78 m, vy = 0.22 m/s made the
+    continuation ask for 34 m/s^2, every "continue" left the road, and the fallback's
+    abort struck the end barrier. On the nominal quintic (peak 5.77 dy / T^2 =
+    2.4 m/s^2 for 3.7 m in 3 s) the duration is unchanged.
     """
     start = np.asarray(start, dtype=float)
     goal = np.asarray(goal, dtype=float)
@@ -148,7 +157,11 @@ def lane_change_durations(start, goal, T_min, v_start, cfg: LibraryConfig, n_gri
     # functions on [0, T]; 0.1 is used for 0.07) and vx >= v_start on the fastest profile.
     vy_peak = (1.875 * np.abs(goal - start[..., 0]) / T_min + np.abs(start[..., 1])
                + 0.1 * np.abs(start[..., 2]) * T_min)
-    if np.all(vy_peak <= bound * v_start):
+    # Likewise the lateral acceleration: at most 5.78 |dy| / T^2 + 3.95 |vy0| / T + |ay0|
+    # (the maxima of the acceleration basis functions: 10/sqrt(3), 3.94, 1).
+    ay_peak = (5.78 * np.abs(goal - start[..., 0]) / T_min**2
+               + 3.95 * np.abs(start[..., 1]) / T_min + np.abs(start[..., 2]))
+    if np.all(vy_peak <= bound * v_start) and np.all(ay_peak <= cfg.ay_max):
         return T_min
     T_max = np.maximum(T_min, cfg.T_lc_max)
     frac = np.linspace(0.0, 1.0, n_grid)
@@ -156,10 +169,11 @@ def lane_change_durations(start, goal, T_min, v_start, cfg: LibraryConfig, n_gri
     end = np.stack([goal, np.zeros_like(goal), np.zeros_like(goal)], axis=-1)
     coeffs = solve_quintic(start[..., None, :], end[..., None, :], Ts)  # (..., G, 6)
     tau = Ts[..., None] * np.linspace(0.0, 1.0, n_s)  # (..., G, S)
-    _, vy, _ = eval_quintic(coeffs[..., None, :], tau)
+    _, vy, ay = eval_quintic(coeffs[..., None, :], tau)
     v_top = max(cfg.accel_levels)
     vx = np.minimum(v_start[..., None, None] + v_top * tau, cfg.ego_v_limits[1])
-    ok = (np.abs(vy) <= bound * vx + 1e-9).all(axis=-1)  # (..., G)
+    ok = ((np.abs(vy) <= bound * vx + 1e-9)
+          & (np.abs(ay) <= cfg.ay_max + 1e-9)).all(axis=-1)  # (..., G)
     first = np.where(ok.any(axis=-1), ok.argmax(axis=-1), n_grid - 1)
     return np.take_along_axis(Ts, first[..., None], axis=-1)[..., 0]
 
