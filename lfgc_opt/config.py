@@ -361,6 +361,15 @@ class ControllerConfig:
     instead of holding the plan until the next period: with dT = 1 s, a second of
     reaction time at highway speed costs ~25 m, more than the gaps of dense traffic.
 
+    ``environment_braking`` [m/s^2] (default 1.0; None: ``hard_braking``): an
+    *environment* vehicle measured braking harder than this gets the same hypothesis
+    (keeps its deceleration until it stops). Its own prediction is constant speed (capped
+    at the lane end), so any braking is unexplained by it; the game's predictions of an
+    interacting vehicle brake down to -4 m/s^2, hence the higher ``hard_braking`` there.
+    Measured (refined-ipopt, weaving seed 0, episodes 558 and 651): an IDM car ahead in the
+    acceleration lane braked at ~2.3 m/s^2 for the lane end while the ego, behind it and
+    still waiting for its gap, was planned against its constant speed and rear-ended it.
+
     ``replan_on_lane_change`` (default True): likewise when a vehicle within the ego's
     reach (``lane_changes_near`` in controller.py: along the road within the distance the
     ego covers in the horizon at its speed, plus 20 m) starts moving laterally faster than
@@ -390,6 +399,7 @@ class ControllerConfig:
     lane_end_commit: str = "centre"
     stop_margin: float = 0.0
     hard_braking: float | None = 4.5
+    environment_braking: float | None = 1.0
     replan_on_hard_braking: bool = True
     replan_on_lane_change: bool = True
     lane_end_braking: bool = False
@@ -403,6 +413,9 @@ class ControllerConfig:
                        ("centre", "footprint"))
         if self.hard_braking is not None:
             require_in_range("ControllerConfig.hard_braking", self.hard_braking, 0.1, 20.0)
+        if self.environment_braking is not None:
+            require_in_range("ControllerConfig.environment_braking", self.environment_braking,
+                             0.1, 20.0)
         require_bool("ControllerConfig.replan_on_hard_braking", self.replan_on_hard_braking)
         require_bool("ControllerConfig.replan_on_lane_change", self.replan_on_lane_change)
         require_bool("ControllerConfig.lane_end_braking", self.lane_end_braking)

@@ -970,7 +970,7 @@ class SampledLFGC:
         cc = self.cfg.controller
         hyp = braking_hypotheses(obs, cc.hard_braking,
                                  self.road if cc.lane_end_braking else None,
-                                 g.footprint_half[0])
+                                 g.footprint_half[0], cc.environment_braking)
         env = np.concatenate([obs.environment, hyp.rows])
         if len(env) == 0:
             return none
@@ -1223,12 +1223,17 @@ def lane_changes_near(x, vy, ego_x: float, ego_v: float, threshold: float,
 
 def braking_hypotheses(obs: Observation, threshold: float | None,
                        road: MergeRoad | None = None,
-                       default_half_length: float = 2.5) -> BrakingHypotheses:
+                       default_half_length: float = 2.5,
+                       environment_threshold: float | None = None) -> BrakingHypotheses:
     """The vehicles of ``obs`` whose measured longitudinal acceleration is below
     ``-threshold`` (``ControllerConfig.hard_braking``; None: none), each predicted to
     keep its measured deceleration until it stops (:func:`predict_environment` with
     ``accel``). An interacting vehicle keeps its observed heading as its course.
     Vehicles without a measured acceleration (``Observation.*_accel`` None) give none.
+    An environment vehicle already gets one below ``-environment_threshold``
+    (``ControllerConfig.environment_braking``; None: ``threshold``): its own prediction
+    is constant speed, so any braking is unexplained by it (the game's predictions of
+    an interacting vehicle brake down to the library's -4 m/s^2).
 
     With ``road`` (``ControllerConfig.lane_end_braking``), also every environment vehicle
     in the acceleration lane heading for its end: braking uniformly from now to stop with
@@ -1249,12 +1254,11 @@ def braking_hypotheses(obs: Observation, threshold: float | None,
             accel.append(-vx[k] ** 2 / (2.0 * dist[k]))
             which += ["environment"] * len(k)
             index.append(k)
-    if threshold is not None:
-        for name, acc in (("interacting", obs.interacting_accel),
-                          ("environment", obs.environment_accel)):
-            if acc is None:
-                continue
-            k = np.flatnonzero(acc < -threshold)
+    env_threshold = threshold if environment_threshold is None else environment_threshold
+    for name, acc, thr in (("interacting", obs.interacting_accel, threshold),
+                           ("environment", obs.environment_accel, env_threshold)):
+        if acc is not None and thr is not None:
+            k = np.flatnonzero(acc < -thr)
             if not len(k):
                 continue
             if name == "interacting":

@@ -735,7 +735,8 @@ class TrajectoryRefiner:
         # vehicles measured braking hard (ControllerConfig.hard_braking), as obstacles.
         hyp = braking_hypotheses(obs, cfg.controller.hard_braking,
                                  road if cfg.controller.lane_end_braking else None,
-                                 cfg.geometry.footprint_half[0])
+                                 cfg.geometry.footprint_half[0],
+                                 cfg.controller.environment_braking)
         env, env_accel = self._environment_in_reach(
             np.concatenate([obs.environment, hyp.rows]), s0, ref,
             np.concatenate([np.zeros(len(obs.environment)), hyp.accel]))
