@@ -1,0 +1,151 @@
+"""Traffic the paper's model does not cover (issue 10), session 5: the continuation of a
+lane change from a state off the nominal quintic, vehicles starting a lane change between
+two control steps, environment vehicles braking moderately, and a merge that does not
+hold. Each traced campaign episode below collided or struck the barrier before.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from lfgc_opt.config import LFGCConfig, LibraryConfig
+from lfgc_opt.controller import Observation, braking_hypotheses, lane_changes_near
+from lfgc_opt.road import MergeRoad
+from lfgc_opt.trajectories import (
+    build_ego_library,
+    eval_quintic,
+    lane_change_durations,
+    solve_quintic,
+)
+from lfgc_opt.validation import LFGCInputError
+
+
+# ---------------------------------------------------------------- lateral acceleration
+def test_lateral_acceleration_bounds_a_short_lane_change_by_hand():
+    # 3.7 m from rest in T_min = 0.5 s peaks at 5.7735 * 3.7 / 0.25 = 85 m/s^2. The grid
+    # 0.5 + k (6 - 0.5) / 12: T = 1.875 s peaks at 6.08 > 4, T = 2.3333 s at 3.92 <= 4.
+    cfg = LibraryConfig()
+    T = lane_change_durations(np.zeros(3), np.array(3.7), np.array(0.5), np.array(30.0), cfg)
+    assert float(T) == pytest.approx(0.5 + 4 * 5.5 / 12)
+    # The bound is the configured one: 2 m/s^2 needs T >= sqrt(5.7735 * 3.7 / 2) = 3.27 s,
+    # i.e. the grid point 0.5 + 7 * 5.5 / 12 = 3.71 s (3.25 s is just short).
+    T2 = lane_change_durations(np.zeros(3), np.array(3.7), np.array(0.5), np.array(30.0),
+                               replace(cfg, ay_max=2.0))
+    assert float(T2) == pytest.approx(0.5 + 7 * 5.5 / 12)
+
+
+def test_the_nominal_lane_change_is_unchanged():
+    # 3.7 m in the paper's 3 s peaks at 2.37 m/s^2 < 4: the duration stays T_lc.
+    cfg = LibraryConfig()
+    T = lane_change_durations(np.zeros(3), np.array(3.7), np.array(3.0), np.array(25.0), cfg)
+    assert float(T) == 3.0
+    # ... and so does the rest of it from any state on it (the remaining quintic).
+    c = solve_quintic(np.zeros(3), np.array([3.7, 0.0, 0.0]), 3.0)
+    for e in (0.5, 1.5, 2.5, 2.9):
+        y, vy, ay = eval_quintic(c, e)
+        Tr = lane_change_durations(np.array([y, vy, ay]), np.array(3.7), np.array(3.0 - e),
+                                   np.array(25.0), cfg)
+        assert float(Tr) == pytest.approx(3.0 - e, abs=1e-12)
+
+
+def test_continuation_from_a_lagging_state_is_drivable_and_clear_of_the_barrier():
+    """Refined-ipopt, dense_slow seed 1, episode 541: 3 m past the lane end, y = 3.78 m,
+    vy = 0.22 m/s, 2.88 s into the lane change. The continuation had 0.12 s left and
+    asked for 34 m/s^2; every "continue" candidate then failed the road check, and the
+    fallback's abort struck the barrier."""
+    cfg = LFGCConfig()
+    road = MergeRoad(lane_width=3.7, n_main_lanes=2, accel_lane_end=184.689618)
+    ego = np.array([187.71, 3.78, 10.32, 0.22, 0.95, -0.9, 2.88, 0.0])
+    fine = build_ego_library(ego, cfg.library, road, dt=cfg.library.dt_fine)
+    fine.precompute("heading", "speed")
+    cont = slice(0, fine.n_profiles)  # lateral slot 0 mid lane change: "continue"
+    ay = np.diff(fine.vy[0, cont], axis=-1) / cfg.library.dt_fine
+    assert np.abs(ay).max() <= cfg.library.ay_max * 1.05
+    edges, end_hit = road.box_road_status(fine.x[0, cont], fine.y[0, cont],
+                                          fine.heading[0, cont], *cfg.geometry.c_half)
+    assert edges.all() and not end_hit.any()
+    with pytest.raises(LFGCInputError, match="ay_max"):
+        LibraryConfig(ay_max=0.0)
+
+
+# ------------------------------------------------------------------- trigger rules
+def test_lane_changes_near_by_hand():
+    # Ego at x = 100 m, 20 m/s, horizon 4 s: reach 20 * 4 + 20 = 100 m either way.
+    x = np.array([150.0, 150.0, 199.0, 201.0, 20.0, -1.0])
+    vy = np.array([0.6, 0.4, -0.8, 0.8, 0.9, 0.9])
+    mask = lane_changes_near(x, vy, 100.0, 20.0, 0.5, 4.0)
+    assert mask.tolist() == [True, False, True, False, True, False]
+
+
+def test_environment_braking_threshold_by_hand():
+    # An environment car at -2 m/s^2 gets the keep-braking hypothesis with the 1 m/s^2
+    # environment threshold, an interacting one not (its game brakes to -4 m/s^2).
+    obs = Observation(time=0.0, ego=np.array([0.0, 0, 20, 0, 0, 0, -1, 0]),
+                      interacting=np.array([[30.0, 3.7, 20.0]]), interacting_ids=(1,),
+                      environment=np.array([[40.0, 0.0, 20.0, 0.0]]),
+                      interacting_accel=np.array([-2.0]), environment_accel=np.array([-2.0]))
+    hyp = braking_hypotheses(obs, 4.5, environment_threshold=1.0)
+    assert hyp.which == ("environment",) and hyp.accel.tolist() == [-2.0]
+    assert len(braking_hypotheses(obs, 4.5).rows) == 0  # one threshold for both
+    assert len(braking_hypotheses(obs, 4.5, environment_threshold=2.5).rows) == 0
+
+
+# -------------------------------------------------------------- traced episodes
+def _episode(family: str, seed: int, variant: str, **controller):
+    from lfgc_opt.campaign_episode import get_policy, make_variant
+    from lfgc_opt.generator import ScenarioRanges, generate_scenario
+    from lfgc_opt.simulator import run_episode
+
+    cfg = LFGCConfig()
+    cfg = replace(cfg, controller=replace(cfg.controller, **controller))
+    sc = generate_scenario(seed, ScenarioRanges.preset(family), cfg=cfg)
+    ctrl = make_variant(variant, cfg, sc.road, get_policy("auto", cfg, sc.road),
+                        nlp_time_budget=10.0)
+    res = run_episode(sc, ctrl, cfg, driver_policy=get_policy("exact", cfg, sc.road),
+                      keep_diagnostics=True)
+    return sc, res
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_a_car_cutting_in_ahead_triggers_a_replan_and_the_merge_must_hold():
+    """Sampled, weaving seed 1, episode 134: a slower acceleration-lane car 24 m ahead
+    starts changing into the target lane 0.1 s after the ego's plan; planned 1 s later the
+    ego found it 9 m ahead closing at 8 m/s and hit it. With the lane-change trigger the
+    ego re-plans at once, merges, aborts back when the car cuts in ahead of it, and
+    merges again behind it: the first merge instant (4.3 s) did not hold."""
+    sc, res = _episode("weaving", 5554865487645781680, "lfgc")
+    assert res.outcome == "success", res.info
+    assert res.info["off_cycle_replans"] >= 1
+    assert res.merge_time > 8.0  # the merge that held, not the 4.3 s one
+    from lfgc_opt.simulator import footprint_in_lane
+
+    cfg = LFGCConfig()
+    hold = res.t >= res.merge_time - 1e-9
+    inside = footprint_in_lane(sc.road, sc.road.target_lane, res.ego[hold, 1],
+                               res.ego[hold, 3], cfg.geometry.footprint_half)
+    assert np.all(inside)
+    # The regression guarded against: without the trigger the same car is hit.
+    _, old = _episode("weaving", 5554865487645781680, "lfgc", replan_on_lane_change=False)
+    assert old.outcome == "collision" and old.info["collided_with"] == [103]
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_refined_ego_keeps_clear_of_a_car_braking_for_the_lane_end():
+    """Refined-ipopt, weaving seed 0, episode 558: an IDM car ahead in the acceleration
+    lane brakes at ~2.3 m/s^2 for the lane end; planned against its constant speed the
+    ego rear-ended it."""
+    _, res = _episode("weaving", 3091525510702628753, "refined-ipopt")
+    assert res.outcome == "success", res.info
+    _, old = _episode("weaving", 3091525510702628753, "refined-ipopt",
+                      environment_braking=None)
+    assert old.outcome == "collision" and old.info["collided_with"] == [102]
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_refined_ego_past_the_lane_end_does_not_strike_the_barrier():
+    # Refined-ipopt, dense_slow seed 1, episode 541 (the continuation test above).
+    _, res = _episode("dense_slow", 2141708912193189214, "refined-ipopt")
+    assert res.outcome == "success", res.info
