@@ -370,6 +370,15 @@ class ControllerConfig:
     acceleration lane braked at ~2.3 m/s^2 for the lane end while the ego, behind it and
     still waiting for its gap, was planned against its constant speed and rear-ended it.
 
+    ``abort_past_marking`` (default False): whether an abort may be chosen for its
+    objective once the ego's centre is past the lane marking in a lane change under way.
+    By default it is then chosen only when no continuation is feasible
+    (``SampledLFGC._choosable``): such an abort is a new lane change back into the
+    dead-end acceleration lane, and the s-zone penalty of a car behind in the target lane
+    made it the best candidate. Measured: brief merges followed by a return and a stop at
+    the wall were "successes" under the old classifier (dense_slow seed 0, episodes 16,
+    63, 178, ...; weaving seed 1, episodes 44, 575).
+
     ``replan_on_lane_change`` (default True): likewise when a vehicle within the ego's
     reach (``lane_changes_near`` in controller.py: along the road within the distance the
     ego covers in the horizon at its speed, plus 20 m) starts moving laterally faster than
@@ -402,6 +411,7 @@ class ControllerConfig:
     environment_braking: float | None = 1.0
     replan_on_hard_braking: bool = True
     replan_on_lane_change: bool = True
+    abort_past_marking: bool = False
     lane_end_braking: bool = False
 
     def __post_init__(self):
@@ -418,6 +428,7 @@ class ControllerConfig:
                              0.1, 20.0)
         require_bool("ControllerConfig.replan_on_hard_braking", self.replan_on_hard_braking)
         require_bool("ControllerConfig.replan_on_lane_change", self.replan_on_lane_change)
+        require_bool("ControllerConfig.abort_past_marking", self.abort_past_marking)
         require_bool("ControllerConfig.lane_end_braking", self.lane_end_braking)
 
 

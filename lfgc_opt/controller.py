@@ -567,8 +567,9 @@ class SampledLFGC:
         fallback = not sc.feasible.any()
         info = {"desired_speed": sc.desired_speed}
         if not fallback:
-            cv = int(np.argmax(np.where(sc.feasible, sc.objective, -np.inf)))
-            cv, probe = self._probe_roles(obs, beliefs, sc.preds, sc.objective, sc.feasible, cv)
+            choosable = self._choosable(sc, obs.ego)
+            cv = int(np.argmax(np.where(choosable, sc.objective, -np.inf)))
+            cv, probe = self._probe_roles(obs, beliefs, sc.preds, sc.objective, choosable, cv)
             if probe:
                 info["probe"] = probe
         else:
@@ -637,6 +638,21 @@ class SampledLFGC:
         diag.compute_time = time.perf_counter() - t0
         return Plan(trajectory=traj, plan_states=plan_states, first_control=first,
                     diagnostics=diag, library=lib)
+
+    def _choosable(self, sc: _Scores, ego) -> np.ndarray:
+        """The feasible candidates the step may choose among: all of them, except that
+        once the ego's centre is past the lane marking in a lane change under way, an abort
+        is chosen only if no continuation is feasible (``ControllerConfig.abort_past_marking``).
+        An abort there is a new lane change back into the dead-end acceleration lane; the
+        comfort (s-zone) term of a car behind in the target lane made it the best
+        candidate, and the ego merged, turned back and stopped at the wall (dense_slow and
+        weaving: "successes" under the old classifier, e.g. dense_slow seed 0, episode 16).
+        Aborts stay available as an escape when every continuation is infeasible."""
+        if (self.cfg.controller.abort_past_marking or ego[LC_ELAPSED] < 0
+                or ego[1] < self.road.merge_boundary_y):
+            return sc.feasible
+        cont = sc.feasible & (sc.vi < sc.lib.n_profiles)  # lateral slot 0: "continue"
+        return cont if cont.any() else sc.feasible
 
     def _physical(self) -> SampledLFGC:
         """This controller with the footprints as collision boxes (c-zone margins 0):

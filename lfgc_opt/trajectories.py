@@ -67,6 +67,9 @@ _NEVER = 1e9
 #: reference speed [m/s] below which a lateral plan is not tied to the travelled distance
 #: (a plan that does not move laterally at all; see :func:`_progress_time`)
 _MIN_REFERENCE_SPEED = 1e-9
+#: lateral velocity [m/s] and acceleration [m/s^2] of the current state below which the
+#: ego counts as laterally at rest (numerical noise of a refined plan's end state)
+_REST_TOLERANCE = 1e-6
 
 
 # ------------------------------------------------------- quintic (eq. (5) `eqn:5th_order_poly`)
@@ -620,7 +623,10 @@ def build_ego_library(ego_states, cfg: LibraryConfig, road: MergeRoad, dt: float
         g_vx = np.clip(vb[..., g_k] + profiles[:, g_k] * (g_t - g_k * dT),
                        *cfg.ego_v_limits)  # (B, P, G)
         v_ref = g_dy.max(axis=-1) / bound
-        at_rest = (y0[:, 1] == 0.0) & (y0[:, 2] == 0.0)
+        # At rest up to numerical noise: a refined (NLP) plan stops at vx ~ -1e-8,
+        # vy ~ 1e-10, which made the settle of a 2.5 cm offset move sideways at rest
+        # (refined-ipopt, noise seed 0, episode 950: infeasible motion).
+        at_rest = (np.abs(y0[:, 1]) <= _REST_TOLERANCE) & (np.abs(y0[:, 2]) <= _REST_TOLERANCE)
         v_ref = np.where(at_rest[:, None], v_ref, np.minimum(v_ref, s[:, VX, None]))
         need = ((need & (v_ref > np.maximum(vx_min, _MIN_REFERENCE_SPEED)))[..., None]
                 & (g_dy[:, :, None] > bound * g_vx[:, None] + 1e-12).any(axis=-1))  # (B,L,P)

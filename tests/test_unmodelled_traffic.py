@@ -109,27 +109,46 @@ def _episode(family: str, seed: int, variant: str, **controller):
     return sc, res
 
 
+def _held(sc, res) -> bool:
+    """The footprint stays wholly in the target lane from the merge instant on."""
+    from lfgc_opt.simulator import footprint_in_lane
+
+    hold = res.t >= res.merge_time - 1e-9
+    return bool(np.all(footprint_in_lane(sc.road, sc.road.target_lane, res.ego[hold, 1],
+                                         res.ego[hold, 3], LFGCConfig().geometry.footprint_half)))
+
+
 @pytest.mark.filterwarnings("ignore::UserWarning")
-def test_a_car_cutting_in_ahead_triggers_a_replan_and_the_merge_must_hold():
+def test_a_car_cutting_in_ahead_triggers_a_replan():
     """Sampled, weaving seed 1, episode 134: a slower acceleration-lane car 24 m ahead
     starts changing into the target lane 0.1 s after the ego's plan; planned 1 s later the
     ego found it 9 m ahead closing at 8 m/s and hit it. With the lane-change trigger the
-    ego re-plans at once, merges, aborts back when the car cuts in ahead of it, and
-    merges again behind it: the first merge instant (4.3 s) did not hold."""
+    ego re-plans at once and merges."""
     sc, res = _episode("weaving", 5554865487645781680, "lfgc")
     assert res.outcome == "success", res.info
     assert res.info["off_cycle_replans"] >= 1
-    assert res.merge_time > 8.0  # the merge that held, not the 4.3 s one
-    from lfgc_opt.simulator import footprint_in_lane
-
-    cfg = LFGCConfig()
-    hold = res.t >= res.merge_time - 1e-9
-    inside = footprint_in_lane(sc.road, sc.road.target_lane, res.ego[hold, 1],
-                               res.ego[hold, 3], cfg.geometry.footprint_half)
-    assert np.all(inside)
+    assert _held(sc, res)
     # The regression guarded against: without the trigger the same car is hit.
     _, old = _episode("weaving", 5554865487645781680, "lfgc", replan_on_lane_change=False)
     assert old.outcome == "collision" and old.info["collided_with"] == [103]
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_a_merge_counts_only_if_it_holds():
+    """The same episode with aborts allowed past the marking: the ego's footprint is
+    wholly in the target lane at 4.3 s, it then turns back into the acceleration lane
+    (the car cutting in ahead) and merges again behind it. The first instant did not
+    hold; the merge time is the second one."""
+    sc, res = _episode("weaving", 5554865487645781680, "lfgc", abort_past_marking=True)
+    assert res.outcome == "success", res.info
+    assert res.merge_time > 8.0
+    assert _held(sc, res)
+    from lfgc_opt.simulator import footprint_in_lane
+
+    early = (res.t > 4.0) & (res.t < 4.6)
+    inside = footprint_in_lane(sc.road, sc.road.target_lane, res.ego[early, 1],
+                               res.ego[early, 3], LFGCConfig().geometry.footprint_half)
+    assert inside.any()  # it was wholly in the target lane before, briefly
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")
@@ -149,3 +168,33 @@ def test_refined_ego_past_the_lane_end_does_not_strike_the_barrier():
     # Refined-ipopt, dense_slow seed 1, episode 541 (the continuation test above).
     _, res = _episode("dense_slow", 2141708912193189214, "refined-ipopt")
     assert res.outcome == "success", res.info
+
+
+def test_a_stop_with_numerical_noise_in_the_state_does_not_move_sideways():
+    """Refined-ipopt, noise seed 0, episode 950: the NLP's end state at rest had
+    vx = -9e-9, vy = -4e-10 m/s, so the ego did not count as at rest and the settle of
+    its 2.5 cm lateral offset moved it sideways at a standstill (infeasible motion)."""
+    cfg = LFGCConfig()
+    road = MergeRoad(lane_width=3.7, n_main_lanes=2, accel_lane_end=370.0)
+    ego = np.array([365.2157887689666, 0.02533841355724485, -9.173379357074197e-09,
+                    -4.4332229104058266e-10, 9.978268773944993e-09, 5.061143439568808e-10,
+                    -1.0, 0.0])
+    fine = build_ego_library(ego, cfg.library, road, dt=cfg.library.dt_fine)
+    stop = 0  # lane keeping, profile 0: braking from rest = standing still
+    dx = np.diff(fine.x[0, stop])
+    dy = np.diff(fine.y[0, stop])
+    assert np.all(np.abs(dx) < 1e-6)
+    assert np.all(np.abs(dy) < 1e-6)  # before: 0.025 -> 0 m in 2 s at rest
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_past_the_marking_the_ego_does_not_turn_back_for_comfort():
+    """Sampled, weaving seed 1, episode 575: in a lane change with its centre past the
+    marking, the s-zone term of a car behind made "abort" the best candidate; the ego
+    turned back into the acceleration lane and stopped at the wall (the old classifier
+    counted the brief merge as a success)."""
+    _, res = _episode("weaving", 8851499537974741642, "lfgc")
+    assert res.outcome == "success", res.info
+    _, old = _episode("weaving", 8851499537974741642, "lfgc", abort_past_marking=True)
+    assert old.outcome == "fail_to_merge"
+    assert old.info["merged_at"] is None  # its brief merge did not hold
