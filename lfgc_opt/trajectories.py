@@ -67,9 +67,9 @@ _NEVER = 1e9
 #: reference speed [m/s] below which a lateral plan is not tied to the travelled distance
 #: (a plan that does not move laterally at all; see :func:`_progress_time`)
 _MIN_REFERENCE_SPEED = 1e-9
-#: lateral velocity [m/s] and acceleration [m/s^2] of the current state below which the
+#: lateral velocity [m/s] and acceleration [m/s^2] of the current state up to which the
 #: ego counts as laterally at rest (numerical noise of a refined plan's end state)
-_REST_TOLERANCE = 1e-6
+_REST_TOLERANCE = 1e-9
 
 
 # ------------------------------------------------------- quintic (eq. (5) `eqn:5th_order_poly`)

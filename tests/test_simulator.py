@@ -8,6 +8,7 @@ by hand: the classifier must judge the footprints, never the plan's lane bookkee
 
 from __future__ import annotations
 
+from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
@@ -209,7 +210,10 @@ def test_scripted_lane_change_moves_along_the_quintic_and_reports_its_heading():
                       lane_change_to=1, lane_change_at=0.0, lane_change_duration=4.0)
     motion = straight(0.0, 20.0)
     ctrl = Recording(motion)
-    r = run_episode(scenario(motion, (car, env), lane_end=1000.0, duration=6.0), ctrl, CFG)
+    # The observations on the 1 s schedule only (a starting lane change would otherwise
+    # add an off-cycle one, ControllerConfig.replan_on_lane_change).
+    cfg = replace(CFG, controller=replace(CFG.controller, replan_on_lane_change=False))
+    r = run_episode(scenario(motion, (car, env), lane_end=1000.0, duration=6.0), ctrl, cfg)
     assert r.outcome == "fail_to_merge"  # the ego never changed lanes
     t, y, psi = r.t, r.others[:, 0, 1], r.info["other_psi"][:, 0]
     k = int(round(2.5 / DT))  # mid-change: y on the marking, peak lateral speed

@@ -195,7 +195,12 @@ def test_highway_library_has_81():
     ],
 )
 def test_ego_library_mid_lane_change_valid_counts(elapsed, n_slots):
-    lib = build_ego_library(_mid_change_state(elapsed), CFG, ROAD)
+    # A state on the nominal quintic (0 -> 3.7 m in T_lc = 3 s), where the remaining time
+    # is T_lc - elapsed; off it the continuation may take longer (LibraryConfig.ay_max,
+    # tests/test_unmodelled_traffic.py).
+    y, vy, ay = eval_quintic(solve_quintic(np.zeros(3), np.array([3.7, 0.0, 0.0]), 3.0),
+                             elapsed)
+    lib = build_ego_library(_mid_change_state(elapsed, y, vy, ay), CFG, ROAD)
     assert lib.x.shape == (1, 162, 5)  # padded to the fixed size
     assert lib.valid.sum() == n_slots * 27
     per_slot = lib.valid[0].reshape(6, 27)
