@@ -42,6 +42,7 @@ from lfgc_opt.campaign_episode import (
     run_spec,
     split_params,
 )
+from lfgc_opt.registry import CONTROLLER_ALIASES, is_controller_name
 from lfgc_opt.reporting import format_table, write_json
 from lfgc_opt.validation import (
     ArgumentParser,
@@ -181,7 +182,8 @@ def _main(argv) -> int:
     p.add_argument("--n", type=positive_int, default=1000,
                    help="episodes per variant (default 1000)")
     p.add_argument("--variants", default="lfgc,cv-prediction,frozen-belief,rule-based",
-                   help=f"comma-separated, from {', '.join(VARIANTS)}")
+                   help=f"comma-separated, from {', '.join(VARIANTS)} (aliases: "
+                        f"{', '.join(f'{a} = {c}' for a, c in CONTROLLER_ALIASES.items())})")
     p.add_argument("--seed", type=nonnegative_int, default=0, help="master seed (default 0)")
     p.add_argument("--out", default="results/campaign", help="campaign folder")
     p.add_argument("--backend", default="processes", choices=["processes", "serial", "dask"])
@@ -218,7 +220,7 @@ def _main(argv) -> int:
     if not variants:
         p.error(f"--variants {args.variants!r} names no variant; expected some of "
                 f"{', '.join(VARIANTS)}")
-    bad = [v for v in variants if v not in VARIANTS]
+    bad = [v for v in variants if not is_controller_name(v)]
     if bad:
         p.error(f"unknown variant(s) {bad}; expected some of {', '.join(VARIANTS)}")
     if args.address and args.backend != "dask":

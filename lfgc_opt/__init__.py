@@ -28,6 +28,7 @@ from .dynamics import BicycleParams, bicycle_rhs, euler_step, longitudinal_step
 from .estimator import RoleEstimator
 from .game import ROLES, solve_pair_games
 from .policies import ExactGamePolicy, Policy
+from .registry import CONTROLLER_NAMES, POLICY_NAMES, make_controller, make_policy
 from .road import MergeRoad
 from .scenarios import LF_CASES, leader_follower_scenario
 from .simulator import EpisodeResult, Scenario, VehicleSpec, run_episode
@@ -38,6 +39,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "BicycleParams",
+    "CONTROLLER_NAMES",
     "ControllerConfig",
     "Diagnostics",
     "EpisodeResult",
@@ -49,6 +51,7 @@ __all__ = [
     "LibraryConfig",
     "MergeRoad",
     "Observation",
+    "POLICY_NAMES",
     "Plan",
     "Policy",
     "ROLES",
@@ -65,6 +68,8 @@ __all__ = [
     "initial_ego_state",
     "leader_follower_scenario",
     "longitudinal_step",
+    "make_controller",
+    "make_policy",
     "run_episode",
     "solve_pair_games",
 ]

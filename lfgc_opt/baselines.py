@@ -3,8 +3,9 @@
 Every controller here has the simulator's controller interface: ``step(obs) -> Plan``,
 ``reset()``, ``name`` and ``cfg`` (:func:`lfgc_opt.simulator.run_episode`).
 
-- ``"lfgc"``: the paper's controller, :class:`~lfgc_opt.controller.SampledLFGC` with the
-  given policy (learned networks when shipped, else the exact game);
+Built by name with :func:`lfgc_opt.registry.make_controller` (the paper's controller
+itself is ``"sampled"``, old alias ``"lfgc"``):
+
 - ``"cv-prediction"``: no interaction awareness -- the same MPC, but the interacting
   vehicles are predicted at constant speed under both roles
   (:class:`ConstantVelocityPolicy`). Both role hypotheses then predict the same motion,
@@ -28,9 +29,7 @@ from .drivers import IDMParams, idm_acceleration
 from .policies import Policy
 from .road import MergeRoad
 from .trajectories import LANE, LC_ELAPSED, VX, VY, X, Y, build_ego_library
-from .validation import LFGCInputError, require_nonnegative, require_positive
-
-BASELINES = ("lfgc", "cv-prediction", "frozen-belief", "rule-based")
+from .validation import require_nonnegative, require_positive
 
 
 # ------------------------------------------------------------- (i) constant velocity
@@ -351,35 +350,3 @@ class RuleBasedMerger:
         return Plan(trajectory=traj, plan_states=plan_states,
                     first_control=np.array([traj["a"][0], traj["delta"][0]]),
                     diagnostics=diag, library=fine)
-
-
-# ------------------------------------------------------------------------ registry
-def make_baseline(name: str, cfg: LFGCConfig | None = None, road: MergeRoad | None = None,
-                  policy: Policy | str | None = "auto"):
-    """A controller by name, one of :data:`BASELINES`.
-
-    ``policy``: the game predictor of 'lfgc' and 'frozen-belief' -- a
-    :class:`~lfgc_opt.policies.Policy` or a name for
-    :func:`lfgc_opt.experiments.make_policy` ('auto', 'learned', 'exact'); unused by
-    'cv-prediction' and 'rule-based'.
-    """
-    if name not in BASELINES:
-        raise LFGCInputError(f"unknown baseline {name!r}; expected one of "
-                             f"{', '.join(BASELINES)}")
-    cfg = cfg or LFGCConfig()
-    road = road or MergeRoad()
-    if name == "rule-based":
-        return RuleBasedMerger(cfg, road)
-    if name == "cv-prediction":
-        ctrl = SampledLFGC(cfg, road, ConstantVelocityPolicy(cfg, road))
-        ctrl.name = "cv-prediction"
-        return ctrl
-    if isinstance(policy, str) or policy is None:
-        from .experiments import make_policy
-
-        policy = make_policy(policy or "auto", cfg, road)
-    if name == "frozen-belief":
-        return FrozenBeliefLFGC(cfg, road, policy)
-    ctrl = SampledLFGC(cfg, road, policy)
-    ctrl.name = "lfgc"
-    return ctrl

@@ -13,10 +13,10 @@ picklable module-level function of an :class:`~lfgc_opt.campaign.EpisodeSpec` al
   simulated leader/follower drivers play ('exact' (default): the ground truth),
   ``policy_dir``, a folder of model files to use instead of the shipped networks, and
   ``nlp_time_budget``, the wall-clock budget [s] per NLP of the refined / optimised
-  variants (default: theirs; see :func:`make_variant`);
-- ``spec.variant`` names the controller: a baseline of :mod:`lfgc_opt.baselines`
-  ('lfgc', 'cv-prediction', 'frozen-belief', 'rule-based') or a refined variant of
-  :mod:`lfgc_opt.variants` ('refined-ipopt', 'refined-sqp', when that module exists);
+  variants (default: theirs; see :func:`lfgc_opt.registry.make_controller`);
+- ``spec.variant`` names the controller, one of
+  :data:`lfgc_opt.registry.CONTROLLER_NAMES` or an alias ('lfgc' = 'sampled'), built by
+  :func:`lfgc_opt.registry.make_controller`;
 - with ``measurement_noise`` > 0 the controller is wrapped in
   :class:`~lfgc_opt.generator.NoisyObservations`, seeded from ``spec.seed``.
 
@@ -35,17 +35,23 @@ import time
 
 import numpy as np
 
-from .baselines import BASELINES, make_baseline
 from .config import LFGCConfig
 from .generator import DRIVERS, NoisyObservations, ScenarioRanges, generate_scenario
+from .registry import (
+    CONTROLLER_NAMES,
+    POLICY_CONTROLLERS,
+    check_policy_name,
+    controller_name,
+    make_controller,
+    make_policy,
+)
 from .road import MergeRoad
 from .simulator import run_episode
 from .stats import wilson_interval
 from .validation import LFGCInputError
 
-REFINED_VARIANTS = ("refined-ipopt", "refined-sqp", "refined-sqp-daqp", "refined-sqp-osqp",
-                    "refined-fatrop", "refined-sqp-hpipm", "optimised")
-VARIANTS = BASELINES + REFINED_VARIANTS
+#: the controller names (:data:`lfgc_opt.registry.CONTROLLER_NAMES`; aliases accepted too)
+VARIANTS = CONTROLLER_NAMES
 OPTION_KEYS = ("policy", "driver_policy", "policy_dir", "nlp_time_budget")
 DEFAULT_OPTIONS = {"policy": "auto", "driver_policy": "exact", "policy_dir": None,
                    "nlp_time_budget": None}
@@ -64,9 +70,7 @@ def split_params(params: dict) -> tuple[ScenarioRanges, dict]:
         if key in params:
             options[key] = params.pop(key)
     for key in ("policy", "driver_policy"):
-        if options[key] not in ("auto", "learned", "exact"):
-            raise LFGCInputError(f"option {key!r} must be 'auto', 'learned' or 'exact', "
-                                 f"got {options[key]!r}")
+        check_policy_name(options[key], f"option {key!r}")
     tb = options["nlp_time_budget"]
     if tb is not None and not (isinstance(tb, (int, float)) and not isinstance(tb, bool)
                                and math.isfinite(tb) and tb > 0):
@@ -88,14 +92,8 @@ def get_policy(kind: str, cfg: LFGCConfig, road: MergeRoad, policy_dir: str | No
     key = (kind, cfg, policy_dir if kind != "exact" else None)
     base = _POLICIES.get(key)
     if base is None:
-        if kind != "exact" and policy_dir:
-            from .learned import LearnedPolicy
-
-            base = LearnedPolicy.load(policy_dir, cfg, MergeRoad())
-        else:
-            from .experiments import make_policy
-
-            base = make_policy(kind, cfg, MergeRoad())
+        base = make_policy(kind, cfg, MergeRoad(),
+                           policy_dir=policy_dir if kind != "exact" else None)
         _POLICIES[key] = base
     if base.road == road:
         return base
@@ -103,37 +101,6 @@ def get_policy(kind: str, cfg: LFGCConfig, road: MergeRoad, policy_dir: str | No
     if models is not None:  # a learned policy: same weights, features for this road
         return type(base)(cfg, road, models, backend=getattr(base, "backend", "numpy"))
     return type(base)(cfg, road)
-
-
-def make_variant(variant: str, cfg: LFGCConfig, road: MergeRoad, policy,
-                 nlp_time_budget: float | None = None):
-    """The controller of a campaign variant (see the module docstring).
-
-    ``nlp_time_budget``: wall-clock budget [s] per NLP solve of the refined / optimised
-    variants instead of their defaults (50 / 80 ms). Those budgets make an episode
-    depend on the machine's load (a solve over budget falls back to the sampled plan);
-    a large budget (e.g. 10 s) makes campaign outcomes reproducible on a busy machine,
-    the iteration limits still bounding the work."""
-    if variant in BASELINES:
-        return make_baseline(variant, cfg, road, policy=policy)
-    if variant in REFINED_VARIANTS:
-        try:
-            from .variants import make_controller
-        except ImportError as exc:
-            raise LFGCInputError(f"variant {variant!r} needs lfgc_opt.variants ({exc})") from exc
-        if nlp_time_budget is None:
-            return make_controller(variant, cfg, road, policy=policy)
-        import dataclasses
-
-        from .optimised import OptimisedConfig, _gap_refine_config
-        from .refine import RefineConfig
-
-        return make_controller(
-            variant, cfg, road, policy=policy,
-            refine_cfg=RefineConfig(time_budget=nlp_time_budget),
-            opt_cfg=OptimisedConfig(refine_cfg=dataclasses.replace(
-                _gap_refine_config(), time_budget=nlp_time_budget)))
-    raise LFGCInputError(f"unknown variant {variant!r}; expected one of {', '.join(VARIANTS)}")
 
 
 def _finite_or_none(x):
@@ -172,9 +139,10 @@ def run_spec(spec, keep_diagnostics: bool = False):
     scenario = generate_scenario(spec.seed, ranges, cfg=cfg, name=f"seed-{spec.seed}")
     road = scenario.road
     policy = None
-    if spec.variant in ("lfgc", "frozen-belief") + REFINED_VARIANTS:
+    if controller_name(spec.variant) in POLICY_CONTROLLERS:
         policy = get_policy(options["policy"], cfg, road, options["policy_dir"])
-    controller = make_variant(spec.variant, cfg, road, policy, options["nlp_time_budget"])
+    controller = make_controller(spec.variant, cfg, road, policy,
+                                 nlp_time_budget=options["nlp_time_budget"])
     sx, sv = ranges.measurement_noise
     if sx > 0 or sv > 0:
         noise_seed = int(np.random.SeedSequence([spec.seed, 1]).generate_state(1)[0])

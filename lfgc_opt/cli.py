@@ -16,15 +16,15 @@ import sys
 
 import numpy as np
 
+from .registry import CONTROLLER_ALIASES, CONTROLLER_NAMES, POLICY_NAMES, make_controller
 from .validation import ArgumentParser, parse_cases, run_cli, writable_dir
-from .variants import VARIANTS as CONTROLLERS
 
-#: Controller variants of ``--controller`` (lfgc_opt.variants.VARIANTS).
+#: Controllers of ``--controller`` (:data:`lfgc_opt.registry.CONTROLLER_NAMES` and aliases).
+CONTROLLERS = CONTROLLER_NAMES + tuple(CONTROLLER_ALIASES)
 
 
 def _cmd_run(args) -> int:
     from .config import LFGCConfig
-    from .experiments import make_policy
     from .plotting import plot_episode
     from .reporting import write_json
     from .scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
@@ -34,8 +34,10 @@ def _cmd_run(args) -> int:
     cfg = LFGCConfig()
     roles, expected = LF_CASES[args.case]
     scenario = leader_follower_scenario(args.case)
+    from .registry import make_policy
+
     policy = make_policy(args.policy, cfg, LF_ROAD)
-    controller = _make_controller(args.controller, cfg, LF_ROAD, policy)
+    controller = make_controller(args.controller, cfg, LF_ROAD, policy)
     print(f"scenario {scenario.name}: ego at x=0 m, {scenario.ego_v:g} m/s in the acceleration "
           f"lane (ends at x={LF_ROAD.accel_lane_end:g} m); vehicles 1-3 in the target lane are "
           f"{', '.join(roles)}")
@@ -60,18 +62,6 @@ def _cmd_run(args) -> int:
     return 0 if s["outcome"] == "success" else 1
 
 
-def _make_controller(name, cfg, road, policy):
-    if name == "sampled":
-        from .controller import SampledLFGC
-
-        return SampledLFGC(cfg, road, policy)
-    try:
-        from .variants import make_controller
-    except ImportError as exc:  # pragma: no cover - until the refinement lands
-        raise SystemExit(f"controller {name!r} needs lfgc_opt.variants: {exc}") from exc
-    return make_controller(name, cfg, road, policy=policy)
-
-
 def _cmd_experiment(args) -> int:
     from .experiments import run_leader_follower_experiment
     from .scenarios import LF_CASES
@@ -82,7 +72,7 @@ def _cmd_experiment(args) -> int:
         factory = None
         if args.controller != "sampled":
             def factory(cfg, road, pol):
-                return _make_controller(args.controller, cfg, road, pol)
+                return make_controller(args.controller, cfg, road, pol)
         summary = run_leader_follower_experiment(args.out, cases=args.cases, policy=args.policy,
                                                  controller_factory=factory)
         return 0 if summary["all_expected"] else 1
@@ -106,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="one merge on the built-in default scenario")
     r.add_argument("--case", default="b", choices=list("abcd"),
                    help="leader/follower case of the paper's Sec. V-A (default b)")
-    r.add_argument("--policy", default="auto", choices=["auto", "learned", "exact"],
+    r.add_argument("--policy", default="auto", choices=POLICY_NAMES,
                    help="predictor of the interacting vehicles (auto: learned if shipped)")
     r.add_argument("--controller", default="sampled", choices=CONTROLLERS,
                    help="controller variant: " + ", ".join(CONTROLLERS))
@@ -116,7 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("experiment", help="reproduce a paper experiment")
     e.add_argument("which", choices=["lf"], help="lf: leader/follower drivers (Sec. V-A)")
     e.add_argument("--cases", default="abcd", help="case letters (default abcd)")
-    e.add_argument("--policy", default="auto", choices=["auto", "learned", "exact"])
+    e.add_argument("--policy", default="auto", choices=POLICY_NAMES)
     e.add_argument("--controller", default="sampled", choices=CONTROLLERS)
     e.add_argument("--out", default="results/lf")
     e.set_defaults(func=_cmd_experiment)

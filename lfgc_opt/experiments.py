@@ -13,7 +13,7 @@ import numpy as np
 from .config import LFGCConfig
 from .controller import SampledLFGC
 from .plotting import plot_episode
-from .policies import ExactGamePolicy, Policy
+from .registry import make_policy  # noqa: F401 - re-exported (the one policy factory)
 from .reporting import format_table, write_json
 from .scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
 from .simulator import run_episode
@@ -30,25 +30,6 @@ SUMMARY_COLUMNS = [
     ("step_ms_p90", "step p90 [ms]"),
     ("fallback_steps", "fallbacks"),
 ]
-
-
-def make_policy(name: str, cfg: LFGCConfig, road) -> Policy:
-    """'exact' (the game), 'learned' (shipped networks) or 'auto' (learned if available)."""
-    if name == "exact":
-        return ExactGamePolicy(cfg, road)
-    if name in ("learned", "auto"):
-        try:
-            from .learned import LearnedPolicy
-
-            return LearnedPolicy.from_package(cfg, road)
-        except Exception as exc:  # noqa: BLE001 -- reported, then the documented fallback
-            if name == "learned":
-                raise
-            from .policies import warn_exact_fallback
-
-            warn_exact_fallback(f"{type(exc).__name__}: {exc}")
-            return ExactGamePolicy(cfg, road)
-    raise ValueError(f"unknown policy {name!r}; expected exact, learned or auto")
 
 
 def episode_row(case: str, result, expected_slot=None) -> dict:

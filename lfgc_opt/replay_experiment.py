@@ -77,9 +77,10 @@ from pathlib import Path
 import numpy as np
 
 from .config import LFGCConfig
-from .controller import Observation, SampledLFGC
+from .controller import Observation
 from .data.replay import OUTCOMES, format_statistics_table, statistics_table
 from .data.tracks import ReplayScenario, Track
+from .registry import controller_status, make_controller, resolve_policy
 from .reporting import csv_text, format_table, write_json, write_text
 from .road import MergeRoad
 from .simulator import EpisodeResult, Scenario, VehicleSpec, run_episode
@@ -291,66 +292,31 @@ class MidLaneChangeStart:
         return self.inner.step(obs)
 
 
-def _variants_factory():
-    """``lfgc_opt.variants.make_controller`` or the reason it is not available."""
-    try:
-        from .variants import make_controller  # noqa: PLC0415 - optional, written elsewhere
-    except Exception as exc:  # noqa: BLE001 - any import failure means "not available"
-        return None, f"not available ({type(exc).__name__}: {exc})"
-    return make_controller, "available"
-
-
 def make_replay_controller(name: str, cfg: LFGCConfig, road: MergeRoad, policy):
-    """'sampled' -> :class:`~lfgc_opt.controller.SampledLFGC`; any other name goes to
-    ``lfgc_opt.variants.make_controller(name, cfg, road, policy=policy)`` (the refined
-    controllers 'refined-ipopt', 'refined-sqp'). Raises ``RuntimeError`` if that module is
-    not available."""
-    if name == "sampled":
-        return SampledLFGC(cfg, road, policy)
-    factory, status = _variants_factory()
-    if factory is None:
-        raise RuntimeError(f"controller {name!r}: lfgc_opt.variants {status}")
-    return factory(name, cfg, road, policy=policy)
+    """The controller ``name`` of :func:`lfgc_opt.registry.make_controller` for a replay
+    (kept under this name for the CommonRoad / SUMO driver)."""
+    return make_controller(name, cfg, road, policy)
 
 
-def _make_policy(name: str, base_cfg: LFGCConfig, cfg_r: LFGCConfig, road: MergeRoad):
+def replay_policy(name: str, base_cfg: LFGCConfig, cfg_r: LFGCConfig, road: MergeRoad):
     """(policy, note). 'exact': the game with the replay's configuration; 'learned': the
     shipped networks (trained configuration ``base_cfg``; a lane width within 2 % of the
     trained one is accepted, the features are normalised by it); 'auto': learned if
-    available, else exact (the reason is returned as the note)."""
-    from .policies import ExactGamePolicy
-
-    if name == "exact":
-        return ExactGamePolicy(cfg_r, road), "exact game"
-    if name not in ("learned", "auto"):
-        raise ValueError(f"unknown policy {name!r}; expected exact, learned or auto")
-    try:
-        return _learned_policy(base_cfg, road)
-    except Exception as exc:  # noqa: BLE001 - reported, then the documented fallback
-        if name == "learned":
-            raise
-        from .policies import warn_exact_fallback
-
-        warn_exact_fallback(f"{type(exc).__name__}: {exc}")
-        return ExactGamePolicy(cfg_r, road), f"exact game (learned unavailable: {exc})"
+    available, else exact (the reason is returned as the note). One call of
+    :func:`lfgc_opt.registry.resolve_policy`."""
+    choice = resolve_policy(name, base_cfg, road, exact_cfg=cfg_r, lane_width_tolerance=0.02)
+    if choice.kind == "learned":
+        if choice.trained_lane_width is None:
+            return choice.policy, "learned"
+        return choice.policy, (f"learned (trained for lane width {choice.trained_lane_width} m, "
+                               f"road {road.lane_width:.3f} m)")
+    if choice.fallback is not None:
+        why = choice.fallback.split(": ", 1)[1]
+        return choice.policy, f"exact game (learned unavailable: {why})"
+    return choice.policy, "exact game"
 
 
-def _learned_policy(cfg: LFGCConfig, road: MergeRoad):
-    from .learned import LearnedPolicy
-
-    try:
-        return LearnedPolicy.from_package(cfg, road), "learned"
-    except Exception as first:  # noqa: BLE001
-        nominal = MergeRoad().lane_width
-        if abs(road.lane_width - nominal) > 0.02 * nominal:
-            raise
-        alt = dataclasses.replace(road, lane_width=nominal)
-        try:
-            pol = LearnedPolicy.from_package(cfg, alt)
-        except Exception:  # noqa: BLE001 - the first error is the informative one
-            raise first from None
-        return pol, (f"learned (trained for lane width {nominal} m, road "
-                     f"{road.lane_width:.3f} m)")
+_make_policy = replay_policy  # the old private name (lfgc_opt.commonroad.sumo imports it)
 
 
 # --------------------------------------------------------------------------------------
@@ -521,7 +487,7 @@ def run_replay(rs: ReplayScenario, controller: str = "sampled", policy="auto",
         setup = replay_setup(rs, base, **(setup_kwargs or {}))
         road = setup.scenario.road
         if isinstance(policy, str):
-            pol, pol_note = _make_policy(policy, base, setup.cfg, road)
+            pol, pol_note = replay_policy(policy, base, setup.cfg, road)
         else:
             pol, pol_note = policy, getattr(policy, "name", type(policy).__name__)
         ctrl = make_replay_controller(controller, setup.cfg, road, pol)
@@ -888,7 +854,7 @@ def run_replay_experiment(data_dir=None, out_dir="results/us101",
     scenarios.sort(key=lambda s: _natural_key(s.name))
     status = {}
     for c in controllers:
-        status[c] = "available" if c == "sampled" else _variants_factory()[1]
+        status[c] = controller_status(c)
     rows: list[dict] = []
     summary = {
         "experiment": "US-101 replay (paper Sec. V-C), non-reactive recorded traffic",

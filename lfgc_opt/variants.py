@@ -1,4 +1,7 @@
-"""Controller variants selectable by name, and ride-quality metrics.
+"""The refined controller variant, fallback counting and ride-quality metrics.
+
+Controllers are built by name in :mod:`lfgc_opt.registry` (``make_controller`` is
+re-exported here); the names:
 
 - ``"sampled"``: the paper's controller, :class:`~lfgc_opt.controller.SampledLFGC`;
 - ``"refined-ipopt"`` / ``"refined-sqp"`` (/ ``"refined-sqp-daqp"``, ``"refined-sqp-osqp"``):
@@ -30,17 +33,16 @@ import numpy as np
 from .config import LFGCConfig
 from .controller import Observation, Plan, SampledLFGC
 from .policies import Policy
-from .refine import RefineConfig, TrajectoryRefiner
+from .refine import TrajectoryRefiner
+from .registry import (  # noqa: F401 - make_controller re-exported
+    CONTROLLER_NAMES,
+    make_controller,
+    resolve_policy,
+)
 from .road import MergeRoad
-from .solvers import solver_spec
-from .validation import LFGCInputError
 
-VARIANTS = ("sampled", "refined-ipopt", "refined-sqp", "refined-sqp-daqp", "refined-sqp-osqp",
-            "refined-fatrop", "refined-sqp-hpipm", "optimised")
-#: refined variant -> solver name of :mod:`lfgc_opt.solvers`
-_SOLVER_OF = {"refined-ipopt": "ipopt", "refined-sqp": "sqp", "refined-sqp-daqp": "sqp-daqp",
-              "refined-sqp-osqp": "sqp-osqp", "refined-fatrop": "fatrop",
-              "refined-sqp-hpipm": "sqp-hpipm"}
+#: every controller name (one tuple, :data:`lfgc_opt.registry.CONTROLLER_NAMES`)
+VARIANTS = CONTROLLER_NAMES
 
 
 class RefinedLFGC:
@@ -142,56 +144,17 @@ class FallbackCounter:
                 "reasons": dict(sorted(self.reasons.items()))}
 
 
-def make_controller(name: str, cfg: LFGCConfig | None = None, road: MergeRoad | None = None,
-                    policy: Policy | None = None, refine_cfg: RefineConfig | None = None,
-                    opt_cfg=None):
-    """A controller by variant name (one of :data:`VARIANTS`). ``refine_cfg``: the
-    refinement NLP's settings (refined variants); ``opt_cfg``: an
-    :class:`lfgc_opt.optimised.OptimisedConfig` (the ``"optimised"`` variant)."""
-    if name not in VARIANTS:
-        raise LFGCInputError(
-            f"unknown controller variant {name!r}; expected one of {', '.join(VARIANTS)}"
-        )
-    cfg = cfg or LFGCConfig()
-    road = road or MergeRoad()
-    sampled = SampledLFGC(cfg, road, policy)
-    if name == "sampled":
-        return sampled
-    if name == "optimised":
-        from .optimised import OptimisedLFGC
-
-        return OptimisedLFGC(sampled, opt_cfg)
-    nlpsol, qpsol = solver_spec(_SOLVER_OF[name])
-    refiner = TrajectoryRefiner(cfg, road, solver=nlpsol, refine_cfg=refine_cfg,
-                                qpsol=qpsol or "qrqp")
-    return RefinedLFGC(sampled, refiner, name=name)
-
-
 def default_policy(cfg: LFGCConfig, road: MergeRoad, kind: str = "auto"):
-    """``(policy, description)`` for the experiments.
-
-    ``kind``: ``"auto"`` -- the learned networks (:meth:`LearnedPolicy.from_package`) if
-    the module and its model files are available and match the configuration, else the
-    exact game with a :class:`~lfgc_opt.policies.PredictorFallbackWarning` naming the
-    reason and the cost (the description says why too); ``"learned"`` (raises if
-    unavailable); ``"exact"``.
-    """
-    from .policies import ExactGamePolicy, warn_exact_fallback
-
-    if kind not in ("auto", "learned", "exact"):
-        raise LFGCInputError(f"unknown policy kind {kind!r}; expected one of auto, learned, exact")
-    if kind in ("auto", "learned"):
-        try:
-            from .learned import LearnedPolicy
-
-            return LearnedPolicy.from_package(cfg, road), "learned (lfgc_opt.learned)"
-        except Exception as exc:  # noqa: BLE001 -- missing module or model files
-            if kind == "learned":
-                raise
-            why = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-            warn_exact_fallback(why)
-            return ExactGamePolicy(cfg, road), f"exact game (learned policy unavailable: {why})"
-    return ExactGamePolicy(cfg, road), "exact game"
+    """``(policy, description)`` for the experiments: :func:`lfgc_opt.registry.resolve_policy`
+    (``kind`` 'auto' / 'learned' / 'exact') and a one-line description of what was chosen
+    (the reason when 'auto' fell back to the exact game)."""
+    choice = resolve_policy(kind, cfg, road)
+    if choice.kind == "learned":
+        return choice.policy, "learned (lfgc_opt.learned)"
+    if choice.fallback is not None:
+        why = choice.fallback.splitlines()[0]
+        return choice.policy, f"exact game (learned policy unavailable: {why})"
+    return choice.policy, "exact game"
 
 
 # ------------------------------------------------------------------------ ride metrics

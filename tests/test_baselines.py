@@ -5,16 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lfgc_opt.baselines import (
-    BASELINES,
-    ConstantVelocityPolicy,
-    FrozenBeliefLFGC,
-    RuleBasedMerger,
-    make_baseline,
-)
+from lfgc_opt.baselines import ConstantVelocityPolicy, FrozenBeliefLFGC, RuleBasedMerger
 from lfgc_opt.config import LFGCConfig
 from lfgc_opt.controller import Observation
 from lfgc_opt.policies import ExactGamePolicy
+from lfgc_opt.registry import BASELINES, CONTROLLER_NAMES, make_controller
 from lfgc_opt.road import MergeRoad
 from lfgc_opt.scenarios import leader_follower_scenario
 from lfgc_opt.simulator import Scenario, VehicleSpec, run_episode
@@ -30,9 +25,9 @@ def _one_vehicle(driver="follower", x=-10.0, duration=3.0, v=25.0):
                     road=ROAD, duration=duration)
 
 
-@pytest.mark.parametrize("name", BASELINES)
+@pytest.mark.parametrize("name", ("sampled",) + BASELINES)
 def test_make_baseline_constructs_and_runs(name, cfg):
-    ctrl = make_baseline(name, cfg, ROAD, policy=ExactGamePolicy(cfg, ROAD))
+    ctrl = make_controller(name, cfg, ROAD, policy=ExactGamePolicy(cfg, ROAD))
     assert ctrl.name == name
     assert ctrl.cfg is cfg
     result = run_episode(_one_vehicle(duration=3.0), ctrl, cfg)
@@ -44,8 +39,9 @@ def test_make_baseline_constructs_and_runs(name, cfg):
 
 def test_unknown_baseline_lists_valid_names(cfg):
     with pytest.raises(LFGCInputError) as exc:
-        make_baseline("mpc-magic", cfg, ROAD)
-    for name in BASELINES:
+        make_controller("mpc-magic", cfg, ROAD)
+    assert "mpc-magic" in str(exc.value)
+    for name in CONTROLLER_NAMES + ("lfgc",):
         assert name in str(exc.value)
 
 
@@ -59,7 +55,7 @@ def test_constant_velocity_policy(cfg):
 
 
 def test_cv_prediction_predicts_constant_speed_and_keeps_prior(cfg):
-    ctrl = make_baseline("cv-prediction", cfg, ROAD)
+    ctrl = make_controller("cv-prediction", cfg, ROAD)
     result = run_episode(_one_vehicle("leader", duration=4.0), ctrl, cfg, keep_diagnostics=True)
     dT = cfg.library.dT
     for d in result.diagnostics:
@@ -76,7 +72,7 @@ def test_frozen_belief_stays_at_prior(cfg):
     scenario = Scenario(scenario.name, scenario.ego_x, scenario.ego_v, scenario.vehicles,
                         scenario.road, duration=3.0)
     frozen = FrozenBeliefLFGC(cfg, scenario.road)
-    assert isinstance(make_baseline("frozen-belief", cfg, scenario.road, policy="exact"),
+    assert isinstance(make_controller("frozen-belief", cfg, scenario.road, policy="exact"),
                       FrozenBeliefLFGC)
     result = run_episode(scenario, frozen, cfg)
     assert len(result.belief_t) == 3

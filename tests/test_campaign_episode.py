@@ -35,7 +35,7 @@ def _spec(variant, seed, **params):
 
 def test_episode_fn_is_picklable_and_variants_listed():
     assert pickle.loads(pickle.dumps(episode_fn)) is episode_fn
-    for v in ("lfgc", "cv-prediction", "frozen-belief", "rule-based"):
+    for v in ("sampled", "cv-prediction", "frozen-belief", "rule-based", "refined-ipopt"):
         assert v in VARIANTS
 
 
@@ -80,7 +80,7 @@ def test_measurement_noise_changes_the_episode_but_stays_seeded():
 
 
 def test_bad_variant_and_options_raise():
-    with pytest.raises(LFGCInputError, match="unknown variant"):
+    with pytest.raises(LFGCInputError, match="unknown controller variant .teleport."):
         episode_fn(_spec("teleport", 1))
     with pytest.raises(LFGCInputError, match="policy"):
         episode_fn(_spec("lfgc", 1, policy="oracle"))

@@ -264,7 +264,8 @@ def test_optimised_chooses_another_gap_than_the_sampled_decision():
 
 # ------------------------------------------------------------------- campaign options
 def test_campaign_nlp_time_budget_option():
-    from lfgc_opt.campaign_episode import make_variant, split_params
+    from lfgc_opt.campaign_episode import split_params
+    from lfgc_opt.registry import make_controller as make_variant
 
     _, opts = split_params({"nlp_time_budget": 7.0})
     assert opts["nlp_time_budget"] == 7.0

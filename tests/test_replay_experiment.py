@@ -262,7 +262,7 @@ def test_policy_choice(cfg, monkeypatch):
 def test_refined_controller_missing_is_reported(tmp_path, monkeypatch):
     import lfgc_opt.replay_experiment as rx
 
-    monkeypatch.setattr(rx, "_variants_factory", lambda: (None, "not available (test)"))
+    monkeypatch.setattr(rx, "controller_status", lambda name: "not available (test)")
     summary = run_replay_experiment(None, tmp_path, ("refined-sqp",), "exact", echo=None)
     assert summary["controllers"]["refined-sqp"] == "not available (test)"
     assert summary["merges"] == [] and summary["complete"]

@@ -1,0 +1,130 @@
+"""lfgc_opt.registry: one name -> one controller / policy, the same everywhere."""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+
+from lfgc_opt import registry
+from lfgc_opt.baselines import FrozenBeliefLFGC, RuleBasedMerger
+from lfgc_opt.config import LFGCConfig
+from lfgc_opt.controller import SampledLFGC
+from lfgc_opt.policies import ExactGamePolicy
+from lfgc_opt.road import MergeRoad
+from lfgc_opt.validation import LFGCInputError
+
+CFG = LFGCConfig()
+ROAD = MergeRoad()
+
+
+def test_names_are_one_tuple_everywhere():
+    from lfgc_opt import campaign_episode, cli, variants
+
+    assert variants.VARIANTS is registry.CONTROLLER_NAMES
+    assert campaign_episode.VARIANTS is registry.CONTROLLER_NAMES
+    assert set(cli.CONTROLLERS) == set(registry.CONTROLLER_NAMES) | set(registry.CONTROLLER_ALIASES)
+    assert variants.make_controller is registry.make_controller
+    assert len(set(registry.CONTROLLER_NAMES)) == len(registry.CONTROLLER_NAMES)
+    assert not set(registry.CONTROLLER_ALIASES) & set(registry.CONTROLLER_NAMES)
+
+
+def test_sampled_alias_builds_the_same_controller():
+    pol = ExactGamePolicy(CFG, ROAD)
+    a = registry.make_controller("sampled", CFG, ROAD, pol)
+    b = registry.make_controller("lfgc", CFG, ROAD, pol)
+    assert type(a) is type(b) is SampledLFGC
+    assert a.name == b.name == "sampled"
+    assert a.policy is b.policy is pol
+    assert registry.controller_name("lfgc") == "sampled"
+
+
+@pytest.mark.parametrize("name", [n for n in registry.CONTROLLER_NAMES])
+def test_every_name_builds_a_controller_named_so(name):
+    ctrl = registry.make_controller(name, CFG, ROAD, ExactGamePolicy(CFG, ROAD))
+    assert ctrl.name == name
+    assert ctrl.cfg is CFG and ctrl.road is ROAD
+    if name in registry.POLICY_CONTROLLERS:
+        assert isinstance(ctrl.policy, ExactGamePolicy)
+
+
+def test_policy_by_name_and_types():
+    ctrl = registry.make_controller("frozen-belief", CFG, ROAD, "exact")
+    assert isinstance(ctrl, FrozenBeliefLFGC) and isinstance(ctrl.policy, ExactGamePolicy)
+    assert isinstance(registry.make_controller("rule-based", CFG, ROAD), RuleBasedMerger)
+
+
+def test_nlp_time_budget_replaces_only_the_budget():
+    from lfgc_opt.refine import RefineConfig
+
+    rc = RefineConfig(w_x=0.7)
+    ref = registry.make_controller("refined-sqp", CFG, ROAD, refine_cfg=rc, nlp_time_budget=3.0)
+    assert ref.refiner.rc.time_budget == 3.0 and ref.refiner.rc.w_x == 0.7
+    assert registry.make_controller("refined-sqp", CFG, ROAD).refiner.rc.time_budget == 0.05
+
+
+@pytest.mark.parametrize("bad", ["mpc-magic", "", "Sampled", None, 3])
+def test_unknown_controller_lists_the_known_names(bad):
+    with pytest.raises(LFGCInputError) as exc:
+        registry.make_controller(bad, CFG, ROAD)
+    msg = str(exc.value)
+    assert repr(bad) in msg
+    for name in registry.CONTROLLER_NAMES + tuple(registry.CONTROLLER_ALIASES):
+        assert name in msg
+
+
+@pytest.mark.parametrize("bad", ["oracle", "Exact", None])
+def test_unknown_policy_lists_the_known_names(bad):
+    with pytest.raises(LFGCInputError) as exc:
+        registry.make_policy(bad, CFG, ROAD)
+    for name in registry.POLICY_NAMES:
+        assert name in str(exc.value)
+    with pytest.raises(LFGCInputError, match="oracle"):
+        registry.make_controller("sampled", CFG, ROAD, "oracle")
+
+
+def test_auto_policy_falls_back_loudly_and_learned_raises(monkeypatch):
+    from lfgc_opt import learned
+    from lfgc_opt.policies import PredictorFallbackWarning
+
+    def missing(cls, cfg=None, road=None, **kw):
+        raise learned.ModelFileError("models/leader.pt is missing")
+
+    monkeypatch.setattr(learned.LearnedPolicy, "from_package", classmethod(missing))
+    with pytest.warns(PredictorFallbackWarning, match="leader.pt is missing"):
+        choice = registry.resolve_policy("auto", CFG, ROAD)
+    assert isinstance(choice.policy, ExactGamePolicy) and choice.kind == "exact"
+    assert choice.fallback == "ModelFileError: models/leader.pt is missing"
+    with pytest.raises(learned.ModelFileError):
+        registry.make_policy("learned", CFG, ROAD)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # an explicit 'exact' does not warn
+        assert registry.resolve_policy("exact", CFG, ROAD).fallback is None
+
+
+def test_lane_width_tolerance(monkeypatch):
+    from lfgc_opt import learned
+
+    nominal = MergeRoad().lane_width
+
+    def trained(cls, cfg=None, road=None, **kw):
+        if road.lane_width != nominal:
+            raise learned.ModelFileError("lane width")
+        return ("net", road)
+
+    monkeypatch.setattr(learned.LearnedPolicy, "from_package", classmethod(trained))
+    near = MergeRoad(lane_width=nominal * 1.01)
+    choice = registry.resolve_policy("learned", CFG, near, lane_width_tolerance=0.02)
+    assert choice.trained_lane_width == nominal and choice.policy[1].lane_width == nominal
+    with pytest.raises(learned.ModelFileError):  # outside the tolerance / no tolerance
+        registry.resolve_policy("learned", CFG, near)
+    with pytest.raises(learned.ModelFileError):
+        registry.resolve_policy("learned", CFG, MergeRoad(lane_width=nominal * 1.05),
+                                lane_width_tolerance=0.02)
+
+
+def test_controller_status():
+    assert registry.controller_status("lfgc") == "available"
+    assert registry.controller_status("refined-ipopt") == "available"
+    with pytest.raises(LFGCInputError):
+        registry.controller_status("nope")
