@@ -233,8 +233,8 @@ def _scenarios(suite: str, args, cfg):
     if suite == "us101":
         from lfgc_opt.replay_experiment import (
             MidLaneChangeStart,
-            _make_policy,
             load_replays,
+            replay_policy,
             replay_setup,
         )
 
@@ -245,7 +245,7 @@ def _scenarios(suite: str, args, cfg):
         for rs in reps[: args.max_replays]:
             setup = replay_setup(rs, cfg)
             road = setup.scenario.road
-            pol, desc = _make_policy(args.policy, cfg, setup.cfg, road)
+            pol, desc = replay_policy(args.policy, cfg, setup.cfg, road)
             wrap = None
             if setup.ego_lc_elapsed is not None:
                 def wrap(c, e0=setup.ego_lc_elapsed):

@@ -238,12 +238,9 @@ def print_table(agg, variants, title):
 
 
 def plot_case(name, traces, out_dir: Path):
-    import matplotlib
+    from lfgc_opt.plotting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from lfgc_opt.plotting import save_figure
+    plt = pyplot()
 
     fig, axes = plt.subplots(3, 1, figsize=(9, 9))
     styles = {"sampled": ("k", "-"), "refined-ipopt": ("tab:blue", "--"),

@@ -32,9 +32,9 @@ def main(argv=None) -> int:
     from lfgc_opt.training import (
         REGIONS,
         WIDTH_BINS,
-        _road_with,
         label_grouped,
         per_region_metrics,
+        road_with,
         sample_domain_states,
     )
     from lfgc_opt.trajectories import highway_profiles
@@ -63,7 +63,7 @@ def main(argv=None) -> int:
             for w in np.unique(widths):
                 sel = widths == w
                 try:
-                    pol = LearnedPolicy.load(folder, cfg, _road_with(road, w), ood=mode)
+                    pol = LearnedPolicy.load(folder, cfg, road_with(road, w), ood=mode)
                 except ModelFileError:
                     continue  # lane width not accepted by this model
                 ood[sel] = ~pol.in_domain(states[sel])

@@ -12,7 +12,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from lfgc_opt.idm_scenarios import IDM_CASES, run_idm_experiment
+from lfgc_opt.experiments import run_idm_experiment
+from lfgc_opt.idm_scenarios import IDM_CASES
 from lfgc_opt.validation import ArgumentParser, parse_cases, run_cli, writable_dir
 
 

@@ -70,7 +70,7 @@ class FrozenBeliefLFGC(SampledLFGC):
 
     name = "frozen-belief"
 
-    def _update_beliefs(self, obs: Observation) -> np.ndarray:
+    def update_beliefs(self, obs: Observation) -> np.ndarray:
         p = self.cfg.estimator.prior_leader
         self._pending.clear()
         return np.tile([p, 1.0 - p], (len(obs.interacting_ids), 1))

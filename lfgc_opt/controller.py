@@ -412,7 +412,15 @@ class SampledLFGC:
 
     # ------------------------------------------------------------------ beliefs
     def _update_beliefs(self, obs: Observation) -> np.ndarray:
-        """Eqs. (17)-(19) `eq:belief_update_orignal`-`eq:belief_update`. The role-conditioned
+        """The step's belief update: :meth:`update_beliefs` (the public hook subclasses
+        override, e.g. :class:`lfgc_opt.baselines.FrozenBeliefLFGC`)."""
+        return self.update_beliefs(obs)
+
+    def update_beliefs(self, obs: Observation) -> np.ndarray:
+        """P([leader, follower]) of each interacting vehicle after this observation, shape
+        ``(m, 2)``; a public hook (override to replace the estimation).
+
+        Eqs. (17)-(19) `eq:belief_update_orignal`-`eq:belief_update`. The role-conditioned
         predictions are for one control period after the previous step; if this observation is not
         one period later (a skipped or irregular call), the stale predictions are dropped instead of
         compared."""
@@ -1353,3 +1361,7 @@ def _hash_weights(n_steps: int, dim: int) -> np.ndarray:
 def _fill(halves: np.ndarray, default) -> np.ndarray:
     """Replace NaN rows of per-vehicle half sizes by the configured default."""
     return np.where(np.isnan(halves), np.asarray(default, dtype=float), halves)
+
+
+#: public name of :func:`_fill` (the optimised MPC fills missing half sizes the same way)
+fill_half_sizes = _fill

@@ -1,7 +1,9 @@
 """The paper's experiments as library functions (the CLI and experiments/ call these).
 
 - :func:`run_leader_follower_experiment`: Sec. V-A, interacting vehicles driven by the
-  exact leader-follower game, cases (a)-(d).
+  exact leader-follower game, cases (a)-(d);
+- :func:`run_idm_experiment`: Sec. V-B, IDM drivers (eqs. (27)-(29)), cases (a)-(d)
+  (the scenarios are in :mod:`lfgc_opt.idm_scenarios`).
 """
 
 from __future__ import annotations
@@ -12,6 +14,8 @@ import numpy as np
 
 from .config import LFGCConfig
 from .controller import SampledLFGC
+from .idm_scenarios import IDM_CASES, IDM_FRONT_X, IDM_POSITIONS, IDM_ROAD, IDM_SPEED, idm_scenario
+from .idm_scenarios import describe_case as describe_idm_case
 from .plotting import plot_episode
 from .registry import make_policy  # noqa: F401 - re-exported (the one policy factory)
 from .reporting import format_table, write_json
@@ -110,3 +114,23 @@ def run_leader_follower_experiment(out_dir="results/lf", cases="abcd", policy="a
         {c: slot for c, (_, slot) in LF_CASES.items()}, leader_follower_scenario,
         lambda c: ",".join(LF_CASES[c][0]), LF_ROAD, out_dir, policy, controller_factory,
         cfg, plots, echo)
+
+
+def run_idm_experiment(out_dir="results/idm", cases="abcd", policy="auto",
+                       controller_factory=None, cfg: LFGCConfig | None = None,
+                       plots: bool = True, echo=print) -> dict:
+    """Reproduce Sec. V-B: each case's outcome, slot, merge time and compute time.
+
+    Mirrors :func:`run_leader_follower_experiment`: writes
+    ``<out_dir>/idm-<case>.png`` (beliefs, positions and time history) and
+    ``summary.json`` (updated after every case, so finished cases survive an
+    interruption). ``policy``: 'auto' / 'learned' / 'exact' or a Policy object;
+    ``controller_factory(cfg, road, policy)`` replaces the sampled LFGC.
+    """
+    return run_case_experiment(
+        "IDM drivers (paper Sec. V-B)", "idm", cases,
+        {c: slot for c, (_, slot) in IDM_CASES.items()}, idm_scenario, describe_idm_case,
+        IDM_ROAD, out_dir, policy, controller_factory, cfg, plots, echo,
+        extra={"geometry": {"ego_x": 0.0, "speed": IDM_SPEED, "positions": IDM_POSITIONS,
+                            "front_vehicle_x": IDM_FRONT_X,
+                            "accel_lane_end": IDM_ROAD.accel_lane_end}})

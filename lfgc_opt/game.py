@@ -189,3 +189,8 @@ def _optimal_set(q):
     best = q.max(axis=-1, keepdims=True)
     scale = np.maximum(1.0, np.abs(best))
     return q >= best - _TIE_TOL * scale
+
+
+#: the follower-optimal set (maximisers along the last axis), public for the training's
+#: labels (:mod:`lfgc_opt.training`); the game itself calls :func:`_optimal_set`.
+optimal_set = _optimal_set

@@ -52,8 +52,6 @@ like a follower, and the ego merges in front of it (slot 0 instead of 1).
 
 from __future__ import annotations
 
-from .config import LFGCConfig
-from .experiments import run_case_experiment
 from .scenarios import LF_ROAD
 from .simulator import Scenario, VehicleSpec
 
@@ -92,23 +90,3 @@ def describe_case(case: str) -> str:
     """Short label of a case's drivers, e.g. ``'yield T=1, idm T=0.5, idm T=0.5'``."""
     drivers, _ = IDM_CASES[case]
     return ", ".join(f"{'yield' if k == 'idm_yield' else 'front'} T={T:g}" for k, T in drivers)
-
-
-def run_idm_experiment(out_dir="results/idm", cases="abcd", policy="auto",
-                       controller_factory=None, cfg: LFGCConfig | None = None,
-                       plots: bool = True, echo=print) -> dict:
-    """Reproduce Sec. V-B: each case's outcome, slot, merge time and compute time.
-
-    Mirrors :func:`lfgc_opt.experiments.run_leader_follower_experiment`: writes
-    ``<out_dir>/idm-<case>.png`` (beliefs, positions and time history) and
-    ``summary.json`` (updated after every case, so finished cases survive an
-    interruption). ``policy``: 'auto' / 'learned' / 'exact' or a Policy object;
-    ``controller_factory(cfg, road, policy)`` replaces the sampled LFGC.
-    """
-    return run_case_experiment(
-        "IDM drivers (paper Sec. V-B)", "idm", cases,
-        {c: slot for c, (_, slot) in IDM_CASES.items()}, idm_scenario, describe_case,
-        IDM_ROAD, out_dir, policy, controller_factory, cfg, plots, echo,
-        extra={"geometry": {"ego_x": 0.0, "speed": IDM_SPEED, "positions": IDM_POSITIONS,
-                            "front_vehicle_x": IDM_FRONT_X,
-                            "accel_lane_end": IDM_ROAD.accel_lane_end}})

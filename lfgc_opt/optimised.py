@@ -57,7 +57,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .controller import Observation, Plan, SampledLFGC, _fill, lateral_plan_names
+from .controller import Observation, Plan, SampledLFGC, fill_half_sizes, lateral_plan_names
 from .refine import RefineConfig, TrajectoryRefiner, fine_predictions
 from .solvers import solver_spec
 from .trajectories import STATE_FIELDS, build_ego_library
@@ -206,7 +206,7 @@ class GapNLP(TrajectoryRefiner):
         sh = g.s_half
         ex = sh[0] * np.abs(np.cos(psir)) + sh[1] * np.abs(np.sin(psir))
         ey = sh[0] * np.abs(np.sin(psir)) + sh[1] * np.abs(np.cos(psir))
-        s_oth = _fill(obs.boxes("interacting", g.s_margin), g.s_half)
+        s_oth = fill_half_sizes(obs.boxes("interacting", g.s_margin), g.s_half)
         fp = fine_predictions(plan.diagnostics.predictions, cfg, T)[..., 0]  # (m, 2, T)
         tw = self._time_weights()
         # Spread over the knots (a gradient everywhere) and, at the control samples where

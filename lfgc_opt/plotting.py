@@ -1,21 +1,36 @@
 """Figures of an episode: role beliefs and the time history of the merge (Sec. V figures).
 
-Matplotlib with the Agg backend (no display needed).
+No backend is chosen at import (importing the package must not change a user's
+matplotlib set-up). Where a figure is made, :func:`pyplot` selects the file-only Agg
+backend if, and only if, nothing else chose one: pyplot not imported yet, no
+``MPLBACKEND`` and no display (``DISPLAY`` / ``WAYLAND_DISPLAY``). Figures are only
+written to files, never shown.
 """
 
 from __future__ import annotations
 
+import os
+import sys
 from pathlib import Path
 
 import matplotlib
+import numpy as np
+from matplotlib.collections import PatchCollection
+from matplotlib.patches import Rectangle
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.collections import PatchCollection  # noqa: E402
-from matplotlib.patches import Rectangle  # noqa: E402
+from .road import MergeRoad
 
-from .road import MergeRoad  # noqa: E402
+
+def pyplot():
+    """``matplotlib.pyplot``, with the Agg backend selected first if no backend was
+    chosen by the user or the environment (see the module docstring)."""
+    if "matplotlib.pyplot" not in sys.modules and not any(
+            os.environ.get(k) for k in ("MPLBACKEND", "DISPLAY", "WAYLAND_DISPLAY")):
+        matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
 
 VEHICLE_COLOURS = ("tab:red", "tab:pink", "tab:green", "tab:orange", "tab:purple",
                    "tab:brown", "tab:olive", "tab:cyan")
@@ -23,6 +38,7 @@ VEHICLE_COLOURS = ("tab:red", "tab:pink", "tab:green", "tab:orange", "tab:purple
 
 def plot_beliefs(result, ax=None):
     """P(sigma_k = leader) of each interacting vehicle over time (the paper's (x-1) panels)."""
+    plt = pyplot()
     ax = ax or plt.gca()
     for j, (vid, b) in enumerate(result.beliefs.items()):
         ax.plot(result.belief_t, b, "o-", color=VEHICLE_COLOURS[j % len(VEHICLE_COLOURS)],
@@ -41,6 +57,7 @@ def plot_time_history(result, road: MergeRoad, ax=None, every: float = 1.0,
 
     Outline colour identifies the vehicle (blue: ego); fill colour is the speed.
     """
+    plt = pyplot()
     ax = ax or plt.gca()
     t = result.t
     idx = np.unique(np.round(np.arange(0, t[-1] + 1e-9, every) / (t[1] - t[0])).astype(int))
@@ -97,6 +114,7 @@ def plot_positions(result, ax=None, vmin=None, vmax=None):
     it has crossed the lane marker into the target lane, so the slot it merged into can
     be read off where its curve enters between the others.
     """
+    plt = pyplot()
     ax = ax or plt.gca()
     t = result.t
     allv = np.concatenate([result.ego[:, 2], result.others[:, :, 2].ravel()])
@@ -123,6 +141,7 @@ def plot_positions(result, ax=None, vmin=None, vmax=None):
 
 def plot_episode(result, road: MergeRoad, path, title: str | None = None) -> Path:
     """Beliefs, positions over time and a top view of the merge, saved as PNG."""
+    plt = pyplot()
     fig = plt.figure(figsize=(15, 3.6))
     gs = fig.add_gridspec(1, 3, width_ratios=(1.1, 1.6, 3.2))
     plot_beliefs(result, fig.add_subplot(gs[0]))
@@ -135,6 +154,7 @@ def plot_episode(result, road: MergeRoad, path, title: str | None = None) -> Pat
 
 def save_figure(fig, path, dpi: int = 110) -> Path:
     """Lay out ``fig``, write it to ``path`` (folders created) and close it."""
+    plt = pyplot()
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

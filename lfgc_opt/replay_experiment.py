@@ -316,7 +316,6 @@ def replay_policy(name: str, base_cfg: LFGCConfig, cfg_r: LFGCConfig, road: Merg
     return choice.policy, "exact game"
 
 
-_make_policy = replay_policy  # the old private name (lfgc_opt.commonroad.sumo imports it)
 
 
 # --------------------------------------------------------------------------------------
@@ -588,13 +587,11 @@ def plot_replay(result: EpisodeResult, setup: ReplaySetup, path, row: dict | Non
     vehicles in black. Bottom: x(t) and y(t) of the LFGC ego and of the human (recorded
     merge time and the LFGC's crossing of the marking marked), and the role beliefs.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from matplotlib.patches import Polygon
 
-    from .plotting import plot_beliefs, save_figure
+    from .plotting import plot_beliefs, pyplot, save_figure
+
+    plt = pyplot()
 
     road = setup.scenario.road
     g = setup.cfg.geometry

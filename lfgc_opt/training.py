@@ -46,7 +46,7 @@ from tqdm.auto import tqdm
 
 from .config import LFGCConfig
 from .controller import SampledLFGC
-from .game import EGO_DIM, PAIR_DIM, ROLES, _optimal_set, reward_matrices, solve_pair_games
+from .game import EGO_DIM, PAIR_DIM, ROLES, optimal_set, reward_matrices, solve_pair_games
 from .learned import (
     FEATURE_VERSION,
     MODEL_FILES,
@@ -94,7 +94,7 @@ REGION_MIN_AGREEMENT = 0.95
 NOMINAL_SHARE = 0.25
 
 
-def _road_with(road: MergeRoad, lane_width: float) -> MergeRoad:
+def road_with(road: MergeRoad, lane_width: float) -> MergeRoad:
     return road if abs(road.lane_width - lane_width) < 1e-9 else dataclasses.replace(
         road, lane_width=float(lane_width))
 
@@ -204,7 +204,7 @@ def sample_domain_states(n: int, rng: np.random.Generator, cfg: LFGCConfig, road
     out, ws = [], []
     for i, w in enumerate(widths):
         b = min(block, n - i * block)
-        out.append(sample_scenario_states(b, rng, cfg, _road_with(road, w), k_lateral=k_lateral))
+        out.append(sample_scenario_states(b, rng, cfg, road_with(road, w), k_lateral=k_lateral))
         ws.append(np.full(b, w))
     return np.concatenate(out), np.concatenate(ws)
 
@@ -326,7 +326,7 @@ def collect_rollout_states(policy, n: int, rng: np.random.Generator,
     ctrls: dict = {}
     while episodes < max_episodes:
         w = float(sample_lane_widths(1, rng, road, lane_width_range)[0])
-        road_w = _road_with(road, w)
+        road_w = road_with(road, w)
         if w not in ctrls:
             rec = RecordingPolicy(make(road_w), rng, cap=cap)
             ctrls[w] = (SampledLFGC(cfg, road_w, rec), rec)
@@ -391,7 +391,7 @@ def solve_both_roles(pair_states, cfg: LFGCConfig, road: MergeRoad, chunk: int =
         # k leader: best reply to the ego's (follower's) max-min optimal set (eq. (10)
         # `eq:lf_Q_leader`).
         q_e = own_e - pen.max(axis=2)
-        best_e = _optimal_set(q_e) & valid
+        best_e = optimal_set(q_e) & valid
         q_l = own_k - np.where(best_e[:, :, None], pen, -np.inf).max(axis=1)
         for r, q in ((0, q_l), (1, q_f)):
             out[r][0][i:i + chunk] = np.argmax(q, axis=-1)
@@ -452,7 +452,7 @@ def label_grouped(states, widths, roles, cfg: LFGCConfig, road: MergeRoad,
     sec = 0.0
     for w in np.unique(widths):
         sel = np.flatnonzero(widths == w)
-        road_w = _road_with(road, w)
+        road_w = road_with(road, w)
         lab = label_states(states[sel], roles, cfg, road_w, keep_q=keep_q, progress=progress,
                            desc=f"{desc} (lane {w:.2f} m)", expert=expert)
         for r in roles:
@@ -471,7 +471,7 @@ def grouped_features(states, widths, cfg: LFGCConfig, road: MergeRoad,
     out = np.empty((len(states), n_features(cfg, version)), np.float32)
     for w in np.unique(widths):
         sel = widths == w
-        out[sel] = pair_features(states[sel], cfg, _road_with(road, w), version=version)
+        out[sel] = pair_features(states[sel], cfg, road_with(road, w), version=version)
     return out
 
 
@@ -482,7 +482,7 @@ def grouped_domain_values(states, widths, road: MergeRoad) -> np.ndarray:
     out = np.empty((len(states), 7))
     for w in np.unique(widths):
         sel = widths == w
-        out[sel] = domain_values(states[sel], _road_with(road, w))
+        out[sel] = domain_values(states[sel], road_with(road, w))
     return out
 
 
@@ -930,7 +930,7 @@ def _choose_grouped(policy_for, states, widths, role, road):
     out = np.empty(len(states), np.int64)
     for w in np.unique(widths):
         sel = np.asarray(widths) == w
-        out[sel] = policy_for(_road_with(road, w)).choose(states[sel], role)
+        out[sel] = policy_for(road_with(road, w)).choose(states[sel], role)
     return out
 
 

@@ -11,13 +11,12 @@ import pytest
 from lfgc_opt.config import LFGCConfig
 from lfgc_opt.controller import SampledLFGC
 from lfgc_opt.drivers import IDMParams, idm_acceleration
-from lfgc_opt.experiments import make_policy
+from lfgc_opt.experiments import make_policy, run_idm_experiment
 from lfgc_opt.idm_scenarios import (
     IDM_CASES,
     IDM_FRONT_ID,
     IDM_ROAD,
     idm_scenario,
-    run_idm_experiment,
 )
 from lfgc_opt.simulator import run_episode
 

@@ -241,10 +241,10 @@ def test_policy_choice(cfg, monkeypatch):
         raise learned.ModelFileError("models/leader.pt is missing")
 
     monkeypatch.setattr(learned.LearnedPolicy, "from_package", classmethod(missing))
-    pol, note = rx._make_policy("auto", cfg, cfg, road)
+    pol, note = rx.replay_policy("auto", cfg, cfg, road)
     assert isinstance(pol, ExactGamePolicy) and "leader.pt is missing" in note
     with pytest.raises(learned.ModelFileError):
-        rx._make_policy("learned", cfg, cfg, road)
+        rx.replay_policy("learned", cfg, cfg, road)
 
     def trained_for_3_7(cls, cfg=None, road=None, **kw):
         if road.lane_width != 3.7:
@@ -252,11 +252,11 @@ def test_policy_choice(cfg, monkeypatch):
         return ("learned-policy", road)
 
     monkeypatch.setattr(learned.LearnedPolicy, "from_package", classmethod(trained_for_3_7))
-    (pol, used_road), note = rx._make_policy("auto", cfg, cfg, road)
+    (pol, used_road), note = rx.replay_policy("auto", cfg, cfg, road)
     assert pol == "learned-policy" and used_road.accel_lane_end == 200.0
     assert "trained for lane width 3.7" in note
     far = MergeRoad(lane_width=4.0, n_main_lanes=5, accel_lane_end=200.0)
-    assert isinstance(rx._make_policy("auto", cfg, cfg, far)[0], ExactGamePolicy)
+    assert isinstance(rx.replay_policy("auto", cfg, cfg, far)[0], ExactGamePolicy)
 
 
 def test_refined_controller_missing_is_reported(tmp_path, monkeypatch):

@@ -508,7 +508,7 @@ def run_sumo_scenario(folder, controller: str = "sampled", policy="auto",
     )
 
     from ..data.commonroad import read_commonroad
-    from ..replay_experiment import _make_policy, make_replay_controller, replay_setup
+    from ..replay_experiment import make_replay_controller, replay_policy, replay_setup
     from .problems import open_scenario, planning_tasks
 
     ensure_sumo_on_path()
@@ -531,7 +531,7 @@ def run_sumo_scenario(folder, controller: str = "sampled", policy="auto",
         task = tasks[0]
         setup = replay_setup(task["replay"], cfg)
         road = setup.scenario.road
-        pol, note = _make_policy(policy, cfg, setup.cfg, road) if isinstance(policy, str) \
+        pol, note = replay_policy(policy, cfg, setup.cfg, road) if isinstance(policy, str) \
             else (policy, getattr(policy, "name", "policy"))
         ctrl = make_replay_controller(controller, setup.cfg, road, pol)
         planner = (planner_factory or LFGCSumoPlanner)(ctrl, setup, rec.frame)
