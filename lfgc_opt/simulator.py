@@ -388,9 +388,29 @@ class EpisodeResult:
 
 
 class World:
-    """State of all vehicles; helpers the drivers query."""
+    """One merge episode: the state of all vehicles (the helpers the drivers query), the
+    ego's controller, and :meth:`step`, one fine step of the simulation.
 
-    def __init__(self, scenario: Scenario, cfg: LFGCConfig):
+    :func:`run_episode` is ``while not world.done: world.step()`` followed by
+    :meth:`result`; stepping a world by hand gives the same :class:`EpisodeResult` bit
+    for bit, and lets a user look at (or log) the state between fine steps::
+
+        world = World(scenario, cfg, controller)
+        while not world.done:
+            world.step()          # re-plans when due, moves everything, classifies
+            print(world.t, world.ego_state[:2], world.outcome)
+        result = world.result()
+
+    ``controller``: anything with ``step(Observation) -> Plan`` and ``reset()`` (default:
+    :class:`SampledLFGC` with the exact game; it is reset here). ``driver_policy``: the
+    game the simulated leader/follower drivers play (default: the exact game).
+    ``keep_diagnostics`` / ``post_merge``: see :func:`run_episode`.
+    """
+
+    def __init__(self, scenario: Scenario, cfg: LFGCConfig | None = None, controller=None,
+                 driver_policy=None, keep_diagnostics: bool = False,
+                 post_merge: float = POST_MERGE_HOLD):
+        cfg = cfg or getattr(controller, "cfg", None) or LFGCConfig()
         self.scenario, self.cfg, self.road = scenario, cfg, scenario.road
         self.ids = tuple(v.vehicle_id for v in scenario.vehicles)
         self.specs = scenario.vehicles
@@ -418,6 +438,194 @@ class World:
         self.t = 0.0
         self.apply_replay()
         self.apply_lane_changes()
+        self._start_episode(controller, driver_policy, keep_diagnostics, post_merge)
+
+    # ------------------------------------------------------------------ the episode
+    def _start_episode(self, controller, driver_policy, keep_diagnostics, post_merge) -> None:
+        scenario, cfg, road = self.scenario, self.cfg, self.road
+        if controller is None:
+            controller = SampledLFGC(cfg, road)
+        controller.reset()
+        self.controller = controller
+        self.driver_policy = driver_policy or ExactGamePolicy(cfg, road)
+        self.keep_diagnostics, self.post_merge = keep_diagnostics, post_merge
+        self.drivers = [make_driver(s, self.driver_policy) for s in scenario.vehicles]
+        self.inter = [i for i, s in enumerate(scenario.vehicles) if s.interacting]
+        self.env = [i for i, s in enumerate(scenario.vehicles) if not s.interacting]
+        n = len(self.drivers)
+        self.n_steps = int(round(scenario.duration / cfg.library.dt_fine))
+        self.step_index = 0  # fine steps done
+        self.done = self.n_steps <= 0
+        self._ts, self._ego_hist, self._oth_hist = [0.0], [_ego_pose(self)], [self.states.copy()]
+        self._belief_t = []
+        self._beliefs = {self.ids[i]: [] for i in self.inter}
+        self._step_times, self._diags = [], []
+        self.fallback_steps = 0
+        self._commanded = np.zeros(n)
+        self.plan = None  # the plan the ego follows
+        self.outcome, self.end_reason, self.collided_with = None, None, []
+        self.merge_time, self.merge_slot = None, None
+        self.min_gap, self.min_ttc = np.inf, np.inf
+        self._ego_ax = []
+        self._psi_hist = [self.psi.copy()]
+        # Measured longitudinal accelerations of the other vehicles (the last fine step's
+        # change of speed, replayed vehicles included), handed to the controller; a vehicle
+        # ahead of the ego that starts braking harder than ControllerConfig.hard_braking
+        # between two control steps triggers a re-plan at once (the ego's schedule then
+        # restarts from there).
+        self.accel = np.zeros(n)
+        self._hard_brake = cfg.controller.hard_braking
+        self._replan_on_braking = (cfg.controller.replan_on_hard_braking
+                                   and self._hard_brake is not None)
+        self._braking_at_plan = np.zeros(n, dtype=bool)
+        self._since_plan, self.off_cycle_replans = cfg.library.substeps, 0
+
+    def observation(self) -> Observation:
+        """What the controller sees now (planning states, sizes, measured accelerations)."""
+        inter, env = self.inter, self.env
+        return Observation(
+            time=self.t,
+            ego=self.ego_state.copy(),
+            interacting=self.states[inter].copy(),
+            interacting_ids=tuple(self.ids[i] for i in inter),
+            interacting_heading=self.psi[inter].copy(),
+            environment=np.column_stack([self.states[env], self.psi[env]])
+            if env else np.zeros((0, 4)),
+            interacting_size=np.column_stack([self.lengths[inter], self.widths[inter]]),
+            environment_size=np.column_stack([self.lengths[env], self.widths[env]]),
+            interacting_accel=self.accel[inter].copy(),
+            environment_accel=self.accel[env].copy(),
+        )
+
+    def step(self) -> bool:
+        """One fine step (``LibraryConfig.dt_fine``): the ego re-plans when due (every
+        ``substeps`` fine steps, or at once when a vehicle ahead starts braking hard), the
+        other drivers act, everything moves, and the footprints just integrated are
+        classified (:func:`classify_step`). Returns :attr:`done`; a finished world raises."""
+        if self.done:
+            raise RuntimeError("World.step: the episode is over (see World.outcome)")
+        cfg, road = self.cfg, self.road
+        lib, g = cfg.library, cfg.geometry
+        dt, sub = lib.dt_fine, lib.substeps
+        n, step, inter = len(self.drivers), self.step_index, self.inter
+        braking = braking_ahead(self.states[:, 0], self.accel, self.ego_state[X],
+                                self._hard_brake)
+        new_braking = self._replan_on_braking and bool(np.any(braking & ~self._braking_at_plan))
+        if self._since_plan >= sub or new_braking:
+            self.off_cycle_replans += int(self._since_plan < sub)
+            self._since_plan, self._braking_at_plan = 0, braking
+            plan = self.controller.step(self.observation())
+            d = plan.diagnostics
+            self._step_times.append(d.compute_time)
+            self.fallback_steps += int(d.fallback)
+            self._belief_t.append(self.t)
+            for vid in self._beliefs:
+                self._beliefs[vid].append(d.beliefs.get(vid, np.nan))
+            if self.keep_diagnostics:
+                self._diags.append(d)
+            self.plan = plan
+        if step % sub == 0:  # the other drivers keep their own control period
+            for i, drv in enumerate(self.drivers):
+                self._commanded[i] = drv.plan(self, i)
+        # Advance one fine step.
+        v_before = self.states[:, 2].copy()
+        acc = np.array([self.drivers[i].acceleration(self, i, self._commanded[i])
+                        for i in range(n)])
+        if n:
+            x, v = longitudinal_step(self.states[:, 0], self.states[:, 2], acc, dt,
+                                     0.0, lib.highway_v_limits[1])
+            self.states[:, 0], self.states[:, 2] = x, v
+        self.step_index = step + 1
+        self.t = (step + 1) * dt
+        self.apply_replay()
+        self.apply_lane_changes()
+        self.accel = (self.states[:, 2] - v_before) / dt
+        self._since_plan += 1
+        self.ego_state = self.plan.plan_states[self._since_plan].copy()
+        pose = _ego_pose(self)
+        self.ego_psi = pose[3]
+        self._ts.append(self.t)
+        self._ego_hist.append(pose)
+        self._oth_hist.append(self.states.copy())
+        self._psi_hist.append(self.psi.copy())
+
+        prev_pose = self._ego_hist[-2]
+        self._ego_ax.append(float(self.ego_state[AX]))
+        verdict = classify_step(prev_pose, pose, self, road, cfg)
+        if n:
+            lat, gaps = ego_gaps(pose, self, g.footprint_half)
+            if lat.any():
+                self.min_gap = min(self.min_gap, float(gaps[lat].min()))
+                xs = self.states[lat, 0]
+                rel_v = np.where(xs > pose[0], pose[2] - self.states[lat, 2],
+                                 self.states[lat, 2] - pose[2])
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    ttc = np.where(rel_v > 1e-6, np.maximum(gaps[lat], 0) / rel_v, np.inf)
+                self.min_ttc = min(self.min_ttc, float(ttc.min()))
+        if verdict is not None and verdict[0] == "success":
+            if self.merge_time is None:
+                self.merge_time = self.t
+                self.merge_slot = int(sum(self.states[i, 0] > pose[0] for i in inter))
+            verdict = None
+        if verdict is not None:
+            self.outcome, self.end_reason, self.collided_with = verdict
+            self.done = True
+        elif self.merge_time is not None and self.t >= self.merge_time + self.post_merge - 1e-9:
+            self.outcome, self.end_reason = "success", "merged"
+            self.done = True
+        elif self.step_index >= self.n_steps:
+            self.done = True
+        return self.done
+
+    def result(self) -> EpisodeResult:
+        """The :class:`EpisodeResult` of the finished episode (see :func:`run_episode`)."""
+        if not self.done:
+            raise RuntimeError("World.result: the episode is not over; step() until done")
+        road, g, dt = self.road, self.cfg.geometry, self.cfg.library.dt_fine
+        outcome, end_reason = self.outcome, self.end_reason
+        merge_time, merge_slot = self.merge_time, self.merge_slot
+        ego_hist, n = self._ego_hist, len(self.drivers)
+        if outcome is None and merge_time is not None:
+            outcome, end_reason = "success", "merged"  # the time limit fell in the hold
+        info_merged_at = merge_time
+        if outcome != "success" and merge_time is not None:
+            merge_time = merge_slot = None
+        if outcome is None:
+            outcome = "fail_to_merge"
+            front = ego_hist[-1][0] + 0.5 * g.length
+            stopped = (ego_hist[-1][2] < 0.5 and ego_hist[-1][1] < road.merge_boundary_y
+                       and road.accel_lane_end - front <= LANE_END_ZONE)
+            end_reason = "stopped_at_lane_end" if stopped else "time_limit"
+
+        acc = np.asarray(self._ego_ax)
+        jerk = np.diff(acc) / dt if len(acc) > 1 else np.zeros(1)
+        ts = self._ts
+        controller = self.controller
+        return EpisodeResult(
+            scenario=self.scenario.name,
+            controller=getattr(controller, "name", type(controller).__name__),
+            outcome=outcome,
+            merge_slot=merge_slot,
+            merge_time=merge_time,
+            min_gap=self.min_gap,
+            min_ttc=self.min_ttc,
+            step_times=np.asarray(self._step_times),
+            fallback_steps=self.fallback_steps,
+            t=np.asarray(ts),
+            ego=np.asarray(ego_hist),
+            others=np.asarray(self._oth_hist).reshape(len(ts), n, 3),
+            other_ids=self.ids,
+            other_drivers=tuple(s.driver for s in self.scenario.vehicles),
+            belief_t=np.asarray(self._belief_t),
+            beliefs={k: np.asarray(v) for k, v in self._beliefs.items()},
+            diagnostics=list(self._diags),
+            jerk_rms=float(np.sqrt(np.mean(jerk**2))),
+            info={"collided_with": self.collided_with, "end_reason": end_reason,
+                  "ego_collision": outcome == "collision"
+                  and end_reason in ("vehicle", "barrier"),
+                  "merged_at": info_merged_at, "off_cycle_replans": self.off_cycle_replans,
+                  "other_psi": np.asarray(self._psi_hist).reshape(len(ts), n)},
+        )
 
     def apply_lane_changes(self) -> None:
         """Lateral position and course of the vehicles with a scripted lane change at the
@@ -581,163 +789,14 @@ def run_episode(scenario: Scenario, controller=None, cfg: LFGCConfig | None = No
 
     ``controller``: anything with ``step(Observation) -> Plan`` and ``reset()``
     (default: :class:`SampledLFGC` with the exact game). ``driver_policy`` is the game the
-    simulated leader/follower drivers play (default: the exact game).
+    simulated leader/follower drivers play (default: the exact game). The loop over
+    :meth:`World.step`; build a :class:`World` to step an episode yourself.
     """
-    cfg = cfg or getattr(controller, "cfg", None) or LFGCConfig()
-    road = scenario.road
-    if controller is None:
-        controller = SampledLFGC(cfg, road)
-    controller.reset()
-    driver_policy = driver_policy or ExactGamePolicy(cfg, road)
-    world = World(scenario, cfg)
-    drivers = [make_driver(s, driver_policy) for s in scenario.vehicles]
-    inter = [i for i, s in enumerate(scenario.vehicles) if s.interacting]
-    env = [i for i, s in enumerate(scenario.vehicles) if not s.interacting]
-    lib = cfg.library
-    g = cfg.geometry
-    dt, sub = lib.dt_fine, lib.substeps
-    n_steps = int(round(scenario.duration / dt))
-    n = len(drivers)
-
-    ts, ego_hist, oth_hist = [0.0], [_ego_pose(world)], [world.states.copy()]
-    belief_t, beliefs = [], {world.ids[i]: [] for i in inter}
-    step_times, diags = [], []
-    fallback_steps = 0
-    commanded = np.zeros(n)
-    plan_states = None
-    outcome, merge_time, merge_slot = None, None, None
-    min_gap, min_ttc = np.inf, np.inf
-    ego_ax = []
-    psi_hist = [world.psi.copy()]
-    collided_with = []
-    end_reason = None
-    # Measured longitudinal accelerations of the other vehicles (the last fine step's
-    # change of speed, replayed vehicles included), handed to the controller; a vehicle
-    # ahead of the ego that starts braking harder than ControllerConfig.hard_braking
-    # between two control steps triggers a re-plan at once (the ego's schedule then
-    # restarts from there).
-    accel = np.zeros(n)
-    hard_brake = cfg.controller.hard_braking
-    replan_on_braking = cfg.controller.replan_on_hard_braking and hard_brake is not None
-    braking_at_plan = np.zeros(n, dtype=bool)
-    since_plan, off_cycle = sub, 0
-
-    for step in range(n_steps):
-        braking = braking_ahead(world.states[:, 0], accel, world.ego_state[X], hard_brake)
-        new_braking = replan_on_braking and bool(np.any(braking & ~braking_at_plan))
-        if since_plan >= sub or new_braking:
-            off_cycle += int(since_plan < sub)
-            since_plan, braking_at_plan = 0, braking
-            obs = Observation(
-                time=world.t,
-                ego=world.ego_state.copy(),
-                interacting=world.states[inter].copy(),
-                interacting_ids=tuple(world.ids[i] for i in inter),
-                interacting_heading=world.psi[inter].copy(),
-                environment=np.column_stack([world.states[env], world.psi[env]])
-                if env else np.zeros((0, 4)),
-                interacting_size=np.column_stack([world.lengths[inter], world.widths[inter]]),
-                environment_size=np.column_stack([world.lengths[env], world.widths[env]]),
-                interacting_accel=accel[inter].copy(),
-                environment_accel=accel[env].copy(),
-            )
-            plan = controller.step(obs)
-            d = plan.diagnostics
-            step_times.append(d.compute_time)
-            fallback_steps += int(d.fallback)
-            belief_t.append(world.t)
-            for vid in beliefs:
-                beliefs[vid].append(d.beliefs.get(vid, np.nan))
-            if keep_diagnostics:
-                diags.append(d)
-            plan_states = plan.plan_states
-        if step % sub == 0:  # the other drivers keep their own control period
-            for i, drv in enumerate(drivers):
-                commanded[i] = drv.plan(world, i)
-        # Advance one fine step.
-        v_before = world.states[:, 2].copy()
-        acc = np.array([drivers[i].acceleration(world, i, commanded[i]) for i in range(n)])
-        if n:
-            x, v = longitudinal_step(world.states[:, 0], world.states[:, 2], acc, dt,
-                                     0.0, lib.highway_v_limits[1])
-            world.states[:, 0], world.states[:, 2] = x, v
-        world.t = (step + 1) * dt
-        world.apply_replay()
-        world.apply_lane_changes()
-        accel = (world.states[:, 2] - v_before) / dt
-        since_plan += 1
-        world.ego_state = plan_states[since_plan].copy()
-        pose = _ego_pose(world)
-        world.ego_psi = pose[3]
-        ts.append(world.t)
-        ego_hist.append(pose)
-        oth_hist.append(world.states.copy())
-        psi_hist.append(world.psi.copy())
-
-        prev_pose = ego_hist[-2]
-        ego_ax.append(float(world.ego_state[AX]))
-        verdict = classify_step(prev_pose, pose, world, road, cfg)
-        if n:
-            lat, gaps = ego_gaps(pose, world, g.footprint_half)
-            if lat.any():
-                min_gap = min(min_gap, float(gaps[lat].min()))
-                xs = world.states[lat, 0]
-                rel_v = np.where(xs > pose[0], pose[2] - world.states[lat, 2],
-                                 world.states[lat, 2] - pose[2])
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    ttc = np.where(rel_v > 1e-6, np.maximum(gaps[lat], 0) / rel_v, np.inf)
-                min_ttc = min(min_ttc, float(ttc.min()))
-        if verdict is not None and verdict[0] == "success":
-            if merge_time is None:
-                merge_time = world.t
-                merge_slot = int(sum(world.states[i, 0] > pose[0] for i in inter))
-            verdict = None
-        if verdict is not None:
-            outcome, end_reason, collided_with = verdict
-            break
-        if merge_time is not None and world.t >= merge_time + post_merge - 1e-9:
-            outcome, end_reason = "success", "merged"
-            break
-    if outcome is None and merge_time is not None:
-        outcome, end_reason = "success", "merged"  # the time limit fell in the hold
-    if outcome != "success" and merge_time is not None:
-        info_merged_at = merge_time
-        merge_time = merge_slot = None
-    else:
-        info_merged_at = merge_time
-    if outcome is None:
-        outcome = "fail_to_merge"
-        front = ego_hist[-1][0] + 0.5 * g.length
-        stopped = (ego_hist[-1][2] < 0.5 and ego_hist[-1][1] < road.merge_boundary_y
-                   and road.accel_lane_end - front <= LANE_END_ZONE)
-        end_reason = "stopped_at_lane_end" if stopped else "time_limit"
-
-    acc = np.asarray(ego_ax)
-    jerk = np.diff(acc) / dt if len(acc) > 1 else np.zeros(1)
-    return EpisodeResult(
-        scenario=scenario.name,
-        controller=getattr(controller, "name", type(controller).__name__),
-        outcome=outcome,
-        merge_slot=merge_slot,
-        merge_time=merge_time,
-        min_gap=min_gap,
-        min_ttc=min_ttc,
-        step_times=np.asarray(step_times),
-        fallback_steps=fallback_steps,
-        t=np.asarray(ts),
-        ego=np.asarray(ego_hist),
-        others=np.asarray(oth_hist).reshape(len(ts), n, 3),
-        other_ids=world.ids,
-        other_drivers=tuple(s.driver for s in scenario.vehicles),
-        belief_t=np.asarray(belief_t),
-        beliefs={k: np.asarray(v) for k, v in beliefs.items()},
-        diagnostics=diags,
-        jerk_rms=float(np.sqrt(np.mean(jerk**2))),
-        info={"collided_with": collided_with, "end_reason": end_reason,
-              "ego_collision": outcome == "collision" and end_reason in ("vehicle", "barrier"),
-              "merged_at": info_merged_at, "off_cycle_replans": off_cycle,
-              "other_psi": np.asarray(psi_hist).reshape(len(ts), n)},
-    )
+    world = World(scenario, cfg, controller, driver_policy, keep_diagnostics=keep_diagnostics,
+                  post_merge=post_merge)
+    while not world.done:
+        world.step()
+    return world.result()
 
 
 # ------------------------------------------------------------------ classification

@@ -276,3 +276,76 @@ def test_lane_change_and_lane_zero_validation():
         scenario(straight(0.0, 20.0), (VehicleSpec(1, x=400.0, v=20.0, lane=0),))
     with pytest.raises(Exception, match="lane_change_duration must be > 0"):
         VehicleSpec(1, x=50.0, v=20.0, lane=1, lane_change_to=0, lane_change_duration=0.0)
+
+
+# ------------------------------------------------------------------------ World.step
+def _assert_same_result(a, b):
+    """Every field of two EpisodeResults bitwise equal, the wall-clock step times aside."""
+    import dataclasses
+
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if f.name in ("step_times", "diagnostics"):
+            assert len(x) == len(y), f.name
+        elif f.name in ("info", "beliefs"):
+            assert x.keys() == y.keys(), f.name
+            for k in x:
+                assert np.array_equal(np.asarray(x[k]), np.asarray(y[k])), (f.name, k)
+        elif isinstance(x, np.ndarray):
+            assert x.dtype == y.dtype and np.array_equal(x, y), f.name
+        else:
+            assert x == y or (x != x and y != y), (f.name, x, y)
+
+
+def test_stepping_a_world_by_hand_is_run_episode_bit_for_bit():
+    """IDM case (a) with the sampled LFGC: the loop a user writes over World.step()
+    gives the same EpisodeResult as run_episode (and the state is readable between
+    steps: time advances by dt_fine, the ego re-plans every `substeps` fine steps)."""
+    from lfgc_opt.controller import SampledLFGC
+    from lfgc_opt.idm_scenarios import IDM_ROAD, idm_scenario
+    from lfgc_opt.registry import make_policy
+    from lfgc_opt.simulator import World
+
+    pol = make_policy("auto", CFG, IDM_ROAD)
+    sc = idm_scenario("a")
+    ref = run_episode(sc, SampledLFGC(CFG, sc.road, pol), CFG, keep_diagnostics=True)
+    world = World(sc, CFG, SampledLFGC(CFG, sc.road, pol), keep_diagnostics=True)
+    times, plans = [], 0
+    while not world.done:
+        before = world.plan
+        world.step()
+        plans += world.plan is not before
+        times.append(world.t)
+    res = world.result()
+    _assert_same_result(ref, res)
+    assert ref.outcome == "success" and ref.merge_slot == 0  # the paper's case (a)
+    assert np.allclose(np.diff([0.0] + times), DT)
+    assert plans == len(res.step_times) == len(res.belief_t)
+    with pytest.raises(RuntimeError, match="over"):
+        world.step()
+
+
+def test_world_result_before_the_end_raises():
+    from lfgc_opt.simulator import World
+
+    motion = straight(0.0, 20.0)
+    world = World(scenario(motion, duration=1.0), CFG, Scripted(motion))
+    world.step()
+    with pytest.raises(RuntimeError, match="not over"):
+        world.result()
+
+
+def test_a_world_stepped_into_the_barrier_matches_run_episode():
+    from lfgc_opt.simulator import World
+
+    motion = straight(0.0, 20.0)
+    sc = scenario(motion, lane_end=50.0)
+    ref = run_episode(sc, Scripted(motion), CFG)
+    world = World(sc, CFG, Scripted(motion))
+    n = 0
+    while not world.step():
+        n += 1
+        assert world.outcome is None
+    assert world.outcome == "collision" and world.end_reason == "barrier"
+    assert n + 1 == world.step_index == 24  # 2.4 s, the hand value of the test above
+    _assert_same_result(ref, world.result())
