@@ -2,6 +2,7 @@
 
     lfgc-opt run                 one merge on the built-in default scenario (summary + figure)
     lfgc-opt experiment lf       the paper's leader/follower experiment (Sec. V-A)
+    lfgc-opt experiment idm      the paper's IDM-driver experiment (Sec. V-B)
     lfgc-opt train-policies      DAgger training of the leader/follower networks (Sec. III-B)
     lfgc-opt commonroad solve    CommonRoad planning problems (extras; docs/commonroad.md)
 
@@ -63,20 +64,25 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_experiment(args) -> int:
-    from .experiments import run_leader_follower_experiment
+    from .experiments import run_idm_experiment, run_leader_follower_experiment
+    from .idm_scenarios import IDM_CASES
     from .scenarios import LF_CASES
 
-    if args.which == "lf":
-        args.cases = parse_cases(args.cases, LF_CASES)
-        writable_dir("--out", args.out)
-        factory = None
-        if args.controller != "sampled":
-            def factory(cfg, road, pol):
-                return make_controller(args.controller, cfg, road, pol)
-        summary = run_leader_follower_experiment(args.out, cases=args.cases, policy=args.policy,
-                                                 controller_factory=factory)
-        return 0 if summary["all_expected"] else 1
-    raise SystemExit(f"unknown experiment {args.which!r}")
+    runs = {"lf": (LF_CASES, run_leader_follower_experiment),
+            "idm": (IDM_CASES, run_idm_experiment)}
+    if args.which not in runs:
+        raise SystemExit(f"unknown experiment {args.which!r}")
+    cases, run = runs[args.which]
+    args.cases = parse_cases(args.cases, cases)
+    out = args.out or f"results/{args.which}"
+    writable_dir("--out", out)
+    factory = None
+    if args.controller != "sampled":
+        def factory(cfg, road, pol):
+            return make_controller(args.controller, cfg, road, pol)
+    summary = run(out, cases=args.cases, policy=args.policy, controller_factory=factory,
+                  plots=not args.no_plots)
+    return 0 if summary["all_expected"] else 1
 
 
 def _cmd_train(argv) -> int:
@@ -104,11 +110,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_cmd_run)
 
     e = sub.add_parser("experiment", help="reproduce a paper experiment")
-    e.add_argument("which", choices=["lf"], help="lf: leader/follower drivers (Sec. V-A)")
+    e.add_argument("which", choices=["lf", "idm"],
+                   help="lf: leader/follower drivers (Sec. V-A); idm: IDM drivers (Sec. V-B)")
     e.add_argument("--cases", default="abcd", help="case letters (default abcd)")
     e.add_argument("--policy", default="auto", choices=POLICY_NAMES)
     e.add_argument("--controller", default="sampled", choices=CONTROLLERS)
-    e.add_argument("--out", default="results/lf")
+    e.add_argument("--out", default=None, help="output folder (default results/<which>)")
+    e.add_argument("--no-plots", action="store_true", help="skip the figures")
     e.set_defaults(func=_cmd_experiment)
 
     from .commonroad.cli import add_commonroad_parser
