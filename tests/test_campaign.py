@@ -25,7 +25,6 @@ from lfgc_opt.campaign import (  # noqa: E402
     SUMMARY_FILE,
     CampaignRepairWarning,
     EpisodeSpec,
-    _toy_episode,
     load_results,
     load_spec,
     make_specs,
@@ -35,7 +34,11 @@ from lfgc_opt.campaign import (  # noqa: E402
 )
 from lfgc_opt.stats import wilson_interval  # noqa: E402
 
-REPO_ROOT = Path(campaign.__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # campaign_toy, for the workers too
+from campaign_toy import toy_episode  # noqa: E402
+
+REPO_ROOT = Path(campaign.__file__).resolve().parents[2]
+TESTS = Path(__file__).resolve().parent
 
 
 def _specs(n: int = 6, **params) -> list[EpisodeSpec]:
@@ -104,7 +107,7 @@ def test_backends_give_identical_rows(tmp_path):
     dirs = {}
     for backend in ("serial", "processes"):
         dirs[backend] = tmp_path / backend
-        res = run_campaign(specs, _toy_episode, dirs[backend], backend=backend, workers=2)
+        res = run_campaign(specs, toy_episode, dirs[backend], backend=backend, workers=2)
         assert (res.total, res.done, res.skipped, res.errors) == (13, 13, 0, 1)
     reference = sorted(_data_lines(dirs["serial"]))
     assert len(reference) == len(specs)
@@ -114,18 +117,18 @@ def test_backends_give_identical_rows(tmp_path):
 
 
 def test_dask_backend_gives_identical_rows(tmp_path, monkeypatch):
-    monkeypatch.setattr(campaign, "_DASK_MIN_IN_FLIGHT", 3)  # exercise the refill path
+    monkeypatch.setattr(campaign.backends, "_DASK_MIN_IN_FLIGHT", 3)  # exercise the refill path
     distributed = pytest.importorskip(
         "dask.distributed", reason="dask[distributed] not installed (pip install lfgc-opt[dask])"
     )
     specs = _specs()
-    run_campaign(specs, _toy_episode, tmp_path / "serial", backend="serial")
+    run_campaign(specs, toy_episode, tmp_path / "serial", backend="serial")
     with distributed.LocalCluster(
         n_workers=1, threads_per_worker=2, processes=False, dashboard_address=":0"
     ) as cluster:
-        res = run_campaign(specs, _toy_episode, tmp_path / "dask", backend="dask", address=cluster)
+        res = run_campaign(specs, toy_episode, tmp_path / "dask", backend="dask", address=cluster)
         with distributed.Client(cluster) as client:  # an existing client is used, not closed
-            run_campaign(specs, _toy_episode, tmp_path / "client", backend="dask", address=client)
+            run_campaign(specs, toy_episode, tmp_path / "client", backend="dask", address=client)
             assert client.status == "running"
     assert (res.done, res.errors) == (13, 1)
     reference = sorted(_data_lines(tmp_path / "serial"))
@@ -136,8 +139,8 @@ def test_dask_backend_gives_identical_rows(tmp_path, monkeypatch):
 def test_dask_default_local_cluster(tmp_path):
     pytest.importorskip("dask.distributed", reason="dask[distributed] not installed")
     specs = _specs(2)
-    run_campaign(specs, _toy_episode, tmp_path / "serial", backend="serial")
-    res = run_campaign(specs, _toy_episode, tmp_path / "dask", backend="dask", workers=1)
+    run_campaign(specs, toy_episode, tmp_path / "serial", backend="serial")
+    res = run_campaign(specs, toy_episode, tmp_path / "dask", backend="dask", workers=1)
     assert (res.done, res.errors) == (5, 1)
     assert sorted(_data_lines(tmp_path / "dask")) == sorted(_data_lines(tmp_path / "serial"))
 
@@ -146,7 +149,7 @@ def _dying_episode(spec: EpisodeSpec) -> dict:
     if spec.episode_id == "die":
         time.sleep(0.5)  # let the other episodes finish first
         os._exit(3)  # like a segfault / OOM kill of the worker process
-    return _toy_episode(spec)
+    return toy_episode(spec)
 
 
 def test_dead_worker_process_stops_campaign_but_keeps_rows(tmp_path):
@@ -160,7 +163,7 @@ def test_dead_worker_process_stops_campaign_but_keeps_rows(tmp_path):
 
 def test_unknown_backend_and_unpicklable_fn_are_rejected(tmp_path):
     with pytest.raises(ValueError, match=r"backend must be one of .* got 'threads'"):
-        run_campaign(_specs(1), _toy_episode, tmp_path, backend="threads")
+        run_campaign(_specs(1), toy_episode, tmp_path, backend="threads")
     with pytest.raises(TypeError, match="episode_fn must be picklable"):
         run_campaign(_specs(1), lambda spec: {}, tmp_path / "lam", backend="processes")
 
@@ -169,7 +172,7 @@ def test_unknown_backend_and_unpicklable_fn_are_rejected(tmp_path):
 
 
 def test_error_is_recorded_with_seed_and_replayable(tmp_path):
-    res = run_campaign(_specs(3), _toy_episode, tmp_path, backend="serial")
+    res = run_campaign(_specs(3), toy_episode, tmp_path, backend="serial")
     assert (res.done, res.errors, res.ok) == (7, 1, 6)  # the campaign went on
     rows = {r["episode_id"]: r for r in load_results(tmp_path)}
     bad = rows["boom"]
@@ -181,12 +184,12 @@ def test_error_is_recorded_with_seed_and_replayable(tmp_path):
 
     assert load_spec(tmp_path, "boom") == EpisodeSpec("boom", "lfgc", 12345, {"fail": True})
     with pytest.raises(RuntimeError, match=r"toy failure in episode boom \(seed=12345\)"):
-        replay_episode(tmp_path, "boom", _toy_episode)
-    replayed = replay_episode(tmp_path, "lfgc-00001", _toy_episode)
+        replay_episode(tmp_path, "boom", toy_episode)
+    replayed = replay_episode(tmp_path, "lfgc-00001", toy_episode)
     stored = rows["lfgc-00001"]
     assert json.dumps(replayed) == json.dumps({k: stored[k] for k in replayed})
     with pytest.raises(KeyError, match="'nope' has no row"):
-        replay_episode(tmp_path, "nope", _toy_episode)
+        replay_episode(tmp_path, "nope", toy_episode)
 
 
 def _bad_result_episode(spec: EpisodeSpec) -> dict:
@@ -215,7 +218,7 @@ _FLAKY_FAILS = {"on": True}
 def _flaky_episode(spec: EpisodeSpec) -> dict:
     if _FLAKY_FAILS["on"] and spec.episode_id == "lfgc-00001":
         raise OSError("licence server unreachable\nsecond line \\ with backslash")
-    return _toy_episode(spec)
+    return toy_episode(spec)
 
 
 def test_retry_errors_replaces_error_rows(tmp_path):
@@ -240,9 +243,9 @@ def test_retry_errors_replaces_error_rows(tmp_path):
 
 
 def test_rerun_skips_finished_and_extends(tmp_path):
-    first = run_campaign(make_specs(["a", "b"], 2), _toy_episode, tmp_path, backend="serial")
+    first = run_campaign(make_specs(["a", "b"], 2), toy_episode, tmp_path, backend="serial")
     before = _data_lines(tmp_path)
-    more = run_campaign(make_specs(["a", "b"], 4), _toy_episode, tmp_path, backend="serial")
+    more = run_campaign(make_specs(["a", "b"], 4), toy_episode, tmp_path, backend="serial")
     assert (first.done, more.done, more.skipped) == (4, 4, 4)
     after = _data_lines(tmp_path)
     assert after[: len(before)] == before and len(after) == 8
@@ -250,16 +253,16 @@ def test_rerun_skips_finished_and_extends(tmp_path):
 
 def test_different_spec_for_existing_id_is_rejected(tmp_path):
     original = [EpisodeSpec("e7", "lfgc", 1, {"density": 0.1})]
-    run_campaign(original, _toy_episode, tmp_path, backend="serial")
+    run_campaign(original, toy_episode, tmp_path, backend="serial")
     changed = [EpisodeSpec("e7", "lfgc", 2, {"density": 0.2})]
     with pytest.raises(ValueError, match=r"episode_id 'e7' with a different spec \(seed: stored 1"):
-        run_campaign(changed, _toy_episode, tmp_path, backend="serial")
+        run_campaign(changed, toy_episode, tmp_path, backend="serial")
 
 
 def test_duplicate_ids_in_specs_are_rejected(tmp_path):
     specs = [EpisodeSpec("x", "a", 1), EpisodeSpec("x", "b", 2)]
     with pytest.raises(ValueError, match=r"episode_id 'x' is used by specs\[0\] and specs\[1\]"):
-        run_campaign(specs, _toy_episode, tmp_path, backend="serial")
+        run_campaign(specs, toy_episode, tmp_path, backend="serial")
 
 
 _KILL_SCRIPT = textwrap.dedent(
@@ -267,12 +270,13 @@ _KILL_SCRIPT = textwrap.dedent(
     import sys
     from pathlib import Path
 
-    from lfgc_opt.campaign import EpisodeSpec, _toy_episode, run_campaign
+    from campaign_toy import toy_episode
+    from lfgc_opt.campaign import EpisodeSpec, run_campaign
 
     if __name__ == "__main__":
         specs_file, out_dir, backend = sys.argv[1:4]
         specs = [EpisodeSpec.from_json(line) for line in Path(specs_file).read_text().splitlines()]
-        run_campaign(specs, _toy_episode, out_dir, backend=backend, workers=2, progress=False)
+        run_campaign(specs, toy_episode, out_dir, backend=backend, workers=2, progress=False)
     """
 )
 
@@ -292,7 +296,8 @@ def test_resume_after_sigkill(tmp_path, backend):
     script = tmp_path / "run.py"
     script.write_text(_KILL_SCRIPT)
     out = tmp_path / "out"
-    pythonpath = os.pathsep.join(p for p in (str(REPO_ROOT), os.environ.get("PYTHONPATH")) if p)
+    pythonpath = os.pathsep.join(p for p in (str(REPO_ROOT), str(TESTS),
+                                             os.environ.get("PYTHONPATH")) if p)
     env = {**os.environ, "PYTHONPATH": pythonpath}
     proc = subprocess.Popen(
         [sys.executable, str(script), str(specs_file), str(out), backend],
@@ -308,7 +313,7 @@ def test_resume_after_sigkill(tmp_path, backend):
             time.sleep(0.01)
         # While it runs, a second runner on the same out_dir is refused.
         with pytest.raises(RuntimeError, match="another run_campaign process is writing"):
-            run_campaign(specs, _toy_episode, out, backend="serial")
+            run_campaign(specs, toy_episode, out, backend="serial")
     finally:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
@@ -317,19 +322,19 @@ def test_resume_after_sigkill(tmp_path, backend):
     assert 4 <= rows_at_kill < len(specs), "kill did not land mid-campaign"
     before = _data_lines(out)
 
-    res = run_campaign(specs, _toy_episode, out, backend="serial", progress=False)
+    res = run_campaign(specs, toy_episode, out, backend="serial", progress=False)
     assert res.skipped == len(before) and res.done == len(specs) - len(before)
     ids = _ids(out)
     assert sorted(ids) == sorted(s.episode_id for s in specs)  # none missing, no duplicates
     assert _data_lines(out)[: len(before)] == before  # finished rows untouched
     reference = tmp_path / "reference"
-    run_campaign(specs, _toy_episode, reference, backend="processes", workers=2)
+    run_campaign(specs, toy_episode, reference, backend="processes", workers=2)
     assert sorted(_data_lines(out)) == sorted(_data_lines(reference))
 
 
 def test_torn_last_line_is_repaired(tmp_path):
     specs = _specs(2)
-    run_campaign(specs, _toy_episode, tmp_path, backend="serial")
+    run_campaign(specs, toy_episode, tmp_path, backend="serial")
     complete = sorted(_data_lines(tmp_path))
     path = tmp_path / EPISODES_FILE
     data = path.read_bytes()
@@ -337,7 +342,7 @@ def test_torn_last_line_is_repaired(tmp_path):
 
     assert len(load_results(tmp_path)) == len(specs) - 1  # readers ignore the torn tail
     with pytest.warns(CampaignRepairWarning, match="dropped an incomplete last line"):
-        res = run_campaign(specs, _toy_episode, tmp_path, backend="serial")
+        res = run_campaign(specs, toy_episode, tmp_path, backend="serial")
     assert res.repaired and res.done == 1 and res.skipped == len(specs) - 1
     assert sorted(_data_lines(tmp_path)) == complete
 
@@ -354,22 +359,22 @@ def test_torn_last_line_is_repaired(tmp_path):
 def test_other_damaged_tails_are_repaired(tmp_path, damage):
     specs = _specs(1)
     path = tmp_path / EPISODES_FILE
-    run_campaign(specs, _toy_episode, tmp_path, backend="serial")
+    run_campaign(specs, toy_episode, tmp_path, backend="serial")
     complete = sorted(_data_lines(tmp_path))
     path.write_bytes(damage(path.read_bytes()))
     with pytest.warns(CampaignRepairWarning):
-        run_campaign(specs, _toy_episode, tmp_path, backend="serial")
+        run_campaign(specs, toy_episode, tmp_path, backend="serial")
     assert sorted(_data_lines(tmp_path)) == complete
 
 
 def test_damage_before_the_last_line_is_an_error(tmp_path):
-    run_campaign(_specs(2), _toy_episode, tmp_path, backend="serial")
+    run_campaign(_specs(2), toy_episode, tmp_path, backend="serial")
     path = tmp_path / EPISODES_FILE
     lines = path.read_bytes().split(b"\n")
     lines[2] = lines[2][:30]  # line 3 of the file
     path.write_bytes(b"\n".join(lines))
     with pytest.raises(ValueError, match=r"line 3 is damaged"):
-        run_campaign(_specs(2), _toy_episode, tmp_path, backend="serial")
+        run_campaign(_specs(2), toy_episode, tmp_path, backend="serial")
     with pytest.raises(ValueError, match=r"line 3 is damaged"):
         load_results(tmp_path)
 
@@ -377,7 +382,7 @@ def test_damage_before_the_last_line_is_an_error(tmp_path):
 def test_foreign_file_is_not_overwritten(tmp_path):
     (tmp_path / EPISODES_FILE).write_text("a,b,c\n1,2,3\n")
     with pytest.raises(ValueError, match="is not a campaign episodes file"):
-        run_campaign(_specs(1), _toy_episode, tmp_path, backend="serial")
+        run_campaign(_specs(1), toy_episode, tmp_path, backend="serial")
     assert (tmp_path / EPISODES_FILE).read_text() == "a,b,c\n1,2,3\n"
 
 
@@ -388,7 +393,7 @@ def test_summary_json_content(tmp_path):
     variants = {"lfgc": {}, "never": {"p_fail": 1.0, "p_collision": 0.0}}
     specs = make_specs(variants, 40, seed=4)
     specs.append(EpisodeSpec("boom", "lfgc", 1, {"fail": True}))
-    res = run_campaign(specs, _toy_episode, tmp_path, backend="processes", workers=2)
+    res = run_campaign(specs, toy_episode, tmp_path, backend="processes", workers=2)
     assert res.summary_path == tmp_path / SUMMARY_FILE
     text = res.summary_path.read_text()
     summary = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))

@@ -17,12 +17,17 @@ DRIVERS = {"experiments", "campaign", "campaign_episode", "replay_experiment", "
            "training"}
 
 
-def _imports(path: Path):
+def _imports(path: Path, *, siblings: bool = True):
     """(module, name) of every ``from X import name`` / ``import X`` in ``path``, X made
-    absolute inside lfgc_opt (``.foo`` -> ``foo``)."""
+    absolute inside lfgc_opt (``.foo`` -> ``foo``). ``siblings=False`` leaves out the
+    imports between the modules of one subpackage (``from .store import _Row`` inside
+    lfgc_opt/campaign/: private to that package, not crossing it)."""
     tree = ast.parse(path.read_text())
+    in_subpackage = PKG in path.parents and path.parent != PKG
     for node in ast.walk(tree):
         if isinstance(node, ast.ImportFrom) and node.module != "__future__":
+            if not siblings and in_subpackage and node.level == 1:
+                continue
             mod = (node.module or "") if node.level else node.module
             if not node.level and not mod.startswith("lfgc_opt"):
                 continue
@@ -45,7 +50,7 @@ def test_lower_layers_do_not_import_the_experiment_drivers(module):
 def test_no_private_names_cross_modules():
     leaks = []
     for path in sorted(PKG.rglob("*.py")):
-        for mod, name in _imports(path):
+        for mod, name in _imports(path, siblings=False):
             if name and name.startswith("_") and not name.startswith("__"):
                 leaks.append(f"{path.relative_to(PKG)}: from {mod} import {name}")
     assert leaks == []
@@ -56,6 +61,7 @@ def test_a_private_import_is_detected(tmp_path):
     f = tmp_path / "m.py"
     f.write_text("from .game import _optimal_set\nfrom lfgc_opt.x import y\n")
     assert list(_imports(f)) == [("game", "_optimal_set"), ("x", "y")]
+    assert list(_imports(f, siblings=False)) == list(_imports(f))  # not in a subpackage
 
 
 def _backend_after(code: str, env_extra: dict) -> str:
