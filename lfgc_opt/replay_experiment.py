@@ -61,6 +61,11 @@ Decisions (all documented in docs/us101.md):
 :func:`run_replay_experiment` runs every merge and writes figures, ``summary.json``,
 ``summary.csv`` and ``table.txt`` to ``out_dir`` (rewritten atomically after every merge,
 so an interruption keeps the finished results).
+
+Layout: the conversion of a recording into a scenario is :mod:`lfgc_opt.replay_scenarios`,
+the figure :mod:`lfgc_opt.replay_plots` (both re-exported here). This module (~600 lines,
+a third of it the docstring and the row/CSV column lists) keeps one replay's row and the
+experiment's writers together, since they share those columns.
 """
 
 from __future__ import annotations
@@ -71,20 +76,27 @@ import re
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .config import LFGCConfig
-from .controller import Observation
 from .data.replay import OUTCOMES, format_statistics_table, statistics_table
-from .data.tracks import ReplayScenario, Track
+from .data.tracks import ReplayScenario
 from .registry import controller_status, make_controller, resolve_policy
+from .replay_plots import plot_replay
+from .replay_scenarios import (
+    DEFAULT_PERIOD,
+    MidLaneChangeStart,
+    ReplaySetup,
+    ReplayTrack,
+    lane_change_elapsed,
+    replay_setup,
+    replay_to_scenario,
+)
 from .reporting import csv_text, format_table, write_json, write_text
 from .road import MergeRoad
-from .simulator import EpisodeResult, Scenario, VehicleSpec, run_episode
-from .trajectories import LANE, LC_ELAPSED
+from .simulator import EpisodeResult, run_episode
 
 __all__ = [
     "REPLAY_OUTCOMES",
@@ -105,191 +117,6 @@ __all__ = [
 #: Outcomes of a replay: the paper's three plus ``unresolved`` (data ended first) and
 #: ``error`` (could not be run); only the first three enter the paper-style table.
 REPLAY_OUTCOMES = (*OUTCOMES, "unresolved", "error")
-
-TARGET_LANE_ID = 5  #: NGSIM id of the target lane
-N_MAIN_LANES = 5  #: main lanes of US-101 (MergeRoad lanes 1..5 = NGSIM lanes 5..1)
-MID_LC_FRACTION = 0.25  #: y0 / lane_width above which the ego starts mid-lane-change
-DEFAULT_PERIOD = "US-101 (CommonRoad)"
-
-
-# --------------------------------------------------------------------------------------
-# tracks and scenario conversion
-# --------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class ReplayTrack:
-    """A recorded trajectory re-timed to the episode: ``t`` in s from the window start.
-
-    The object :class:`~lfgc_opt.simulator.VehicleSpec` ``track`` expects (1-D arrays
-    ``t, x, y, v, psi``). ``t_first`` / ``t_last`` are the first / last *recorded* times
-    (a sample prepended by backward extrapolation is not recorded data).
-    """
-
-    vehicle_id: int
-    t: np.ndarray
-    x: np.ndarray
-    y: np.ndarray
-    v: np.ndarray
-    psi: np.ndarray
-    length: float
-    width: float
-    t_first: float
-    t_last: float
-
-    def state_at(self, t: float) -> np.ndarray:
-        """[x, y, v, psi] at time ``t`` (linear interpolation, clamped)."""
-        return np.array([np.interp(t, self.t, a) for a in (self.x, self.y, self.v, self.psi)])
-
-
-def _episode_track(track: Track, t0: float) -> ReplayTrack:
-    t = np.asarray(track.t, dtype=float) - t0
-    x, y, v, psi = (np.asarray(a, dtype=float) for a in (track.x, track.y, track.v, track.psi))
-    t_first, t_last = float(t[0]), float(t[-1])
-    if t_first > 1e-9:
-        # enters after the window start: constant-velocity backward extrapolation, one sample
-        # at t = 0 (np.interp between it and the first sample is exactly that motion)
-        x = np.r_[x[0] - v[0] * np.cos(psi[0]) * t_first, x]
-        y = np.r_[y[0] - v[0] * np.sin(psi[0]) * t_first, y]
-        v, psi, t = np.r_[v[0], v], np.r_[psi[0], psi], np.r_[0.0, t]
-    return ReplayTrack(
-        vehicle_id=int(track.vehicle_id), t=t, x=x, y=y, v=np.maximum(v, 0.0), psi=psi,
-        length=float(track.length), width=float(track.width), t_first=t_first, t_last=t_last,
-    )
-
-
-def lane_change_elapsed(y0: float, lane_width: float, T_lc: float) -> float:
-    """Time into a standard lane change at which the lateral offset is ``y0``.
-
-    The library's lane change is a rest-to-rest quintic over ``T_lc``; its lateral fraction
-    is ``f(s) = 10 s^3 - 15 s^4 + 6 s^5`` at ``s = t / T_lc``. Returns ``s* T_lc`` with
-    ``f(s*) = y0 / lane_width`` (fraction clipped to [0, 1]), capped at ``2 T_lc / 3`` so
-    that at least a third of the lane change remains.
-    """
-    f = float(np.clip(y0 / lane_width, 0.0, 1.0))
-    lo, hi = 0.0, 1.0
-    for _ in range(60):  # bisection: f is monotone on [0, 1]
-        mid = 0.5 * (lo + hi)
-        if mid**3 * (10 - 15 * mid + 6 * mid**2) < f:
-            lo = mid
-        else:
-            hi = mid
-    return float(min(0.5 * (lo + hi), 2.0 / 3.0) * T_lc)
-
-
-@dataclass(frozen=True)
-class ReplaySetup:
-    """Everything a replay needs besides the controller.
-
-    ``scenario`` for :func:`~lfgc_opt.simulator.run_episode`; ``cfg`` the configuration
-    (as given: no per-replay adaptation); ``ego_lc_elapsed`` the elapsed
-    lane-change time the ego starts with (``None``: lane keeping in the merge lane);
-    ``human`` the human's recorded trajectory (the reference); ``human_merge_time`` the
-    recorded merge frame in s from the window start; ``tracks`` every replayed vehicle.
-    """
-
-    replay: ReplayScenario
-    scenario: Scenario
-    cfg: LFGCConfig
-    ego_lc_elapsed: float | None
-    human: ReplayTrack
-    human_merge_time: float | None
-    tracks: dict = field(default_factory=dict)  # vehicle id -> ReplayTrack
-    interacting_ids: tuple = ()
-
-
-def replay_road(rs: ReplayScenario) -> MergeRoad:
-    """The replay's MergeRoad: recorded lane width and merge-lane end, five main lanes."""
-    return MergeRoad(lane_width=float(rs.road.lane_width), n_main_lanes=N_MAIN_LANES,
-                     accel_lane_end=float(rs.road.merge_lane_end_x))
-
-
-def replay_setup(rs: ReplayScenario, cfg: LFGCConfig | None = None, *,
-                 mid_lane_change: bool | str = "auto") -> ReplaySetup:
-    """Turn a recorded merge into a closed-loop scenario (see the module docstring).
-
-    The configuration is used as given (the desired speed follows the observed traffic
-    through the controller's own rule, :class:`~lfgc_opt.config.DesiredSpeedConfig`).
-    ``mid_lane_change``: ``"auto"`` (start mid-lane-change when ``y0 > 0.25 lane_width``),
-    ``True`` or ``False``. Raises :class:`~lfgc_opt.validation.LFGCInputError` for an
-    impossible scenario (e.g. the ego starts past the merge-lane end).
-    """
-    cfg = cfg or LFGCConfig()
-    road = replay_road(rs)
-    t0 = rs.frame_start * rs.dt
-    human = _episode_track(rs.ego, t0)
-    x0, y0, v0, psi0 = (float(a[0]) for a in (rs.ego.x, rs.ego.y, rs.ego.v, rs.ego.psi))
-    if mid_lane_change == "auto":
-        mid = y0 > MID_LC_FRACTION * road.lane_width
-    else:
-        mid = bool(mid_lane_change)
-    e0 = lane_change_elapsed(y0, road.lane_width, cfg.library.T_lc) if mid else None
-
-    inter_ids = tuple(int(tr.vehicle_id) for tr in rs.interacting)
-    specs, tracks = [], {}
-    for tr, interacting in [(t, True) for t in rs.interacting] + [(t, False)
-                                                                   for t in rs.environment]:
-        et = _episode_track(tr, t0)
-        tracks[et.vehicle_id] = et
-        specs.append(VehicleSpec(
-            vehicle_id=et.vehicle_id, x=float(et.x[0]), v=float(et.v[0]), driver="replay",
-            interacting=interacting, y=float(et.y[0]),
-            length=et.length if et.length > 0 else None,
-            width=et.width if et.width > 0 else None, track=et,
-        ))
-    duration = round((rs.frame_end - rs.frame_start) * rs.dt, 6)
-    scenario = Scenario(
-        name=rs.name, ego_x=x0, ego_v=max(v0, 0.0), vehicles=tuple(specs), road=road,
-        duration=duration, ego_y=y0, ego_psi=psi0,
-    )
-    t_human = None if rs.human_merge_frame is None else (rs.human_merge_frame
-                                                          - rs.frame_start) * rs.dt
-    return ReplaySetup(replay=rs, scenario=scenario, cfg=cfg, ego_lc_elapsed=e0, human=human,
-                       human_merge_time=t_human, tracks=tracks, interacting_ids=inter_ids)
-
-
-def replay_to_scenario(rs: ReplayScenario, cfg: LFGCConfig | None = None, **kwargs) -> Scenario:
-    """The simulator :class:`~lfgc_opt.simulator.Scenario` of a recorded merge
-    (:func:`replay_setup` ``.scenario``; ``kwargs`` go there)."""
-    return replay_setup(rs, cfg, **kwargs).scenario
-
-
-# --------------------------------------------------------------------------------------
-# controllers
-# --------------------------------------------------------------------------------------
-class MidLaneChangeStart:
-    """Wraps a controller so that the ego starts ``elapsed`` seconds into a lane change.
-
-    On the first step of an episode the observed planning state gets
-    ``lc_elapsed = elapsed`` and ``lane = 0`` (merge lane as origin); the plan the inner
-    controller returns then continues that lane change and the simulator adopts its states,
-    so from the second step on the world and the controller agree. Everything else is
-    delegated.
-    """
-
-    def __init__(self, inner, elapsed: float):
-        self.inner = inner
-        self.elapsed = float(elapsed)
-        self._first = True
-
-    def __getattr__(self, name):
-        return getattr(self.inner, name)
-
-    @property
-    def name(self) -> str:
-        return getattr(self.inner, "name", type(self.inner).__name__)
-
-    def reset(self) -> None:
-        self._first = True
-        self.inner.reset()
-
-    def step(self, obs: Observation):
-        if self._first:
-            self._first = False
-            ego = obs.ego.copy()
-            if ego[LC_ELAPSED] < 0 and round(ego[LANE]) == 0:
-                ego[LC_ELAPSED] = self.elapsed
-                ego[LANE] = 0.0
-                obs = dataclasses.replace(obs, ego=ego)
-        return self.inner.step(obs)
 
 
 def make_replay_controller(name: str, cfg: LFGCConfig, road: MergeRoad, policy):
@@ -314,8 +141,6 @@ def replay_policy(name: str, base_cfg: LFGCConfig, cfg_r: LFGCConfig, road: Merg
         why = choice.fallback.split(": ", 1)[1]
         return choice.policy, f"exact game (learned unavailable: {why})"
     return choice.policy, "exact game"
-
-
 
 
 # --------------------------------------------------------------------------------------
@@ -565,145 +390,6 @@ def run_replay(rs: ReplayScenario, controller: str = "sampled", policy="auto",
         except Exception as exc:  # noqa: BLE001 - a figure problem must not lose the result
             row["figure_error"] = f"{type(exc).__name__}: {exc}"
     return row, result
-
-
-# --------------------------------------------------------------------------------------
-# figure
-# --------------------------------------------------------------------------------------
-def _box_corners(x, y, psi, length, width) -> np.ndarray:
-    c, s = np.cos(psi), np.sin(psi)
-    hl, hw = 0.5 * length, 0.5 * width
-    local = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
-    return np.column_stack([x + local[:, 0] * c - local[:, 1] * s,
-                            y + local[:, 0] * s + local[:, 1] * c])
-
-
-def plot_replay(result: EpisodeResult, setup: ReplaySetup, path, row: dict | None = None,
-                n_snapshots: int = 5) -> Path:
-    """The paper's successful-merge figure for a replay, saved as PNG (Agg backend).
-
-    Top: ``n_snapshots`` top views evenly spread over the episode, LFGC ego in blue, the
-    human's recorded position as a grey box, interacting vehicles in red, environment
-    vehicles in black. Bottom: x(t) and y(t) of the LFGC ego and of the human (recorded
-    merge time and the LFGC's crossing of the marking marked), and the role beliefs.
-    """
-    from matplotlib.patches import Polygon
-
-    from .plotting import plot_beliefs, pyplot, save_figure
-
-    plt = pyplot()
-
-    road = setup.scenario.road
-    g = setup.cfg.geometry
-    W = road.lane_width
-    t = result.t
-    h = setup.human
-    inter = set(setup.interacting_ids)
-    snap_t = np.linspace(0.0, t[-1], n_snapshots)
-    snap_k = [int(np.argmin(np.abs(t - ts))) for ts in snap_t]
-
-    fig = plt.figure(figsize=(13, 2.0 * n_snapshots + 3.4))
-    gs = fig.add_gridspec(n_snapshots + 1, 3, height_ratios=[1.0] * n_snapshots + [2.2])
-    y_lo, y_hi = road.y_min - 0.6, 2.5 * W
-    for r, k in enumerate(snap_k):
-        ax = fig.add_subplot(gs[r, :])
-        ex = result.ego[k, 0]
-        x_lo, x_hi = ex - 70.0, ex + 70.0
-        ax.fill_between([x_lo, min(road.accel_lane_end, x_hi)], road.y_min,
-                        road.merge_boundary_y, color="0.93", zorder=0)
-        ax.fill_between([x_lo, x_hi], road.merge_boundary_y, y_hi, color="0.86", zorder=0)
-        for m in range(3):
-            ax.axhline(road.merge_boundary_y + m * W, color="0.5" if m == 0 else "w", lw=1,
-                       ls="--", zorder=0.5)
-        if x_lo <= road.accel_lane_end <= x_hi:
-            ax.plot([road.accel_lane_end] * 2, [road.y_min, road.merge_boundary_y], "k-", lw=2)
-        for j, vid in enumerate(result.other_ids):
-            ox, oy = result.others[k, j, 0], result.others[k, j, 1]
-            if not (x_lo - 10 <= ox <= x_hi + 10 and y_lo - 2 <= oy <= y_hi + 2):
-                continue
-            tr = setup.tracks[vid]
-            psi = float(np.interp(t[k], tr.t, tr.psi)) if t[k] <= tr.t_last else tr.psi[-1]
-            is_int = vid in inter
-            extrap = t[k] > tr.t_last + 1e-9
-            ax.add_patch(Polygon(_box_corners(ox, oy, psi, tr.length or g.length,
-                                              tr.width or g.width), closed=True,
-                                 facecolor="tab:red" if is_int else "0.15",
-                                 alpha=0.35 if extrap else 0.85, edgecolor="k", lw=0.6,
-                                 ls=":" if extrap else "-", zorder=2))
-            ax.annotate(str(vid), (ox, oy), fontsize=6, ha="center", va="center",
-                        color="w", zorder=3)
-        if t[k] <= h.t_last + 1e-9:
-            hs = h.state_at(t[k])
-            ax.add_patch(Polygon(_box_corners(hs[0], hs[1], hs[3], h.length, h.width),
-                                 closed=True, facecolor="0.6", alpha=0.6, edgecolor="0.3",
-                                 ls="--", lw=0.8, zorder=2.5))
-        e = result.ego[k]
-        ax.add_patch(Polygon(_box_corners(e[0], e[1], e[3], g.length, g.width), closed=True,
-                             facecolor="tab:blue", edgecolor="navy", lw=1.0, zorder=4))
-        ax.set_xlim(x_lo, x_hi)
-        ax.set_ylim(y_lo, y_hi)
-        ax.set_ylabel("y [m]", fontsize=7)
-        ax.tick_params(labelsize=7)
-        ax.text(0.005, 0.92, f"t = {t[k]:.1f} s", transform=ax.transAxes, fontsize=8,
-                va="top", bbox={"fc": "w", "ec": "none", "alpha": 0.8})
-        ax.set_aspect("auto")
-    fig.axes[-1].set_xlabel("x [m] (blue: LFGC ego, grey: human recorded, red: interacting, "
-                            "black: environment; faded: recording ended, extrapolated)",
-                            fontsize=7)
-
-    # x(t)
-    ax = fig.add_subplot(gs[-1, 0])
-    for j, vid in enumerate(result.other_ids):
-        if vid in inter:
-            ax.plot(t, result.others[:, j, 0], color="tab:red", lw=1, alpha=0.7)
-            ax.annotate(str(vid), (t[-1], result.others[-1, j, 0]), fontsize=6,
-                        color="tab:red")
-    rec = h.t <= h.t_last + 1e-9
-    ax.plot(h.t[rec], h.x[rec], color="0.5", lw=2.5, ls="--", label="human (recorded)")
-    ax.plot(t, result.ego[:, 0], color="tab:blue", lw=2, label="LFGC ego")
-    ax.axhline(road.accel_lane_end, color="k", lw=1, ls=":", label="merge-lane end")
-    _mark_times(ax, row, setup)
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("x [m]")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=6, loc="upper left")
-    # y(t)
-    ax = fig.add_subplot(gs[-1, 1])
-    ax.plot(h.t[rec], h.y[rec], color="0.5", lw=2.5, ls="--", label="human (recorded)")
-    ax.plot(t, result.ego[:, 1], color="tab:blue", lw=2, label="LFGC ego")
-    ax.axhline(road.merge_boundary_y, color="0.4", lw=1, ls="--", label="lane marking")
-    ax.axhline(road.lane_center(1), color="0.7", lw=1, ls=":", label="target-lane centre")
-    _mark_times(ax, row, setup)
-    ax.set_xlabel("t [s]")
-    ax.set_ylabel("y [m]")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=6, loc="lower right")
-    # beliefs
-    ax = fig.add_subplot(gs[-1, 2])
-    if result.beliefs:
-        plot_beliefs(result, ax)
-    else:
-        ax.text(0.5, 0.5, "no interacting vehicle", ha="center", va="center")
-        ax.set_axis_off()
-    outcome = (row or {}).get("outcome", result.outcome)
-    tc = (row or {}).get("t_cross")
-    ttl = f"{result.scenario} [{result.controller}]: {outcome}"
-    if tc is not None and setup.human_merge_time is not None:
-        ttl += f", LFGC crosses at {tc:.1f} s, human at {setup.human_merge_time:.1f} s"
-    vr = (row or {}).get("desired_speed_range")
-    if vr:
-        ttl += f"; v_des = {vr[0]:.1f}-{vr[1]:.1f} m/s"
-    if setup.ego_lc_elapsed is not None:
-        ttl += f"; starts mid-lane-change ({setup.ego_lc_elapsed:.2f} s in)"
-    fig.suptitle(ttl, fontsize=10)
-    return save_figure(fig, path, dpi=110)
-
-
-def _mark_times(ax, row, setup):
-    if setup.human_merge_time is not None:
-        ax.axvline(setup.human_merge_time, color="0.5", lw=1, ls="--")
-    if row and row.get("t_cross") is not None:
-        ax.axvline(row["t_cross"], color="tab:blue", lw=1, ls="--")
 
 
 # --------------------------------------------------------------------------------------
