@@ -189,7 +189,9 @@ def episode_fn(spec) -> dict:
         "barrier_strike": int(r.info.get("end_reason") == "barrier"),
         "final_x": float(r.ego[-1, 0]),
         **scenario_features(scenario),
-        "controller": getattr(controller, "name", type(controller).__name__),
+        # the name the campaign asked for: an alias ('lfgc' = 'sampled') stays as written,
+        # so rows compare with campaigns run before the registry (compare_rows)
+        "controller": spec.variant,
         "policy": r.info.get("policy"),
         "driver_policy": r.info.get("driver_policy"),
         "step_time_median": float(np.median(st)) if len(st) else None,

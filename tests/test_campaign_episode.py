@@ -56,6 +56,10 @@ def test_episode_fn_lfgc_short_episode_deterministic():
     a, b = episode_fn(spec), episode_fn(spec)
     assert deterministic_part(a) == deterministic_part(b)
     assert a["steps"] == 3 and a["policy"] == "exact" and a["driver_policy"] == "exact"
+    # 'lfgc' is an alias of 'sampled': the same episode, labelled as the campaign asked
+    c = episode_fn(_spec("sampled", 3, n_interacting=[1, 1], duration=3.0))
+    assert a["controller"] == "lfgc" and c["controller"] == "sampled"
+    assert {**deterministic_part(c), "controller": "lfgc"} == deterministic_part(a)
 
 
 def test_episode_scenario_is_the_seeded_generator_scenario():
