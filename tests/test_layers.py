@@ -89,3 +89,22 @@ def test_plotting_selects_agg_only_when_nothing_else_chose(tmp_path):
                  "from lfgc_opt.plotting import pyplot\npyplot()\n"
                  "print(matplotlib.get_backend().lower())")
     assert _backend_after(code_user, {}) == "pdf"
+
+
+def test_design_md_picture_and_module_table_are_current():
+    """docs/design.md's import picture and module table are what experiments/import_graph.py
+    generates from the code: every module has a layer and a row, no upward import."""
+    import importlib.util
+
+    path = PKG.parent / "experiments" / "import_graph.py"
+    spec = importlib.util.spec_from_file_location("import_graph", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    graph = mod.imports()
+    assert mod.problems(graph) == []
+    assert set(graph) == {m for mods in mod.LAYERS.values() for m in mods} == set(mod.PAPER)
+    design = (PKG.parent / "docs" / "design.md").read_text()
+    assert mod.render(design, graph) == design, "run python experiments/import_graph.py"
+    # the checker sees an upward import (it can fail)
+    graph["dynamics"]["top"].add("simulator")
+    assert any("upward import: dynamics" in p for p in mod.problems(graph))
