@@ -33,7 +33,12 @@ def test_make_baseline_constructs_and_runs(name, cfg):
     result = run_episode(_one_vehicle(duration=3.0), ctrl, cfg)
     assert result.controller == name
     assert len(result.step_times) >= 1
-    assert result.outcome in ("success", "fail_to_merge", "collision")
+    # safe against a single follower 10 m behind: no collision, departure or impossible
+    # motion, and a positive gap all the way (the time limit may come first)
+    assert result.outcome in ("success", "fail_to_merge"), result.info
+    assert result.min_gap > 0
+    if result.outcome == "fail_to_merge":
+        assert result.info["end_reason"] == "time_limit" and result.t[-1] == pytest.approx(3.0)
     ctrl.reset()
 
 

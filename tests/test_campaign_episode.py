@@ -45,7 +45,8 @@ def test_episode_fn_deterministic_for_a_seed(variant):
     b = episode_fn(_spec(variant, 11))
     assert deterministic_part(a) == deterministic_part(b)
     assert set(TIMING_KEYS) <= set(a)
-    assert a["outcome"] in ("success", "fail_to_merge", "collision")
+    assert a["outcome"] in ("success", "fail_to_merge") and not a["ego_collision"]
+    assert a["min_gap"] is None or a["min_gap"] > 0
     assert a["controller"] == variant
     c = episode_fn(_spec(variant, 12))
     assert deterministic_part(c) != deterministic_part(a)
