@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lfgc_opt.registry import POLICY_NAMES
 from lfgc_opt.validation import (
     ArgumentParser,
     nonnegative_int,
@@ -280,7 +281,7 @@ def _main(argv) -> int:
     ap.add_argument("--cases", default="abcd")
     ap.add_argument("--random", type=nonnegative_int, default=20)
     ap.add_argument("--seed", type=nonnegative_int, default=0)
-    ap.add_argument("--policy", default="auto", choices=("auto", "learned", "exact"))
+    ap.add_argument("--policy", default="auto", choices=POLICY_NAMES)
     ap.add_argument("--out-dir", default="results/compare")
     ap.add_argument("--no-plots", action="store_true")
     ap.add_argument("--plot-random", type=nonnegative_int, default=4,

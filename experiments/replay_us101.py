@@ -25,10 +25,11 @@ import os
 import sys
 from pathlib import Path
 
+from lfgc_opt.registry import CONTROLLER_NAMES, POLICY_NAMES
 from lfgc_opt.replay_experiment import run_replay_experiment
 from lfgc_opt.validation import ArgumentParser, CLIError, parse_names, run_cli, writable_dir
 
-CONTROLLERS = ("sampled", "refined-ipopt", "refined-sqp")
+CONTROLLERS = CONTROLLER_NAMES  #: any controller of lfgc_opt.registry
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -50,9 +51,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, default=Path("results/us101"),
                    help="output directory (default: %(default)s)")
     p.add_argument("--controllers", default="sampled",
-                   help="comma-separated: sampled, refined-ipopt, refined-sqp "
+                   help=f"comma-separated, from {', '.join(CONTROLLERS)} "
                         "(default: %(default)s)")
-    p.add_argument("--policy", default="auto", choices=("auto", "learned", "exact"),
+    p.add_argument("--policy", default="auto", choices=POLICY_NAMES,
                    help="interacting-vehicle policy (default: %(default)s)")
     p.add_argument("--only", default="",
                    help="comma-separated substrings: run only the merges whose name contains "
