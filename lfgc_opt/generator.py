@@ -75,6 +75,10 @@ rejections.
 Replay: a campaign row stores ``seed`` and the ranges (:meth:`ScenarioRanges.to_params`);
 ``generate_scenario(seed, **params)`` rebuilds the same scenario. An explicit scenario
 round-trips through JSON with :func:`scenario_to_params` / :func:`scenario_from_params`.
+
+Size (~600 lines): one validated family of ranges (:class:`ScenarioRanges`, about half of
+the module with its checks) and the seeded draw that must stay in step with it; split
+only with a reason to change them separately.
 """
 
 from __future__ import annotations

@@ -44,6 +44,10 @@ count), negative (minus the penetration depth) when they overlap: a collision wi
 vehicle always has ``min_gap <= 0``. ``jerk_rms``: RMS over the fine steps of
 d a_x / dt, a_x the executed longitudinal (road-x) acceleration of the ego (planning
 state ``ax`` at every fine step, re-plan switches included).
+
+Size (~550 lines, a third of it this docstring and :class:`World`'s lane-change and gap
+helpers that the drivers query): the world's state and its ``step()`` belong together;
+the inputs are in :mod:`lfgc_opt.scenario_spec`, the classifier in :mod:`lfgc_opt.outcome`.
 """
 
 from __future__ import annotations

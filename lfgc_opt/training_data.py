@@ -8,6 +8,9 @@
   set :func:`lfgc_opt.game.optimal_set`), and the agreement metrics of a learner against them.
 
 :mod:`lfgc_opt.training` fits the networks and runs the DAgger loop.
+
+Size (~510 lines): the three sources of DAgger states and their labelling share the
+lane-width sampling and the agreement metrics; kept together deliberately.
 """
 
 from __future__ import annotations
