@@ -2,6 +2,7 @@
 
     lfgc-opt run                 one merge on the built-in default scenario (summary + figure)
     lfgc-opt experiment lf       the paper's leader/follower experiment (Sec. V-A)
+    lfgc-opt experiment idm      the paper's IDM-driver experiment (Sec. V-B)
     lfgc-opt train-policies      DAgger training of the leader/follower networks (Sec. III-B)
     lfgc-opt commonroad solve    CommonRoad planning problems (extras; docs/commonroad.md)
 
@@ -16,15 +17,15 @@ import sys
 
 import numpy as np
 
+from .registry import CONTROLLER_ALIASES, CONTROLLER_NAMES, POLICY_NAMES, make_controller
 from .validation import ArgumentParser, parse_cases, run_cli, writable_dir
-from .variants import VARIANTS as CONTROLLERS
 
-#: Controller variants of ``--controller`` (lfgc_opt.variants.VARIANTS).
+#: Controllers of ``--controller`` (:data:`lfgc_opt.registry.CONTROLLER_NAMES` and aliases).
+CONTROLLERS = CONTROLLER_NAMES + tuple(CONTROLLER_ALIASES)
 
 
 def _cmd_run(args) -> int:
     from .config import LFGCConfig
-    from .experiments import make_policy
     from .plotting import plot_episode
     from .reporting import write_json
     from .scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
@@ -34,8 +35,10 @@ def _cmd_run(args) -> int:
     cfg = LFGCConfig()
     roles, expected = LF_CASES[args.case]
     scenario = leader_follower_scenario(args.case)
+    from .registry import make_policy
+
     policy = make_policy(args.policy, cfg, LF_ROAD)
-    controller = _make_controller(args.controller, cfg, LF_ROAD, policy)
+    controller = make_controller(args.controller, cfg, LF_ROAD, policy)
     print(f"scenario {scenario.name}: ego at x=0 m, {scenario.ego_v:g} m/s in the acceleration "
           f"lane (ends at x={LF_ROAD.accel_lane_end:g} m); vehicles 1-3 in the target lane are "
           f"{', '.join(roles)}")
@@ -60,33 +63,26 @@ def _cmd_run(args) -> int:
     return 0 if s["outcome"] == "success" else 1
 
 
-def _make_controller(name, cfg, road, policy):
-    if name == "sampled":
-        from .controller import SampledLFGC
-
-        return SampledLFGC(cfg, road, policy)
-    try:
-        from .variants import make_controller
-    except ImportError as exc:  # pragma: no cover - until the refinement lands
-        raise SystemExit(f"controller {name!r} needs lfgc_opt.variants: {exc}") from exc
-    return make_controller(name, cfg, road, policy=policy)
-
-
 def _cmd_experiment(args) -> int:
-    from .experiments import run_leader_follower_experiment
+    from .experiments import run_idm_experiment, run_leader_follower_experiment
+    from .idm_scenarios import IDM_CASES
     from .scenarios import LF_CASES
 
-    if args.which == "lf":
-        args.cases = parse_cases(args.cases, LF_CASES)
-        writable_dir("--out", args.out)
-        factory = None
-        if args.controller != "sampled":
-            def factory(cfg, road, pol):
-                return _make_controller(args.controller, cfg, road, pol)
-        summary = run_leader_follower_experiment(args.out, cases=args.cases, policy=args.policy,
-                                                 controller_factory=factory)
-        return 0 if summary["all_expected"] else 1
-    raise SystemExit(f"unknown experiment {args.which!r}")
+    runs = {"lf": (LF_CASES, run_leader_follower_experiment),
+            "idm": (IDM_CASES, run_idm_experiment)}
+    if args.which not in runs:
+        raise SystemExit(f"unknown experiment {args.which!r}")
+    cases, run = runs[args.which]
+    args.cases = parse_cases(args.cases, cases)
+    out = args.out or f"results/{args.which}"
+    writable_dir("--out", out)
+    factory = None
+    if args.controller != "sampled":
+        def factory(cfg, road, pol):
+            return make_controller(args.controller, cfg, road, pol)
+    summary = run(out, cases=args.cases, policy=args.policy, controller_factory=factory,
+                  plots=not args.no_plots)
+    return 0 if summary["all_expected"] else 1
 
 
 def _cmd_train(argv) -> int:
@@ -106,7 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="one merge on the built-in default scenario")
     r.add_argument("--case", default="b", choices=list("abcd"),
                    help="leader/follower case of the paper's Sec. V-A (default b)")
-    r.add_argument("--policy", default="auto", choices=["auto", "learned", "exact"],
+    r.add_argument("--policy", default="auto", choices=POLICY_NAMES,
                    help="predictor of the interacting vehicles (auto: learned if shipped)")
     r.add_argument("--controller", default="sampled", choices=CONTROLLERS,
                    help="controller variant: " + ", ".join(CONTROLLERS))
@@ -114,11 +110,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_cmd_run)
 
     e = sub.add_parser("experiment", help="reproduce a paper experiment")
-    e.add_argument("which", choices=["lf"], help="lf: leader/follower drivers (Sec. V-A)")
+    e.add_argument("which", choices=["lf", "idm"],
+                   help="lf: leader/follower drivers (Sec. V-A); idm: IDM drivers (Sec. V-B)")
     e.add_argument("--cases", default="abcd", help="case letters (default abcd)")
-    e.add_argument("--policy", default="auto", choices=["auto", "learned", "exact"])
+    e.add_argument("--policy", default="auto", choices=POLICY_NAMES)
     e.add_argument("--controller", default="sampled", choices=CONTROLLERS)
-    e.add_argument("--out", default="results/lf")
+    e.add_argument("--out", default=None, help="output folder (default results/<which>)")
+    e.add_argument("--no-plots", action="store_true", help="skip the figures")
     e.set_defaults(func=_cmd_experiment)
 
     from .commonroad.cli import add_commonroad_parser

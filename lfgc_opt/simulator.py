@@ -46,6 +46,10 @@ count), negative (minus the penetration depth) when they overlap: a collision wi
 vehicle always has ``min_gap <= 0``. ``jerk_rms``: RMS over the fine steps of
 d a_x / dt, a_x the executed longitudinal (road-x) acceleration of the ego (planning
 state ``ax`` at every fine step, re-plan switches included).
+
+Size (~550 lines, a third of it this docstring and :class:`World`'s lane-change and gap
+helpers that the drivers query): the world's state and its ``step()`` belong together;
+the inputs are in :mod:`lfgc_opt.scenario_spec`, the classifier in :mod:`lfgc_opt.outcome`.
 """
 
 from __future__ import annotations
@@ -54,10 +58,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .config import LFGCConfig, VehicleGeometry
+from .config import LFGCConfig
 from .controller import Observation, SampledLFGC, braking_ahead, lane_changes_near
 from .drivers import (
-    DRIVER_KINDS,
     ConstantSpeedDriver,
     Driver,
     GameDriver,
@@ -66,284 +69,36 @@ from .drivers import (
 )
 from .dynamics import longitudinal_step
 from .motion import (
-    MOTION_REASONS,
     PSI_TOLERANCE,  # noqa: F401 -- re-exported (the docstring names it)
     ego_poses,
-    motion_violation,
+)
+from .outcome import (  # noqa: F401 - re-exported (the outcome classifier)
+    MERGED_HEADING,
+    barrier_contact,
+    box_corners,
+    box_distance,
+    classify_step,
+    ego_gaps,
+    footprint_in_lane,
+    vehicle_overlaps,
 )
 from .policies import ExactGamePolicy
-from .reward import boxes_overlap
-from .road import MAX_ROAD_EXTENT, MergeRoad
+from .scenario_spec import (  # noqa: F401 - re-exported (the simulator's inputs)
+    MAX_DURATION,
+    MAX_EGO_PSI,
+    MAX_SPEED,
+    MIN_DURATION,
+    Scenario,
+    VehicleSpec,
+)
 from .trajectories import AX, X, Y, initial_ego_state
-from .validation import LFGCInputError, fmt, is_number, require_choice, require_finite
+from .validation import LFGCInputError
 
-#: Largest |course angle| [rad] of a merged ego: a footprint in the target lane still
-#: turning harder than this is mid-manoeuvre, not merged.
-MERGED_HEADING = 0.1
 #: Distance [m] before the lane end within which an ego standing at the time limit
 #: counts as stopped at the lane end (``end_reason`` 'stopped_at_lane_end').
 LANE_END_ZONE = 30.0
 #: Simulated time [s] after the merge instant before an episode ends as a success.
 POST_MERGE_HOLD = 2.0
-
-
-@dataclass(frozen=True)
-class VehicleSpec:
-    """A highway vehicle of a scenario: initial state and driver.
-
-    ``driver``: 'leader' / 'follower' (exact game), 'constant', 'idm' (follows the front
-    vehicle), 'idm_yield' (follows the ego) or 'replay' (follows ``track``, an object with
-    1-D arrays ``t`` (s, from the episode start), ``x``, ``y``, ``v``, ``psi``: recorded
-    traffic, non-reactive); ``T`` is the IDM time headway [s]. ``y`` defaults to the
-    centre of ``lane``; ``length``/``width`` default to the configured footprint.
-    ``lane`` may be 0 (the acceleration lane: the vehicle must start before its end, and
-    IDM-driven ones stop before it).
-
-    Scripted lane change: with ``lane_change_to`` set, the vehicle moves laterally from
-    its initial y to the centre of that lane along the quintic of eq. (5) `eqn:5th_order_poly` (zero
-    lateral speed and acceleration at both ends), starting at ``lane_change_at`` s and lasting
-    ``lane_change_duration`` s; its course angle is atan(v_y / v) (what
-    ``Observation.interacting_heading`` and the environment psi column report). The
-    longitudinal motion stays its driver's; an IDM driver follows the vehicle ahead in
-    its current lane and, from 1 s before the change on, in the lane it changes into.
-    The change is a driver's, not a teleport: it starts at ``lane_change_at`` or, while
-    the lane beside it is occupied, as soon as it is clear (gap acceptance, see
-    :meth:`World.start_lane_changes`), and it is dropped if it could no longer end
-    before the end of the acceleration lane. ``v0``: the IDM's desired speed [m/s]
-    (None: Table I's 32 m/s).
-    """
-
-    vehicle_id: int
-    x: float
-    v: float
-    lane: int = 1
-    driver: str = "constant"
-    T: float = 1.0
-    interacting: bool = True
-    y: float | None = None
-    length: float | None = None
-    width: float | None = None
-    track: object | None = None
-    lane_change_to: int | None = None
-    lane_change_at: float = 0.0
-    lane_change_duration: float = 3.0
-    v0: float | None = None
-
-    def __post_init__(self):
-        vid = self.vehicle_id
-        if isinstance(vid, (bool, np.bool_)) or not isinstance(vid, (int, np.integer, str)):
-            raise LFGCInputError(f"VehicleSpec.vehicle_id must be an int or a str, got {fmt(vid)}")
-        for name in ("x", "v", "T"):
-            val = getattr(self, name)
-            if not is_number(val):
-                raise LFGCInputError(f"vehicle {vid} {name} must be a number, got {fmt(val)}")
-        require_finite(f"vehicle {vid} x", self.x)
-        require_finite(f"vehicle {vid} v", self.v)
-        if self.v0 is not None and not (np.isfinite(self.v0) and self.v0 > 0):
-            raise LFGCInputError(f"vehicle {self.vehicle_id} IDM desired speed v0 must be "
-                                 f"> 0, got {self.v0!r}")
-        if self.lane_change_to is not None:
-            lc = self.lane_change_to
-            if isinstance(lc, bool) or not float(lc).is_integer():
-                raise LFGCInputError(f"vehicle {self.vehicle_id} lane_change_to {lc!r} is not "
-                                     f"an integer lane index")
-            if not (np.isfinite(self.lane_change_at) and self.lane_change_at >= 0):
-                raise LFGCInputError(f"vehicle {self.vehicle_id} lane_change_at must be a "
-                                     f"time >= 0 s, got {self.lane_change_at!r}")
-            if not (np.isfinite(self.lane_change_duration) and self.lane_change_duration > 0):
-                raise LFGCInputError(f"vehicle {self.vehicle_id} lane_change_duration must be "
-                                     f"> 0 s, got {self.lane_change_duration!r}")
-            if self.driver == "replay":
-                raise LFGCInputError(f"vehicle {self.vehicle_id} replays a recording; it "
-                                     f"cannot have a scripted lane change")
-        require_choice("driver type", self.driver, DRIVER_KINDS)
-        if self.v < 0:
-            raise LFGCInputError(f"vehicle {vid} speed must be >= 0, got {fmt(self.v)}")
-        if self.v > MAX_SPEED:
-            raise LFGCInputError(f"vehicle {vid} speed must be <= {MAX_SPEED:g} m/s, got "
-                                 f"{fmt(self.v)}")
-        if abs(self.x) > MAX_ROAD_EXTENT:
-            raise LFGCInputError(f"vehicle {vid} x must lie within +-{MAX_ROAD_EXTENT:g} m, got "
-                                 f"{fmt(self.x)}")
-        if not (np.isfinite(self.T) and self.T > 0):
-            raise LFGCInputError(f"vehicle {vid} IDM headway T must be > 0, "
-                                 f"got {fmt(self.T)}")
-        if self.T > 10.0:
-            raise LFGCInputError(f"vehicle {vid} IDM headway T must be <= 10 s, "
-                                 f"got {fmt(self.T)}")
-        if isinstance(self.lane, (bool, np.bool_)) or not is_number(self.lane) \
-                or not float(self.lane).is_integer():
-            raise LFGCInputError(f"vehicle {vid} lane {fmt(self.lane)} is not an "
-                                 f"integer lane index")
-        if not isinstance(self.interacting, (bool, np.bool_)):
-            raise LFGCInputError(f"vehicle {vid} interacting must be True or False, got "
-                                 f"{fmt(self.interacting)}")
-        if self.y is not None and not (is_number(self.y) and np.isfinite(self.y)):
-            raise LFGCInputError(f"vehicle {vid} y must be a finite number, got {fmt(self.y)}")
-        if self.y is not None and abs(self.y) > MAX_ROAD_EXTENT:
-            raise LFGCInputError(f"vehicle {vid} y must lie within +-{MAX_ROAD_EXTENT:g} m, got "
-                                 f"{fmt(self.y)}")
-        for name, top in (("length", 30.0), ("width", 5.0)):
-            val = getattr(self, name)
-            if val is not None and not (is_number(val) and np.isfinite(val) and val > 0):
-                raise LFGCInputError(f"vehicle {vid} {name} must be > 0, got {fmt(val)}")
-            if val is not None and val > top:
-                raise LFGCInputError(f"vehicle {vid} {name} must be <= {top:g} m, got {fmt(val)}")
-        if self.driver == "replay" and self.track is None:
-            raise LFGCInputError(f"vehicle {vid} has driver 'replay' but no track")
-        if self.track is not None:
-            _check_track(vid, self.track)
-
-
-#: Largest plausible speed [m/s] of a scenario's vehicles (360 km/h): more is a unit error.
-MAX_SPEED = 100.0
-#: Shortest scenario duration [s]: one control period of the default configuration.
-MIN_DURATION = 1.0
-#: Longest scenario duration [s] (a merge is decided in seconds; 1e308 would loop forever).
-MAX_DURATION = 3600.0
-#: Largest |initial heading| of the ego [rad] (``LibraryConfig.psi_max`` by default): the
-#: ego starts driving along its lane, not across or against it.
-MAX_EGO_PSI = 0.5
-
-
-def _check_track(vid, track) -> None:
-    """A replay track: 1-D finite arrays t, x, y, v, psi of one length >= 1, t strictly
-    increasing (``np.interp`` would silently mis-interpolate unsorted or NaN times)."""
-    arrays = {}
-    for name in ("t", "x", "y", "v", "psi"):
-        if not hasattr(track, name):
-            raise LFGCInputError(f"vehicle {vid} track has no field {name!r}")
-        try:
-            arr = np.asarray(getattr(track, name), dtype=float)
-        except (TypeError, ValueError):
-            raise LFGCInputError(f"vehicle {vid} track.{name} must be numeric, got "
-                                 f"{fmt(getattr(track, name))}") from None
-        if arr.ndim != 1 or len(arr) == 0:
-            raise LFGCInputError(f"vehicle {vid} track.{name} must be a non-empty 1-D array, "
-                                 f"got shape {arr.shape}")
-        if not np.isfinite(arr).all():
-            k = int(np.flatnonzero(~np.isfinite(arr))[0])
-            raise LFGCInputError(f"vehicle {vid} track.{name}[{k}] must be finite, got "
-                                 f"{fmt(arr[k])}")
-        arrays[name] = arr
-    n = len(arrays["t"])
-    for name, arr in arrays.items():
-        if len(arr) != n:
-            raise LFGCInputError(f"vehicle {vid} track.{name} has {len(arr)} samples but "
-                                 f"track.t has {n}")
-    dt = np.diff(arrays["t"])
-    if (dt <= 0).any():
-        k = int(np.flatnonzero(dt <= 0)[0])
-        raise LFGCInputError(f"vehicle {vid} track.t must be strictly increasing, got "
-                             f"t[{k}] = {arrays['t'][k]:g} then t[{k + 1}] = "
-                             f"{arrays['t'][k + 1]:g}")
-    v = arrays["v"]
-    if v.min() < 0 or v.max() > MAX_SPEED:
-        k = int(np.argmax((v < 0) | (v > MAX_SPEED)))
-        raise LFGCInputError(f"vehicle {vid} track.v[{k}] = {v[k]:g} m/s is outside "
-                             f"[0, {MAX_SPEED:g}] m/s")
-
-
-@dataclass(frozen=True)
-class Scenario:
-    """A forced merge: the road, the ego's initial state and the highway vehicles."""
-
-    name: str
-    ego_x: float
-    ego_v: float
-    vehicles: tuple[VehicleSpec, ...]
-    road: MergeRoad = field(default_factory=MergeRoad)
-    duration: float = 40.0
-    ego_y: float = 0.0
-    ego_psi: float = 0.0
-
-    def __post_init__(self):
-        if not isinstance(self.name, str):
-            raise LFGCInputError(f"Scenario.name must be a str, got {fmt(self.name)}")
-        if not isinstance(self.road, MergeRoad):
-            raise LFGCInputError(f"scenario {self.name!r} road must be a MergeRoad, got "
-                                 f"{fmt(self.road)}")
-        for field_name in ("ego_x", "ego_v", "ego_y", "ego_psi", "duration"):
-            val = getattr(self, field_name)
-            if not is_number(val):
-                raise LFGCInputError(f"scenario {self.name!r} {field_name} must be a number, "
-                                     f"got {fmt(val)}")
-        require_finite("ego x", self.ego_x)
-        require_finite("ego v", self.ego_v)
-        require_finite("ego y", self.ego_y)
-        require_finite("ego psi", self.ego_psi)
-        if not (np.isfinite(self.duration) and self.duration > 0):
-            raise LFGCInputError(f"scenario {self.name!r} duration must be a finite number > 0 "
-                                 f"s, got {fmt(self.duration)}")
-        if self.duration > MAX_DURATION:
-            raise LFGCInputError(f"scenario {self.name!r} duration must be <= {MAX_DURATION:g} "
-                                 f"s, got {fmt(self.duration)}")
-        if abs(self.ego_x) > MAX_ROAD_EXTENT:
-            raise LFGCInputError(f"scenario {self.name!r} ego_x must lie within "
-                                 f"+-{MAX_ROAD_EXTENT:g} m, got {fmt(self.ego_x)}")
-        if self.duration < MIN_DURATION:
-            raise LFGCInputError(f"scenario {self.name!r} duration must be >= {MIN_DURATION:g} "
-                                 f"s (one control period), got {fmt(self.duration)}")
-        if self.ego_v < 0:
-            raise LFGCInputError(f"ego speed must be >= 0, got {fmt(self.ego_v)}")
-        if self.ego_v > MAX_SPEED:
-            raise LFGCInputError(f"scenario {self.name!r} ego_v must be <= {MAX_SPEED:g} m/s, "
-                                 f"got {fmt(self.ego_v)}")
-        if abs(self.ego_psi) > MAX_EGO_PSI:
-            raise LFGCInputError(f"scenario {self.name!r} ego_psi must lie in "
-                                 f"[-{MAX_EGO_PSI:g}, {MAX_EGO_PSI:g}] rad (driving along the "
-                                 f"acceleration lane), got {fmt(self.ego_psi)}")
-        # From the acceleration lane's right edge to the target-lane centre: a replayed
-        # ego may start part-way through its lane change (replay_experiment).
-        y_lo, y_hi = self.road.y_min, float(self.road.lane_center(self.road.target_lane))
-        if not y_lo <= self.ego_y <= y_hi:
-            raise LFGCInputError(f"scenario {self.name!r} ego_y must lie between the "
-                                 f"acceleration lane's right edge and the target-lane centre "
-                                 f"[{y_lo:g}, {y_hi:g}] m, got {fmt(self.ego_y)}")
-        if self.ego_x >= self.road.accel_lane_end:
-            raise LFGCInputError(
-                f"impossible scenario {self.name!r}: the ego starts at x = {self.ego_x} m, "
-                f"at or past the end of the acceleration lane ({self.road.accel_lane_end} m)"
-            )
-        if isinstance(self.vehicles, (str, bytes)) or not isinstance(self.vehicles,
-                                                                     (tuple, list)):
-            raise LFGCInputError(f"scenario {self.name!r} vehicles must be a tuple of "
-                                 f"VehicleSpec, got {fmt(self.vehicles)}")
-        for v in self.vehicles:
-            if not isinstance(v, VehicleSpec):
-                raise LFGCInputError(f"scenario {self.name!r} vehicles must be VehicleSpec "
-                                     f"objects, got {fmt(v)}")
-        ids = [v.vehicle_id for v in self.vehicles]
-        if len(set(ids)) != len(ids):
-            raise LFGCInputError(f"scenario {self.name!r} has duplicate vehicle ids {ids}")
-        geo = VehicleGeometry()
-        for v in self.vehicles:
-            if v.y is None and not 0 <= v.lane <= self.road.n_main_lanes:
-                raise LFGCInputError(
-                    f"vehicle {v.vehicle_id} lane {v.lane} is not a lane of the road "
-                    f"(0 = acceleration lane, 1..{self.road.n_main_lanes} main lanes)"
-                )
-            if v.lane_change_to is not None and not (
-                    0 <= v.lane_change_to <= self.road.n_main_lanes
-                    and v.lane_change_to != v.lane):
-                raise LFGCInputError(
-                    f"vehicle {v.vehicle_id} lane_change_to {v.lane_change_to} must be another "
-                    f"lane of the road (0..{self.road.n_main_lanes}, not its lane {v.lane})")
-            vy = self.road.lane_center(v.lane) if v.y is None else v.y
-            if v.driver != "replay" and bool(boxes_overlap(
-                    self.ego_x, self.ego_y, self.ego_psi, geo.footprint_half, v.x, vy, 0.0,
-                    (0.5 * (v.length or geo.length), 0.5 * (v.width or geo.width)))):
-                raise LFGCInputError(
-                    f"scenario {self.name!r}: vehicle {v.vehicle_id} at (x, y) = "
-                    f"({v.x:g}, {float(vy):g}) m overlaps the ego at ({self.ego_x:g}, "
-                    f"{self.ego_y:g}) m at t = 0")
-            in_lane0 = (v.y is None and v.lane == 0) or (
-                v.y is not None and v.y < self.road.merge_boundary_y)
-            half = 0.5 * (v.length or geo.length)
-            if in_lane0 and v.driver != "replay" and v.x + half >= self.road.accel_lane_end:
-                raise LFGCInputError(
-                    f"vehicle {v.vehicle_id} starts in the acceleration lane at x = {v.x} m, "
-                    f"at or past its end ({self.road.accel_lane_end} m)")
 
 
 @dataclass
@@ -390,9 +145,29 @@ class EpisodeResult:
 
 
 class World:
-    """State of all vehicles; helpers the drivers query."""
+    """One merge episode: the state of all vehicles (the helpers the drivers query), the
+    ego's controller, and :meth:`step`, one fine step of the simulation.
 
-    def __init__(self, scenario: Scenario, cfg: LFGCConfig):
+    :func:`run_episode` is ``while not world.done: world.step()`` followed by
+    :meth:`result`; stepping a world by hand gives the same :class:`EpisodeResult` bit
+    for bit, and lets a user look at (or log) the state between fine steps::
+
+        world = World(scenario, cfg, controller)
+        while not world.done:
+            world.step()          # re-plans when due, moves everything, classifies
+            print(world.t, world.ego_state[:2], world.outcome)
+        result = world.result()
+
+    ``controller``: anything with ``step(Observation) -> Plan`` and ``reset()`` (default:
+    :class:`SampledLFGC` with the exact game; it is reset here). ``driver_policy``: the
+    game the simulated leader/follower drivers play (default: the exact game).
+    ``keep_diagnostics`` / ``post_merge``: see :func:`run_episode`.
+    """
+
+    def __init__(self, scenario: Scenario, cfg: LFGCConfig | None = None, controller=None,
+                 driver_policy=None, keep_diagnostics: bool = False,
+                 post_merge: float = POST_MERGE_HOLD):
+        cfg = cfg or getattr(controller, "cfg", None) or LFGCConfig()
         self.scenario, self.cfg, self.road = scenario, cfg, scenario.road
         self.ids = tuple(v.vehicle_id for v in scenario.vehicles)
         self.specs = scenario.vehicles
@@ -420,6 +195,206 @@ class World:
         self.t = 0.0
         self.apply_replay()
         self.apply_lane_changes()
+        self._start_episode(controller, driver_policy, keep_diagnostics, post_merge)
+
+    # ------------------------------------------------------------------ the episode
+    def _start_episode(self, controller, driver_policy, keep_diagnostics, post_merge) -> None:
+        scenario, cfg, road = self.scenario, self.cfg, self.road
+        if controller is None:
+            controller = SampledLFGC(cfg, road)
+        controller.reset()
+        self.controller = controller
+        self.driver_policy = driver_policy or ExactGamePolicy(cfg, road)
+        self.keep_diagnostics, self.post_merge = keep_diagnostics, post_merge
+        self.drivers = [make_driver(s, self.driver_policy) for s in scenario.vehicles]
+        self.inter = [i for i, s in enumerate(scenario.vehicles) if s.interacting]
+        self.env = [i for i, s in enumerate(scenario.vehicles) if not s.interacting]
+        n = len(self.drivers)
+        self.n_steps = int(round(scenario.duration / cfg.library.dt_fine))
+        self.step_index = 0  # fine steps done
+        self.done = self.n_steps <= 0
+        self._ts, self._ego_hist, self._oth_hist = [0.0], [_ego_pose(self)], [self.states.copy()]
+        self._belief_t = []
+        self._beliefs = {self.ids[i]: [] for i in self.inter}
+        self._step_times, self._diags = [], []
+        self.fallback_steps = 0
+        self._commanded = np.zeros(n)
+        self.plan = None  # the plan the ego follows
+        self.outcome, self.end_reason, self.collided_with = None, None, []
+        self.merge_time, self.merge_slot = None, None
+        self.min_gap, self.min_ttc = np.inf, np.inf
+        self._ego_ax = []
+        self._psi_hist = [self.psi.copy()]
+        # Measured longitudinal accelerations of the other vehicles (the last fine step's
+        # change of speed, replayed vehicles included), handed to the controller; a vehicle
+        # ahead of the ego that starts braking harder than ControllerConfig.hard_braking
+        # between two control steps triggers a re-plan at once (the ego's schedule then
+        # restarts from there).
+        self.accel = np.zeros(n)
+        self._hard_brake = cfg.controller.hard_braking
+        self._replan_on_braking = (cfg.controller.replan_on_hard_braking
+                                   and self._hard_brake is not None)
+        self._braking_at_plan = np.zeros(n, dtype=bool)
+        self._since_plan, self.off_cycle_replans = cfg.library.substeps, 0
+
+    def observation(self) -> Observation:
+        """What the controller sees now (planning states, sizes, measured accelerations)."""
+        inter, env = self.inter, self.env
+        return Observation(
+            time=self.t,
+            ego=self.ego_state.copy(),
+            interacting=self.states[inter].copy(),
+            interacting_ids=tuple(self.ids[i] for i in inter),
+            interacting_heading=self.psi[inter].copy(),
+            environment=np.column_stack([self.states[env], self.psi[env]])
+            if env else np.zeros((0, 4)),
+            interacting_size=np.column_stack([self.lengths[inter], self.widths[inter]]),
+            environment_size=np.column_stack([self.lengths[env], self.widths[env]]),
+            interacting_accel=self.accel[inter].copy(),
+            environment_accel=self.accel[env].copy(),
+        )
+
+    def step(self) -> bool:
+        """One fine step (``LibraryConfig.dt_fine``): the ego re-plans when due (every
+        ``substeps`` fine steps, or at once when a vehicle ahead starts braking hard or one
+        near the ego starts a lane change), the
+        other drivers act, everything moves, and the footprints just integrated are
+        classified (:func:`classify_step`). Returns :attr:`done`; a finished world raises."""
+        if self.done:
+            raise RuntimeError("World.step: the episode is over (see World.outcome)")
+        cfg, road = self.cfg, self.road
+        lib, g = cfg.library, cfg.geometry
+        dt, sub = lib.dt_fine, lib.substeps
+        n, step, inter = len(self.drivers), self.step_index, self.inter
+        braking = braking_ahead(self.states[:, 0], self.accel, self.ego_state[X],
+                                self._hard_brake)
+        new_braking = self._replan_on_braking and bool(np.any(braking & ~self._braking_at_plan))
+        if cfg.controller.replan_on_lane_change:
+            # ... and likewise a vehicle near the ego starting a lane change.
+            braking = braking | lane_changes_near(
+                self.states[:, 0], self.states[:, 2] * np.sin(self.psi), self.ego_state[X],
+                self.ego_state[2], cfg.prediction.lateral_speed_threshold, lib.N * lib.dT)
+            new_braking = bool(np.any(braking & ~self._braking_at_plan))
+        if self._since_plan >= sub or new_braking:
+            self.off_cycle_replans += int(self._since_plan < sub)
+            self._since_plan, self._braking_at_plan = 0, braking
+            plan = self.controller.step(self.observation())
+            d = plan.diagnostics
+            self._step_times.append(d.compute_time)
+            self.fallback_steps += int(d.fallback)
+            self._belief_t.append(self.t)
+            for vid in self._beliefs:
+                self._beliefs[vid].append(d.beliefs.get(vid, np.nan))
+            if self.keep_diagnostics:
+                self._diags.append(d)
+            self.plan = plan
+        if step % sub == 0:  # the other drivers keep their own control period
+            for i, drv in enumerate(self.drivers):
+                self._commanded[i] = drv.plan(self, i)
+        # Advance one fine step.
+        v_before = self.states[:, 2].copy()
+        acc = np.array([self.drivers[i].acceleration(self, i, self._commanded[i])
+                        for i in range(n)])
+        if n:
+            x, v = longitudinal_step(self.states[:, 0], self.states[:, 2], acc, dt,
+                                     0.0, lib.highway_v_limits[1])
+            self.states[:, 0], self.states[:, 2] = x, v
+        self.step_index = step + 1
+        self.t = (step + 1) * dt
+        self.apply_replay()
+        self.apply_lane_changes()
+        self.accel = (self.states[:, 2] - v_before) / dt
+        self._since_plan += 1
+        self.ego_state = self.plan.plan_states[self._since_plan].copy()
+        pose = _ego_pose(self)
+        self.ego_psi = pose[3]
+        self._ts.append(self.t)
+        self._ego_hist.append(pose)
+        self._oth_hist.append(self.states.copy())
+        self._psi_hist.append(self.psi.copy())
+
+        prev_pose = self._ego_hist[-2]
+        self._ego_ax.append(float(self.ego_state[AX]))
+        verdict = classify_step(prev_pose, pose, self, road, cfg)
+        if n:
+            lat, gaps = ego_gaps(pose, self, g.footprint_half)
+            if lat.any():
+                self.min_gap = min(self.min_gap, float(gaps[lat].min()))
+                xs = self.states[lat, 0]
+                rel_v = np.where(xs > pose[0], pose[2] - self.states[lat, 2],
+                                 self.states[lat, 2] - pose[2])
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    ttc = np.where(rel_v > 1e-6, np.maximum(gaps[lat], 0) / rel_v, np.inf)
+                self.min_ttc = min(self.min_ttc, float(ttc.min()))
+        if verdict is not None and verdict[0] == "success":
+            if self.merge_time is None:
+                self.merge_time = self.t
+                self.merge_slot = int(sum(self.states[i, 0] > pose[0] for i in inter))
+            verdict = None
+        elif self.merge_time is not None and not bool(footprint_in_lane(
+                road, road.target_lane, pose[1], pose[3], g.footprint_half)):
+            # The footprint left the target lane within the hold (an abort back, an
+            # evasive swerve): that merge did not hold; the next one counts.
+            self.merge_time = self.merge_slot = None
+        if verdict is not None:
+            self.outcome, self.end_reason, self.collided_with = verdict
+            self.done = True
+        elif self.merge_time is not None and self.t >= self.merge_time + self.post_merge - 1e-9:
+            self.outcome, self.end_reason = "success", "merged"
+            self.done = True
+        elif self.step_index >= self.n_steps:
+            self.done = True
+        return self.done
+
+    def result(self) -> EpisodeResult:
+        """The :class:`EpisodeResult` of the finished episode (see :func:`run_episode`)."""
+        if not self.done:
+            raise RuntimeError("World.result: the episode is not over; step() until done")
+        road, g, dt = self.road, self.cfg.geometry, self.cfg.library.dt_fine
+        outcome, end_reason = self.outcome, self.end_reason
+        merge_time, merge_slot = self.merge_time, self.merge_slot
+        ego_hist, n = self._ego_hist, len(self.drivers)
+        if outcome is None and merge_time is not None:
+            outcome, end_reason = "success", "merged"  # the time limit fell in the hold
+        info_merged_at = merge_time
+        if outcome != "success" and merge_time is not None:
+            merge_time = merge_slot = None
+        if outcome is None:
+            outcome = "fail_to_merge"
+            front = ego_hist[-1][0] + 0.5 * g.length
+            stopped = (ego_hist[-1][2] < 0.5 and ego_hist[-1][1] < road.merge_boundary_y
+                       and road.accel_lane_end - front <= LANE_END_ZONE)
+            end_reason = "stopped_at_lane_end" if stopped else "time_limit"
+
+        acc = np.asarray(self._ego_ax)
+        jerk = np.diff(acc) / dt if len(acc) > 1 else np.zeros(1)
+        ts = self._ts
+        controller = self.controller
+        return EpisodeResult(
+            scenario=self.scenario.name,
+            controller=getattr(controller, "name", type(controller).__name__),
+            outcome=outcome,
+            merge_slot=merge_slot,
+            merge_time=merge_time,
+            min_gap=self.min_gap,
+            min_ttc=self.min_ttc,
+            step_times=np.asarray(self._step_times),
+            fallback_steps=self.fallback_steps,
+            t=np.asarray(ts),
+            ego=np.asarray(ego_hist),
+            others=np.asarray(self._oth_hist).reshape(len(ts), n, 3),
+            other_ids=self.ids,
+            other_drivers=tuple(s.driver for s in self.scenario.vehicles),
+            belief_t=np.asarray(self._belief_t),
+            beliefs={k: np.asarray(v) for k, v in self._beliefs.items()},
+            diagnostics=list(self._diags),
+            jerk_rms=float(np.sqrt(np.mean(jerk**2))),
+            info={"collided_with": self.collided_with, "end_reason": end_reason,
+                  "ego_collision": outcome == "collision"
+                  and end_reason in ("vehicle", "barrier"),
+                  "merged_at": info_merged_at, "off_cycle_replans": self.off_cycle_replans,
+                  "other_psi": np.asarray(self._psi_hist).reshape(len(ts), n)},
+        )
 
     def apply_lane_changes(self) -> None:
         """Lateral position and course of the vehicles with a scripted lane change at the
@@ -583,317 +558,14 @@ def run_episode(scenario: Scenario, controller=None, cfg: LFGCConfig | None = No
 
     ``controller``: anything with ``step(Observation) -> Plan`` and ``reset()``
     (default: :class:`SampledLFGC` with the exact game). ``driver_policy`` is the game the
-    simulated leader/follower drivers play (default: the exact game).
+    simulated leader/follower drivers play (default: the exact game). The loop over
+    :meth:`World.step`; build a :class:`World` to step an episode yourself.
     """
-    cfg = cfg or getattr(controller, "cfg", None) or LFGCConfig()
-    road = scenario.road
-    if controller is None:
-        controller = SampledLFGC(cfg, road)
-    controller.reset()
-    driver_policy = driver_policy or ExactGamePolicy(cfg, road)
-    world = World(scenario, cfg)
-    drivers = [make_driver(s, driver_policy) for s in scenario.vehicles]
-    inter = [i for i, s in enumerate(scenario.vehicles) if s.interacting]
-    env = [i for i, s in enumerate(scenario.vehicles) if not s.interacting]
-    lib = cfg.library
-    g = cfg.geometry
-    dt, sub = lib.dt_fine, lib.substeps
-    n_steps = int(round(scenario.duration / dt))
-    n = len(drivers)
-
-    ts, ego_hist, oth_hist = [0.0], [_ego_pose(world)], [world.states.copy()]
-    belief_t, beliefs = [], {world.ids[i]: [] for i in inter}
-    step_times, diags = [], []
-    fallback_steps = 0
-    commanded = np.zeros(n)
-    plan_states = None
-    outcome, merge_time, merge_slot = None, None, None
-    min_gap, min_ttc = np.inf, np.inf
-    ego_ax = []
-    psi_hist = [world.psi.copy()]
-    collided_with = []
-    end_reason = None
-    # Measured longitudinal accelerations of the other vehicles (the last fine step's
-    # change of speed, replayed vehicles included), handed to the controller; a vehicle
-    # ahead of the ego that starts braking harder than ControllerConfig.hard_braking
-    # between two control steps triggers a re-plan at once (the ego's schedule then
-    # restarts from there).
-    accel = np.zeros(n)
-    hard_brake = cfg.controller.hard_braking
-    replan_on_braking = cfg.controller.replan_on_hard_braking and hard_brake is not None
-    braking_at_plan = np.zeros(n, dtype=bool)
-    since_plan, off_cycle = sub, 0
-
-    lc_thr = cfg.prediction.lateral_speed_threshold
-    horizon = cfg.library.N * cfg.library.dT
-    for step in range(n_steps):
-        braking = braking_ahead(world.states[:, 0], accel, world.ego_state[X], hard_brake)
-        new_braking = replan_on_braking and bool(np.any(braking & ~braking_at_plan))
-        if cfg.controller.replan_on_lane_change:
-            # ... and likewise a vehicle near the ego starting a lane change.
-            braking = braking | lane_changes_near(
-                world.states[:, 0], world.states[:, 2] * np.sin(world.psi),
-                world.ego_state[X], world.ego_state[2], lc_thr, horizon)
-            new_braking = bool(np.any(braking & ~braking_at_plan))
-        if since_plan >= sub or new_braking:
-            off_cycle += int(since_plan < sub)
-            since_plan, braking_at_plan = 0, braking
-            obs = Observation(
-                time=world.t,
-                ego=world.ego_state.copy(),
-                interacting=world.states[inter].copy(),
-                interacting_ids=tuple(world.ids[i] for i in inter),
-                interacting_heading=world.psi[inter].copy(),
-                environment=np.column_stack([world.states[env], world.psi[env]])
-                if env else np.zeros((0, 4)),
-                interacting_size=np.column_stack([world.lengths[inter], world.widths[inter]]),
-                environment_size=np.column_stack([world.lengths[env], world.widths[env]]),
-                interacting_accel=accel[inter].copy(),
-                environment_accel=accel[env].copy(),
-            )
-            plan = controller.step(obs)
-            d = plan.diagnostics
-            step_times.append(d.compute_time)
-            fallback_steps += int(d.fallback)
-            belief_t.append(world.t)
-            for vid in beliefs:
-                beliefs[vid].append(d.beliefs.get(vid, np.nan))
-            if keep_diagnostics:
-                diags.append(d)
-            plan_states = plan.plan_states
-        if step % sub == 0:  # the other drivers keep their own control period
-            for i, drv in enumerate(drivers):
-                commanded[i] = drv.plan(world, i)
-        # Advance one fine step.
-        v_before = world.states[:, 2].copy()
-        acc = np.array([drivers[i].acceleration(world, i, commanded[i]) for i in range(n)])
-        if n:
-            x, v = longitudinal_step(world.states[:, 0], world.states[:, 2], acc, dt,
-                                     0.0, lib.highway_v_limits[1])
-            world.states[:, 0], world.states[:, 2] = x, v
-        world.t = (step + 1) * dt
-        world.apply_replay()
-        world.apply_lane_changes()
-        accel = (world.states[:, 2] - v_before) / dt
-        since_plan += 1
-        world.ego_state = plan_states[since_plan].copy()
-        pose = _ego_pose(world)
-        world.ego_psi = pose[3]
-        ts.append(world.t)
-        ego_hist.append(pose)
-        oth_hist.append(world.states.copy())
-        psi_hist.append(world.psi.copy())
-
-        prev_pose = ego_hist[-2]
-        ego_ax.append(float(world.ego_state[AX]))
-        verdict = classify_step(prev_pose, pose, world, road, cfg)
-        if n:
-            lat, gaps = ego_gaps(pose, world, g.footprint_half)
-            if lat.any():
-                min_gap = min(min_gap, float(gaps[lat].min()))
-                xs = world.states[lat, 0]
-                rel_v = np.where(xs > pose[0], pose[2] - world.states[lat, 2],
-                                 world.states[lat, 2] - pose[2])
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    ttc = np.where(rel_v > 1e-6, np.maximum(gaps[lat], 0) / rel_v, np.inf)
-                min_ttc = min(min_ttc, float(ttc.min()))
-        if verdict is not None and verdict[0] == "success":
-            if merge_time is None:
-                merge_time = world.t
-                merge_slot = int(sum(world.states[i, 0] > pose[0] for i in inter))
-            verdict = None
-        elif merge_time is not None and not bool(footprint_in_lane(
-                road, road.target_lane, pose[1], pose[3], g.footprint_half)):
-            # The footprint left the target lane within the hold (an abort back, an
-            # evasive swerve): that merge did not hold; the next one counts.
-            merge_time = merge_slot = None
-        if verdict is not None:
-            outcome, end_reason, collided_with = verdict
-            break
-        if merge_time is not None and world.t >= merge_time + post_merge - 1e-9:
-            outcome, end_reason = "success", "merged"
-            break
-    if outcome is None and merge_time is not None:
-        outcome, end_reason = "success", "merged"  # the time limit fell in the hold
-    if outcome != "success" and merge_time is not None:
-        info_merged_at = merge_time
-        merge_time = merge_slot = None
-    else:
-        info_merged_at = merge_time
-    if outcome is None:
-        outcome = "fail_to_merge"
-        front = ego_hist[-1][0] + 0.5 * g.length
-        stopped = (ego_hist[-1][2] < 0.5 and ego_hist[-1][1] < road.merge_boundary_y
-                   and road.accel_lane_end - front <= LANE_END_ZONE)
-        end_reason = "stopped_at_lane_end" if stopped else "time_limit"
-
-    acc = np.asarray(ego_ax)
-    jerk = np.diff(acc) / dt if len(acc) > 1 else np.zeros(1)
-    return EpisodeResult(
-        scenario=scenario.name,
-        controller=getattr(controller, "name", type(controller).__name__),
-        outcome=outcome,
-        merge_slot=merge_slot,
-        merge_time=merge_time,
-        min_gap=min_gap,
-        min_ttc=min_ttc,
-        step_times=np.asarray(step_times),
-        fallback_steps=fallback_steps,
-        t=np.asarray(ts),
-        ego=np.asarray(ego_hist),
-        others=np.asarray(oth_hist).reshape(len(ts), n, 3),
-        other_ids=world.ids,
-        other_drivers=tuple(s.driver for s in scenario.vehicles),
-        belief_t=np.asarray(belief_t),
-        beliefs={k: np.asarray(v) for k, v in beliefs.items()},
-        diagnostics=diags,
-        jerk_rms=float(np.sqrt(np.mean(jerk**2))),
-        info={"collided_with": collided_with, "end_reason": end_reason,
-              "ego_collision": outcome == "collision" and end_reason in ("vehicle", "barrier"),
-              "merged_at": info_merged_at, "off_cycle_replans": off_cycle,
-              "other_psi": np.asarray(psi_hist).reshape(len(ts), n)},
-    )
-
-
-# ------------------------------------------------------------------ classification
-def box_corners(x, y, psi, half) -> np.ndarray:
-    """Corners (..., 4, 2) of oriented rectangles, counter-clockwise (broadcasts)."""
-    x, y, psi = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (x, y, psi)))
-    hl, hw = (np.asarray(h, dtype=float) for h in half)
-    hl, hw = np.broadcast_to(hl, x.shape), np.broadcast_to(hw, x.shape)
-    c, s = np.cos(psi), np.sin(psi)
-    sl = np.array([1.0, -1.0, -1.0, 1.0])
-    sw = np.array([1.0, 1.0, -1.0, -1.0])
-    lx = sl * hl[..., None]
-    wy = sw * hw[..., None]
-    cx = x[..., None] + lx * c[..., None] - wy * s[..., None]
-    cy = y[..., None] + lx * s[..., None] + wy * c[..., None]
-    return np.stack([cx, cy], axis=-1)
-
-
-def _point_segment_distance(p, a, b) -> np.ndarray:
-    """Distance of points p (..., P, 1, 2) to segments a-b (..., 1, E, 2)."""
-    ab = b - a
-    t = np.clip(np.sum((p - a) * ab, axis=-1) / np.maximum(np.sum(ab * ab, axis=-1), 1e-12),
-                0.0, 1.0)
-    d = p - (a + t[..., None] * ab)
-    return np.hypot(d[..., 0], d[..., 1])
-
-
-def box_distance(x1, y1, psi1, half1, x2, y2, psi2, half2) -> np.ndarray:
-    """Signed distance between oriented rectangles [m] (broadcasts over poses).
-
-    Disjoint: the Euclidean distance (the smallest corner-to-edge distance of either box
-    to the other, exact for convex polygons). Overlapping: minus the penetration depth
-    (the smallest overlap of the projections over the four separating axes of
-    :func:`~lfgc_opt.reward.boxes_overlap`), so the sign agrees with that test.
-    """
-    x1, y1, psi1, x2, y2, psi2 = np.broadcast_arrays(
-        *(np.asarray(a, dtype=float) for a in (x1, y1, psi1, x2, y2, psi2)))
-    a1, b1 = half1
-    a2, b2 = half2
-    dx, dy = x2 - x1, y2 - y1
-    c1, s1, c2, s2 = np.cos(psi1), np.sin(psi1), np.cos(psi2), np.sin(psi2)
-    depth = np.full(x1.shape, np.inf)
-    for ux, uy in ((c1, s1), (-s1, c1), (c2, s2), (-s2, c2)):
-        r1 = a1 * np.abs(ux * c1 + uy * s1) + b1 * np.abs(-ux * s1 + uy * c1)
-        r2 = a2 * np.abs(ux * c2 + uy * s2) + b2 * np.abs(-ux * s2 + uy * c2)
-        depth = np.minimum(depth, r1 + r2 - np.abs(dx * ux + dy * uy))
-    k1 = box_corners(x1, y1, psi1, half1)
-    k2 = box_corners(x2, y2, psi2, half2)
-    e1, e2 = np.roll(k1, -1, axis=-2), np.roll(k2, -1, axis=-2)
-    d12 = _point_segment_distance(k1[..., :, None, :], k2[..., None, :, :], e2[..., None, :, :])
-    d21 = _point_segment_distance(k2[..., :, None, :], k1[..., None, :, :], e1[..., None, :, :])
-    dist = np.minimum(d12.min(axis=(-2, -1)), d21.min(axis=(-2, -1)))
-    return np.where(depth > 0, -depth, dist)
-
-
-def _y_extent(psi, half):
-    hl, hw = half
-    return np.asarray(hl) * np.abs(np.sin(psi)) + np.asarray(hw) * np.abs(np.cos(psi))
-
-
-def ego_gaps(pose, world: World, ego_half) -> tuple[np.ndarray, np.ndarray]:
-    """(lateral overlap mask, signed oriented-box distance) of the ego to every vehicle.
-
-    Laterally overlapping: the y-extents of the two rotated footprints overlap (the
-    min-gap rule: a vehicle in the next lane is not a gap). Overlapping footprints
-    always overlap laterally, so a collision has a gap <= 0.
-    """
-    xs, ys, psis = world.states[:, 0], world.states[:, 1], world.psi
-    halves = (0.5 * world.lengths, 0.5 * world.widths)
-    lat = np.abs(ys - pose[1]) < _y_extent(pose[3], ego_half) + _y_extent(psis, halves)
-    gaps = box_distance(pose[0], pose[1], pose[3], ego_half, xs, ys, psis, halves)
-    return lat, gaps
-
-
-def barrier_contact(road: MergeRoad, x, y, psi, half) -> np.ndarray:
-    """True where an oriented box touches the end of the acceleration lane: the region
-    x > ``accel_lane_end``, y < ``merge_boundary_y`` (the closed quadrant of
-    :meth:`~lfgc_opt.road.MergeRoad.box_on_road`; a wall, not an open field). The
-    quadrant is represented by a 10 km square with its corner at the lane end."""
-    big = 1e4
-    return boxes_overlap(x, y, psi, half, road.accel_lane_end + big,
-                         road.merge_boundary_y - big, 0.0, (big, big))
-
-
-def footprint_in_lane(road: MergeRoad, lane: int, y, psi, half) -> np.ndarray:
-    """True where an oriented box lies wholly within the lateral band of ``lane``."""
-    yc = float(road.lane_center(lane))
-    ey = _y_extent(psi, half)
-    hw = 0.5 * road.lane_width
-    return (np.asarray(y) - ey >= yc - hw - 1e-9) & (np.asarray(y) + ey <= yc + hw + 1e-9)
-
-
-def classify_step(prev_pose, pose, world: World, road: MergeRoad, cfg: LFGCConfig):
-    """Physical verdict after one fine step: ``None`` (go on) or
-    ``(outcome, end_reason, collided_with)`` (see the module docstring).
-
-    ``prev_pose``/``pose``: the ego's [x, y, v, psi] before and after the step.
-    """
-    g, lib = cfg.geometry, cfg.library
-    half = g.footprint_half
-    x, y, _, psi = pose
-    n = len(world.ids)
-    if n:
-        hit = boxes_overlap(x, y, psi, half, world.states[:, 0], world.states[:, 1],
-                            world.psi, (0.5 * world.lengths, 0.5 * world.widths))
-        if hit.any():
-            return "collision", "vehicle", [world.ids[i] for i in np.flatnonzero(hit)]
-        pair = vehicle_overlaps(world)
-        if pair is not None:
-            return "collision", "vehicles", [world.ids[pair[0]], world.ids[pair[1]]]
-    if bool(barrier_contact(road, x, y, psi, half)):
-        return "collision", "barrier", ["barrier"]
-    code = int(motion_violation(prev_pose, pose, lib.psi_max))
-    if code:  # lfgc_opt.motion: one definition with the refiner's verification
-        return "infeasible_motion", MOTION_REASONS[code], []
-    if not bool(road.box_on_road(x, y, psi, *half)):
-        return "road_departure", "off_road", []
-    if abs(psi) <= MERGED_HEADING and bool(footprint_in_lane(road, road.target_lane, y, psi,
-                                                              half)):
-        return "success", "merged", []
-    return None
-
-
-def vehicle_overlaps(world: World):
-    """First pair (i, j) of simulated vehicles whose oriented footprints overlap (pairs
-    of two replayed vehicles are not checked: the data are what they are), or None."""
-    n = len(world.ids)
-    if n < 2:
-        return None
-    xs, ys, psis = world.states[:, 0], world.states[:, 1], world.psi
-    hl, hw = 0.5 * world.lengths, 0.5 * world.widths
-    near = (np.abs(xs[:, None] - xs[None, :]) < hl[:, None] + hl[None, :] + hw[:, None]
-            + hw[None, :]) & (np.abs(ys[:, None] - ys[None, :]) < hl[:, None] + hl[None, :]
-                              + hw[:, None] + hw[None, :])
-    near &= ~(world.replayed[:, None] & world.replayed[None, :])
-    near = np.triu(near, 1)
-    for i, j in np.argwhere(near):
-        if bool(boxes_overlap(xs[i], ys[i], psis[i], (hl[i], hw[i]),
-                              xs[j], ys[j], psis[j], (hl[j], hw[j]))):
-            return int(i), int(j)
-    return None
+    world = World(scenario, cfg, controller, driver_policy, keep_diagnostics=keep_diagnostics,
+                  post_merge=post_merge)
+    while not world.done:
+        world.step()
+    return world.result()
 
 
 def _ego_pose(world: World) -> np.ndarray:

@@ -35,7 +35,7 @@ def _spec(variant, seed, **params):
 
 def test_episode_fn_is_picklable_and_variants_listed():
     assert pickle.loads(pickle.dumps(episode_fn)) is episode_fn
-    for v in ("lfgc", "cv-prediction", "frozen-belief", "rule-based"):
+    for v in ("sampled", "cv-prediction", "frozen-belief", "rule-based", "refined-ipopt"):
         assert v in VARIANTS
 
 
@@ -45,7 +45,8 @@ def test_episode_fn_deterministic_for_a_seed(variant):
     b = episode_fn(_spec(variant, 11))
     assert deterministic_part(a) == deterministic_part(b)
     assert set(TIMING_KEYS) <= set(a)
-    assert a["outcome"] in ("success", "fail_to_merge", "collision")
+    assert a["outcome"] in ("success", "fail_to_merge") and not a["ego_collision"]
+    assert a["min_gap"] is None or a["min_gap"] > 0
     assert a["controller"] == variant
     c = episode_fn(_spec(variant, 12))
     assert deterministic_part(c) != deterministic_part(a)
@@ -56,6 +57,10 @@ def test_episode_fn_lfgc_short_episode_deterministic():
     a, b = episode_fn(spec), episode_fn(spec)
     assert deterministic_part(a) == deterministic_part(b)
     assert a["steps"] == 3 and a["policy"] == "exact" and a["driver_policy"] == "exact"
+    # 'lfgc' is an alias of 'sampled': the same episode, labelled as the campaign asked
+    c = episode_fn(_spec("sampled", 3, n_interacting=[1, 1], duration=3.0))
+    assert a["controller"] == "lfgc" and c["controller"] == "sampled"
+    assert {**deterministic_part(c), "controller": "lfgc"} == deterministic_part(a)
 
 
 def test_episode_scenario_is_the_seeded_generator_scenario():
@@ -80,7 +85,7 @@ def test_measurement_noise_changes_the_episode_but_stays_seeded():
 
 
 def test_bad_variant_and_options_raise():
-    with pytest.raises(LFGCInputError, match="unknown variant"):
+    with pytest.raises(LFGCInputError, match="unknown controller variant .teleport."):
         episode_fn(_spec("teleport", 1))
     with pytest.raises(LFGCInputError, match="policy"):
         episode_fn(_spec("lfgc", 1, policy="oracle"))

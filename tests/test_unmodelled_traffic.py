@@ -95,15 +95,16 @@ def test_environment_braking_threshold_by_hand():
 
 # -------------------------------------------------------------- traced episodes
 def _episode(family: str, seed: int, variant: str, **controller):
-    from lfgc_opt.campaign_episode import get_policy, make_variant
+    from lfgc_opt.campaign_episode import get_policy
     from lfgc_opt.generator import ScenarioRanges, generate_scenario
+    from lfgc_opt.registry import make_controller
     from lfgc_opt.simulator import run_episode
 
     cfg = LFGCConfig()
     cfg = replace(cfg, controller=replace(cfg.controller, **controller))
     sc = generate_scenario(seed, ScenarioRanges.preset(family), cfg=cfg)
-    ctrl = make_variant(variant, cfg, sc.road, get_policy("auto", cfg, sc.road),
-                        nlp_time_budget=10.0)
+    ctrl = make_controller(variant, cfg, sc.road, get_policy("auto", cfg, sc.road),
+                           nlp_time_budget=10.0)
     res = run_episode(sc, ctrl, cfg, driver_policy=get_policy("exact", cfg, sc.road),
                       keep_diagnostics=True)
     return sc, res
