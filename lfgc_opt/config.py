@@ -108,9 +108,13 @@ class LibraryConfig:
       the slow lane changes (docs/design.md, "Slow lane changes").
     - ``ay_max``: largest lateral acceleration [m/s^2] of a lane change or of the
       continuation of one under way; a longer duration is taken where the shortest
-      would exceed it (``trajectories.lane_change_durations``; *choose*: 4 m/s^2, above
+      would exceed it (``trajectories.lane_change_durations``; *choose*: 6 m/s^2, above
       the nominal 2.4 m/s^2 of a 3.7 m lane change in 3 s, so the paper's library is
-      unchanged). Not part of the networks' fingerprint, like ``T_lc_max``.
+      unchanged). Measured: 4 m/s^2 stretched every continuation of a refined-sqp plan
+      that lagged its quintic a little, and on US-101 9:434 the lane change was still
+      under way when the recording ended; 6 m/s^2 merges there (t_cross 6.1 s, as with
+      no bound) and still fixes dense_slow seed 1, episode 541 (34 m/s^2 asked). Not part
+      of the networks' fingerprint, like ``T_lc_max``.
     """
 
     dT: float = 1.0
@@ -125,7 +129,7 @@ class LibraryConfig:
     bicycle: BicycleParams = field(default_factory=BicycleParams)
     psi_max: float = 0.5
     T_lc_max: float = 6.0
-    ay_max: float = 4.0
+    ay_max: float = 6.0
 
     def __post_init__(self):
         require_positive("LibraryConfig.dT", self.dT)

@@ -26,10 +26,14 @@ from lfgc_opt.validation import LFGCInputError
 # ---------------------------------------------------------------- lateral acceleration
 def test_lateral_acceleration_bounds_a_short_lane_change_by_hand():
     # 3.7 m from rest in T_min = 0.5 s peaks at 5.7735 * 3.7 / 0.25 = 85 m/s^2. The grid
-    # 0.5 + k (6 - 0.5) / 12: T = 1.875 s peaks at 6.08 > 4, T = 2.3333 s at 3.92 <= 4.
+    # 0.5 + k (6 - 0.5) / 12: T = 1.4167 s peaks at 10.6 > 6, T = 1.875 s at 6.08 > 6,
+    # T = 2.3333 s at 3.92 <= 6 (the default ay_max); with ay_max = 6.1: 1.875 s.
     cfg = LibraryConfig()
     T = lane_change_durations(np.zeros(3), np.array(3.7), np.array(0.5), np.array(30.0), cfg)
     assert float(T) == pytest.approx(0.5 + 4 * 5.5 / 12)
+    T61 = lane_change_durations(np.zeros(3), np.array(3.7), np.array(0.5), np.array(30.0),
+                                replace(cfg, ay_max=6.1))
+    assert float(T61) == pytest.approx(0.5 + 3 * 5.5 / 12)
     # The bound is the configured one: 2 m/s^2 needs T >= sqrt(5.7735 * 3.7 / 2) = 3.27 s,
     # i.e. the grid point 0.5 + 7 * 5.5 / 12 = 3.71 s (3.25 s is just short).
     T2 = lane_change_durations(np.zeros(3), np.array(3.7), np.array(0.5), np.array(30.0),
@@ -38,7 +42,7 @@ def test_lateral_acceleration_bounds_a_short_lane_change_by_hand():
 
 
 def test_the_nominal_lane_change_is_unchanged():
-    # 3.7 m in the paper's 3 s peaks at 2.37 m/s^2 < 4: the duration stays T_lc.
+    # 3.7 m in the paper's 3 s peaks at 2.37 m/s^2 < 6: the duration stays T_lc.
     cfg = LibraryConfig()
     T = lane_change_durations(np.zeros(3), np.array(3.7), np.array(3.0), np.array(25.0), cfg)
     assert float(T) == 3.0
