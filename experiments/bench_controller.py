@@ -5,7 +5,8 @@ Measures, in one run:
 1. the whole controller step (``SampledLFGC.step``) with the learned policy and m = 3
    interacting vehicles over >= 200 steps: the steps of the four paper cases (a)-(d),
    closed-loop steps of randomised 3-vehicle merges and randomised observations;
-   median and p90 in ms (numpy backend, the default, and the torch backend);
+   median and p90 in ms (numpy backend, the default, and the torch backend), wall
+   time and CPU time of the calling thread (the figure to compare on a shared machine);
 2. the step time for m = 1..8 interacting vehicles (randomised observations);
 3. the exact-game predictor (``ExactGamePolicy``) on a subset of the same m = 3
    observations, and the ratio exact / learned;
@@ -67,6 +68,36 @@ def random_observations(n: int, m: int, rng, cfg, road):
     return out
 
 
+def _forget_predictions() -> None:
+    """Empty the controller's prediction memo (:func:`lfgc_opt.controller._prediction_memo`)
+    so that a timed step never re-uses an answer of the warm-up; a no-op for versions
+    without one (the benchmark also runs on older commits for before/after figures)."""
+    from lfgc_opt import controller
+
+    memo = getattr(controller, "_PREDICTION_MEMO", None)
+    if memo is not None:
+        memo.clear()
+
+
+class _CPUTimed:
+    """Wraps a controller: records the CPU time of the calling thread of each ``step``
+    (the simulator records wall time; on a shared machine that also counts the time
+    spent waiting for a core)."""
+
+    def __init__(self, controller, cpu: list):
+        self._inner, self._cpu = controller, cpu
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+    def step(self, obs):
+        c0 = time.thread_time()
+        try:
+            return self._inner.step(obs)
+        finally:
+            self._cpu.append(time.thread_time() - c0)
+
+
 def time_steps(controller, observations, warmup: int = 3, cpu: list | None = None):
     """Wall time of ``controller.step`` for each observation (fresh beliefs each time);
     the CPU time of the calling thread of each step is appended to ``cpu`` if given (on
@@ -74,6 +105,7 @@ def time_steps(controller, observations, warmup: int = 3, cpu: list | None = Non
     for obs in observations[:warmup]:
         controller.reset()
         controller.step(obs)
+    _forget_predictions()
     ts = []
     for obs in observations:
         controller.reset()
@@ -99,6 +131,10 @@ BREAKDOWN_PARTS = (
     ("policy: domain check", "learned", "LearnedPolicy", "in_domain"),  # older versions
     ("policy: exact-game rows", "learned", "LearnedPolicy", "_exact_choice"),
     ("policy: checks, batching", "learned", "LearnedPolicy", "first_controls"),
+    ("policy: checks, batching", "learned", "LearnedPolicy", "first_controls_stacked"),
+    ("policy: checks, batching", "learned", "LearnedPolicy", "_stacked_controls"),
+    ("predictions: memo", "controller", None, "_prediction_memo"),
+    ("safety: fine-grid positions", "controller", None, "_fine_positions"),
     ("safety: interacting vehicles", "controller", "SampledLFGC", "_interacting_safety"),
     ("safety: environment vehicles", "controller", "SampledLFGC", "_environment_safety"),
     ("emergency library", "controller", "SampledLFGC", "_emergency_library"),
@@ -205,8 +241,10 @@ def _main(argv) -> int:
 
     # 1. m = 3: the paper cases, randomised merges, randomised observations.
     case_times, cases = [], {}
+    ep_cpu: list = []  # CPU time of every episode step (paper cases, random merges)
+    timed = _CPUTimed(ctrl["numpy"], ep_cpu)
     for case in "abcd":
-        res = run_episode(leader_follower_scenario(case), ctrl["numpy"], cfg=cfg)
+        res = run_episode(leader_follower_scenario(case), timed, cfg=cfg)
         case_times.extend(res.step_times)
         cases[case] = {"outcome": res.outcome, "merge_slot": res.merge_slot,
                        "expected_slot": LF_CASES[case][1], "steps": len(res.step_times)}
@@ -215,13 +253,14 @@ def _main(argv) -> int:
         sc = random_scenario(rng, cfg, road, name=f"bench-{i}")
         while len(sc.vehicles) != 3:
             sc = random_scenario(rng, cfg, road, name=f"bench-{i}")
-        ep_times.extend(run_episode(sc, ctrl["numpy"], cfg=cfg).step_times)
+        ep_times.extend(run_episode(sc, timed, cfg=cfg).step_times)
     obs3 = random_observations(args.steps, 3, rng, cfg, road)
     rand_cpu: dict = {b: [] for b in ctrl}
     rand_times = {b: time_steps(c, obs3, cpu=rand_cpu[b]) for b, c in ctrl.items()}
     all3 = list(case_times) + list(ep_times) + list(rand_times["numpy"])
     report["m3"] = {
         "all": _pct(all3),
+        "all_cpu": _pct(list(ep_cpu) + list(rand_cpu["numpy"])),
         "paper_cases": _pct(case_times),
         "random_merges": _pct(ep_times),
         "random_observations_numpy": _pct(rand_times["numpy"]),
@@ -287,13 +326,18 @@ def _main(argv) -> int:
     report["speedup_exact_over_learned_median"] = exact["median_ms"] / learned_sub["median_ms"]
     report["targets"] = {"median_ms": 5.0, "p90_ms": 10.0,
                          "met": bool(report["m3"]["all"]["median_ms"] <= 5.0
-                                     and report["m3"]["all"]["p90_ms"] <= 10.0)}
+                                     and report["m3"]["all"]["p90_ms"] <= 10.0),
+                         "met_cpu": bool(report["m3"]["all_cpu"]["median_ms"] <= 5.0
+                                         and report["m3"]["all_cpu"]["p90_ms"] <= 10.0),
+                         "goal_median_ms": 2.5,
+                         "goal_met_cpu": bool(report["m3"]["all_cpu"]["median_ms"] <= 2.5)}
 
     # Table.
     a = report["m3"]
     print("SampledLFGC step with the learned policy (m = 3)")
     print(f"{'set':32s} {'n':>5s} {'median ms':>10s} {'p90 ms':>8s}")
-    for key, label in (("all", "all m=3 steps"), ("paper_cases", "paper cases a-d"),
+    for key, label in (("all", "all m=3 steps"), ("all_cpu", "all m=3 steps, CPU time"),
+                       ("paper_cases", "paper cases a-d"),
                        ("random_merges", "random merges"),
                        ("random_observations_numpy", "random observations (numpy)"),
                        ("random_observations_torch", "random observations (torch)"),
@@ -306,8 +350,10 @@ def _main(argv) -> int:
     v = report["controller_without_policy_m3"]
     print(f"{'controller with a free predictor':32s} {v['n']:5d} {v['median_ms']:10.2f} "
           f"{v['p90_ms']:8.2f}")
-    met = "met" if report["targets"]["met"] else "NOT met"
-    print(f"target median <= 5 ms, p90 <= 10 ms: {met}")
+    tg = report["targets"]
+    print(f"target median <= 5 ms, p90 <= 10 ms: wall {'met' if tg['met'] else 'NOT met'}, "
+          f"CPU time {'met' if tg['met_cpu'] else 'NOT met'}; goal median <= 2.5 ms (CPU "
+          f"time): {'met' if tg['goal_met_cpu'] else 'NOT met'}")
     print()
     print(f"{'m':>3s} {'median ms':>10s} {'p90 ms':>8s}")
     for m, v in sweep.items():

@@ -491,12 +491,29 @@ class SampledLFGC:
         current state; the 162 candidates have 2, 12, 45, 162 distinct histories at
         tau = 0..3 with the defaults). The policy is therefore asked once per distinct history
         (exact, see :func:`_history_classes`) and for both roles in one call.
+
+        A policy that declares itself a pure function of its inputs (``Policy.pure``) is
+        asked once per distinct question: the fallback rescores the same candidates with
+        the footprints as boxes (:meth:`_physical`, the same policy and predictions), and
+        :func:`_prediction_memo` returns a copy of the first answer bit for bit.
         """
         lib = self.cfg.library
         K, m, N = ego_states.shape[0], others.shape[0], lib.N
-        out = np.zeros((m, 2, K, N + 1, 2))
         if m == 0 or K == 0:
-            return out
+            return np.zeros((m, 2, K, N + 1, 2))
+        memo = _prediction_memo(self.policy, self.cfg, ego_states, others, y_pred, ahead)
+        if memo is not None and memo[2] is not None:
+            return memo[2].copy()
+        out = self._predict_interacting(ego_states, others, y_pred, ahead)
+        if memo is not None:
+            _PREDICTION_MEMO.store(self.policy, memo[0], memo[1], out.copy())
+        return out
+
+    def _predict_interacting(self, ego_states, others, y_pred, ahead) -> np.ndarray:
+        """:meth:`predict_interacting` without the memo (m, K > 0)."""
+        lib = self.cfg.library
+        K, m, N = ego_states.shape[0], others.shape[0], lib.N
+        out = np.zeros((m, 2, K, N + 1, 2))
         classes = _history_classes(ego_states, N, self.policy.uses_ego_ax)
         guard = None
         if ahead is not None and np.isfinite(ahead[0]).any():
@@ -507,6 +524,7 @@ class SampledLFGC:
         y = (np.broadcast_to(others[:, 1:2], (m, N + 1)) if y_pred is None
              else np.asarray(y_pred, dtype=float))
         inv_prev = np.zeros(K, dtype=np.intp)  # the single "empty history" class
+        stacked = getattr(self.policy, "first_controls_stacked", None)
         out[:, :, :, 0, 0] = others[:, None, None, 0]
         out[:, :, :, 0, 1] = others[:, None, None, 2]
         for tau in range(N):
@@ -519,9 +537,12 @@ class SampledLFGC:
             pair[..., EGO_DIM] = x
             pair[..., EGO_DIM + 1] = y[None, :, tau, None]
             pair[..., EGO_DIM + 2] = v
-            acc_l, acc_f = self.policy.first_controls(pair[0].reshape(-1, PAIR_DIM),
-                                                      pair[1].reshape(-1, PAIR_DIM))
-            acc = np.stack([acc_l, acc_f]).reshape(2, m, C)
+            if stacked is not None:  # both roles' rows as they lie, (2, m C, PAIR_DIM)
+                acc = stacked(pair.reshape(2, m * C, PAIR_DIM)).reshape(2, m, C)
+            else:
+                acc_l, acc_f = self.policy.first_controls(pair[0].reshape(-1, PAIR_DIM),
+                                                          pair[1].reshape(-1, PAIR_DIM))
+                acc = np.stack([acc_l, acc_f]).reshape(2, m, C)
             if guard is not None:  # car following: the guard of the simulated game drivers
                 xa = ahead[0][None, :, None] + ahead[1][None, :, None] * (tau * lib.dT)
                 gap = xa - x - ahead[2][None, :, None]
@@ -1273,11 +1294,25 @@ def _aabb(half_long, half_lat, psi):
 
 def _fine_positions(x, v, dT: float, sub: int) -> np.ndarray:
     """Control-sample predictions ``x, v (..., N+1)`` -> positions on the fine grid
-    ``(..., N*sub+1)``, each step at its constant acceleration (v_{t+1} - v_t) / dT."""
-    a = np.diff(v, axis=-1) / dT
+    ``(..., N*sub+1)``, each step at its constant acceleration (v_{t+1} - v_t) / dT.
+
+    x + v s + (a / 2) s^2 per sample, the same operations as written (bit for bit), computed
+    with the batch as the inner (long) axis: with the 10 sub-samples innermost numpy
+    loops over runs of 10 and this took 0.35 ms per step instead of 0.13 ms."""
+    lead, n = np.shape(x)[:-1], np.shape(x)[-1] - 1
+    xt = np.reshape(x, (-1, n + 1)).T  # (N+1, M)
+    vt = np.reshape(v, (-1, n + 1)).T
+    half_a = np.diff(vt, axis=0)
+    half_a /= dT
+    half_a *= 0.5  # 0.5 * a, exact
     s = np.arange(sub) * (dT / sub)
-    xf = x[..., :-1, None] + v[..., :-1, None] * s + 0.5 * a[..., None] * s**2
-    return np.concatenate([xf.reshape(*xf.shape[:-2], -1), x[..., -1:]], axis=-1)
+    out = np.empty((n * sub + 1, xt.shape[1]))
+    xf = out[:-1].reshape(n, sub, xt.shape[1])
+    np.multiply(vt[:-1, None, :], s[None, :, None], out=xf)
+    xf += xt[:-1, None, :]
+    xf += half_a[:, None, :] * (s * s)[None, :, None]
+    out[-1] = xt[-1]
+    return out.T.copy().reshape(*lead, n * sub + 1)
 
 
 def _scatter(index, values, size: int, fill) -> np.ndarray:
@@ -1343,6 +1378,64 @@ def _history_classes(ego_states: np.ndarray, n_steps: int, use_ax: bool):
         out.append((first, inverse))
         inv_prev = inverse
     return out
+
+
+class _PredictionMemo:
+    """The last few answers of :meth:`SampledLFGC.predict_interacting` for pure policies.
+
+    An entry holds the policy object, the settings the prediction reads, copies of the
+    input arrays and the answer; a lookup compares a cheap fingerprint (shapes, sums)
+    first and then every input exactly (a hit is the same question bit for bit). Holding
+    the policy object keeps its ``id`` from being reused by another."""
+
+    size = 4
+
+    def __init__(self):
+        self.entries: list = []
+
+    def lookup(self, policy, settings, arrays):
+        finger = _fingerprint(arrays)
+        for entry in self.entries:
+            if (entry[0] is policy and entry[1] == settings and entry[2] == finger
+                    and all(_same_array(a, b) for a, b in zip(arrays, entry[3]))):
+                return entry[4]
+        return None
+
+    def store(self, policy, settings, arrays, answer) -> None:
+        if len(self.entries) >= self.size:
+            self.entries.pop(0)
+        copies = tuple(None if a is None else np.array(a, copy=True) for a in arrays)
+        self.entries.append((policy, settings, _fingerprint(arrays), copies, answer))
+
+    def clear(self) -> None:
+        self.entries.clear()
+
+
+_PREDICTION_MEMO = _PredictionMemo()
+
+
+def _fingerprint(arrays) -> tuple:
+    return tuple(None if a is None else (np.shape(a), float(np.sum(a))) for a in arrays)
+
+
+def _same_array(a, b) -> bool:
+    if a is None or b is None:
+        return a is None and b is None
+    a = np.asarray(a)
+    return a.dtype == b.dtype and a.shape == b.shape and bool(np.array_equal(a, b))
+
+
+def _prediction_memo(policy, cfg: LFGCConfig, ego_states, others, y_pred, ahead):
+    """``(settings, arrays, cached answer or None)`` of a
+    :meth:`SampledLFGC.predict_interacting` call, or None when ``policy`` is not declared
+    pure (``Policy.pure``: e.g. a recording wrapper must see every call). Everything the
+    prediction reads: the policy object, the library and prediction settings, the input
+    arrays."""
+    if not getattr(policy, "pure", False):
+        return None
+    settings = (cfg.library, cfg.prediction.car_following_T)
+    arrays = (ego_states, others, y_pred) + (tuple(ahead) if ahead is not None else (None,))
+    return settings, arrays, _PREDICTION_MEMO.lookup(policy, settings, arrays)
 
 
 @functools.lru_cache(maxsize=8)

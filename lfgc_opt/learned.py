@@ -977,6 +977,9 @@ class LearnedPolicy(Policy):
     """
 
     name = "learned"
+    #: pure: the answers depend on the pair states only (:attr:`diagnostics` counts the
+    #: rows actually evaluated, so a re-used answer is not counted again)
+    pure = True
 
     def __init__(self, cfg: LFGCConfig, road: MergeRoad, models: dict, backend: str = "numpy",
                  ood: str = "exact", domain: dict | None = None,
@@ -1213,7 +1216,22 @@ class LearnedPolicy(Policy):
         n = len(pl)
         if len(pf) != n:  # the stacked pass needs equal row counts
             return super().first_controls(pl, pf)
-        both = np.concatenate([pl, pf])
+        first = self._stacked_controls(np.concatenate([pl, pf]), n)
+        return first[:n], first[n:]
+
+    def first_controls_stacked(self, pairs) -> np.ndarray:
+        """:meth:`first_controls` of ``(2, n, PAIR_DIM)`` pairs without concatenating the
+        halves (the same rows in the same order: the same batch, bit for bit)."""
+        pairs = np.asarray(pairs)
+        if pairs.ndim != 3 or pairs.shape[0] != 2:
+            return super().first_controls_stacked(pairs)
+        n = pairs.shape[1]
+        both = self._check(pairs.reshape(2 * n, pairs.shape[-1]))
+        return self._stacked_controls(both, n).reshape(2, n)
+
+    def _stacked_controls(self, both: np.ndarray, n: int) -> np.ndarray:
+        """First controls ``(2 n,)`` of the checked rows ``both``: leader rows, then
+        follower rows, in one forward pass and one domain check."""
         feats = self._features(both).reshape(2, n, self._nf)
         choice = self._both.argmax(feats).reshape(-1)
         self.diagnostics["rows"] += 2 * n
@@ -1225,8 +1243,7 @@ class LearnedPolicy(Policy):
                     o = out[rows]
                     if o.any():
                         choice[rows][o] = self._exact_choice(both[rows], o, r)
-        first = self._first[choice]
-        return first[:n], first[n:]
+        return self._first[choice]
 
     def logits(self, pair_states, role) -> np.ndarray:
         """Raw scores ``(B, 81)`` (numpy backend weights; for diagnostics)."""

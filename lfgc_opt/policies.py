@@ -53,6 +53,11 @@ class Policy(ABC):
     #: controller may merge candidates that differ only there (see
     #: :meth:`SampledLFGC.predict_interacting`); a policy that reads it sets this True.
     uses_ego_ax = False
+    #: Whether the answers are a pure function of the pair states (no state, no side
+    #: effects that matter): the controller may then re-use an answer to a question it
+    #: has asked before (:func:`lfgc_opt.controller._prediction_memo`). False by default: a
+    #: wrapper that records its calls (``training.RecordingPolicy``) must see every one.
+    pure = False
 
     def __init__(self, cfg: LFGCConfig, road: MergeRoad):
         self.cfg = cfg
@@ -79,6 +84,14 @@ class Policy(ABC):
         subclasses may batch them)."""
         return self.first_control(leader_pairs, 0), self.first_control(follower_pairs, 1)
 
+    def first_controls_stacked(self, pairs) -> np.ndarray:
+        """:meth:`first_controls` of ``pairs`` ``(2, n, PAIR_DIM)`` (leader rows, follower
+        rows) as one ``(2, n)`` array: the controller's layout, which a batched policy
+        reads without copying the two halves together."""
+        pairs = np.asarray(pairs)
+        a_l, a_f = self.first_controls(pairs[0], pairs[1])
+        return np.stack([a_l, a_f])
+
 
 class ExactGamePolicy(Policy):
     """The expert: solves eqs. (8)-(11) `eq:lf_leader_opt_act`-`eq:lf_Q_follower` for every
@@ -89,6 +102,7 @@ class ExactGamePolicy(Policy):
     """
 
     name = "exact"
+    pure = True
 
     def choose(self, pair_states, role) -> np.ndarray:
         ps = self._check(pair_states)

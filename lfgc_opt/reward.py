@@ -70,9 +70,12 @@ def overlap_interval(dy, psi, half_self, half_other):
     hi = np.minimum(rx, (ru - dys) / c)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         below, above = (dyc - rn) / s, (dyc + rn) / s
-    pos = s > 0
-    l4 = np.where(pos, below, above)
-    h4 = np.where(pos, above, below)
+    # The normal-axis interval runs from below to above for s > 0 and from above to below
+    # for s < 0: with rn > 0 (a box has a width) that is (min, max) of the two, the same
+    # values as choosing by the sign of s (s = 0 is replaced below), at two cheap passes
+    # instead of two np.where.
+    l4 = np.minimum(below, above)
+    h4 = np.maximum(below, above)
     flat = s == 0
     if flat.any():  # psi = 0: the normal axis is the y axis, dx plays no part
         inside = np.abs(dyc) < rn

@@ -40,6 +40,7 @@ origin lane during a lane change).
 
 from __future__ import annotations
 
+import functools
 import itertools
 from dataclasses import dataclass
 from functools import cached_property
@@ -288,12 +289,22 @@ def _progress_time(v_bounds, profiles, dT: float, times, v_ref, v_limits):
 # ---------------------------------------------------- longitudinal (eq. (4) `eqn:double_int`)
 def acceleration_profiles(levels, n_steps: int, n_free: int | None = None) -> np.ndarray:
     """All level sequences: ``levels^n_free`` rows of ``n_steps`` accelerations, the last
-    free level held over the remaining steps. Row order is lexicographic (step 0 first)."""
+    free level held over the remaining steps. Row order is lexicographic (step 0 first).
+
+    A fresh copy of a cached table (the library is built every control step; building the
+    table from the level tuples cost more than the copy)."""
     n_free = n_steps if n_free is None else n_free
+    return _profiles_table(tuple(float(a) for a in levels), int(n_steps), int(n_free)).copy()
+
+
+@functools.lru_cache(maxsize=32)
+def _profiles_table(levels: tuple, n_steps: int, n_free: int) -> np.ndarray:
     rows = []
     for combo in itertools.product(levels, repeat=n_free):
         rows.append(list(combo) + [combo[-1]] * (n_steps - n_free))
-    return np.asarray(rows, dtype=float)
+    out = np.asarray(rows, dtype=float)
+    out.setflags(write=False)
+    return out
 
 
 def longitudinal_rollout(x0, v0, profiles, dT: float, times, v_limits,
