@@ -176,6 +176,7 @@ def step_breakdown(controller, observations, clock=time.thread_time) -> dict:
         patched.append((target, attr, fn))
         setattr(target, attr, timed(fn, label))
     per_step = []
+    _forget_predictions()
     try:
         for obs in observations:
             controller.reset()
@@ -274,22 +275,30 @@ def _main(argv) -> int:
     for b, pol in learned.items():
         c = SampledLFGC(cfg, road, pol)
         ts = []
+        _forget_predictions()
         for obs in obs3[:60]:
             c.reset()
-            inner = pol.first_controls
             acc = [0.0]
 
-            def timed(lead, follow, _inner=inner, _acc=acc):
-                t0 = time.perf_counter()
-                out = _inner(lead, follow)
-                _acc[0] += time.perf_counter() - t0
-                return out
+            def timer(inner, _acc=acc):
+                def timed(*args):
+                    t0 = time.perf_counter()
+                    out = inner(*args)
+                    _acc[0] += time.perf_counter() - t0
+                    return out
+                return timed
 
-            pol.first_controls = timed
+            # the controller's batched call (first_controls_stacked) where the policy has
+            # one, else first_controls
+            names = [n for n in ("first_controls", "first_controls_stacked")
+                     if hasattr(pol, n)]
+            for n in names:
+                setattr(pol, n, timer(getattr(pol, n)))
             try:
                 c.step(obs)
             finally:
-                del pol.first_controls
+                for n in names:
+                    delattr(pol, n)
             ts.append(acc[0])
         pol_only[b] = _pct(ts)
     report["policy_only_m3"] = pol_only

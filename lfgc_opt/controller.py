@@ -502,11 +502,11 @@ class SampledLFGC:
         if m == 0 or K == 0:
             return np.zeros((m, 2, K, N + 1, 2))
         memo = _prediction_memo(self.policy, self.cfg, ego_states, others, y_pred, ahead)
-        if memo is not None and memo[2] is not None:
-            return memo[2].copy()
+        if memo is not None and memo[3] is not None:
+            return memo[3].copy()
         out = self._predict_interacting(ego_states, others, y_pred, ahead)
         if memo is not None:
-            _PREDICTION_MEMO.store(self.policy, memo[0], memo[1], out.copy())
+            _PREDICTION_MEMO.store(self.policy, *memo[:3], out.copy())
         return out
 
     def _predict_interacting(self, ego_states, others, y_pred, ahead) -> np.ndarray:
@@ -1393,19 +1393,19 @@ class _PredictionMemo:
     def __init__(self):
         self.entries: list = []
 
-    def lookup(self, policy, settings, arrays):
-        finger = _fingerprint(arrays)
+    def lookup(self, policy, settings, arrays, finger):
         for entry in self.entries:
-            if (entry[0] is policy and entry[1] == settings and entry[2] == finger
+            if (entry[0] is policy and entry[2] == finger
+                    and all(a is b or a == b for a, b in zip(entry[1], settings))
                     and all(_same_array(a, b) for a, b in zip(arrays, entry[3]))):
                 return entry[4]
         return None
 
-    def store(self, policy, settings, arrays, answer) -> None:
+    def store(self, policy, settings, arrays, finger, answer) -> None:
         if len(self.entries) >= self.size:
             self.entries.pop(0)
         copies = tuple(None if a is None else np.array(a, copy=True) for a in arrays)
-        self.entries.append((policy, settings, _fingerprint(arrays), copies, answer))
+        self.entries.append((policy, settings, finger, copies, answer))
 
     def clear(self) -> None:
         self.entries.clear()
@@ -1426,7 +1426,7 @@ def _same_array(a, b) -> bool:
 
 
 def _prediction_memo(policy, cfg: LFGCConfig, ego_states, others, y_pred, ahead):
-    """``(settings, arrays, cached answer or None)`` of a
+    """``(settings, arrays, fingerprint, cached answer or None)`` of a
     :meth:`SampledLFGC.predict_interacting` call, or None when ``policy`` is not declared
     pure (``Policy.pure``: e.g. a recording wrapper must see every call). Everything the
     prediction reads: the policy object, the library and prediction settings, the input
@@ -1435,7 +1435,8 @@ def _prediction_memo(policy, cfg: LFGCConfig, ego_states, others, y_pred, ahead)
         return None
     settings = (cfg.library, cfg.prediction.car_following_T)
     arrays = (ego_states, others, y_pred) + (tuple(ahead) if ahead is not None else (None,))
-    return settings, arrays, _PREDICTION_MEMO.lookup(policy, settings, arrays)
+    finger = _fingerprint(arrays)
+    return settings, arrays, finger, _PREDICTION_MEMO.lookup(policy, settings, arrays, finger)
 
 
 @functools.lru_cache(maxsize=8)
