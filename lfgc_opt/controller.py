@@ -36,6 +36,7 @@ barrier, stop rule) is tested on the 0.1 s grid between control samples.
 from __future__ import annotations
 
 import functools
+import threading
 import time
 from dataclasses import dataclass, field, replace
 
@@ -1392,9 +1393,12 @@ class _PredictionMemo:
 
     def __init__(self):
         self.entries: list = []
+        self._lock = threading.Lock()  # controllers may run in threads of one process
 
     def lookup(self, policy, settings, arrays, finger):
-        for entry in self.entries:
+        with self._lock:
+            entries = list(self.entries)
+        for entry in entries:
             if (entry[0] is policy and entry[2] == finger
                     and all(a is b or a == b for a, b in zip(entry[1], settings))
                     and all(_same_array(a, b) for a, b in zip(arrays, entry[3]))):
@@ -1402,13 +1406,15 @@ class _PredictionMemo:
         return None
 
     def store(self, policy, settings, arrays, finger, answer) -> None:
-        if len(self.entries) >= self.size:
-            self.entries.pop(0)
         copies = tuple(None if a is None else np.array(a, copy=True) for a in arrays)
-        self.entries.append((policy, settings, finger, copies, answer))
+        with self._lock:
+            while len(self.entries) >= self.size:
+                self.entries.pop(0)
+            self.entries.append((policy, settings, finger, copies, answer))
 
     def clear(self) -> None:
-        self.entries.clear()
+        with self._lock:
+            self.entries.clear()
 
 
 _PREDICTION_MEMO = _PredictionMemo()
