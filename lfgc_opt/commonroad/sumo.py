@@ -225,7 +225,8 @@ class LFGCSumoPlanner(_Base):
         rec = {"t": round(obs.time, 3), "plan": d.lateral_plan, "fallback": bool(d.fallback),
                "compute_ms": 1e3 * float(d.compute_time),
                "beliefs": {str(k): float(v) for k, v in d.beliefs.items()},
-               "interacting": list(obs.interacting_ids), "n_environment": len(obs.environment)}
+               "interacting": list(obs.interacting_ids), "n_environment": len(obs.environment),
+               "desired_speed": (d.info or {}).get("desired_speed")}
         return np.asarray(plan.plan_states)[1:self.sub + 1], rec
 
     def plan(self, sc, pp, ref_path=None):
@@ -565,10 +566,15 @@ def run_sumo_scenario(folder, controller: str = "sampled", policy="auto",
         ego_sid = getattr(sim, "ego_sumo_id", None)
         sumo_coll = [c for c in sim.collisions if ego_sid in (c["collider"], c["victim"])]
         comp = [r["compute_ms"] for r in planner.log]
+        # the controller's own desired-speed rule (DesiredSpeedConfig), one value per plan
+        vdes = [float(r["desired_speed"]) for r in planner.log
+                if r.get("desired_speed") is not None and math.isfinite(r["desired_speed"])]
         row.update(
             task=task["scenario_id"] + f":pp{task['planning_problem_id']}",
             planning_problem_id=task["planning_problem_id"], policy=note,
-            interacting_ids=list(setup.interacting_ids), desired_speed=setup.desired_speed,
+            interacting_ids=list(setup.interacting_ids),
+            desired_speed=float(np.median(vdes)) if vdes else None,
+            desired_speed_range=[min(vdes), max(vdes)] if vdes else None,
             **m, end_reason=planner.end_reason or "horizon", horizon_steps=int(horizon),
             goal_horizon_steps=int(goal_end),
             merged_within_goal_horizon=(m["t_merge"] is not None
