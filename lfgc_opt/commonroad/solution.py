@@ -40,6 +40,7 @@ __all__ = [
     "EGO_VEHICLE_TYPE",
     "check_trajectory",
     "ks_trajectory",
+    "rear_axle_heading",
     "road_to_scenario",
     "smooth_boundary",
     "write_solution",
@@ -116,9 +117,66 @@ def _vehicle_params():
     return vt, vehicle_parameters[vt]
 
 
+def rear_axle_heading(t: np.ndarray, pos: np.ndarray, psi0: float, b: float,
+                      substeps: int = 10) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """KS heading of a car whose point ``b`` ahead of the rear axle follows ``pos(t)``.
+
+    The kinematic single track's rear axle does not slip: it moves along the heading psi.
+    With the written point p = rear + b (cos psi, sin psi) that is
+    ``psi' = (p' x e(psi)) / b = |p'| sin(chi - psi) / b`` (chi the course of p): the rear
+    axle trails p like a trailer on a hitch of length b. This ODE is integrated (RK4,
+    ``substeps`` per sample) along a cubic spline through the samples ``pos`` from
+    ``psi0``. Returns ``(psi, psi_dot, v_rear)`` at the sample times, ``v_rear = p' . e(psi)``.
+    The steady-state formula (slip angle atan(b tan(delta) / L) from the course rate) is
+    exact only at constant curvature; in a lane change it leaves the written states
+    inconsistent with the model by up to a few cm per 0.1 s, which the feasibility check
+    (2 cm, 0.03 rad per step) rejects (docs/commonroad.md).
+    """
+    from scipy.interpolate import CubicSpline
+
+    t = np.asarray(t, dtype=float)
+    pos = np.asarray(pos, dtype=float)
+    if len(t) < 3:
+        d = np.gradient(pos, t, axis=0) if len(t) > 1 else np.zeros_like(pos)
+        psi = np.full(len(t), float(psi0))
+        e = np.column_stack([np.cos(psi), np.sin(psi)])
+        return psi, np.zeros(len(t)), np.sum(d * e, axis=1)
+    dp = CubicSpline(t, pos, axis=0).derivative()
+
+    def rhs(tt, psi):
+        d = dp(tt)
+        return (d[1] * math.cos(psi) - d[0] * math.sin(psi)) / b
+
+    psi = np.empty(len(t))
+    psi[0] = float(psi0)
+    for k in range(len(t) - 1):
+        h = (t[k + 1] - t[k]) / substeps
+        y, tt = psi[k], t[k]
+        for _ in range(substeps):
+            k1 = rhs(tt, y)
+            k2 = rhs(tt + 0.5 * h, y + 0.5 * h * k1)
+            k3 = rhs(tt + 0.5 * h, y + 0.5 * h * k2)
+            k4 = rhs(tt + h, y + h * k3)
+            y, tt = y + h * (k1 + 2 * k2 + 2 * k3 + k4) / 6.0, tt + h
+        psi[k + 1] = y
+    d = dp(t)
+    e = np.column_stack([np.cos(psi), np.sin(psi)])
+    psi_dot = (d[:, 1] * e[:, 0] - d[:, 0] * e[:, 1]) / b
+    return psi, psi_dot, np.sum(d * e, axis=1)
+
+
 def ks_trajectory(frame, ego: np.ndarray, time_step0: int, dt: float):
     """commonroad ``Trajectory`` of ``KSState`` from the executed poses ``ego`` (T, 4)
-    ``[x, y, v, psi]`` (road frame, one row per ``dt``) starting at ``time_step0``."""
+    ``[x, y, v, psi]`` (road frame, one row per ``dt``) starting at ``time_step0``.
+
+    The written position is the vehicle centre (the checker puts the KS rear axle b behind
+    it along the heading). The heading is not the project's course but the rear-axle
+    heading that keeps the rear axle from slipping (:func:`rear_axle_heading`); the speed
+    is the rear axle's and the steering angle the one that turns that heading at its
+    rate, ``delta = atan(L psi' / v_rear)``. So the written states are consistent with
+    the KS model; what is left for the checker to reject is a motion outside its input
+    bounds (steering rate 0.4 rad/s, acceleration).
+    """
     from commonroad.scenario.state import KSState
     from commonroad.scenario.trajectory import Trajectory
 
@@ -126,17 +184,15 @@ def ks_trajectory(frame, ego: np.ndarray, time_step0: int, dt: float):
     L, b = float(p.a + p.b), float(p.b)
     pos, course = road_to_scenario(frame, ego[:, 0], ego[:, 1], ego[:, 3])
     v_c = np.asarray(ego[:, 2], dtype=float)
-    # The project's heading is the course of the vehicle centre; the KS model's state is
-    # the rear axle's heading and speed (the drivability checker places the centre b
-    # ahead of the rear axle). Turning at course rate chi' needs the steering angle
-    # delta = atan(L chi' / v) and puts the centre's course beta = atan(b tan(delta) / L)
-    # ahead of the heading, so orientation = course - beta, v_rear = v_centre cos(beta).
+    # initial heading: the steady-state slip angle of the initial course rate
     rate = np.gradient(np.unwrap(course), dt) if len(course) > 1 else np.zeros(1)
-    delta = np.where(v_c > 0.1, np.arctan(L * rate / np.maximum(v_c, 0.1)), 0.0)
+    d0 = math.atan(L * rate[0] / v_c[0]) if v_c[0] > 0.1 else 0.0
+    psi0 = float(course[0] - math.atan(b * math.tan(d0) / L))
+    t = np.arange(len(v_c)) * dt
+    psi, psi_dot, v = rear_axle_heading(t, pos, psi0, b)
+    delta = np.where(v > 0.1, np.arctan(L * psi_dot / np.maximum(v, 0.1)), 0.0)
     delta = np.clip(delta, p.steering.min, p.steering.max)
-    beta = np.arctan(b * np.tan(delta) / L)
-    ori = np.arctan2(np.sin(course - beta), np.cos(course - beta))
-    v = v_c * np.cos(beta)
+    ori = np.arctan2(np.sin(psi), np.cos(psi))
     states = [KSState(position=pos[k], steering_angle=float(delta[k]), velocity=float(v[k]),
                       orientation=float(ori[k]), time_step=int(time_step0 + k))
               for k in range(len(v))]
