@@ -23,7 +23,9 @@ Checks (:func:`check_trajectory`), all from ``commonroad-drivability-checker``:
 - collision: ``create_collision_checker`` on the scenario's obstacles (the recorded vehicle
   the ego replaces removed) against the ego's time-variant footprint;
 - road compliance: the footprint inside the union of the lanelet polygons with its sliver
-  holes closed (:data:`ROAD_SLIVER`; see :func:`check_trajectory`). The checker's own
+  holes closed (:data:`ROAD_SLIVER`; see :func:`check_trajectory`); the part of the
+  footprint beyond the open ends of the cut map (:func:`map_cut_regions`) is not judged
+  and its first step reported as ``beyond_map_step``. The checker's own
   ``create_road_boundary_obstacle`` (oriented rectangles on the union's contours) is run
   too and its first contact reported as ``dc_boundary_contact_step``; it does not cover
   the open ends of the map (a footprint past the downstream end of the mapped road).
@@ -40,6 +42,7 @@ __all__ = [
     "EGO_VEHICLE_TYPE",
     "check_trajectory",
     "ks_trajectory",
+    "map_cut_regions",
     "rear_axle_heading",
     "road_to_scenario",
     "smooth_boundary",
@@ -47,6 +50,9 @@ __all__ = [
 ]
 
 ROAD_SLIVER = 0.05  #: m, half width of the gaps between lanelets closed for road compliance
+#: m, a lanelet without successor (predecessor) whose end (start) lies within this of the
+#: map's farthest extent along its direction ends at the cut of the map, not at a road end
+MAP_CUT_TOLERANCE = 5.0
 #: name of commonroad's VehicleType closest to the project's bicycle (see module docstring)
 EGO_VEHICLE_TYPE = "BMW_320i"
 
@@ -231,14 +237,65 @@ def _ego_prediction(trajectory, length: float, width: float):
     return TrajectoryPrediction(trajectory, Rectangle(length, width))
 
 
+def map_cut_regions(lanelet_network, tolerance: float = MAP_CUT_TOLERANCE,
+                    reach: float = 1000.0):
+    """The area beyond the open ends of a cut-out map (a shapely geometry, maybe empty).
+
+    A scenario cut from a longer recording ends all its lanes at one line: a lanelet
+    without successor whose end lies within ``tolerance`` of the farthest point of the
+    map along its end direction is such an open end (the real road goes on), and so is a
+    lanelet without predecessor at the upstream cut. For each, the end edge is extruded
+    ``reach`` metres along the lanelet's end (start) direction. A lanelet that ends
+    inside the map (a lane drop) is not an open end.
+    """
+    import shapely
+
+    lls = list(lanelet_network.lanelets)
+    allv = np.vstack([np.asarray(ll.polygon.vertices) for ll in lls])
+    cuts: dict[bool, list] = {True: [], False: []}  # downstream / upstream open ends
+    for ll in lls:
+        c = np.asarray(ll.center_vertices, dtype=float)
+        if len(c) < 2:
+            continue
+        for at_end, linked in ((True, ll.successor), (False, ll.predecessor)):
+            if linked:
+                continue
+            i, j = (-1, -2) if at_end else (0, 1)
+            d = c[i] - c[j]
+            n = float(np.hypot(*d))
+            if n < 1e-9:
+                continue
+            d = d / n
+            if float(np.max(allv @ d)) - float(c[i] @ d) > tolerance:
+                continue  # the lane ends inside the map
+            cuts[at_end].append((np.asarray(ll.right_vertices[i], dtype=float),
+                                 np.asarray(ll.left_vertices[i], dtype=float), d))
+    parts = []
+    for ends in cuts.values():
+        if not ends:
+            continue
+        # one direction per cut: neighbouring strips share their edge points, so strips
+        # extruded in the same direction tile the area beyond the cut without wedges
+        dm = np.sum([d for _, _, d in ends], axis=0)
+        dm = dm / float(np.hypot(*dm))
+        parts += [shapely.Polygon([a, b, b + reach * dm, a + reach * dm]).buffer(0)
+                  for a, b, _ in ends]
+    # 1 mm overlap with the map: the closed lanelet union's edge at the cut and the strips'
+    # shared edge differ by ~1e-5 m, which would leave a sliver of footprint "off road"
+    return shapely.union_all(parts).buffer(1e-3) if parts else shapely.GeometryCollection()
+
+
 def check_trajectory(scenario, trajectory, ego_length: float, ego_width: float, dt: float,
                      exclude_obstacles=(), feasibility: bool = True) -> dict:
     """The drivability checker's verdicts on an executed ego trajectory.
 
     Returns ``{'feasible', 'infeasible_step', 'collision_free', 'collision_step',
-    'collided_with', 'road_compliant', 'off_road_step'}`` (steps are CommonRoad time
-    steps; ``None`` when the check passed). ``exclude_obstacles``: obstacle ids left out of
-    the collision check (the recorded vehicle the ego replaces).
+    'collided_with', 'road_compliant', 'off_road_step', 'beyond_map_step',
+    'dc_boundary_contact_step', 'road_sliver_holes'}`` (steps are CommonRoad time steps;
+    ``None`` when the check passed; ``beyond_map_step``: first step with part of the
+    footprint past an open end of the cut map, where it is not judged).
+    ``exclude_obstacles``: obstacle ids left out of the collision check (the recorded
+    vehicle the ego replaces).
     """
     from commonroad.geometry.shape import Rectangle
     from commonroad_dc.boundary.boundary import create_road_boundary_obstacle
@@ -300,6 +357,12 @@ def check_trajectory(scenario, trajectory, ego_length: float, ego_width: float, 
                                for ll in scenario.lanelet_network.lanelets])
     road = union.buffer(ROAD_SLIVER, join_style=2).buffer(-ROAD_SLIVER, join_style=2)
     road = road.buffer(1e-6)
+    # Past the open ends of the cut map there is no map to judge against: the part of the
+    # footprint beyond the cut is not judged (reported as beyond_map_step). Without this
+    # every ego that merged before the end of a short cut counted as leaving the road
+    # (12:284, 18:352, 20:441: in lane 5, front past the cut, where the recording ends).
+    beyond = map_cut_regions(scenario.lanelet_network)
+    beyond_step = None
     _, boundary = create_road_boundary_obstacle(scenario, method="obb_rectangles")
     off = dc_contact = None
     for s in trajectory.state_list:
@@ -307,19 +370,25 @@ def check_trajectory(scenario, trajectory, ego_length: float, ego_width: float, 
         corners = [np.asarray(s.position) + [0.5 * ego_length * a * c - 0.5 * ego_width * b * sn,
                                               0.5 * ego_length * a * sn + 0.5 * ego_width * b * c]
                    for a, b in ((1, 1), (1, -1), (-1, -1), (-1, 1))]
-        if off is None and not road.contains(shapely.Polygon(corners)):
+        fp = shapely.Polygon(corners)
+        if not beyond.is_empty and fp.intersects(beyond):
+            if beyond_step is None and fp.intersection(beyond).area > 1e-6:
+                beyond_step = int(s.time_step)
+            fp = fp.difference(beyond)
+        if off is None and not fp.is_empty and not road.contains(fp):
             off = int(s.time_step)
         if dc_contact is None:
             rect = Rectangle(ego_length, ego_width, center=np.asarray(s.position),
                              orientation=float(s.orientation))
             if create_collision_object(rect).collide(boundary):
                 dc_contact = int(s.time_step)
-        if off is not None and dc_contact is not None:
+        if off is not None and dc_contact is not None and beyond_step is not None:
             break
     out["dc_boundary_contact_step"] = dc_contact
     out["road_sliver_holes"] = int(sum(len(g.interiors) for g in getattr(union, "geoms",
                                                                           [union])))
     out["road_compliant"] = off is None
     out["off_road_step"] = off
+    out["beyond_map_step"] = beyond_step
     _ = create_collision_checker  # imported to fail early when pycrcc is missing
     return out
