@@ -25,6 +25,7 @@ from lfgc_opt.commonroad.problems import (  # noqa: E402
 from lfgc_opt.commonroad.solution import (  # noqa: E402
     check_trajectory,
     ks_trajectory,
+    rear_axle_heading,
     road_to_scenario,
     smooth_boundary,
 )
@@ -94,6 +95,74 @@ def test_checker_sees_a_collision_and_a_road_departure(rec22):
     far = check_trajectory(scenario, ks_trajectory(rec22.frame, off, int(tr.frames[0]), 0.1),
                            4.0, 1.8, 0.1, feasibility=False)
     assert far["road_compliant"] is False and far["off_road_step"] == int(tr.frames[0])
+
+
+def test_rear_axle_heading_by_hand():
+    """The KS heading that keeps the rear axle from slipping, by hand. A centre point on a
+    circle of radius R = 40 m at v = 20 m/s pulls the rear axle (b = 1.42 m behind it) on
+    the circle of radius sqrt(R^2 - b^2): the heading trails the course by
+    beta = asin(b / R), turns at v / R and the rear axle's speed is v cos(beta). On a
+    straight line the heading is the course."""
+    R, v, b = 40.0, 20.0, 1.42
+    t = np.arange(0.0, 3.0 + 1e-9, 0.1)
+    ang = v / R * t
+    pos = np.column_stack([R * np.sin(ang), R * (1 - np.cos(ang))])  # course = ang
+    beta = np.arcsin(b / R)
+    psi, rate, vr = rear_axle_heading(t, pos, psi0=-beta, b=b)
+    # the ends of the spline (not-a-knot) deviate slightly; the interior is exact
+    np.testing.assert_allclose(psi[2:-2], ang[2:-2] - beta, atol=2e-4)
+    np.testing.assert_allclose(rate[2:-2], v / R, rtol=1e-3)
+    np.testing.assert_allclose(vr[2:-2], v * np.cos(beta), rtol=1e-4)
+    line = np.column_stack([25.0 * t, 0.5 * 25.0 * t])  # course atan(0.5)
+    psi_l, rate_l, vr_l = rear_axle_heading(t, line, psi0=np.arctan(0.5), b=b)
+    np.testing.assert_allclose(psi_l, np.arctan(0.5), atol=1e-9)
+    np.testing.assert_allclose(vr_l, 25.0 * np.hypot(1, 0.5), rtol=1e-9)
+
+
+def test_ks_export_is_feasible_unless_the_steering_jumps(rec22):
+    """ks_trajectory on a straight drive at 20 m/s in lane 5 (road frame): the drivability
+    checker accepts the states. The same drive turning at step 10, tangentially, onto a
+    circle of R = 12 m needs the steering to jump by about atan(2.58 / 12) = 0.21 rad,
+    five times what the BMW 320i's 0.4 rad/s steering rate gives in one 0.1 s step:
+    rejected there."""
+    v, n, x0 = 20.0, 30, 60.0
+    W = rec22.road.lane_width
+    s = v * 0.1 * np.arange(n)
+    ego = np.column_stack([x0 + s, np.full(n, W), np.full(n, v), np.zeros(n)])
+    scenario = open_scenario(F22)[0]
+    c = check_trajectory(scenario, ks_trajectory(rec22.frame, ego, 0, 0.1), 5.0, 2.0, 0.1)
+    assert c["feasible"] is True
+    swerve = ego.copy()
+    Rs, k = 12.0, np.arange(n - 10)
+    ang = v * 0.1 * k / Rs
+    swerve[10:, 0] = ego[10, 0] + Rs * np.sin(ang)
+    swerve[10:, 1] = W - Rs * (1 - np.cos(ang))
+    swerve[10:, 3] = -ang
+    bad = check_trajectory(scenario, ks_trajectory(rec22.frame, swerve, 0, 0.1), 5.0, 2.0, 0.1)
+    assert bad["feasible"] is False and 8 <= bad["infeasible_step"] <= 11
+
+
+def test_road_past_the_cut_of_the_map_is_not_judged(rec22):
+    """US101-22's lanes all end at the cut of the recording. An ego driving on in lane 5
+    past it is not off the road (the part beyond the cut is not judged, and its first
+    step is reported); the same ego 30 m to the left of the road beyond the cut is off
+    the road, and so is an ego beside the road before the cut."""
+    scenario, _ = open_scenario(F22)
+    end = float(rec22.frame.b_x[-1] - rec22.frame.x0)
+    W = rec22.road.lane_width
+    x = np.arange(end - 30.0, end + 30.0, 2.0)
+    n = len(x)
+    lane5 = np.column_stack([x, np.full(n, W), np.full(n, 20.0), np.zeros(n)])
+    c = check_trajectory(scenario, ks_trajectory(rec22.frame, lane5, 0, 0.1), 5.0, 2.0, 0.1,
+                         feasibility=False)
+    k_past = int(np.flatnonzero(x + 2.5 > end + 0.1)[0])
+    assert c["road_compliant"] is True and c["off_road_step"] is None
+    assert abs(c["beyond_map_step"] - k_past) <= 1
+    wide = lane5.copy()
+    wide[:, 1] += 30.0
+    w = check_trajectory(scenario, ks_trajectory(rec22.frame, wide, 0, 0.1), 5.0, 2.0, 0.1,
+                         feasibility=False)
+    assert w["road_compliant"] is False and w["off_road_step"] == 0
 
 
 def test_road_compliance_ignores_the_slivers_between_lanelets(rec22):
