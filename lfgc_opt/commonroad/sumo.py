@@ -45,6 +45,7 @@ import math
 import os
 import re
 import shutil
+import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -73,21 +74,37 @@ INVALID = 1e6  #: |position| above this is SUMO's "not inserted" placeholder
 
 
 def ensure_sumo_on_path() -> str:
-    """Make sure the ``sumo`` binary is found (``SUMO_HOME`` and ``PATH``); returns it."""
+    """Make sure the ``sumo`` binary is found (``SUMO_HOME`` and ``PATH``); returns it.
+
+    Looked up on ``PATH``, else under ``$SUMO_HOME/bin``, the eclipse-sumo package and the
+    running interpreter's ``bin`` (a venv used without activating it). A ``SUMO_HOME``
+    without a ``bin/sumo`` (the sumo-data package sets one to its data folder) is
+    replaced by the eclipse-sumo package's."""
     exe = shutil.which("sumo")
     if exe:
         os.environ.setdefault("SUMO_HOME", str(Path(exe).resolve().parents[1]))
         return exe
-    home = os.environ.get("SUMO_HOME")
-    if not home:
+    homes = [os.environ.get("SUMO_HOME")]
+    try:
         import sumo  # eclipse-sumo wheel
 
-        home = sumo.SUMO_HOME
-        os.environ["SUMO_HOME"] = home
-    os.environ["PATH"] = str(Path(home) / "bin") + os.pathsep + os.environ.get("PATH", "")
+        homes.append(sumo.SUMO_HOME)
+    except Exception:  # noqa: BLE001 - reported below if nothing is found
+        pass
+    for home in filter(None, homes):
+        if (Path(home) / "bin" / "sumo").is_file():
+            os.environ["SUMO_HOME"] = str(home)
+            os.environ["PATH"] = (str(Path(home) / "bin") + os.pathsep
+                                  + os.environ.get("PATH", ""))
+            break
+    else:
+        venv_bin = Path(sys.executable).parent
+        if (venv_bin / "sumo").is_file():
+            os.environ["PATH"] = str(venv_bin) + os.pathsep + os.environ.get("PATH", "")
     exe = shutil.which("sumo")
     if not exe:
-        raise RuntimeError(f"no sumo binary under SUMO_HOME={home}")
+        raise RuntimeError(f"no sumo binary on PATH or under SUMO_HOME (tried {homes}); "
+                           "install the extra [sumo] (eclipse-sumo)")
     return exe
 
 
