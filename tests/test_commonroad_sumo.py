@@ -81,6 +81,11 @@ def test_sumo_vehicle_brakes_only_when_the_ego_merges_in_front():
     assert np.nanmin(merge - keep) < -3.0
     assert np.nanmax(np.abs(keep - slow)) < 0.5
     assert runs["keep"]["t_cross"] is None and runs["merge"]["t_cross"] is not None
+    # the project's outcome classes: the scripted merge is one, the kept lane at the end of
+    # the 3.2 s run is a failure to merge by the time limit (far from the lane end)
+    assert runs["merge"]["outcome"] == "success"
+    assert (runs["keep"]["outcome"], runs["keep"]["end_reason"]) == ("fail_to_merge",
+                                                                     "time_limit")
 
 
 def test_lfgc_merges_in_reactive_traffic_and_the_checks_agree():

@@ -465,14 +465,45 @@ def _metrics(planner: LFGCSumoPlanner, scenario, frame, n_steps: int,
     if len(above) and above[-1]:
         below = np.flatnonzero(~above)
         t_cross = float((below[-1] + 1) * dt) if len(below) else 0.0
-    if collision_step is not None and (merge is None or collision_step <= K):
-        outcome = "collision"
+    # The project's physical outcome classes (lfgc_opt.simulator.classify_step): the first
+    # event of the executed motion decides -- a vehicle contact, the barrier at the lane
+    # end, a motion no car can make (lfgc_opt.motion), the footprint off the road; else a
+    # merge is a success, and an ego still in the merge lane when the run ends fails to
+    # merge ('stopped_at_lane_end' when it stands within LANE_END_ZONE of the end).
+    from ..motion import MOTION_REASONS, motion_violation
+    from ..simulator import LANE_END_ZONE, barrier_contact
+
+    half = g.footprint_half
+    event = None  # (step, outcome, end_reason, collided)
+    for k in range(1, K):
+        x, y, _, psi = P[k]
+        if collision_step is not None and collision_step <= k:
+            event = (collision_step, "collision", "vehicle", collided)
+            break
+        if bool(barrier_contact(road, x, y, psi, half)):
+            event = (k, "collision", "barrier", ["barrier"])
+            break
+        code = int(motion_violation(P[k - 1], P[k], planner.cfg.library.psi_max))
+        if code:
+            event = (k, "infeasible_motion", MOTION_REASONS[code], [])
+            break
+        if not bool(road.box_on_road(x, y, psi, *half)):
+            event = (k, "road_departure", "off_road", [])
+            break
+    if event is None and collision_step == 0:
+        event = (0, "collision", "vehicle", collided)
+    end_reason = planner.end_reason or "horizon"
+    if event is not None:  # collision_step / collided_with stay the vehicle contacts
+        event_step, outcome, end_reason, _ = event
     elif merge is not None:
-        outcome = "success"
-    elif planner.end_reason == "lane_end":
-        outcome = "fail_to_merge"
+        event_step, outcome = None, "success"
     else:
-        outcome = "unresolved"
+        event_step, outcome = None, "fail_to_merge"
+        front = P[-1, 0] + 0.5 * g.length
+        if planner.end_reason != "lane_end":
+            end_reason = ("stopped_at_lane_end" if P[-1, 2] < 0.5
+                          and P[-1, 1] < road.merge_boundary_y
+                          and road.accel_lane_end - front <= LANE_END_ZONE else "time_limit")
     # the new follower: nearest vehicle behind the ego in the target lane at the crossing
     follower, f_brake, f_dv = None, None, None
     kc = None if t_cross is None else int(round(t_cross / dt))
@@ -495,7 +526,8 @@ def _metrics(planner: LFGCSumoPlanner, scenario, frame, n_steps: int,
             f_dv = (float(np.nanmax(np.fmax.accumulate(vf) - vf))
                     if np.isfinite(vf).any() else None)
     del acc  # SUMO's acceleration attribute is not used: speed differences are
-    return {"outcome": outcome, "collision_step": collision_step, "collided_with": collided,
+    return {"outcome": outcome, "end_reason": end_reason, "event_step": event_step,
+            "collision_step": collision_step, "collided_with": collided,
             "t_merge": None if merge is None else merge * dt, "t_cross": t_cross,
             "min_gap": min_gap if math.isfinite(min_gap) else None,
             "min_gap_vehicle": min_gap_id, "new_follower": follower,
@@ -592,7 +624,7 @@ def run_sumo_scenario(folder, controller: str = "sampled", policy="auto",
             interacting_ids=list(setup.interacting_ids),
             desired_speed=float(np.median(vdes)) if vdes else None,
             desired_speed_range=[min(vdes), max(vdes)] if vdes else None,
-            **m, end_reason=planner.end_reason or "horizon", horizon_steps=int(horizon),
+            **m, horizon_steps=int(horizon),
             goal_horizon_steps=int(goal_end),
             merged_within_goal_horizon=(m["t_merge"] is not None
                                         and m["t_merge"] <= goal_end * rec.dt + 1e-9),
@@ -611,9 +643,11 @@ def run_sumo_scenario(folder, controller: str = "sampled", policy="auto",
             row["cr_checks"] = check_trajectory(result.scenario, traj, g.length, g.width,
                                                 rec.dt)
             c = row["cr_checks"]
+            # SUMO's collision list, the drivability checker and the project's own
+            # footprint test (collision_step, also after an earlier other event) agree
             row["checks_agree"] = bool((c["collision_free"] == (not sumo_coll))
                                        and (c["collision_free"]
-                                            == (row["outcome"] != "collision")))
+                                            == (row["collision_step"] is None)))
         if plot_path is not None:
             row["figure"] = str(plot_sumo(row, P, result.scenario, rec.frame, road, plot_path))
     except Exception as exc:  # noqa: BLE001 - one broken scenario must not stop the run
