@@ -34,6 +34,11 @@ Facts about the packages that are handled here (see the data README):
 - the ``sumo`` binary must be found: ``SUMO_HOME`` is set from the ``eclipse-sumo``
   package when it is missing and its ``bin`` is put on ``PATH``.
 
+Outcomes are the project's physical classes (:func:`lfgc_opt.simulator.classify_step`):
+the first vehicle / barrier contact, infeasible motion (:mod:`lfgc_opt.motion`) or road
+departure of the executed motion decides; else a merge is a success and an unmerged ego
+at the end of the run fails to merge (``stopped_at_lane_end`` / ``time_limit``).
+
 Observation delay: when the planner is called at step k, commonroad-sumo has synchronised
 the other vehicles up to step k - 1; their states are extrapolated by one step at constant
 velocity.
