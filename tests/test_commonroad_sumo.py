@@ -23,6 +23,7 @@ pytest.importorskip("commonroad_dc.feasibility.feasibility_checker",
 from lfgc_opt.commonroad.sumo import (  # noqa: E402
     ScriptedSumoPlanner,
     ensure_sumo_on_path,
+    follower_counterfactual,
     prepare_folder,
     run_sumo_scenario,
 )
@@ -86,6 +87,16 @@ def test_sumo_vehicle_brakes_only_when_the_ego_merges_in_front():
     assert runs["merge"]["outcome"] == "success"
     assert (runs["keep"]["outcome"], runs["keep"]["end_reason"]) == ("fail_to_merge",
                                                                      "time_limit")
+    # the counterfactual of the merge (the same x(t), start lane kept) is the kept-lane
+    # run: the speed the merge cost vehicle 100 is the largest keep - merge difference
+    m = runs["merge"]
+    cf = follower_counterfactual(S23, m, m["ego"], m["sumo_speed"], seed=0)
+    kc = int(round(m["t_cross"] / 0.1))
+    full_keep, full_merge = runs["keep"]["sumo_speed"][100], m["sumo_speed"][100]
+    n = min(len(full_keep), len(full_merge))
+    assert cf["new_follower_speed_deficit"] == pytest.approx(
+        float(np.nanmax((full_keep[:n] - full_merge[:n])[kc:])), abs=1e-9)
+    assert cf["new_follower_speed_deficit"] > 3.0
 
 
 def test_lfgc_merges_in_reactive_traffic_and_the_checks_agree():

@@ -65,8 +65,10 @@ from ..reward import boxes_overlap
 from ..trajectories import LANE, LC_ELAPSED, X, Y, initial_ego_state
 
 __all__ = [
+    "CounterfactualSumoPlanner",
     "LFGCSumoPlanner",
     "ScriptedSumoPlanner",
+    "follower_counterfactual",
     "ensure_sumo_on_path",
     "prepare_folder",
     "run_interactive",
@@ -321,6 +323,63 @@ class ScriptedSumoPlanner(LFGCSumoPlanner):
         out[:, LANE] = np.where(s >= 1, float(self.road.target_lane), 0.0)
         return out, {"t": round(obs.time, 3), "plan": "scripted", "fallback": False,
                      "compute_ms": 0.0, "beliefs": {}, "interacting": [], "n_environment": 0}
+
+
+class CounterfactualSumoPlanner(LFGCSumoPlanner):
+    """The ego that does not merge, for the new follower's counterfactual: it keeps the
+    longitudinal positions ``poses[:, 0]`` of a run (one row per 0.1 s) in its start lane,
+    held 1 m before the merge-lane end once it gets there (SUMO would otherwise map an
+    ego past the end onto the next lane). The controller is not used."""
+
+    def __init__(self, controller, setup, frame, dt: float = 0.1, *, poses):
+        super().__init__(controller, setup, frame, dt)
+        self.poses = np.asarray(poses, dtype=float)
+        self.y0 = float(self.ego_state[Y])
+        g = self.cfg.geometry
+        self.x_cap = float(self.road.accel_lane_end - 0.5 * g.length - 1.0)
+
+    def plan_states(self, obs):
+        k0 = int(round(obs.time / self.dt))
+        last = len(self.poses) - 1
+        idx = np.clip(k0 + np.arange(1, self.sub + 1), 0, last)
+        x = np.minimum(self.poses[idx, 0], self.x_cap)
+        prev = min(float(self.poses[min(k0, last), 0]), self.x_cap)
+        out = np.zeros((len(idx), self.ego_state.size))
+        out[:, X], out[:, Y] = x, self.y0
+        out[:, 2] = np.maximum(np.diff(np.r_[prev, x]) / self.dt, 0.0)
+        out[:, LC_ELAPSED], out[:, LANE] = -1.0, 0.0
+        return out, {"t": round(obs.time, 3), "plan": "counterfactual", "fallback": False,
+                     "compute_ms": 0.0, "beliefs": {}, "interacting": [], "n_environment": 0}
+
+
+def follower_counterfactual(folder, row: dict, ego: np.ndarray, sumo_speed: dict,
+                            seed: int = 0) -> dict:
+    """The new follower's speed with and without the merge: the same scenario and SUMO
+    seed with :class:`CounterfactualSumoPlanner` (the ego's executed x(t), its start lane),
+    for as many steps. Returns ``new_follower_cf_min_accel`` (the follower's lowest
+    acceleration after ``t_cross`` without the merge: its own car following) and
+    ``new_follower_speed_deficit`` (the largest amount by which it is slower after the
+    merge than without it: the speed the merge cost it)."""
+    import functools
+
+    fid, tc = row.get("new_follower"), row.get("t_cross")
+    if fid is None or tc is None:
+        return {}
+    fac = functools.partial(CounterfactualSumoPlanner, poses=ego)
+    cf = run_sumo_scenario(folder, planner_factory=fac, policy="exact", seed=seed,
+                           max_steps=int(row["steps_simulated"]), checks=False,
+                           keep_traffic=True)
+    if cf.get("outcome") == "error":
+        return {"counterfactual_error": cf.get("error")}
+    kc = int(round(tc / 0.1))
+    v_run = np.asarray(sumo_speed.get(fid, []), dtype=float)[kc:]
+    v_cf = np.asarray(cf["sumo_speed"].get(fid, []), dtype=float)[kc:]
+    n = min(len(v_run), len(v_cf))
+    d = v_cf[:n] - v_run[:n]
+    a = np.diff(v_cf[:n]) / 0.1
+    return {"new_follower_cf_min_accel": float(np.nanmin(a)) if np.isfinite(a).any() else None,
+            "new_follower_speed_deficit": float(np.nanmax(d)) if np.isfinite(d).any()
+            else None}
 
 
 def _simulation_class():
@@ -711,6 +770,7 @@ def plot_sumo(row: dict, P: np.ndarray, scenario, frame, road, path) -> Path:
 CSV_COLUMNS = [
     "scenario", "mode", "controller", "seed", "outcome", "t_cross", "t_merge", "min_gap",
     "min_gap_vehicle", "new_follower", "new_follower_min_accel", "new_follower_speed_drop",
+    "new_follower_cf_min_accel", "new_follower_speed_deficit",
     "step_ms_median", "step_ms_p90", "sumo_step_ms_median", "fallback_steps",
     "merged_within_goal_horizon", "goal_horizon_steps",
     "collided_with", "sumo_collisions", "cr_collision_free", "cr_feasible",
@@ -788,11 +848,13 @@ def _csv(rows):
 def run_interactive(folders: Sequence, out_dir="results/commonroad-sumo",
                     controllers: Sequence[str] = ("sampled",), policy="auto",
                     cfg: LFGCConfig | None = None, seed: int = 0, plots: bool = True,
-                    replay: bool = True, replay_dir=None,
+                    replay: bool = True, replay_dir=None, counterfactual: bool = True,
                     echo: Callable[[str], None] | None = print) -> dict:
     """Every interactive scenario folder with every controller: reactive SUMO traffic and,
     beside it, the non-reactive replay of the recorded traffic (``replay_dir``: the
-    CommonRoad US-101 recordings, default ``$LFGC_US101_DIR``). Writes ``summary.json``,
+    CommonRoad US-101 recordings, default ``$LFGC_US101_DIR``); with ``counterfactual``
+    the new follower's speed is compared with the same run without the merge
+    (:func:`follower_counterfactual`). Writes ``summary.json``,
     ``summary.csv`` and a figure per run to ``out_dir``."""
     cfg = cfg or LFGCConfig()
     out = Path(out_dir)
@@ -817,7 +879,11 @@ def run_interactive(folders: Sequence, out_dir="results/commonroad-sumo",
             safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", c)
             row = run_sumo_scenario(f, c, policy, cfg, seed=seed,
                                     plot_path=out / safe / f"{f.name}_sumo.png" if plots
-                                    else None)
+                                    else None, keep_traffic=counterfactual)
+            ego, speeds = row.pop("ego", None), row.pop("sumo_speed", None)
+            row.pop("traffic", None)
+            if counterfactual and ego is not None and row.get("outcome") != "error":
+                row.update(follower_counterfactual(f, row, ego, speeds, seed=seed))
             rows.append(row)
             flush()
             if echo:
@@ -838,6 +904,8 @@ def _line(r: dict) -> str:
     s = f"[{r['controller']}] {r['scenario']} ({r['mode']}): {r.get('outcome')}"
     for k, lab, fmt in (("t_cross", "crosses", "{:.1f} s"), ("min_gap", "min gap", "{:.1f} m"),
                         ("new_follower_min_accel", "new follower min accel", "{:.2f} m/s^2"),
+                        ("new_follower_cf_min_accel", "without the merge", "{:.2f} m/s^2"),
+                        ("new_follower_speed_deficit", "speed cost", "{:.2f} m/s"),
                         ("step_ms_median", "step", "{:.0f} ms")):
         if r.get(k) is not None:
             s += f", {lab} " + fmt.format(r[k])
