@@ -34,6 +34,11 @@ Facts about the packages that are handled here (see the data README):
 - the ``sumo`` binary must be found: ``SUMO_HOME`` is set from the ``eclipse-sumo``
   package when it is missing and its ``bin`` is put on ``PATH``.
 
+Outcomes are the project's physical classes (:func:`lfgc_opt.simulator.classify_step`):
+the first vehicle / barrier contact, infeasible motion (:mod:`lfgc_opt.motion`) or road
+departure of the executed motion decides; else a merge is a success and an unmerged ego
+at the end of the run fails to merge (``stopped_at_lane_end`` / ``time_limit``).
+
 Observation delay: when the planner is called at step k, commonroad-sumo has synchronised
 the other vehicles up to step k - 1; their states are extrapolated by one step at constant
 velocity.
@@ -45,6 +50,7 @@ import math
 import os
 import re
 import shutil
+import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
@@ -59,8 +65,10 @@ from ..reward import boxes_overlap
 from ..trajectories import LANE, LC_ELAPSED, X, Y, initial_ego_state
 
 __all__ = [
+    "CounterfactualSumoPlanner",
     "LFGCSumoPlanner",
     "ScriptedSumoPlanner",
+    "follower_counterfactual",
     "ensure_sumo_on_path",
     "prepare_folder",
     "run_interactive",
@@ -73,21 +81,37 @@ INVALID = 1e6  #: |position| above this is SUMO's "not inserted" placeholder
 
 
 def ensure_sumo_on_path() -> str:
-    """Make sure the ``sumo`` binary is found (``SUMO_HOME`` and ``PATH``); returns it."""
+    """Make sure the ``sumo`` binary is found (``SUMO_HOME`` and ``PATH``); returns it.
+
+    Looked up on ``PATH``, else under ``$SUMO_HOME/bin``, the eclipse-sumo package and the
+    running interpreter's ``bin`` (a venv used without activating it). A ``SUMO_HOME``
+    without a ``bin/sumo`` (the sumo-data package sets one to its data folder) is
+    replaced by the eclipse-sumo package's."""
     exe = shutil.which("sumo")
     if exe:
         os.environ.setdefault("SUMO_HOME", str(Path(exe).resolve().parents[1]))
         return exe
-    home = os.environ.get("SUMO_HOME")
-    if not home:
+    homes = [os.environ.get("SUMO_HOME")]
+    try:
         import sumo  # eclipse-sumo wheel
 
-        home = sumo.SUMO_HOME
-        os.environ["SUMO_HOME"] = home
-    os.environ["PATH"] = str(Path(home) / "bin") + os.pathsep + os.environ.get("PATH", "")
+        homes.append(sumo.SUMO_HOME)
+    except Exception:  # noqa: BLE001 - reported below if nothing is found
+        pass
+    for home in filter(None, homes):
+        if (Path(home) / "bin" / "sumo").is_file():
+            os.environ["SUMO_HOME"] = str(home)
+            os.environ["PATH"] = (str(Path(home) / "bin") + os.pathsep
+                                  + os.environ.get("PATH", ""))
+            break
+    else:
+        venv_bin = Path(sys.executable).parent
+        if (venv_bin / "sumo").is_file():
+            os.environ["PATH"] = str(venv_bin) + os.pathsep + os.environ.get("PATH", "")
     exe = shutil.which("sumo")
     if not exe:
-        raise RuntimeError(f"no sumo binary under SUMO_HOME={home}")
+        raise RuntimeError(f"no sumo binary on PATH or under SUMO_HOME (tried {homes}); "
+                           "install the extra [sumo] (eclipse-sumo)")
     return exe
 
 
@@ -225,7 +249,8 @@ class LFGCSumoPlanner(_Base):
         rec = {"t": round(obs.time, 3), "plan": d.lateral_plan, "fallback": bool(d.fallback),
                "compute_ms": 1e3 * float(d.compute_time),
                "beliefs": {str(k): float(v) for k, v in d.beliefs.items()},
-               "interacting": list(obs.interacting_ids), "n_environment": len(obs.environment)}
+               "interacting": list(obs.interacting_ids), "n_environment": len(obs.environment),
+               "desired_speed": (d.info or {}).get("desired_speed")}
         return np.asarray(plan.plan_states)[1:self.sub + 1], rec
 
     def plan(self, sc, pp, ref_path=None):
@@ -298,6 +323,63 @@ class ScriptedSumoPlanner(LFGCSumoPlanner):
         out[:, LANE] = np.where(s >= 1, float(self.road.target_lane), 0.0)
         return out, {"t": round(obs.time, 3), "plan": "scripted", "fallback": False,
                      "compute_ms": 0.0, "beliefs": {}, "interacting": [], "n_environment": 0}
+
+
+class CounterfactualSumoPlanner(LFGCSumoPlanner):
+    """The ego that does not merge, for the new follower's counterfactual: it keeps the
+    longitudinal positions ``poses[:, 0]`` of a run (one row per 0.1 s) in its start lane,
+    held 1 m before the merge-lane end once it gets there (SUMO would otherwise map an
+    ego past the end onto the next lane). The controller is not used."""
+
+    def __init__(self, controller, setup, frame, dt: float = 0.1, *, poses):
+        super().__init__(controller, setup, frame, dt)
+        self.poses = np.asarray(poses, dtype=float)
+        self.y0 = float(self.ego_state[Y])
+        g = self.cfg.geometry
+        self.x_cap = float(self.road.accel_lane_end - 0.5 * g.length - 1.0)
+
+    def plan_states(self, obs):
+        k0 = int(round(obs.time / self.dt))
+        last = len(self.poses) - 1
+        idx = np.clip(k0 + np.arange(1, self.sub + 1), 0, last)
+        x = np.minimum(self.poses[idx, 0], self.x_cap)
+        prev = min(float(self.poses[min(k0, last), 0]), self.x_cap)
+        out = np.zeros((len(idx), self.ego_state.size))
+        out[:, X], out[:, Y] = x, self.y0
+        out[:, 2] = np.maximum(np.diff(np.r_[prev, x]) / self.dt, 0.0)
+        out[:, LC_ELAPSED], out[:, LANE] = -1.0, 0.0
+        return out, {"t": round(obs.time, 3), "plan": "counterfactual", "fallback": False,
+                     "compute_ms": 0.0, "beliefs": {}, "interacting": [], "n_environment": 0}
+
+
+def follower_counterfactual(folder, row: dict, ego: np.ndarray, sumo_speed: dict,
+                            seed: int = 0) -> dict:
+    """The new follower's speed with and without the merge: the same scenario and SUMO
+    seed with :class:`CounterfactualSumoPlanner` (the ego's executed x(t), its start lane),
+    for as many steps. Returns ``new_follower_cf_min_accel`` (the follower's lowest
+    acceleration after ``t_cross`` without the merge: its own car following) and
+    ``new_follower_speed_deficit`` (the largest amount by which it is slower after the
+    merge than without it: the speed the merge cost it)."""
+    import functools
+
+    fid, tc = row.get("new_follower"), row.get("t_cross")
+    if fid is None or tc is None:
+        return {}
+    fac = functools.partial(CounterfactualSumoPlanner, poses=ego)
+    cf = run_sumo_scenario(folder, planner_factory=fac, policy="exact", seed=seed,
+                           max_steps=int(row["steps_simulated"]), checks=False,
+                           keep_traffic=True)
+    if cf.get("outcome") == "error":
+        return {"counterfactual_error": cf.get("error")}
+    kc = int(round(tc / 0.1))
+    v_run = np.asarray(sumo_speed.get(fid, []), dtype=float)[kc:]
+    v_cf = np.asarray(cf["sumo_speed"].get(fid, []), dtype=float)[kc:]
+    n = min(len(v_run), len(v_cf))
+    d = v_cf[:n] - v_run[:n]
+    a = np.diff(v_cf[:n]) / 0.1
+    return {"new_follower_cf_min_accel": float(np.nanmin(a)) if np.isfinite(a).any() else None,
+            "new_follower_speed_deficit": float(np.nanmax(d)) if np.isfinite(d).any()
+            else None}
 
 
 def _simulation_class():
@@ -447,14 +529,45 @@ def _metrics(planner: LFGCSumoPlanner, scenario, frame, n_steps: int,
     if len(above) and above[-1]:
         below = np.flatnonzero(~above)
         t_cross = float((below[-1] + 1) * dt) if len(below) else 0.0
-    if collision_step is not None and (merge is None or collision_step <= K):
-        outcome = "collision"
+    # The project's physical outcome classes (lfgc_opt.simulator.classify_step): the first
+    # event of the executed motion decides -- a vehicle contact, the barrier at the lane
+    # end, a motion no car can make (lfgc_opt.motion), the footprint off the road; else a
+    # merge is a success, and an ego still in the merge lane when the run ends fails to
+    # merge ('stopped_at_lane_end' when it stands within LANE_END_ZONE of the end).
+    from ..motion import MOTION_REASONS, motion_violation
+    from ..simulator import LANE_END_ZONE, barrier_contact
+
+    half = g.footprint_half
+    event = None  # (step, outcome, end_reason, collided)
+    for k in range(1, K):
+        x, y, _, psi = P[k]
+        if collision_step is not None and collision_step <= k:
+            event = (collision_step, "collision", "vehicle", collided)
+            break
+        if bool(barrier_contact(road, x, y, psi, half)):
+            event = (k, "collision", "barrier", ["barrier"])
+            break
+        code = int(motion_violation(P[k - 1], P[k], planner.cfg.library.psi_max))
+        if code:
+            event = (k, "infeasible_motion", MOTION_REASONS[code], [])
+            break
+        if not bool(road.box_on_road(x, y, psi, *half)):
+            event = (k, "road_departure", "off_road", [])
+            break
+    if event is None and collision_step == 0:
+        event = (0, "collision", "vehicle", collided)
+    end_reason = planner.end_reason or "horizon"
+    if event is not None:  # collision_step / collided_with stay the vehicle contacts
+        event_step, outcome, end_reason, _ = event
     elif merge is not None:
-        outcome = "success"
-    elif planner.end_reason == "lane_end":
-        outcome = "fail_to_merge"
+        event_step, outcome = None, "success"
     else:
-        outcome = "unresolved"
+        event_step, outcome = None, "fail_to_merge"
+        front = P[-1, 0] + 0.5 * g.length
+        if planner.end_reason != "lane_end":
+            end_reason = ("stopped_at_lane_end" if P[-1, 2] < 0.5
+                          and P[-1, 1] < road.merge_boundary_y
+                          and road.accel_lane_end - front <= LANE_END_ZONE else "time_limit")
     # the new follower: nearest vehicle behind the ego in the target lane at the crossing
     follower, f_brake, f_dv = None, None, None
     kc = None if t_cross is None else int(round(t_cross / dt))
@@ -477,7 +590,8 @@ def _metrics(planner: LFGCSumoPlanner, scenario, frame, n_steps: int,
             f_dv = (float(np.nanmax(np.fmax.accumulate(vf) - vf))
                     if np.isfinite(vf).any() else None)
     del acc  # SUMO's acceleration attribute is not used: speed differences are
-    return {"outcome": outcome, "collision_step": collision_step, "collided_with": collided,
+    return {"outcome": outcome, "end_reason": end_reason, "event_step": event_step,
+            "collision_step": collision_step, "collided_with": collided,
             "t_merge": None if merge is None else merge * dt, "t_cross": t_cross,
             "min_gap": min_gap if math.isfinite(min_gap) else None,
             "min_gap_vehicle": min_gap_id, "new_follower": follower,
@@ -565,11 +679,16 @@ def run_sumo_scenario(folder, controller: str = "sampled", policy="auto",
         ego_sid = getattr(sim, "ego_sumo_id", None)
         sumo_coll = [c for c in sim.collisions if ego_sid in (c["collider"], c["victim"])]
         comp = [r["compute_ms"] for r in planner.log]
+        # the controller's own desired-speed rule (DesiredSpeedConfig), one value per plan
+        vdes = [float(r["desired_speed"]) for r in planner.log
+                if r.get("desired_speed") is not None and math.isfinite(r["desired_speed"])]
         row.update(
             task=task["scenario_id"] + f":pp{task['planning_problem_id']}",
             planning_problem_id=task["planning_problem_id"], policy=note,
-            interacting_ids=list(setup.interacting_ids), desired_speed=setup.desired_speed,
-            **m, end_reason=planner.end_reason or "horizon", horizon_steps=int(horizon),
+            interacting_ids=list(setup.interacting_ids),
+            desired_speed=float(np.median(vdes)) if vdes else None,
+            desired_speed_range=[min(vdes), max(vdes)] if vdes else None,
+            **m, horizon_steps=int(horizon),
             goal_horizon_steps=int(goal_end),
             merged_within_goal_horizon=(m["t_merge"] is not None
                                         and m["t_merge"] <= goal_end * rec.dt + 1e-9),
@@ -588,9 +707,11 @@ def run_sumo_scenario(folder, controller: str = "sampled", policy="auto",
             row["cr_checks"] = check_trajectory(result.scenario, traj, g.length, g.width,
                                                 rec.dt)
             c = row["cr_checks"]
+            # SUMO's collision list, the drivability checker and the project's own
+            # footprint test (collision_step, also after an earlier other event) agree
             row["checks_agree"] = bool((c["collision_free"] == (not sumo_coll))
                                        and (c["collision_free"]
-                                            == (row["outcome"] != "collision")))
+                                            == (row["collision_step"] is None)))
         if plot_path is not None:
             row["figure"] = str(plot_sumo(row, P, result.scenario, rec.frame, road, plot_path))
     except Exception as exc:  # noqa: BLE001 - one broken scenario must not stop the run
@@ -649,6 +770,7 @@ def plot_sumo(row: dict, P: np.ndarray, scenario, frame, road, path) -> Path:
 CSV_COLUMNS = [
     "scenario", "mode", "controller", "seed", "outcome", "t_cross", "t_merge", "min_gap",
     "min_gap_vehicle", "new_follower", "new_follower_min_accel", "new_follower_speed_drop",
+    "new_follower_cf_min_accel", "new_follower_speed_deficit",
     "step_ms_median", "step_ms_p90", "sumo_step_ms_median", "fallback_steps",
     "merged_within_goal_horizon", "goal_horizon_steps",
     "collided_with", "sumo_collisions", "cr_collision_free", "cr_feasible",
@@ -726,11 +848,13 @@ def _csv(rows):
 def run_interactive(folders: Sequence, out_dir="results/commonroad-sumo",
                     controllers: Sequence[str] = ("sampled",), policy="auto",
                     cfg: LFGCConfig | None = None, seed: int = 0, plots: bool = True,
-                    replay: bool = True, replay_dir=None,
+                    replay: bool = True, replay_dir=None, counterfactual: bool = True,
                     echo: Callable[[str], None] | None = print) -> dict:
     """Every interactive scenario folder with every controller: reactive SUMO traffic and,
     beside it, the non-reactive replay of the recorded traffic (``replay_dir``: the
-    CommonRoad US-101 recordings, default ``$LFGC_US101_DIR``). Writes ``summary.json``,
+    CommonRoad US-101 recordings, default ``$LFGC_US101_DIR``); with ``counterfactual``
+    the new follower's speed is compared with the same run without the merge
+    (:func:`follower_counterfactual`). Writes ``summary.json``,
     ``summary.csv`` and a figure per run to ``out_dir``."""
     cfg = cfg or LFGCConfig()
     out = Path(out_dir)
@@ -755,7 +879,11 @@ def run_interactive(folders: Sequence, out_dir="results/commonroad-sumo",
             safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", c)
             row = run_sumo_scenario(f, c, policy, cfg, seed=seed,
                                     plot_path=out / safe / f"{f.name}_sumo.png" if plots
-                                    else None)
+                                    else None, keep_traffic=counterfactual)
+            ego, speeds = row.pop("ego", None), row.pop("sumo_speed", None)
+            row.pop("traffic", None)
+            if counterfactual and ego is not None and row.get("outcome") != "error":
+                row.update(follower_counterfactual(f, row, ego, speeds, seed=seed))
             rows.append(row)
             flush()
             if echo:
@@ -776,6 +904,8 @@ def _line(r: dict) -> str:
     s = f"[{r['controller']}] {r['scenario']} ({r['mode']}): {r.get('outcome')}"
     for k, lab, fmt in (("t_cross", "crosses", "{:.1f} s"), ("min_gap", "min gap", "{:.1f} m"),
                         ("new_follower_min_accel", "new follower min accel", "{:.2f} m/s^2"),
+                        ("new_follower_cf_min_accel", "without the merge", "{:.2f} m/s^2"),
+                        ("new_follower_speed_deficit", "speed cost", "{:.2f} m/s"),
                         ("step_ms_median", "step", "{:.0f} ms")):
         if r.get(k) is not None:
             s += f", {lab} " + fmt.format(r[k])
