@@ -331,8 +331,11 @@ class _Scores:
     def fallback_keys(self, physical: _Scores | None = None):
         """Lexicographic fallback keys, most important first (docs/design.md).
 
-        ``physical``: the same candidates scored with the footprints as collision boxes
-        (no c-zone margins). Then first the probability of no *footprint* contact: a
+        First drivability (the heading bound and the course between samples): a plan
+        the car cannot drive is no escape (weaving seed 0, episode 216: a sideways
+        "continue" at a standstill, ranked for its lack of predicted contact, was an
+        infeasible motion). ``physical``: the same candidates scored with the footprints
+        as collision boxes (no c-zone margins). Then the probability of no *footprint* contact: a
         stop 7 m behind a car standing at the lane end overlaps its c-zone like driving
         into it does, and only the footprints tell the two apart. Then the probability
         of no c-zone contact; the stop-before-the-end violation (smaller is better:
@@ -350,7 +353,7 @@ class _Scores:
             no_touch = physical.no_contact()
             first_touch = inf if physical.first_conflict is None else physical.first_conflict
         motion = np.ones(n) if self.motion_ok is None else self.motion_ok.astype(float)
-        return (no_touch, motion, self.no_contact(), -self.overshoot, first_touch, first,
+        return (motion, no_touch, self.no_contact(), -self.overshoot, first_touch, first,
                 self.edges_ok.astype(float), self.objective)
 
     def collision_binds(self) -> bool:
@@ -678,11 +681,16 @@ class SampledLFGC:
         candidate, and the ego merged, turned back and stopped at the wall (dense_slow and
         weaving: "successes" under the old classifier, e.g. dense_slow seed 0, episode 16).
         Aborts stay available as an escape when every continuation is infeasible."""
-        if (self.cfg.controller.abort_past_marking or ego[LC_ELAPSED] < 0
-                or ego[1] < self.road.merge_boundary_y):
+        if (self.cfg.controller.abort_past_marking or ego[1] < self.road.merge_boundary_y
+                or _merged(ego, self.road)):
             return sc.feasible
-        cont = sc.feasible & (sc.vi < sc.lib.n_profiles)  # lateral slot 0: "continue"
-        return cont if cont.any() else sc.feasible
+        # Mid lane change: slot 0 "continue". Lane keeping in the acceleration lane with
+        # the centre past the marking (an abort planned earlier has begun): slot 1, the
+        # lane change from now, is the one that does not turn back.
+        slot = 0 if ego[LC_ELAPSED] >= 0 else 1
+        lat = sc.vi // sc.lib.n_profiles
+        onward = sc.feasible & (lat == slot)
+        return onward if onward.any() else sc.feasible
 
     def _physical(self) -> SampledLFGC:
         """This controller with the footprints as collision boxes (c-zone margins 0):

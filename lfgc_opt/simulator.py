@@ -266,15 +266,17 @@ class World:
         lib, g = cfg.library, cfg.geometry
         dt, sub = lib.dt_fine, lib.substeps
         n, step, inter = len(self.drivers), self.step_index, self.inter
+        # The vehicles whose onset triggers a re-plan: braking hard ahead, and (with
+        # ControllerConfig.replan_on_lane_change) starting a lane change near the ego.
         braking = braking_ahead(self.states[:, 0], self.accel, self.ego_state[X],
                                 self._hard_brake)
-        new_braking = self._replan_on_braking and bool(np.any(braking & ~self._braking_at_plan))
+        if not self._replan_on_braking:
+            braking = np.zeros_like(braking)
         if cfg.controller.replan_on_lane_change:
-            # ... and likewise a vehicle near the ego starting a lane change.
             braking = braking | lane_changes_near(
                 self.states[:, 0], self.states[:, 2] * np.sin(self.psi), self.ego_state[X],
                 self.ego_state[2], cfg.prediction.lateral_speed_threshold, lib.N * lib.dT)
-            new_braking = bool(np.any(braking & ~self._braking_at_plan))
+        new_braking = bool(np.any(braking & ~self._braking_at_plan))
         if self._since_plan >= sub or new_braking:
             self.off_cycle_replans += int(self._since_plan < sub)
             self._since_plan, self._braking_at_plan = 0, braking

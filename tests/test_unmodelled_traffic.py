@@ -203,3 +203,13 @@ def test_past_the_marking_the_ego_does_not_turn_back_for_comfort():
     _, old = _episode("weaving", 8851499537974741642, "lfgc", abort_past_marking=True)
     assert old.outcome == "fail_to_merge"
     assert old.info["merged_at"] is None  # its brief merge did not hold
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_the_fallback_never_picks_a_motion_the_car_cannot_drive():
+    """Sampled, weaving seed 0, episode 216: stuck at a crawl between standing cars near
+    the lane end, the fallback ranked a sideways "continue" (no predicted contact) above
+    every drivable plan, and the simulator judged the motion infeasible. Drivability now
+    comes first among the fallback's keys."""
+    _, res = _episode("weaving", 8326615764586587804, "lfgc")
+    assert res.outcome not in ("infeasible_motion", "collision", "road_departure"), res.info
