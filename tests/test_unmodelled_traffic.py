@@ -213,3 +213,26 @@ def test_the_fallback_never_picks_a_motion_the_car_cannot_drive():
     comes first among the fallback's keys."""
     _, res = _episode("weaving", 8326615764586587804, "lfgc")
     assert res.outcome not in ("infeasible_motion", "collision", "road_departure"), res.info
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_a_car_cutting_into_the_ego_lane_is_predicted_across_in_time():
+    """Sampled, weaving seed 0, episode 273: a target-lane car braking hard started into
+    the acceleration lane beside the returning ego; at its onset lateral speed (0.5 m/s)
+    it was predicted to need ~7 s to cross, the ego planned to pass it and was hit from
+    the side. With the crossing bound (>= lane_width / 3 s) it merges."""
+    _, res = _episode("weaving", 9069810847293981741, "lfgc")
+    assert res.outcome == "success", res.info
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "open (issue 10, session 5): sampled, weaving seed 0, episode 644 -- near the lane end "
+    "the ego is caught between an IDM weaver closing behind it in the acceleration lane and "
+    "target-lane car 3 at 20 m/s; with no feasible candidate the fallback starts a lane "
+    "change at 281 m (14.8 s) and continues it while car 3 passes alongside; side "
+    "collision at 17.0 s. The session-4 controller merged here; the lateral crossing bound "
+    "that fixes episode 273 changes this one (docs/campaigns.md, Session 5)."))
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_open_weaving_644_is_not_a_collision():
+    _, res = _episode("weaving", 5460235780745975976, "lfgc")
+    assert res.outcome != "collision", res.info
