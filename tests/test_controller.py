@@ -445,25 +445,24 @@ def test_predict_environment_constant_speed_along_the_lane():
 
 
 def test_predict_environment_follows_an_observed_lane_change():
-    """A lane-changing vehicle moves at its observed lateral velocity, at least
-    lane_width / 3 s = 1.2333 m/s, to the next lane centre in its direction of motion and
-    is held there (hand-computed):
+    """A lane-changing vehicle moves at its observed lateral velocity to the next lane
+    centre in its direction of motion and is held there (hand-computed):
 
     - straddling at y = 1.7 m, v = 20 m/s, psi = -0.1: vy = -1.9967 m/s towards the
       acceleration lane (centre 0), reached at t = 1.7 / 1.9967 = 0.851 s;
-    - at the target-lane centre y = 3.7, psi = +0.05 at 20 m/s: vy = 0.99958 m/s, below
-      the crossing bound: 1.2333 m/s towards lane 2 (y = 7.4), 3.7 m in exactly 3 s;
+    - at the target-lane centre y = 3.7, psi = +0.05 at 20 m/s: vy = 0.99958 m/s towards
+      lane 2 (y = 7.4), 3.7 m in 3.702 s;
     - in the top lane (y = 7.4) moving further left: no lane there, held."""
     from lfgc_opt.controller import predict_environment
 
     env = np.array([[0.0, 1.7, 20.0, -0.1], [0.0, 3.7, 20.0, 0.05], [0.0, 7.4, 20.0, 0.1]])
     t = np.array([0.0, 0.5, 1.0, 3.0, 4.0])
     x, y, psi = predict_environment(env, t, ROAD)
-    vy0, c = 20.0 * np.sin(-0.1), 3.7 / 3.0
+    vy0, vy1 = 20.0 * np.sin(-0.1), 20.0 * np.sin(0.05)
     np.testing.assert_allclose(y[0], [1.7, 1.7 + 0.5 * vy0, 0.0, 0.0, 0.0])
     np.testing.assert_allclose(psi[0], [-0.1, -0.1, 0.0, 0.0, 0.0])  # held once arrived
-    np.testing.assert_allclose(y[1], [3.7, 3.7 + 0.5 * c, 3.7 + c, 7.4, 7.4])
-    np.testing.assert_allclose(psi[1], [0.05, 0.05, 0.05, 0.0, 0.0])
+    np.testing.assert_allclose(y[1], [3.7, 3.7 + 0.5 * vy1, 3.7 + vy1, 3.7 + 3 * vy1, 7.4])
+    np.testing.assert_allclose(psi[1], [0.05, 0.05, 0.05, 0.05, 0.0])
     np.testing.assert_array_equal(y[2], 7.4)
     np.testing.assert_allclose(x[0], 20.0 * np.cos(-0.1) * t)
 
@@ -471,15 +470,13 @@ def test_predict_environment_follows_an_observed_lane_change():
 def test_predict_lateral_targets_the_next_lane_centre():
     from lfgc_opt.controller import predict_lateral
 
-    # y, vy -> lane centre reached after |dy| / max(|vy|, W / 3 s) (W = 3.7: 1.2333 m/s):
-    # from just above a centre moving up: the next lane; from just below: that centre;
-    # down from 0.2: lane 0.
+    # y, vy -> lane centre reached after |dy| / |vy| (W = 3.7): from just above a centre
+    # moving up: the next lane; from just below: that centre; down from 0.2: lane 0.
     y0 = np.array([3.75, 3.65, 0.2, 2.0, 5.0])
     vy = np.array([1.0, 1.0, -1.0, 0.4, -2.0])  # the 4th below the 0.5 m/s threshold
     y, moving = predict_lateral(y0, vy, [0.0, 0.04, 10.0], ROAD, 0.5)
     np.testing.assert_allclose(y[:, -1], [7.4, 3.7, 0.0, 2.0, 3.7])
-    d = 0.04 * 3.7 / 3.0  # the three at 1 m/s cross at the bound
-    np.testing.assert_allclose(y[:, 1], [3.75 + d, 3.65 + d, 0.2 - d, 2.0, 4.92])
+    np.testing.assert_allclose(y[:, 1], [3.79, 3.69, 0.16, 2.0, 4.92])
     np.testing.assert_array_equal(moving[:, -1], False)
     np.testing.assert_array_equal(moving[:, 0], [True, True, True, False, True])
 
