@@ -1166,17 +1166,11 @@ def predict_lateral(y, vy, times, road: MergeRoad,
     paper's highway vehicles). Above it the vehicle is changing lanes: it moves at the observed
     lateral velocity until it reaches the centre of the next lane in its direction of
     motion (from y = 1.0 m moving left: lane 1, from exactly a lane centre: the lane
-    beside it), then it is held there. It crosses at least at ``lane_width / 3 s`` (a
-    lane change at its onset is seen at a fraction of its peak lateral speed: a quintic
-    over 3-5 s passes the 0.5 m/s threshold at about a tenth of its duration, and at
-    constant vy it would be predicted to take ~7 s, so the ego planned to pass a car
-    cutting into its lane and was hit from the side, weaving seed 0, episode 273).
-    Target lanes are clipped to the road's lanes
+    beside it), then it is held there. Target lanes are clipped to the road's lanes
     (acceleration lane 0 .. main lane n); a vehicle already beyond the outermost centre in
     its direction of motion is held. The model is deliberately simple: constant lateral
     velocity is what the observation supports (no lateral acceleration is observed), and
     the hold at the lane centre keeps it from drifting off the road over the horizon.
-    (Session 5: the lower bound on the crossing speed, above.)
     """
     y = np.asarray(y, dtype=float).reshape(-1, 1)
     vy = np.asarray(vy, dtype=float).reshape(-1, 1)
@@ -1186,7 +1180,7 @@ def predict_lateral(y, vy, times, road: MergeRoad,
     target = road.lane_center(np.clip(lane, 0, road.n_main_lanes))
     dist = target - y
     moving = (np.abs(vy) > threshold) & (dist * vy > 0)
-    speed = np.where(moving, np.maximum(np.abs(vy), road.lane_width / 3.0), 0.0)
+    speed = np.where(moving, np.abs(vy), 0.0)
     travel = np.minimum(speed * t, np.abs(dist))
     with np.errstate(divide="ignore", invalid="ignore"):
         arrival = np.where(moving, np.abs(dist) / np.where(moving, speed, 1.0), 0.0)
