@@ -215,24 +215,17 @@ def test_the_fallback_never_picks_a_motion_the_car_cannot_drive():
     assert res.outcome not in ("infeasible_motion", "collision", "road_departure"), res.info
 
 
-@pytest.mark.filterwarnings("ignore::UserWarning")
-def test_a_car_cutting_into_the_ego_lane_is_predicted_across_in_time():
-    """Sampled, weaving seed 0, episode 273: a target-lane car braking hard started into
-    the acceleration lane beside the returning ego; at its onset lateral speed (0.5 m/s)
-    it was predicted to need ~7 s to cross, the ego planned to pass it and was hit from
-    the side. With the crossing bound (>= lane_width / 3 s) it merges."""
-    _, res = _episode("weaving", 9069810847293981741, "lfgc")
-    assert res.outcome == "success", res.info
-
-
 @pytest.mark.xfail(strict=True, reason=(
-    "open (issue 10, session 5): sampled, weaving seed 0, episode 644 -- near the lane end "
-    "the ego is caught between an IDM weaver closing behind it in the acceleration lane and "
-    "target-lane car 3 at 20 m/s; with no feasible candidate the fallback starts a lane "
-    "change at 281 m (14.8 s) and continues it while car 3 passes alongside; side "
-    "collision at 17.0 s. The session-4 controller merged here; the lateral crossing bound "
-    "that fixes episode 273 changes this one (docs/campaigns.md, Session 5)."))
+    "open (issue 10, session 5): sampled, weaving seed 0, episode 273 -- a target-lane car "
+    "braking hard starts into the acceleration lane beside the ego, which is turning back "
+    "there; at its onset lateral speed (0.5 m/s) the constant-vy lateral prediction "
+    "(controller.predict_lateral) has it cross in ~7 s, the ego plans to pass it and is hit "
+    "from the side. A lower bound on the crossing speed (lane_width / 3 s) fixed it but cost "
+    "US-101 13:118 (sampled, refined-ipopt) and 12:296 (refined-sqp), whose recorded "
+    "vehicles drift sideways without changing lanes, and moved the collision to weaving "
+    "seed 0, episode 644; reverted (docs/campaigns.md, Session 5)."))
 @pytest.mark.filterwarnings("ignore::UserWarning")
-def test_open_weaving_644_is_not_a_collision():
-    _, res = _episode("weaving", 5460235780745975976, "lfgc")
+def test_open_weaving_273_is_not_a_collision():
+    """Sampled, weaving seed 0, episode 273 (the reason above)."""
+    _, res = _episode("weaving", 9069810847293981741, "lfgc")
     assert res.outcome != "collision", res.info
