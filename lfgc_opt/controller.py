@@ -681,16 +681,14 @@ class SampledLFGC:
         candidate, and the ego merged, turned back and stopped at the wall (dense_slow and
         weaving: "successes" under the old classifier, e.g. dense_slow seed 0, episode 16).
         Aborts stay available as an escape when every continuation is infeasible."""
-        if (self.cfg.controller.abort_past_marking or ego[1] < self.road.merge_boundary_y
-                or _merged(ego, self.road)):
+        if (self.cfg.controller.abort_past_marking or ego[LC_ELAPSED] < 0
+                or ego[1] < self.road.merge_boundary_y):
             return sc.feasible
-        # Mid lane change: slot 0 "continue". Lane keeping in the acceleration lane with
-        # the centre past the marking (an abort planned earlier has begun): slot 1, the
-        # lane change from now, is the one that does not turn back.
-        slot = 0 if ego[LC_ELAPSED] >= 0 else 1
-        lat = sc.vi // sc.lib.n_profiles
-        onward = sc.feasible & (lat == slot)
-        return onward if onward.any() else sc.feasible
+        # Slot 0 mid lane change: "continue". (Extending the rule to lane keeping in the
+        # acceleration lane after an abort has begun, i.e. preferring "change@0" there,
+        # cost US-101 12:296 for refined-ipopt and -sqp: session 5, reverted.)
+        cont = sc.feasible & (sc.vi < sc.lib.n_profiles)
+        return cont if cont.any() else sc.feasible
 
     def _physical(self) -> SampledLFGC:
         """This controller with the footprints as collision boxes (c-zone margins 0):
