@@ -3,6 +3,10 @@
 Values the paper fixes are marked *paper*; values it leaves open are marked *choose* and
 grounded in ../shared/reference/NOTES.md where possible. Every dataclass validates
 itself and raises :class:`~lfgc_opt.validation.LFGCInputError` naming the field.
+
+Size (~600 lines): every configuration dataclass with its validation and its documented
+choices (*paper* / *choose* / measured reasons); one module so that the whole parameter
+set reads in one place.
 """
 
 from __future__ import annotations

@@ -31,6 +31,14 @@ the road edges and heading bound; the objective -- flagged ``diagnostics.fallbac
 
 With ``ControllerConfig.fine_safety_check`` (default) S_safe (collisions, road, heading,
 barrier, stop rule) is tested on the 0.1 s grid between control samples.
+
+Size (~1500 lines): the sampled MPC step of eq. (22) `eq:opt_expect_reward` and
+everything it scores with -- the observation type, the closed-loop predictions, S_safe
+on the fine grid (interacting, environment, braking hypotheses, road), the fallback
+ranking and the emergency set. They share private per-step state (`_Scores`, the library
+views, the predictions memo), which is why they are one module; splitting S_safe into
+its own module (predictions / safety / fallback) is the next redesign step (issue 13,
+not done in session 5).
 """
 
 from __future__ import annotations

@@ -77,6 +77,11 @@ Loading verifies it (a file whose bytes changed -- weights scaled, zeroed or ove
 ``verify_checksum=False`` (or set ``LFGC_TRUST_MODEL_FILES=1``); every other check still
 runs. A card written before checksums were recorded (no ``"sha256"`` key at all) loads
 with a warning.
+
+Size (~1250 lines): the learned policy end to end -- the 40 relative features, the model
+fingerprint and domain, two inference back-ends (numpy, torch) and the BLAS thread
+control; the features and the domain check must agree row by row with the training code.
+A split into features / model files / back-ends is open (issue 13).
 """
 
 from __future__ import annotations

@@ -62,6 +62,11 @@ meets the chance constraint of eq. (22) `eq:opt_expect_reward`. Environment vehi
 constant speed.
 
 Warm starts, solvers, fallback: see :class:`TrajectoryRefiner` and docs/refinement.md.
+
+Size (~1300 lines): the CasADi refinement as one unit -- its config, the NLP
+construction (`TrajectoryRefiner`), the solver back-ends and the verification against
+the same S_safe as the sampled step; the NLP's obstacle rows and its verification must
+change together. A split into config / NLP / verification is open (issue 13).
 """
 
 from __future__ import annotations

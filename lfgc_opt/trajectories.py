@@ -36,6 +36,11 @@ The ego planning state is the 8-vector ``[x, y, vx, vy, ax, ay, lc_elapsed, lane
 position, velocity and acceleration per axis (the quintic boundary conditions), the time
 since the current lane change started (-1 when lane keeping) and the lane being kept (the
 origin lane during a lane change).
+
+Size (~700 lines): the ego and highway trajectory libraries of Sec. II-D (quintic
+lateral plans, acceleration profiles, the progress-time warping at a crawl and the
+derived heading / steering); the lateral-plan bookkeeping and the warping share one set
+of arrays.
 """
 
 from __future__ import annotations

@@ -42,6 +42,10 @@ at the end of the run fails to merge (``stopped_at_lane_end`` / ``time_limit``).
 Observation delay: when the planner is called at step k, commonroad-sumo has synchronised
 the other vehicles up to step k - 1; their states are extrapolated by one step at constant
 velocity.
+
+Size (~920 lines): the optional SUMO path (commonroad-sumo planner, scenario
+preparation, metrics incl. the new follower's counterfactual, the non-reactive replay
+beside it, CSV/JSON/plots); kept apart from the core, imported only with the extra.
 """
 
 from __future__ import annotations

@@ -35,6 +35,9 @@ problem; nothing is returned half-parsed.
 
 Merge detection, interacting-vehicle selection and replay construction are shared with the
 CommonRoad loader and live in :mod:`lfgc_opt.data.replay`; they are re-exported here.
+
+Size (~520 lines): the NGSIM reader, its smoothing and the merge extraction; one data
+format, one module.
 """
 
 from __future__ import annotations
