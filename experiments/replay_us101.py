@@ -21,6 +21,7 @@ error; 2 a bad argument, or nothing ran (no merge found, every file failed to lo
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from pathlib import Path
@@ -58,6 +59,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--only", default="",
                    help="comma-separated substrings: run only the merges whose name contains "
                         "one, e.g. 'US101-22_1_T-1:668'")
+    p.add_argument("--nlp-time-budget", type=float, default=None, metavar="SECONDS",
+                   help="wall-clock budget per NLP solve of the refined variants (default: "
+                   "theirs, 50 ms; a large value, e.g. 10, makes their outcomes independent "
+                   "of the machine's load)")
     p.add_argument("--no-plots", action="store_true", help="skip the per-merge figures")
     p.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     return p.parse_args(argv)
@@ -90,9 +95,13 @@ def _main(argv) -> int:
         if not path.is_file():
             raise CLIError(f"--ngsim {str(path)!r} is not an existing file")
     only = [o.strip() for o in args.only.split(",") if o.strip()] or None
+    budget = args.nlp_time_budget
+    if budget is not None and not (math.isfinite(budget) and budget > 0):
+        raise CLIError(f"--nlp-time-budget must be a positive number of seconds, got {budget!r}")
     writable_dir("--out", args.out)
     summary = run_replay_experiment(data_dir, args.out, controllers, args.policy,
-                                    ngsim=args.ngsim, only=only, plots=not args.no_plots)
+                                    ngsim=args.ngsim, only=only, plots=not args.no_plots,
+                                    nlp_time_budget=budget)
     status = exit_status(summary)
     if status == 2:
         print(f"error: nothing ran: {len(summary['load_errors'])} file(s) failed to load, "

@@ -119,10 +119,13 @@ __all__ = [
 REPLAY_OUTCOMES = (*OUTCOMES, "unresolved", "error")
 
 
-def make_replay_controller(name: str, cfg: LFGCConfig, road: MergeRoad, policy):
+def make_replay_controller(name: str, cfg: LFGCConfig, road: MergeRoad, policy,
+                           nlp_time_budget: float | None = None):
     """The controller ``name`` of :func:`lfgc_opt.registry.make_controller` for a replay
-    (kept under this name for the CommonRoad / SUMO driver)."""
-    return make_controller(name, cfg, road, policy)
+    (kept under this name for the CommonRoad / SUMO driver). ``nlp_time_budget`` [s]:
+    the refined variants' wall-clock budget per solve (None: theirs, 50 ms; a large
+    value makes the replays independent of the machine's load)."""
+    return make_controller(name, cfg, road, policy, nlp_time_budget=nlp_time_budget)
 
 
 def replay_policy(name: str, base_cfg: LFGCConfig, cfg_r: LFGCConfig, road: MergeRoad):
@@ -296,7 +299,8 @@ def _cause(row: dict, result: EpisodeResult | None, setup: ReplaySetup | None) -
 
 def run_replay(rs: ReplayScenario, controller: str = "sampled", policy="auto",
                cfg: LFGCConfig | None = None, *, plot_path=None,
-               setup_kwargs: dict | None = None) -> tuple[dict, EpisodeResult | None]:
+               setup_kwargs: dict | None = None,
+               nlp_time_budget: float | None = None) -> tuple[dict, EpisodeResult | None]:
     """Replay one recorded merge with one controller. Returns ``(row, result)``: the
     summary row (see :func:`run_replay_experiment`) and the episode (``None`` on error).
     ``policy``: 'exact' / 'learned' / 'auto' or a policy object."""
@@ -314,7 +318,7 @@ def run_replay(rs: ReplayScenario, controller: str = "sampled", policy="auto",
             pol, pol_note = replay_policy(policy, base, setup.cfg, road)
         else:
             pol, pol_note = policy, getattr(policy, "name", type(policy).__name__)
-        ctrl = make_replay_controller(controller, setup.cfg, road, pol)
+        ctrl = make_replay_controller(controller, setup.cfg, road, pol, nlp_time_budget)
         if setup.ego_lc_elapsed is not None:
             ctrl = MidLaneChangeStart(ctrl, setup.ego_lc_elapsed)
         t_wall = time.perf_counter()
@@ -510,6 +514,7 @@ def run_replay_experiment(data_dir=None, out_dir="results/us101",
                           ngsim: Sequence | None = None, cfg: LFGCConfig | None = None,
                           only: Sequence[str] | None = None, plots: bool = True,
                           setup_kwargs: dict | None = None,
+                          nlp_time_budget: float | None = None,
                           echo: Callable[[str], None] | None = print) -> dict:
     """Replay every recorded merge with every controller (paper Sec. V-C).
 
@@ -518,7 +523,7 @@ def run_replay_experiment(data_dir=None, out_dir="results/us101",
     ``lfgc_opt.variants``; reported as not available if that module does not import);
     ``policy``: 'auto' / 'learned' / 'exact'; ``only``: run the merges whose name contains
     one of these strings; ``setup_kwargs`` go to :func:`replay_setup` (e.g.
-    ``{"mid_lane_change": False}``).
+    ``{"mid_lane_change": False}``); ``nlp_time_budget``: see :func:`make_replay_controller`.
 
     Per merge: outcome (success / fail_to_merge / collision / unresolved / error), the
     LFGC's crossing time vs the human's recorded merge time, minimum gap (and the human's),
@@ -582,7 +587,7 @@ def run_replay_experiment(data_dir=None, out_dir="results/us101",
         for rs in scenarios:
             plot_path = out / _safe(c) / f"{_safe(rs.name)}.png" if plots else None
             row, _ = run_replay(rs, c, policy, cfg, plot_path=plot_path,
-                                setup_kwargs=setup_kwargs)
+                                setup_kwargs=setup_kwargs, nlp_time_budget=nlp_time_budget)
             rows.append(row)
             flush()
             if echo:

@@ -616,6 +616,9 @@ CLI_CASES = [
      ["--ngsim", "none.txt"]),
     ("replay-data-dir", "replay_us101", lambda t: ["--data-dir", str(t / "nope")],
      ["CommonRoad directory", "nope"]),
+    ("replay-nlp-budget", "replay_us101", lambda t: ["--nlp-time-budget", "-1", "--out",
+                                                     str(t / "o")],
+     ["--nlp-time-budget", "-1"]),
 ]
 
 

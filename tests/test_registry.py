@@ -63,6 +63,15 @@ def test_nlp_time_budget_replaces_only_the_budget():
     assert registry.make_controller("refined-sqp", CFG, ROAD).refiner.rc.time_budget == 0.05
 
 
+def test_the_replay_path_hands_the_budget_to_the_refiner():
+    # replay_us101.py --nlp-time-budget -> run_replay_experiment -> make_replay_controller
+    from lfgc_opt.replay_experiment import make_replay_controller
+
+    ref = make_replay_controller("refined-ipopt", CFG, ROAD, None, nlp_time_budget=10.0)
+    assert ref.refiner.rc.time_budget == 10.0
+    assert make_replay_controller("refined-ipopt", CFG, ROAD, None).refiner.rc.time_budget == 0.05
+
+
 @pytest.mark.parametrize("bad", ["mpc-magic", "", "Sampled", None, 3])
 def test_unknown_controller_lists_the_known_names(bad):
     with pytest.raises(LFGCInputError) as exc:
