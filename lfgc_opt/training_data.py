@@ -16,7 +16,6 @@ lane-width sampling and the agreement metrics; kept together deliberately.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import time
 from dataclasses import dataclass
 
@@ -30,6 +29,7 @@ from .learned import (
     FEATURE_VERSION,
     REGIONS,
     domain_values,
+    file_sha256,
     n_features,
     pair_features,
     region_of,
@@ -482,13 +482,9 @@ def per_region_metrics(choice, labels: Labels, widths, profiles, half_width: flo
     return out
 
 
-def sha256_of(path) -> str:
-    """Hex SHA-256 of a file (the model card's ``sha256`` entries)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+#: Hex SHA-256 of a file (the model card's ``sha256`` entries): the loader's own helper,
+#: so the digests written and the digests checked come from one definition.
+sha256_of = file_sha256
 
 
 def agreement_metrics(choice, labels: Labels, profiles) -> dict:

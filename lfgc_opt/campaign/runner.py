@@ -15,11 +15,6 @@ from typing import Any
 from tqdm import tqdm
 
 from ..validation import LFGCInputError
-
-try:  # POSIX only; without it (Windows) concurrent runs on one out_dir are not detected.
-    import fcntl
-except ImportError:  # pragma: no cover - non-POSIX
-    fcntl = None  # type: ignore[assignment]
 from .backends import _BACKEND_ITERS
 from .specs import _HEADER, BACKENDS, EPISODES_FILE, STATUS_ERROR, EpisodeSpec
 from .store import (
