@@ -43,7 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .controller import Observation, Plan, braking_ahead
+from .controller import Observation, Plan, braking_ahead, lane_changes_near
 from .dynamics import slip_angle
 from .selection import select_interacting_indices
 from .tracker import PlanTracker, Reference
@@ -140,7 +140,8 @@ class ReplanRule:
       last re-plan becomes interacting, or, with ``on_hard_braking``, when a vehicle ahead
       starts braking harder than ``ControllerConfig.hard_braking`` (measured
       ``VehicleMeasurement.accel``; the controller's braking hypothesis needs a plan
-      made after it started).
+      made after it started), or, with ``on_lane_change``, when a vehicle near the ego
+      starts a lane change (the simulator's rule, ``controller.lane_changes_near``).
     """
 
     period: float | None = None
@@ -148,6 +149,7 @@ class ReplanRule:
     max_tracking_error: float | None = 1.0
     on_new_vehicle: bool = True
     on_hard_braking: bool = True
+    on_lane_change: bool = True
     time_tolerance: float = 1e-6
 
     def __post_init__(self):
@@ -251,6 +253,7 @@ class MergeController:
         self._last_u = (0.0, 0.0)
         self._inter_ids: tuple = ()
         self._braking: set = set()
+        self._changing: set = set()
 
     @property
     def plan(self) -> Plan | None:
@@ -364,6 +367,19 @@ class MergeController:
                              self.cfg.controller.hard_braking)
         return {o.vehicle_id for o, b in zip(measured, mask) if b}
 
+    def _changing_lanes_near(self, ego: EgoMeasurement, others) -> set:
+        """Ids of the vehicles near the ego measured moving sideways faster than
+        ``PredictionConfig.lateral_speed_threshold`` (:func:`lane_changes_near`)."""
+        if not others:
+            return set()
+        ex, _ = self.frame.to_plan(ego.x, ego.y)
+        x = [self.frame.to_plan(o.x, o.y)[0] for o in others]
+        vy = [self.frame._k * o.speed * math.sin(o.heading) for o in others]
+        lib = self.cfg.library
+        mask = lane_changes_near(x, vy, ex, ego.speed, self.cfg.prediction.lateral_speed_threshold,
+                                 lib.N * lib.dT)
+        return {o.vehicle_id for o, b in zip(others, mask) if b}
+
     # -------------------------------------------------------------------- step
     def step(self, t: float, ego: EgoMeasurement,
              others: Iterable[VehicleMeasurement] = ()) -> Command:
@@ -392,6 +408,8 @@ class MergeController:
                 reason = "tracking_error"
             elif rule.on_hard_braking and self._braking_ahead(ego, others) - self._braking:
                 reason = "hard_braking"
+            elif rule.on_lane_change and self._changing_lanes_near(ego, others) - self._changing:
+                reason = "lane_change"
             elif rule.on_new_vehicle:
                 new = {others[k].vehicle_id for k in self.select(ego, others)}
                 if new - set(self._inter_ids):
@@ -406,6 +424,7 @@ class MergeController:
             self._next_time = obs.time + self.period
             self._inter_ids = tuple(obs.interacting_ids)
             self._braking = self._braking_ahead(ego, others)
+            self._changing = self._changing_lanes_near(ego, others)
             self._traj_caller = self.frame.trajectory_to_caller(self._plan.trajectory)
         a, delta, ref = self.tracker.control(self._traj_caller, t - self._plan_t0,
                                              ego.x, ego.y, ego.speed, ego.heading)

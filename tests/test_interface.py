@@ -155,6 +155,25 @@ def test_hard_braking_ahead_triggers_a_replan_and_reaches_the_controller():
     assert obs.interacting_accel is None and obs.environment_accel is None
 
 
+def test_a_lane_change_starting_nearby_triggers_a_replan():
+    # 0.05 rad at 25 m/s: vy = 1.25 m/s > 0.5 m/s; reach 25 * 4 + 20 = 120 m.
+    mc = MergeController(_controller(), replan=ReplanRule(max_tracking_error=None))
+    mc.step(0.0, EgoMeasurement(0.0, 0.0, 25.0), [VehicleMeasurement(1, 30.0, 3.7, 25.0)])
+    far = [VehicleMeasurement(1, 32.5, 3.7, 25.0), VehicleMeasurement(2, 200.0, 3.7, 25.0,
+                                                                      heading=-0.05)]
+    c = mc.step(0.1, EgoMeasurement(2.5, 0.0, 25.0), far)
+    assert not c.replanned  # vehicle 2 is beyond the reach
+    near = [VehicleMeasurement(1, 35.0, 3.7, 25.0, heading=-0.05), far[1]]
+    c = mc.step(0.2, EgoMeasurement(5.0, 0.0, 25.0), near)
+    assert c.replanned and c.reason == "lane_change" and c.plan_time == 0.2
+    c = mc.step(0.3, EgoMeasurement(7.5, 0.0, 25.0), near)
+    assert not c.replanned  # the same lane change: once
+    off = MergeController(_controller(), replan=ReplanRule(max_tracking_error=None,
+                                                          on_lane_change=False))
+    off.step(0.0, EgoMeasurement(0.0, 0.0, 25.0), [VehicleMeasurement(1, 30.0, 3.7, 25.0)])
+    assert not off.step(0.1, EgoMeasurement(2.5, 0.0, 25.0), near).replanned
+
+
 def test_selection_is_the_papers_rule():
     """Box end x_box = x_ego + 2 s * v = 50 m: vehicle 4 (rear 57.5 m) is ahead of it and is
     environment, vehicle 9 (merge lane) too; the first interacting one is the front-most
