@@ -15,6 +15,7 @@ data loaders beside it. A minimal use::
     print(result.outcome, result.merge_slot)
 """
 
+from . import _moved  # noqa: F401 - installs the aliases of the old module paths
 from .config import (
     ControllerConfig,
     EstimatorConfig,
@@ -30,8 +31,8 @@ from .game import ROLES, solve_pair_games
 from .policies import ExactGamePolicy, Policy
 from .registry import CONTROLLER_NAMES, POLICY_NAMES, make_controller, make_policy
 from .road import MergeRoad
-from .scenarios import LF_CASES, leader_follower_scenario
-from .simulator import EpisodeResult, Scenario, VehicleSpec, run_episode
+from .sim.scenarios import LF_CASES, leader_follower_scenario
+from .sim.simulator import EpisodeResult, Scenario, VehicleSpec, run_episode
 from .trajectories import build_ego_library, build_highway_library, initial_ego_state
 from .validation import LFGCInputError
 

@@ -26,10 +26,10 @@ CONTROLLERS = CONTROLLER_NAMES + tuple(CONTROLLER_ALIASES)
 
 def _cmd_run(args) -> int:
     from .config import LFGCConfig
-    from .plotting import plot_episode
     from .reporting import write_json
-    from .scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
-    from .simulator import run_episode
+    from .sim.plotting import plot_episode
+    from .sim.scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
+    from .sim.simulator import run_episode
 
     out = writable_dir("--out", args.out)  # before the episode, not after it
     cfg = LFGCConfig()
@@ -64,9 +64,9 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_experiment(args) -> int:
-    from .experiments import run_idm_experiment, run_leader_follower_experiment
-    from .idm_scenarios import IDM_CASES
-    from .scenarios import LF_CASES
+    from .experiments.paper import run_idm_experiment, run_leader_follower_experiment
+    from .sim.idm_scenarios import IDM_CASES
+    from .sim.scenarios import LF_CASES
 
     runs = {"lf": (LF_CASES, run_leader_follower_experiment),
             "idm": (IDM_CASES, run_idm_experiment)}
@@ -87,7 +87,7 @@ def _cmd_experiment(args) -> int:
 
 def _cmd_train(argv) -> int:
     try:
-        from .training import main as train_main
+        from .learning.training import main as train_main
     except ImportError as exc:
         raise SystemExit(f"training is unavailable: {exc}") from exc
     return int(train_main(argv) or 0)

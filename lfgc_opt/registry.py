@@ -76,7 +76,7 @@ def controller_status(name: str) -> str:
     if name not in NLP_CONTROLLERS:
         return "available"
     try:
-        from . import optimised, refine, variants  # noqa: F401
+        from .refine import optimised, refiner, variants  # noqa: F401
     except Exception as exc:  # noqa: BLE001 - any import failure means "not available"
         return f"not available ({type(exc).__name__}: {exc})"
     return "available"
@@ -104,13 +104,13 @@ def make_controller(name: str, cfg: LFGCConfig | None = None, road: MergeRoad | 
     cfg = cfg or LFGCConfig()
     road = road or MergeRoad()
     if name == "rule-based":
-        from .baselines import RuleBasedMerger
+        from .experiments.baselines import RuleBasedMerger
 
         return RuleBasedMerger(cfg, road)
     from .controller import SampledLFGC
 
     if name == "cv-prediction":
-        from .baselines import ConstantVelocityPolicy
+        from .experiments.baselines import ConstantVelocityPolicy
 
         ctrl = SampledLFGC(cfg, road, ConstantVelocityPolicy(cfg, road))
         ctrl.name = "cv-prediction"
@@ -118,23 +118,23 @@ def make_controller(name: str, cfg: LFGCConfig | None = None, road: MergeRoad | 
     if isinstance(policy, str):
         policy = make_policy(policy, cfg, road)
     if name == "frozen-belief":
-        from .baselines import FrozenBeliefLFGC
+        from .experiments.baselines import FrozenBeliefLFGC
 
         return FrozenBeliefLFGC(cfg, road, policy)
     sampled = SampledLFGC(cfg, road, policy)
     if name == "sampled":
         return sampled
     if name == "optimised":
-        from .optimised import OptimisedConfig, OptimisedLFGC
+        from .refine.optimised import OptimisedConfig, OptimisedLFGC
 
         if nlp_time_budget is not None:
             opt_cfg = opt_cfg or OptimisedConfig()
             opt_cfg = dataclasses.replace(opt_cfg, refine_cfg=dataclasses.replace(
                 opt_cfg.refine_cfg, time_budget=nlp_time_budget))
         return OptimisedLFGC(sampled, opt_cfg)
-    from .refine import RefineConfig, TrajectoryRefiner
-    from .solvers import solver_spec
-    from .variants import RefinedLFGC
+    from .refine.refiner import RefineConfig, TrajectoryRefiner
+    from .refine.solvers import solver_spec
+    from .refine.variants import RefinedLFGC
 
     if nlp_time_budget is not None:
         refine_cfg = dataclasses.replace(refine_cfg or RefineConfig(), time_budget=nlp_time_budget)
@@ -182,7 +182,7 @@ def resolve_policy(name: str, cfg: LFGCConfig, road: MergeRoad, *,
     exact_cfg = exact_cfg or cfg
     if name == "exact":
         return PolicyChoice(ExactGamePolicy(exact_cfg, road), "exact")
-    from .learned import LearnedPolicy
+    from .learning.learned import LearnedPolicy
 
     if policy_dir:
         return PolicyChoice(LearnedPolicy.load(policy_dir, cfg, road), "learned")

@@ -335,7 +335,7 @@ def solve_files(files: Sequence, out_dir="results/commonroad",
     ``solutions/<controller>/<task>.xml`` per run, rewritten after each run.
     """
     from ..data.commonroad import read_commonroad
-    from ..replay_experiment import run_replay
+    from ..experiments.replay_experiment import run_replay
 
     require_checks()
     cfg = cfg or LFGCConfig()
@@ -417,7 +417,7 @@ def check_recorded_merges(data_dir, out_dir="results/commonroad-replay",
     problem id (the files have no planning problem for it); the collision check leaves
     that recorded vehicle out (the LFGC ego replaces it)."""
     from ..data.commonroad import read_commonroad
-    from ..replay_experiment import load_replays, run_replay
+    from ..experiments.replay_experiment import load_replays, run_replay
 
     require_checks()
     cfg = cfg or LFGCConfig()

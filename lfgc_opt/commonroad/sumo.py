@@ -539,7 +539,7 @@ def _metrics(planner: LFGCSumoPlanner, scenario, frame, n_steps: int,
     # merge is a success, and an ego still in the merge lane when the run ends fails to
     # merge ('stopped_at_lane_end' when it stands within LANE_END_ZONE of the end).
     from ..motion import MOTION_REASONS, motion_violation
-    from ..simulator import LANE_END_ZONE, barrier_contact
+    from ..sim.simulator import LANE_END_ZONE, barrier_contact
 
     half = g.footprint_half
     event = None  # (step, outcome, end_reason, collided)
@@ -626,7 +626,7 @@ def run_sumo_scenario(folder, controller: str = "sampled", policy="auto",
     )
 
     from ..data.commonroad import read_commonroad
-    from ..replay_experiment import make_replay_controller, replay_policy, replay_setup
+    from ..experiments.replay_experiment import make_replay_controller, replay_policy, replay_setup
     from .problems import open_scenario, planning_tasks
 
     ensure_sumo_on_path()
@@ -735,7 +735,7 @@ def plot_sumo(row: dict, P: np.ndarray, scenario, frame, road, path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..plotting import save_figure
+    from ..sim.plotting import save_figure
 
     dt = 0.1
     t = np.arange(len(P)) * dt
@@ -786,7 +786,7 @@ CSV_COLUMNS = [
 def _replay_row(folder: Path, replay_dir, controller, policy, cfg, plot_path) -> dict:
     """The non-reactive replay of the recorded traffic of the same planning problem
     (the matching ``USA_US101-<n>_1_T-1.xml`` of ``replay_dir``)."""
-    from ..replay_experiment import run_replay
+    from ..experiments.replay_experiment import run_replay
     from .problems import planning_tasks
 
     n = re.match(r"USA_US101-(\d+)_", folder.name)

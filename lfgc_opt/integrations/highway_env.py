@@ -294,7 +294,7 @@ def make_controller(policy: str = "auto", cfg: LFGCConfig | None = None,
     need it), 'exact' (exact game on the true 4 m road). ``prediction``: 'game' (the
     paper's role-conditioned predictions) or 'no-accel' (the diagnostic
     :class:`NoAccelerationPolicy` around them)."""
-    from ..variants import default_policy
+    from ..refine.variants import default_policy
 
     if prediction not in PREDICTIONS:
         raise LFGCInputError(f"unknown prediction {prediction!r}; expected one of {PREDICTIONS}")
@@ -310,7 +310,7 @@ def make_controller(policy: str = "auto", cfg: LFGCConfig | None = None,
             pol, _ = default_policy(cfg, true_road, "learned")
             road, scale = true_road, 1.0
         except Exception as exc:  # noqa: BLE001 -- the networks refuse the 4 m road
-            from ..learned import LearnedPolicy
+            from ..learning.learned import LearnedPolicy
 
             if "lane_width" not in str(exc):
                 # Another mismatch (e.g. reward weights, geometry): scaling the lanes

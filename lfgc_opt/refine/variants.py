@@ -30,16 +30,16 @@ import time
 
 import numpy as np
 
-from .config import LFGCConfig
-from .controller import Observation, Plan, SampledLFGC
-from .policies import Policy
-from .refine import TrajectoryRefiner
-from .registry import (  # noqa: F401 - make_controller re-exported
+from ..config import LFGCConfig
+from ..controller import Observation, Plan, SampledLFGC
+from ..policies import Policy
+from ..registry import (  # noqa: F401 - make_controller re-exported
     CONTROLLER_NAMES,
     make_controller,
     resolve_policy,
 )
-from .road import MergeRoad
+from ..road import MergeRoad
+from .refiner import TrajectoryRefiner
 
 #: every controller name (one tuple, :data:`lfgc_opt.registry.CONTROLLER_NAMES`)
 VARIANTS = CONTROLLER_NAMES
@@ -214,8 +214,8 @@ def random_scenarios(n: int = 20, seed: int = 0, road: MergeRoad | None = None,
     U[20, 28] m/s. With probability 1/2 a constant-speed environment (non-interacting)
     vehicle drives in the second main lane near the ego. Road: the LF cases' road.
     """
-    from .scenarios import LF_ROAD
-    from .simulator import Scenario, VehicleSpec
+    from ..sim.scenarios import LF_ROAD
+    from ..sim.simulator import Scenario, VehicleSpec
 
     road = road or LF_ROAD
     rng = np.random.default_rng(seed)

@@ -89,11 +89,11 @@ from dataclasses import asdict, dataclass, field, fields, replace
 
 import numpy as np
 
-from .config import LFGCConfig
-from .controller import Observation
-from .road import MergeRoad
+from ..config import LFGCConfig
+from ..controller import Observation
+from ..road import MergeRoad
+from ..validation import LFGCInputError
 from .simulator import Scenario, VehicleSpec
-from .validation import LFGCInputError
 
 DRIVERS = ("leader", "follower", "idm", "idm_yield", "constant")
 FAMILIES = ("default", "weaving", "dense_slow", "trucks", "noise")

@@ -12,15 +12,22 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import LFGCConfig
-from .controller import SampledLFGC
-from .idm_scenarios import IDM_CASES, IDM_FRONT_X, IDM_POSITIONS, IDM_ROAD, IDM_SPEED, idm_scenario
-from .idm_scenarios import describe_case as describe_idm_case
-from .plotting import plot_episode
-from .registry import make_policy  # noqa: F401 - re-exported (the one policy factory)
-from .reporting import format_table, write_json
-from .scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
-from .simulator import run_episode
+from ..config import LFGCConfig
+from ..controller import SampledLFGC
+from ..registry import make_policy  # noqa: F401 - re-exported (the one policy factory)
+from ..reporting import format_table, write_json
+from ..sim.idm_scenarios import (
+    IDM_CASES,
+    IDM_FRONT_X,
+    IDM_POSITIONS,
+    IDM_ROAD,
+    IDM_SPEED,
+    idm_scenario,
+)
+from ..sim.idm_scenarios import describe_case as describe_idm_case
+from ..sim.plotting import plot_episode
+from ..sim.scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
+from ..sim.simulator import run_episode
 
 SUMMARY_COLUMNS = [
     ("case", "case"),

@@ -11,11 +11,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .config import VehicleGeometry
-from .drivers import DRIVER_KINDS
-from .reward import boxes_overlap
-from .road import MAX_ROAD_EXTENT, MergeRoad
-from .validation import LFGCInputError, fmt, is_number, require_choice, require_finite
+from ..config import VehicleGeometry
+from ..drivers import DRIVER_KINDS
+from ..reward import boxes_overlap
+from ..road import MAX_ROAD_EXTENT, MergeRoad
+from ..validation import LFGCInputError, fmt, is_number, require_choice, require_finite
 
 
 @dataclass(frozen=True)

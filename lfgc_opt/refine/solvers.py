@@ -34,7 +34,7 @@ only ~10 % of the solve time on this NLP.
 
 from __future__ import annotations
 
-from .validation import LFGCInputError
+from ..validation import LFGCInputError
 
 #: Solver names -> (nlpsol plugin, QP solver of sqpmethod or None).
 SOLVER_NAMES = {

@@ -35,9 +35,8 @@ import time
 
 import numpy as np
 
-from .config import LFGCConfig
-from .generator import DRIVERS, NoisyObservations, ScenarioRanges, generate_scenario
-from .registry import (
+from ..config import LFGCConfig
+from ..registry import (
     CONTROLLER_NAMES,
     POLICY_CONTROLLERS,
     check_policy_name,
@@ -45,10 +44,11 @@ from .registry import (
     make_controller,
     make_policy,
 )
-from .road import MergeRoad
-from .simulator import run_episode
-from .stats import wilson_interval
-from .validation import LFGCInputError
+from ..road import MergeRoad
+from ..sim.generator import DRIVERS, NoisyObservations, ScenarioRanges, generate_scenario
+from ..sim.simulator import run_episode
+from ..stats import wilson_interval
+from ..validation import LFGCInputError
 
 #: the controller names (:data:`lfgc_opt.registry.CONTROLLER_NAMES`; aliases accepted too)
 VARIANTS = CONTROLLER_NAMES

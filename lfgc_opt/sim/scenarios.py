@@ -8,7 +8,7 @@ Vehicles are numbered front to back (vehicle 1 is the front-most).
 
 from __future__ import annotations
 
-from .road import MergeRoad
+from ..road import MergeRoad
 from .simulator import Scenario, VehicleSpec
 
 #: Leader/follower cases of Sec. V-A: roles of vehicles 1, 2, 3 and the slot the ego must

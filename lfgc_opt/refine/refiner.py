@@ -76,8 +76,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .config import LFGCConfig
-from .controller import (
+from ..config import LFGCConfig
+from ..controller import (
     Diagnostics,
     Observation,
     Plan,
@@ -86,13 +86,13 @@ from .controller import (
     predict_environment,
     predict_lateral,
 )
-from .dynamics import euler_step, longitudinal_step, slip_angle
-from .motion import ego_poses, first_motion_violation
-from .reward import boxes_overlap
-from .road import MergeRoad
+from ..dynamics import euler_step, longitudinal_step, slip_angle
+from ..motion import ego_poses, first_motion_violation
+from ..reward import boxes_overlap
+from ..road import MergeRoad
+from ..trajectories import EGO_DIM, LANE, LC_ELAPSED
+from ..validation import LFGCInputError, require_choice, require_positive
 from .solvers import qpsol_options
-from .trajectories import EGO_DIM, LANE, LC_ELAPSED
-from .validation import LFGCInputError, require_choice, require_positive
 
 SOLVERS = ("ipopt", "sqpmethod", "fatrop")  # fatrop and sqpmethod + hpipm: lfgc_opt.ocp
 _SMOOTH_EPS2 = 1e-6  # |s|_s = sqrt(s^2 + eps^2), an upper bound of |s| (<= 1e-3 above)

@@ -57,11 +57,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from .controller import Observation, Plan, SampledLFGC, fill_half_sizes, lateral_plan_names
-from .refine import RefineConfig, TrajectoryRefiner, fine_predictions
+from ..controller import Observation, Plan, SampledLFGC, fill_half_sizes, lateral_plan_names
+from ..trajectories import STATE_FIELDS, build_ego_library
+from ..validation import LFGCInputError
+from .refiner import RefineConfig, TrajectoryRefiner, fine_predictions
 from .solvers import solver_spec
-from .trajectories import STATE_FIELDS, build_ego_library
-from .validation import LFGCInputError
 from .variants import FallbackCounter, fallback_reason_key
 
 STAY = -1  #: outcome label of the candidates that do not cross the merge boundary

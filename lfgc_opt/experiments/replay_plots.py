@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..sim.simulator import EpisodeResult
 from .replay_scenarios import ReplaySetup
-from .simulator import EpisodeResult
 
 
 # --------------------------------------------------------------------------------------
@@ -34,7 +34,7 @@ def plot_replay(result: EpisodeResult, setup: ReplaySetup, path, row: dict | Non
     """
     from matplotlib.patches import Polygon
 
-    from .plotting import plot_beliefs, pyplot, save_figure
+    from ..sim.plotting import plot_beliefs, pyplot, save_figure
 
     plt = pyplot()
 

@@ -24,8 +24,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .dynamics import euler_step
-from .validation import LFGCInputError
+from ..dynamics import euler_step
+from ..validation import LFGCInputError
 
 
 class StageSolver:

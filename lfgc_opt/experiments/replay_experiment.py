@@ -80,10 +80,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import LFGCConfig
-from .data.replay import OUTCOMES, format_statistics_table, statistics_table
-from .data.tracks import ReplayScenario
-from .registry import controller_status, make_controller, resolve_policy
+from ..config import LFGCConfig
+from ..data.replay import OUTCOMES, format_statistics_table, statistics_table
+from ..data.tracks import ReplayScenario
+from ..registry import controller_status, make_controller, resolve_policy
+from ..reporting import csv_text, format_table, write_json, write_text
+from ..road import MergeRoad
+from ..sim.simulator import EpisodeResult, run_episode
 from .replay_plots import plot_replay
 from .replay_scenarios import (
     DEFAULT_PERIOD,
@@ -94,9 +97,6 @@ from .replay_scenarios import (
     replay_setup,
     replay_to_scenario,
 )
-from .reporting import csv_text, format_table, write_json, write_text
-from .road import MergeRoad
-from .simulator import EpisodeResult, run_episode
 
 __all__ = [
     "REPLAY_OUTCOMES",
@@ -442,7 +442,7 @@ def load_replays(data_dir=None, ngsim: Sequence | None = None
     errors: list[dict] = []
     if data_dir is not None:
         try:
-            from .data.commonroad import load_commonroad_scenarios
+            from ..data.commonroad import load_commonroad_scenarios
 
             sc, errs = load_commonroad_scenarios(data_dir)
             scenarios.extend(sc)
@@ -451,7 +451,7 @@ def load_replays(data_dir=None, ngsim: Sequence | None = None
             errors.append({"file": str(data_dir), "reason": f"{type(exc).__name__}: {exc}"})
     for path in ngsim or ():
         try:
-            from .data.ngsim import load_ngsim_scenarios
+            from ..data.ngsim import load_ngsim_scenarios
 
             scenarios.extend(load_ngsim_scenarios(path))
         except Exception as exc:  # noqa: BLE001 - reported, the other files still run

@@ -16,12 +16,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .config import LFGCConfig
-from .controller import Observation
-from .data.tracks import ReplayScenario, Track
-from .road import MergeRoad
-from .simulator import Scenario, VehicleSpec
-from .trajectories import LANE, LC_ELAPSED
+from ..config import LFGCConfig
+from ..controller import Observation
+from ..data.tracks import ReplayScenario, Track
+from ..road import MergeRoad
+from ..sim.simulator import Scenario, VehicleSpec
+from ..trajectories import LANE, LC_ELAPSED
 
 TARGET_LANE_ID = 5  #: NGSIM id of the target lane
 N_MAIN_LANES = 5  #: main lanes of US-101 (MergeRoad lanes 1..5 = NGSIM lanes 5..1)

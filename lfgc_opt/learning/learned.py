@@ -97,13 +97,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import LFGCConfig
-from .dynamics import longitudinal_step
-from .game import PAIR_DIM, ROLES, role_index
-from .policies import Policy
-from .road import MergeRoad
-from .trajectories import AX, AY, LANE, LC_ELAPSED, VX, VY, X, Y
-from .validation import LFGCInputError
+from ..config import LFGCConfig
+from ..dynamics import longitudinal_step
+from ..game import PAIR_DIM, ROLES, role_index
+from ..policies import Policy
+from ..road import MergeRoad
+from ..trajectories import AX, AY, LANE, LC_ELAPSED, VX, VY, X, Y
+from ..validation import LFGCInputError
 
 FORMAT = "lfgc-opt/learned-policy"
 #: File format 2 adds the optional ``feature_version``, ``domain`` and a lane-width range
@@ -1087,7 +1087,7 @@ class LearnedPolicy(Policy):
     def _exact_choice(self, ps: np.ndarray, out: np.ndarray, role: int) -> np.ndarray:
         """Rows ``out`` of ``ps`` answered by the exact game (counted)."""
         if self._exact is None:
-            from .policies import ExactGamePolicy
+            from ..policies import ExactGamePolicy
 
             self._exact = ExactGamePolicy(self.cfg, self.road)
         d = self.diagnostics

@@ -58,20 +58,23 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .config import LFGCConfig
-from .controller import Observation, SampledLFGC, braking_ahead, lane_changes_near
-from .drivers import (
+from ..config import LFGCConfig
+from ..controller import Observation, SampledLFGC, braking_ahead, lane_changes_near
+from ..drivers import (
     ConstantSpeedDriver,
     Driver,
     GameDriver,
     IDMDriver,
     IDMParams,
 )
-from .dynamics import longitudinal_step
-from .motion import (
+from ..dynamics import longitudinal_step
+from ..motion import (
     PSI_TOLERANCE,  # noqa: F401 -- re-exported (the docstring names it)
     ego_poses,
 )
+from ..policies import ExactGamePolicy
+from ..trajectories import AX, X, Y, initial_ego_state
+from ..validation import LFGCInputError
 from .outcome import (  # noqa: F401 - re-exported (the outcome classifier)
     MERGED_HEADING,
     barrier_contact,
@@ -82,7 +85,6 @@ from .outcome import (  # noqa: F401 - re-exported (the outcome classifier)
     footprint_in_lane,
     vehicle_overlaps,
 )
-from .policies import ExactGamePolicy
 from .scenario_spec import (  # noqa: F401 - re-exported (the simulator's inputs)
     MAX_DURATION,
     MAX_EGO_PSI,
@@ -91,8 +93,6 @@ from .scenario_spec import (  # noqa: F401 - re-exported (the simulator's inputs
     Scenario,
     VehicleSpec,
 )
-from .trajectories import AX, X, Y, initial_ego_state
-from .validation import LFGCInputError
 
 #: Distance [m] before the lane end within which an ego standing at the time limit
 #: counts as stopped at the lane end (``end_reason`` 'stopped_at_lane_end').

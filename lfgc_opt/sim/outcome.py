@@ -10,10 +10,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .config import LFGCConfig
-from .motion import MOTION_REASONS, motion_violation
-from .reward import boxes_overlap
-from .road import MergeRoad
+from ..config import LFGCConfig
+from ..motion import MOTION_REASONS, motion_violation
+from ..reward import boxes_overlap
+from ..road import MergeRoad
 
 if TYPE_CHECKING:  # annotations only: the simulator imports this module
     from .simulator import World

@@ -18,7 +18,7 @@ import numpy as np
 from matplotlib.collections import PatchCollection
 from matplotlib.patches import Rectangle
 
-from .road import MergeRoad
+from ..road import MergeRoad
 
 
 def pyplot():

@@ -23,13 +23,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .config import LFGCConfig
-from .controller import Diagnostics, Observation, Plan, SampledLFGC, lateral_plan_names
-from .drivers import IDMParams, idm_acceleration
-from .policies import Policy
-from .road import MergeRoad
-from .trajectories import LANE, LC_ELAPSED, VX, VY, X, Y, build_ego_library
-from .validation import require_nonnegative, require_positive
+from ..config import LFGCConfig
+from ..controller import Diagnostics, Observation, Plan, SampledLFGC, lateral_plan_names
+from ..drivers import IDMParams, idm_acceleration
+from ..policies import Policy
+from ..road import MergeRoad
+from ..trajectories import LANE, LC_ELAPSED, VX, VY, X, Y, build_ego_library
+from ..validation import require_nonnegative, require_positive
 
 
 # ------------------------------------------------------------- (i) constant velocity

@@ -22,9 +22,13 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm.auto import tqdm
 
-from .config import LFGCConfig
-from .controller import SampledLFGC
-from .game import EGO_DIM, PAIR_DIM, ROLES, optimal_set, reward_matrices, solve_pair_games
+from ..config import LFGCConfig
+from ..controller import SampledLFGC
+from ..game import EGO_DIM, PAIR_DIM, ROLES, optimal_set, reward_matrices, solve_pair_games
+from ..policies import Policy
+from ..road import MergeRoad
+from ..sim.simulator import Scenario, VehicleSpec, run_episode
+from ..trajectories import build_ego_library, initial_ego_state
 from .learned import (
     FEATURE_VERSION,
     REGIONS,
@@ -34,10 +38,6 @@ from .learned import (
     pair_features,
     region_of,
 )
-from .policies import Policy
-from .road import MergeRoad
-from .simulator import Scenario, VehicleSpec, run_episode
-from .trajectories import build_ego_library, initial_ego_state
 
 TIE_TOL = 1e-9
 #: Lane widths the networks are trained for (lane-normalised features, feature version 2).

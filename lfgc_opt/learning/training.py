@@ -47,8 +47,20 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from .config import LFGCConfig
-from .game import ROLES
+from ..config import LFGCConfig
+from ..game import ROLES
+from ..road import MergeRoad
+from ..trajectories import highway_profiles
+from ..validation import (
+    ArgumentParser,
+    CLIError,
+    nonnegative_int,
+    positive_float,
+    positive_int,
+    run_cli,
+    writable_dir,
+    writable_file,
+)
 from .learned import (
     FEATURE_VERSION,
     MODEL_FILES,
@@ -65,7 +77,6 @@ from .learned import (
     save_model,
 )
 from .model_card import model_card_markdown
-from .road import MergeRoad
 from .training_data import (  # noqa: F401 - re-exported (this module's old names)
     LANE_WIDTH_RANGE,
     LANE_WIDTH_STEP,
@@ -91,17 +102,6 @@ from .training_data import (  # noqa: F401 - re-exported (this module's old name
     sample_scenario_states,
     sha256_of,
     solve_both_roles,
-)
-from .trajectories import highway_profiles
-from .validation import (
-    ArgumentParser,
-    CLIError,
-    nonnegative_int,
-    positive_float,
-    positive_int,
-    run_cli,
-    writable_dir,
-    writable_file,
 )
 
 
@@ -233,7 +233,7 @@ def train_policies(out_dir=None, *, iterations: int = 5, samples_per_iteration: 
     ``save_data``: optional ``.npz`` path for the aggregated data set (pair states and
     expert choices per role, the iteration of each state) and the held-out states.
     """
-    from .scenarios import LF_ROAD
+    from ..sim.scenarios import LF_ROAD
 
     t_start = time.perf_counter()
     cfg = cfg or LFGCConfig()
