@@ -52,7 +52,7 @@ def random_observations(n: int, m: int, rng, cfg, road):
     """``n`` observations: the ego in a random lateral phase and distance to the lane end,
     ``m`` interacting vehicles in the target lane (>= 10 m apart) around it."""
     from lfgc_opt.controller import Observation
-    from lfgc_opt.training import sample_scenario_states
+    from lfgc_opt.learning.training import sample_scenario_states
 
     ego = sample_scenario_states(n, rng, cfg, road)[:, :8]
     lo, hi = cfg.library.highway_v_limits
@@ -225,11 +225,11 @@ def _main(argv) -> int:
     torch.set_num_threads(1)
     from lfgc_opt.config import LFGCConfig
     from lfgc_opt.controller import SampledLFGC
-    from lfgc_opt.learned import LearnedPolicy
+    from lfgc_opt.learning.learned import LearnedPolicy
+    from lfgc_opt.learning.training import random_scenario
     from lfgc_opt.policies import ExactGamePolicy, Policy
-    from lfgc_opt.scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
-    from lfgc_opt.simulator import run_episode
-    from lfgc_opt.training import random_scenario
+    from lfgc_opt.sim.scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
+    from lfgc_opt.sim.simulator import run_episode
 
     cfg, road = LFGCConfig(), LF_ROAD
     rng = np.random.default_rng(args.seed)

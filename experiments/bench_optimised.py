@@ -1,4 +1,4 @@
-"""Benchmark of the gap-choosing optimised MPC (lfgc_opt.optimised, variant 'optimised').
+"""Benchmark of the gap-choosing optimised MPC (lfgc_opt.refine.optimised, variant 'optimised').
 
 Runs the optimised controller in closed loop on the suites of ``bench_refine.py`` (the
 LF cases and random merges, the dense scenarios, optionally the US-101 replays) and
@@ -65,8 +65,8 @@ def main(argv=None) -> int:
 
     from lfgc_opt.config import LFGCConfig
     from lfgc_opt.controller import SampledLFGC
-    from lfgc_opt.optimised import OptimisedConfig, OptimisedLFGC
-    from lfgc_opt.simulator import run_episode
+    from lfgc_opt.refine.optimised import OptimisedConfig, OptimisedLFGC
+    from lfgc_opt.sim.simulator import run_episode
 
     ocfg = OptimisedConfig(solver=args.solver)
     cfg = LFGCConfig()

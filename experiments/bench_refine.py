@@ -1,16 +1,17 @@
-"""Benchmark of the CasADi trajectory refinement (lfgc_opt.refine), warm-started, per solver.
+"""Benchmark of the CasADi trajectory refinement (lfgc_opt.refine.refiner), warm-started,
+per solver.
 
 Suites (``--suites``, default all three):
 
 - ``lf``: the paper's four leader/follower cases (a)-(d) and ``--random`` seeded random
-  merges (``lfgc_opt.variants.random_scenarios``);
+  merges (``lfgc_opt.refine.variants.random_scenarios``);
 - ``us101``: every recorded US-101 merge of ``--data-dir`` (CommonRoad; 20-31
   environment vehicles per step), set up as in ``experiments/replay_us101.py``;
 - ``dense``: ``--dense`` seeded dense scenarios (:func:`dense_scenarios`: 3 main lanes,
   2-3 game-driven vehicles and >= 20 environment vehicles).
 
 In closed loop (the executed plan is the ``--execute`` solver's), at every control step
-every solver of ``--solvers`` (names of ``lfgc_opt.solvers``) refines the same sampled
+every solver of ``--solvers`` (names of ``lfgc_opt.refine.solvers``) refines the same sampled
 plan from its own warm-start memory, ``--repeats`` times (median = the step's time;
 single-shot times are kept too). Per step: ``solve`` (the nlpsol call), ``total``
 (everything the refiner does: culling, bounds, warm start, solve, numpy verification,
@@ -59,8 +60,8 @@ class ShadowBench:
     def __init__(self, cfg, road, policy, repeats: int, solvers, execute: str,
                  suite: str = "", scenario: str = ""):
         from lfgc_opt.controller import SampledLFGC
-        from lfgc_opt.refine import TrajectoryRefiner
-        from lfgc_opt.solvers import solver_spec
+        from lfgc_opt.refine.refiner import TrajectoryRefiner
+        from lfgc_opt.refine.solvers import solver_spec
 
         self.cfg, self.name = cfg, f"bench-{execute}"
         self.sampled = SampledLFGC(cfg, road, policy)
@@ -120,7 +121,7 @@ def dense_scenarios(n: int = 4, seed: int = 0, n_env: int = 24, duration: float 
     vehicles ahead of them in lane 1 and IDM vehicles behind them, and traffic in
     lanes 2 and 3 at 14-26 m spacing over about +-150 m around the ego."""
     from lfgc_opt.road import MergeRoad
-    from lfgc_opt.simulator import Scenario, VehicleSpec
+    from lfgc_opt.sim.simulator import Scenario, VehicleSpec
 
     road = MergeRoad(n_main_lanes=3, accel_lane_end=300.0)
     rng = np.random.default_rng(seed)
@@ -218,8 +219,8 @@ def summarise(records, solvers) -> dict:
 
 def _scenarios(suite: str, args, cfg):
     """[(scenario, cfg, road, policy, wrapper or None)] of a suite."""
-    from lfgc_opt.scenarios import LF_ROAD, leader_follower_scenario
-    from lfgc_opt.variants import default_policy, random_scenarios
+    from lfgc_opt.refine.variants import default_policy, random_scenarios
+    from lfgc_opt.sim.scenarios import LF_ROAD, leader_follower_scenario
 
     if suite == "lf":
         policy, desc = default_policy(cfg, LF_ROAD, args.policy)
@@ -231,7 +232,7 @@ def _scenarios(suite: str, args, cfg):
         policy, desc = default_policy(cfg, scs[0].road, args.policy) if scs else (None, "")
         return [(sc, cfg, sc.road, policy, None) for sc in scs], desc
     if suite == "us101":
-        from lfgc_opt.replay_experiment import (
+        from lfgc_opt.experiments.replay_experiment import (
             MidLaneChangeStart,
             load_replays,
             replay_policy,
@@ -280,14 +281,14 @@ def _main(argv) -> int:
     ap.add_argument("--out", default="results/bench_refine.json")
     ap.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     args = ap.parse_args(argv)
-    from lfgc_opt.scenarios import LF_CASES
+    from lfgc_opt.sim.scenarios import LF_CASES
 
     args.cases = parse_cases(args.cases, LF_CASES)
     writable_file("--out", args.out)
 
     from lfgc_opt.config import LFGCConfig
-    from lfgc_opt.simulator import run_episode
-    from lfgc_opt.solvers import solver_spec
+    from lfgc_opt.refine.solvers import solver_spec
+    from lfgc_opt.sim.simulator import run_episode
 
     solvers = [s.strip() for s in args.solvers.split(",") if s.strip()]
     for s in solvers:

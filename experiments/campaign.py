@@ -32,7 +32,7 @@ from pathlib import Path
 from urllib.parse import urlparse
 
 from lfgc_opt.campaign import load_results, load_spec, make_specs, run_campaign, summarize
-from lfgc_opt.campaign_episode import (
+from lfgc_opt.experiments.campaign_episode import (
     TABLE_COLUMNS,
     VARIANTS,
     campaign_table,
@@ -99,7 +99,7 @@ def check_policy_dir(path) -> str:
     """``--policy-dir``: a folder whose leader.pt / follower.pt load for LFGCConfig()
     (checked once here, not per episode)."""
     from lfgc_opt.config import LFGCConfig
-    from lfgc_opt.learned import LearnedPolicy
+    from lfgc_opt.learning.learned import LearnedPolicy
     from lfgc_opt.road import MergeRoad
 
     folder = existing_dir("--policy-dir", path).resolve()
@@ -146,7 +146,7 @@ def cmd_compare(out: Path, other: Path) -> int:
 
 
 def cmd_replay(out: Path, episode_id: str) -> int:
-    from lfgc_opt.plotting import plot_episode
+    from lfgc_opt.sim.plotting import plot_episode
 
     try:
         spec = load_spec(out, episode_id)

@@ -34,8 +34,8 @@ import numpy as np
 from lfgc_opt.config import EstimatorConfig, LFGCConfig
 from lfgc_opt.controller import SampledLFGC
 from lfgc_opt.estimator import RoleEstimator
-from lfgc_opt.generator import NoisyObservations, ScenarioRanges, generate_scenario
-from lfgc_opt.simulator import run_episode
+from lfgc_opt.sim.generator import NoisyObservations, ScenarioRanges, generate_scenario
+from lfgc_opt.sim.simulator import run_episode
 from lfgc_opt.validation import LFGCInputError, require_finite
 
 try:

@@ -1,14 +1,14 @@
 """Compare controller variants (sampled vs CasADi-refined vs optimised) on the same merges.
 
 Scenarios: the paper's four leader/follower cases (a)-(d) and ``--random`` seeded random
-merges (``lfgc_opt.variants.random_scenarios``: 1-3 game-driven vehicles, random gaps and
+merges (``lfgc_opt.refine.variants.random_scenarios``: 1-3 game-driven vehicles, random gaps and
 speeds, sometimes a constant-speed environment vehicle). Every scenario is run with each
 variant (``--variants``, default sampled, refined-ipopt, refined-sqp); the simulated
 drivers play the exact game.
 
 Per episode: outcome (success / fail_to_merge / collision), merge slot (and whether it is
 the paper's expected slot for the LF cases), time to merge, minimum gap and TTC, ride
-metrics of the executed ego trajectory on the 0.1 s grid (``lfgc_opt.variants.
+metrics of the executed ego trajectory on the 0.1 s grid (``lfgc_opt.refine.variants.
 ride_metrics``: RMS/peak jerk, RMS lateral acceleration), compute time per step (median,
 p90; the whole controller step) and the refinement's solve time and fallback rate.
 Aggregates per variant, the jerk reduction with respect to ``sampled`` and the target
@@ -77,8 +77,8 @@ class ControlRecorder:
 
 
 def run_one(sc, variant, cfg, policy, expected_slot, group):
-    from lfgc_opt.simulator import run_episode
-    from lfgc_opt.variants import make_controller, ride_metrics, step_time_stats
+    from lfgc_opt.refine.variants import make_controller, ride_metrics, step_time_stats
+    from lfgc_opt.sim.simulator import run_episode
 
     ctrl = ControlRecorder(make_controller(variant, cfg, sc.road, policy=policy))
     t0 = time.perf_counter()
@@ -137,7 +137,7 @@ def _sum_counts(dicts) -> dict:
 
 
 def aggregate(rows, variants) -> dict:
-    from lfgc_opt.variants import step_time_stats
+    from lfgc_opt.refine.variants import step_time_stats
 
     out = {}
     by = {v: [r for r in rows if r["variant"] == v] for v in variants}
@@ -239,7 +239,7 @@ def print_table(agg, variants, title):
 
 
 def plot_case(name, traces, out_dir: Path):
-    from lfgc_opt.plotting import pyplot, save_figure
+    from lfgc_opt.sim.plotting import pyplot, save_figure
 
     plt = pyplot()
 
@@ -290,8 +290,8 @@ def _main(argv) -> int:
     args = ap.parse_args(argv)
 
     from lfgc_opt.config import LFGCConfig
-    from lfgc_opt.scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
-    from lfgc_opt.variants import VARIANTS, default_policy, random_scenarios
+    from lfgc_opt.refine.variants import VARIANTS, default_policy, random_scenarios
+    from lfgc_opt.sim.scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
 
     variants = parse_names(args.variants, VARIANTS, "--variants")
     args.cases = parse_cases(args.cases, LF_CASES)

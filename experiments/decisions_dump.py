@@ -53,12 +53,12 @@ def dump(n_default: int, n_stress: int, n_random: int) -> dict:
     from campaign import load_config
 
     from lfgc_opt.campaign import make_specs
-    from lfgc_opt.campaign_episode import run_spec
     from lfgc_opt.config import LFGCConfig
     from lfgc_opt.controller import SampledLFGC
-    from lfgc_opt.learned import LearnedPolicy
-    from lfgc_opt.scenarios import LF_ROAD, leader_follower_scenario
-    from lfgc_opt.simulator import run_episode
+    from lfgc_opt.experiments.campaign_episode import run_spec
+    from lfgc_opt.learning.learned import LearnedPolicy
+    from lfgc_opt.sim.scenarios import LF_ROAD, leader_follower_scenario
+    from lfgc_opt.sim.simulator import run_episode
 
     out: dict = {}
     fams = [("default", HERE / "configs" / "default.json", n_default)]

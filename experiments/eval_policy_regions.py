@@ -27,9 +27,8 @@ import numpy as np
 
 def main(argv=None) -> int:
     from lfgc_opt.config import LFGCConfig
-    from lfgc_opt.learned import LearnedPolicy, ModelFileError
-    from lfgc_opt.scenarios import LF_ROAD
-    from lfgc_opt.training import (
+    from lfgc_opt.learning.learned import LearnedPolicy, ModelFileError
+    from lfgc_opt.learning.training import (
         REGIONS,
         WIDTH_BINS,
         label_grouped,
@@ -37,6 +36,7 @@ def main(argv=None) -> int:
         road_with,
         sample_domain_states,
     )
+    from lfgc_opt.sim.scenarios import LF_ROAD
     from lfgc_opt.trajectories import highway_profiles
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -26,8 +26,8 @@ import os
 import sys
 from pathlib import Path
 
+from lfgc_opt.experiments.replay_experiment import run_replay_experiment
 from lfgc_opt.registry import CONTROLLER_NAMES, POLICY_NAMES
-from lfgc_opt.replay_experiment import run_replay_experiment
 from lfgc_opt.validation import ArgumentParser, CLIError, parse_names, run_cli, writable_dir
 
 CONTROLLERS = CONTROLLER_NAMES  #: any controller of lfgc_opt.registry

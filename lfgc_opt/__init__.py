@@ -15,7 +15,7 @@ data loaders beside it. A minimal use::
     print(result.outcome, result.merge_slot)
 """
 
-from . import _moved  # noqa: F401 - installs the aliases of the old module paths
+from . import compat  # noqa: F401 - installs the aliases of the old module paths
 from .config import (
     ControllerConfig,
     EstimatorConfig,

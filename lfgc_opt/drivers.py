@@ -13,7 +13,7 @@ is below the IDM's desired gap (eqs. (27)-(29) `eq:IDM_1`-`eq:IDM_3` with time h
 s0 = 2 m, no desired-speed term), i.e. whenever the IDM would brake. "Ahead in its lane" means ahead
 and laterally overlapping its *current* lane (a lane width around its y; the ego counts once
 its body enters it; a vehicle with a scripted lane change also watches the lane it changes
-into, from 1 s before the change) -- :meth:`lfgc_opt.simulator.World.front_gap`. For a
+into, from 1 s before the change) -- :meth:`lfgc_opt.sim.simulator.World.front_gap`. For a
 vehicle in the acceleration lane the lane end is a standing obstacle at
 ``road.accel_lane_end``: an IDM driver there stops before it. The guard never increases
 the game's acceleration, so on an open road the driver is exactly the game's leader or

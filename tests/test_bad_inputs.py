@@ -34,9 +34,9 @@ from lfgc_opt.config import (
 )
 from lfgc_opt.controller import Observation, SampledLFGC
 from lfgc_opt.data.ngsim import NGSIMFormatError, read_ngsim
-from lfgc_opt.generator import generate_scenario
 from lfgc_opt.road import MergeRoad
-from lfgc_opt.simulator import Scenario, VehicleSpec
+from lfgc_opt.sim.generator import generate_scenario
+from lfgc_opt.sim.simulator import Scenario, VehicleSpec
 from lfgc_opt.trajectories import LANE, LC_ELAPSED, VX, Y, initial_ego_state
 from lfgc_opt.validation import LFGCInputError
 
@@ -288,7 +288,7 @@ def test_plausible_observations_pass():
 
 # ------------------------------------------------------------------------ model files
 def _shipped_dir() -> Path:
-    from lfgc_opt.learned import package_model_dir
+    from lfgc_opt.learning.learned import package_model_dir
 
     return Path(str(package_model_dir()))
 
@@ -351,7 +351,7 @@ MODEL_CASES = [
 @pytest.mark.parametrize(("change", "needles"), [c[1:] for c in MODEL_CASES],
                          ids=[c[0] for c in MODEL_CASES])
 def test_damaged_model_file_is_refused(tmp_path, change, needles):
-    from lfgc_opt.learned import LearnedPolicy, ModelFileError
+    from lfgc_opt.learning.learned import LearnedPolicy, ModelFileError
 
     d = _model_dir_with_checksums(tmp_path)
     _rewrite(d / "leader.pt", change)
@@ -366,7 +366,7 @@ def test_checksum_option_for_own_retrained_files(tmp_path, monkeypatch):
     """A file of one's own (here: weights changed by 1e-3 %, not in the card) is refused by
     default and loads with ``verify_checksum=False`` or ``LFGC_TRUST_MODEL_FILES=1``; a
     folder without a card names the option too."""
-    from lfgc_opt.learned import LearnedPolicy, ModelFileError
+    from lfgc_opt.learning.learned import LearnedPolicy, ModelFileError
 
     road = MergeRoad(accel_lane_end=350.0)
     d = _model_dir_with_checksums(tmp_path)
@@ -390,7 +390,7 @@ def test_repository_card_lists_the_checksums_of_the_repository_files():
 
 
 def test_checksums_verified_against_the_card(tmp_path):
-    from lfgc_opt.learned import LearnedPolicy
+    from lfgc_opt.learning.learned import LearnedPolicy
 
     d = _model_dir_with_checksums(tmp_path)
     pol = LearnedPolicy.load(d, CFG, MergeRoad(accel_lane_end=350.0))
@@ -722,7 +722,7 @@ def test_documented_accepted_inputs():
 
 def test_legacy_card_without_checksums_loads_with_a_warning(tmp_path):
     """Documented: a card written before checksums were recorded warns (once per card)."""
-    from lfgc_opt.learned import LearnedPolicy
+    from lfgc_opt.learning.learned import LearnedPolicy
 
     d = _model_dir_with_checksums(tmp_path)
     (d / "model_card.json").write_text(json.dumps({"seed": 0}))

@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lfgc_opt.baselines import ConstantVelocityPolicy, FrozenBeliefLFGC, RuleBasedMerger
 from lfgc_opt.config import LFGCConfig
 from lfgc_opt.controller import Observation
+from lfgc_opt.experiments.baselines import ConstantVelocityPolicy, FrozenBeliefLFGC, RuleBasedMerger
 from lfgc_opt.policies import ExactGamePolicy
 from lfgc_opt.registry import BASELINES, CONTROLLER_NAMES, make_controller
 from lfgc_opt.road import MergeRoad
-from lfgc_opt.scenarios import leader_follower_scenario
-from lfgc_opt.simulator import Scenario, VehicleSpec, run_episode
+from lfgc_opt.sim.scenarios import leader_follower_scenario
+from lfgc_opt.sim.simulator import Scenario, VehicleSpec, run_episode
 from lfgc_opt.trajectories import initial_ego_state
 from lfgc_opt.validation import LFGCInputError
 
@@ -185,7 +185,7 @@ def test_rule_based_blocked_until_the_lane_end_stops_there_unmerged(cfg):
     # former rule-based ego then slid 3.5 m sideways at a crawl (issue 10; now
     # 'infeasible_motion'); a car that cannot move stays put: fail_to_merge. (Without
     # gap creation, virtual_T = 0, as the former baseline drove.)
-    from lfgc_opt.baselines import RuleBasedConfig
+    from lfgc_opt.experiments.baselines import RuleBasedConfig
 
     road = MergeRoad(accel_lane_end=150.0)
     platoon = tuple(VehicleSpec(k + 1, x=60.0 - 9.0 * k, v=20.0, lane=1, driver="constant")

@@ -13,8 +13,8 @@ import pytest
 import lfgc_opt.controller as controller
 from lfgc_opt.config import LFGCConfig
 from lfgc_opt.controller import SampledLFGC
-from lfgc_opt.learned import LearnedPolicy
-from lfgc_opt.scenarios import LF_ROAD
+from lfgc_opt.learning.learned import LearnedPolicy
+from lfgc_opt.sim.scenarios import LF_ROAD
 
 CFG = LFGCConfig()
 

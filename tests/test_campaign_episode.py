@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from lfgc_opt.campaign import EpisodeSpec, load_results, make_specs, run_campaign, summarize
-from lfgc_opt.campaign_episode import (
+from lfgc_opt.experiments.campaign_episode import (
     TIMING_KEYS,
     VARIANTS,
     campaign_table,
@@ -22,7 +22,7 @@ from lfgc_opt.campaign_episode import (
     run_spec,
     split_params,
 )
-from lfgc_opt.generator import generate_scenario
+from lfgc_opt.sim.generator import generate_scenario
 from lfgc_opt.validation import LFGCInputError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -145,9 +145,9 @@ def test_cli_runs_resumes_and_compares(tmp_path):
 def test_get_policy_is_bound_to_the_scenario_road():
     import numpy as np
 
-    from lfgc_opt.campaign_episode import get_policy
     from lfgc_opt.config import LFGCConfig
-    from lfgc_opt.experiments import make_policy
+    from lfgc_opt.experiments.campaign_episode import get_policy
+    from lfgc_opt.experiments.paper import make_policy
     from lfgc_opt.road import MergeRoad
     from lfgc_opt.trajectories import initial_ego_state
 

@@ -10,7 +10,7 @@ import pytest
 
 from lfgc_opt.cli import build_parser, main
 from lfgc_opt.config import LFGCConfig
-from lfgc_opt.scenarios import LF_ROAD, leader_follower_scenario
+from lfgc_opt.sim.scenarios import LF_ROAD, leader_follower_scenario
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -112,7 +112,7 @@ def test_help_exits_0(capsys):
 def short_result():
     from lfgc_opt.controller import SampledLFGC
     from lfgc_opt.registry import make_policy
-    from lfgc_opt.simulator import Scenario, run_episode
+    from lfgc_opt.sim.simulator import Scenario, run_episode
 
     cfg = LFGCConfig()
     sc = leader_follower_scenario("d")
@@ -121,7 +121,7 @@ def short_result():
 
 
 def test_plot_episode_writes_a_png(tmp_path, short_result):
-    from lfgc_opt.plotting import plot_episode
+    from lfgc_opt.sim.plotting import plot_episode
 
     path = plot_episode(short_result, LF_ROAD, tmp_path / "deep" / "ep.png", title="t")
     assert path == tmp_path / "deep" / "ep.png"
@@ -129,7 +129,7 @@ def test_plot_episode_writes_a_png(tmp_path, short_result):
 
 
 def test_panels_draw_on_given_axes(tmp_path, short_result):
-    from lfgc_opt.plotting import (
+    from lfgc_opt.sim.plotting import (
         plot_beliefs,
         plot_positions,
         plot_time_history,

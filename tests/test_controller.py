@@ -687,9 +687,9 @@ def test_weaver_stopping_at_the_lane_end_ahead_is_not_rear_ended():
     acceleration lane ahead of the ego and stops before its end; predicted at constant
     speed / by the game through the barrier, it was rear-ended by the ego braking too
     late. With the lane-end cap the episode ends without a collision."""
-    from lfgc_opt.campaign_episode import get_policy
-    from lfgc_opt.generator import ScenarioRanges, generate_scenario
-    from lfgc_opt.simulator import run_episode
+    from lfgc_opt.experiments.campaign_episode import get_policy
+    from lfgc_opt.sim.generator import ScenarioRanges, generate_scenario
+    from lfgc_opt.sim.simulator import run_episode
 
     cfg = LFGCConfig()
     sc = generate_scenario(2126593324216366694, ScenarioRanges.preset("weaving"), cfg=cfg)

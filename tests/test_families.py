@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lfgc_opt.baselines import RuleBasedMerger
 from lfgc_opt.campaign import EpisodeSpec
-from lfgc_opt.campaign_episode import episode_fn, split_params
 from lfgc_opt.config import LFGCConfig
-from lfgc_opt.generator import (
+from lfgc_opt.experiments.baselines import RuleBasedMerger
+from lfgc_opt.experiments.campaign_episode import episode_fn, split_params
+from lfgc_opt.sim.generator import (
     FAMILIES,
     ScenarioRanges,
     feasibility_problems,
@@ -21,7 +21,7 @@ from lfgc_opt.generator import (
     scenario_from_params,
     scenario_to_params,
 )
-from lfgc_opt.simulator import run_episode
+from lfgc_opt.sim.simulator import run_episode
 from lfgc_opt.validation import LFGCInputError
 
 CFG = LFGCConfig()

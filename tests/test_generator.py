@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from lfgc_opt.config import LFGCConfig
 from lfgc_opt.controller import Observation
-from lfgc_opt.generator import (
+from lfgc_opt.sim.generator import (
     DRIVERS,
     NoisyObservations,
     ScenarioRanges,
@@ -21,7 +21,7 @@ from lfgc_opt.generator import (
     scenario_from_params,
     scenario_to_params,
 )
-from lfgc_opt.simulator import Scenario, VehicleSpec
+from lfgc_opt.sim.simulator import Scenario, VehicleSpec
 from lfgc_opt.trajectories import initial_ego_state
 from lfgc_opt.validation import LFGCInputError
 

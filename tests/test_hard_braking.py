@@ -115,9 +115,9 @@ def _weaving_869(**controller):
     """Weaving campaign seed 0, episode 869: target-lane car 1 brakes from 28 to 6 m/s
     at 8 m/s^2 (its IDM reacts to a slow car it is changing lanes behind) just ahead
     of the merging ego; it was rear-ended before."""
-    from lfgc_opt.campaign_episode import get_policy
-    from lfgc_opt.generator import ScenarioRanges, generate_scenario
-    from lfgc_opt.simulator import run_episode
+    from lfgc_opt.experiments.campaign_episode import get_policy
+    from lfgc_opt.sim.generator import ScenarioRanges, generate_scenario
+    from lfgc_opt.sim.simulator import run_episode
 
     cfg = LFGCConfig()
     cfg = replace(cfg, controller=replace(cfg.controller, **controller))
@@ -207,9 +207,9 @@ def test_fallback_prefers_a_drivable_plan_over_a_sideways_crawl():
     exceeded psi_max at 2 m/s (`infeasible_motion`). Drivability now ranks right after
     physical contact in the fallback: the episode ends without infeasible motion or
     contact (it stops before the lane end)."""
-    from lfgc_opt.campaign_episode import get_policy
-    from lfgc_opt.generator import ScenarioRanges, generate_scenario
-    from lfgc_opt.simulator import run_episode
+    from lfgc_opt.experiments.campaign_episode import get_policy
+    from lfgc_opt.sim.generator import ScenarioRanges, generate_scenario
+    from lfgc_opt.sim.simulator import run_episode
 
     cfg = LFGCConfig()
     sc = generate_scenario(5378821509967880041, ScenarioRanges.preset("weaving"), cfg=cfg)

@@ -56,7 +56,7 @@ def networks_take_4m_lanes() -> bool:
     """Whether the shipped networks accept merge-v0's 4 m lanes (lane-normalised networks
     do; the 3.7 m-only ones need the lateral scaling)."""
     from lfgc_opt import LFGCConfig, MergeRoad
-    from lfgc_opt.variants import default_policy
+    from lfgc_opt.refine.variants import default_policy
 
     try:
         default_policy(LFGCConfig(), MergeRoad(lane_width=4.0), "learned")
@@ -92,7 +92,7 @@ def test_controller_mismatch_other_than_lane_width_is_reported_once():
     from dataclasses import replace
 
     from lfgc_opt import LFGCConfig
-    from lfgc_opt.learned import ModelFileError
+    from lfgc_opt.learning.learned import ModelFileError
 
     cfg = LFGCConfig()
     cfg = replace(cfg, reward=replace(cfg.reward, w_szone=30.0))

@@ -11,14 +11,14 @@ import pytest
 from lfgc_opt.config import LFGCConfig
 from lfgc_opt.controller import SampledLFGC
 from lfgc_opt.drivers import IDMParams, idm_acceleration
-from lfgc_opt.experiments import make_policy, run_idm_experiment
-from lfgc_opt.idm_scenarios import (
+from lfgc_opt.experiments.paper import make_policy, run_idm_experiment
+from lfgc_opt.sim.idm_scenarios import (
     IDM_CASES,
     IDM_FRONT_ID,
     IDM_ROAD,
     idm_scenario,
 )
-from lfgc_opt.simulator import run_episode
+from lfgc_opt.sim.simulator import run_episode
 
 P = IDMParams()  # Table I: v0 = 32, s0 = 2, a_m = 4, b = 3, delta = 4
 

@@ -16,9 +16,9 @@ from lfgc_opt.interface import (
     SelectionRule,
     VehicleMeasurement,
 )
+from lfgc_opt.refine.variants import default_policy
 from lfgc_opt.trajectories import KEEPING
 from lfgc_opt.validation import LFGCInputError
-from lfgc_opt.variants import default_policy
 
 CFG, ROAD = LFGCConfig(), MergeRoad(lane_width=3.7, n_main_lanes=2, accel_lane_end=300.0)
 

@@ -1,4 +1,5 @@
-"""Imitation-learned leader/follower policies (lfgc_opt.learned, lfgc_opt.training)."""
+"""Imitation-learned leader/follower policies (lfgc_opt.learning.learned,
+lfgc_opt.learning.training)."""
 
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ import pytest
 from lfgc_opt.config import LFGCConfig, LibraryConfig, RewardConfig
 from lfgc_opt.controller import Observation, SampledLFGC
 from lfgc_opt.game import solve_pair_games
-from lfgc_opt.learned import (
+from lfgc_opt.learning.learned import (
     DEFAULT_EXACT_REGIONS,
     DOMAIN_FEATURES,
     LEGACY_DOMAIN,
@@ -32,11 +33,7 @@ from lfgc_opt.learned import (
     pair_features,
     pair_features_reference,
 )
-from lfgc_opt.policies import ExactGamePolicy, PredictorFallbackWarning
-from lfgc_opt.road import MergeRoad
-from lfgc_opt.scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
-from lfgc_opt.simulator import World, run_episode
-from lfgc_opt.training import (
+from lfgc_opt.learning.training import (
     REGIONS,
     fit_network,
     policy_from_fits,
@@ -46,9 +43,13 @@ from lfgc_opt.training import (
     solve_both_roles,
     train_policies,
 )
+from lfgc_opt.policies import ExactGamePolicy, PredictorFallbackWarning
+from lfgc_opt.refine.variants import default_policy
+from lfgc_opt.road import MergeRoad
+from lfgc_opt.sim.scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
+from lfgc_opt.sim.simulator import World, run_episode
 from lfgc_opt.trajectories import AY, VY, Y, highway_profiles, initial_ego_state
 from lfgc_opt.validation import LFGCInputError
-from lfgc_opt.variants import default_policy
 
 CFG = LFGCConfig()
 REGEN = "lfgc-opt train-policies"
@@ -397,7 +398,7 @@ def test_fit_is_seeded_and_reproducible():
 
 
 def test_training_cli_help():
-    out = subprocess.run([sys.executable, "-m", "lfgc_opt.training", "--help"],
+    out = subprocess.run([sys.executable, "-m", "lfgc_opt.learning.training", "--help"],
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0
     assert "--iterations" in out.stdout and "--samples" in out.stdout
@@ -564,7 +565,7 @@ def test_auto_policy_warns_when_the_networks_do_not_apply():
 
 
 def test_make_policy_auto_warns_too():
-    from lfgc_opt.experiments import make_policy
+    from lfgc_opt.experiments.paper import make_policy
 
     with pytest.warns(PredictorFallbackWarning, match="200x slower"):
         pol = make_policy("auto", CFG, MergeRoad(lane_width=5.0))
@@ -624,7 +625,7 @@ def test_shipped_models_record_domain_checksums_and_lane_range():
 
 def test_auto_uses_the_networks_on_4_m_lanes(monkeypatch):
     """#12: a 4 m lane road gets the fast path, with no warning."""
-    from lfgc_opt.learned import MODEL_DIR_ENV
+    from lfgc_opt.learning.learned import MODEL_DIR_ENV
 
     monkeypatch.setenv(MODEL_DIR_ENV, str(REPO_MODELS))
     with warnings.catch_warnings():
@@ -634,7 +635,7 @@ def test_auto_uses_the_networks_on_4_m_lanes(monkeypatch):
 
 
 def test_exact_regions_from_the_environment(monkeypatch):
-    from lfgc_opt.learned import EXACT_REGIONS_ENV
+    from lfgc_opt.learning.learned import EXACT_REGIONS_ENV
 
     models = _constant_models(80, domain=LEGACY_DOMAIN)
     models["leader"]["exact_regions"] = ["straddling", "acceleration lane"]

@@ -14,7 +14,7 @@ import pytest
 from lfgc_opt.config import LFGCConfig, LibraryConfig
 from lfgc_opt.controller import SampledLFGC
 from lfgc_opt.road import MergeRoad
-from lfgc_opt.simulator import Scenario, run_episode
+from lfgc_opt.sim.simulator import Scenario, run_episode
 from lfgc_opt.trajectories import (
     LC_HEADING_SHARE,
     build_ego_library,

@@ -1,4 +1,4 @@
-"""The stage-wise layout of the refinement NLP (lfgc_opt.ocp) for FATROP and HPIPM."""
+"""The stage-wise layout of the refinement NLP (lfgc_opt.refine.ocp) for FATROP and HPIPM."""
 
 from __future__ import annotations
 
@@ -7,11 +7,11 @@ import pytest
 
 from lfgc_opt.config import LFGCConfig
 from lfgc_opt.controller import SampledLFGC
-from lfgc_opt.ocp import StageSolver
 from lfgc_opt.policies import Policy
-from lfgc_opt.refine import RefineConfig, TrajectoryRefiner
-from lfgc_opt.scenarios import LF_ROAD, leader_follower_scenario
-from lfgc_opt.simulator import run_episode
+from lfgc_opt.refine.ocp import StageSolver
+from lfgc_opt.refine.refiner import RefineConfig, TrajectoryRefiner
+from lfgc_opt.sim.scenarios import LF_ROAD, leader_follower_scenario
+from lfgc_opt.sim.simulator import run_episode
 
 CFG = LFGCConfig()
 RC = RefineConfig(time_budget=5.0)
@@ -86,7 +86,7 @@ def test_sqp_hpipm_returns_verified_plans(steps):
 def test_refine_environment_culling_is_exact(monkeypatch):
     """Dropping the environment vehicles that cannot reach the ego changes nothing: the
     same refined plan as with every vehicle in the NLP, and far vehicles are dropped."""
-    from lfgc_opt.simulator import Scenario, VehicleSpec
+    from lfgc_opt.sim.simulator import Scenario, VehicleSpec
 
     pol = FixedPolicy(CFG, LF_ROAD)
     env = [VehicleSpec(10 + i, x=-300.0 + 25.0 * i, v=24.0, lane=2, driver="constant",

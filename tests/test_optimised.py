@@ -1,5 +1,5 @@
-"""Tests of lfgc_opt.optimised (the gap-choosing optimised MPC), lfgc_opt.solvers and the
-fallback accounting of the optimisation variants.
+"""Tests of lfgc_opt.refine.optimised (the gap-choosing optimised MPC),
+lfgc_opt.refine.solvers and the fallback accounting of the optimisation variants.
 
 The controller and the simulated drivers use a fixed-response policy (leader: +2 m/s^2,
 follower: -4 m/s^2) so that episodes take seconds; the wall-clock budget of the NLPs is
@@ -14,22 +14,22 @@ import json
 import numpy as np
 import pytest
 
-from lfgc_opt.campaign_episode import fallback_row, fallback_table
 from lfgc_opt.config import LFGCConfig
-from lfgc_opt.optimised import (
+from lfgc_opt.experiments.campaign_episode import fallback_row, fallback_table
+from lfgc_opt.policies import Policy
+from lfgc_opt.refine.optimised import (
     STAY,
     OptimisedConfig,
     OptimisedLFGC,
     _gap_refine_config,
     merge_gap,
 )
-from lfgc_opt.policies import Policy
+from lfgc_opt.refine.solvers import solver_spec
+from lfgc_opt.refine.variants import FallbackCounter, fallback_reason_key, make_controller
 from lfgc_opt.reward import boxes_overlap
-from lfgc_opt.scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
-from lfgc_opt.simulator import Scenario, VehicleSpec, run_episode
-from lfgc_opt.solvers import solver_spec
+from lfgc_opt.sim.scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
+from lfgc_opt.sim.simulator import Scenario, VehicleSpec, run_episode
 from lfgc_opt.validation import LFGCInputError
-from lfgc_opt.variants import FallbackCounter, fallback_reason_key, make_controller
 
 CFG = LFGCConfig()
 ROAD = LF_ROAD
@@ -264,7 +264,7 @@ def test_optimised_chooses_another_gap_than_the_sampled_decision():
 
 # ------------------------------------------------------------------- campaign options
 def test_campaign_nlp_time_budget_option():
-    from lfgc_opt.campaign_episode import split_params
+    from lfgc_opt.experiments.campaign_episode import split_params
     from lfgc_opt.registry import make_controller as make_variant
 
     _, opts = split_params({"nlp_time_budget": 7.0})
@@ -284,7 +284,7 @@ def test_campaign_nlp_time_budget_option():
 
 def test_campaign_row_reports_optimisation_fallbacks():
     from lfgc_opt.campaign import EpisodeSpec
-    from lfgc_opt.campaign_episode import episode_fn
+    from lfgc_opt.experiments.campaign_episode import episode_fn
 
     spec = EpisodeSpec(episode_id="opt-1", variant="optimised", seed=3,
                        params={"n_interacting": [1, 1], "duration": 3.0,

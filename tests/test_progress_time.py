@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from lfgc_opt import LFGCConfig, MergeRoad, build_ego_library
 from lfgc_opt.controller import Observation, SampledLFGC
 from lfgc_opt.motion import MOTION_REASONS, ego_poses, first_motion_violation, motion_violation
-from lfgc_opt.refine import RefineConfig, TrajectoryRefiner, bicycle_to_planning
+from lfgc_opt.refine.refiner import RefineConfig, TrajectoryRefiner, bicycle_to_planning
 from lfgc_opt.trajectories import LC_HEADING_SHARE, initial_ego_state, solve_quintic
 
 CFG = LFGCConfig()

@@ -1,4 +1,5 @@
-"""Tests of lfgc_opt.refine and lfgc_opt.variants: the CasADi refinement of the sampled plan.
+"""Tests of lfgc_opt.refine.refiner and lfgc_opt.refine.variants: the CasADi refinement of
+the sampled plan.
 
 Most tests use a fixed-response policy (leader: the +2 m/s^2 profile, follower: the -4
 profile) for the controller and the simulated drivers, so that episodes take about a
@@ -14,17 +15,13 @@ from lfgc_opt.config import LFGCConfig
 from lfgc_opt.controller import SampledLFGC
 from lfgc_opt.dynamics import euler_step, longitudinal_step, slip_angle
 from lfgc_opt.policies import Policy
-from lfgc_opt.refine import (
+from lfgc_opt.refine.refiner import (
     RefineConfig,
     TrajectoryRefiner,
     bicycle_to_planning,
     fine_predictions,
 )
-from lfgc_opt.reward import boxes_overlap
-from lfgc_opt.scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
-from lfgc_opt.simulator import run_episode
-from lfgc_opt.validation import LFGCInputError
-from lfgc_opt.variants import (
+from lfgc_opt.refine.variants import (
     VARIANTS,
     RefinedLFGC,
     make_controller,
@@ -32,6 +29,10 @@ from lfgc_opt.variants import (
     ride_metrics,
     step_time_stats,
 )
+from lfgc_opt.reward import boxes_overlap
+from lfgc_opt.sim.scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
+from lfgc_opt.sim.simulator import run_episode
+from lfgc_opt.validation import LFGCInputError
 
 CFG = LFGCConfig()
 ROAD = LF_ROAD
@@ -398,7 +399,7 @@ def test_refined_controller_episode_fast(case):
 
 def test_refined_episode_without_interacting_vehicles():
     """m = 0: only constant-speed environment vehicles (and none at all)."""
-    from lfgc_opt.simulator import Scenario, VehicleSpec
+    from lfgc_opt.sim.simulator import Scenario, VehicleSpec
 
     pol = FixedPolicy(CFG, ROAD)
     env = (VehicleSpec(1, 5.0, 25.0, lane=1, driver="constant", interacting=False),
@@ -416,7 +417,7 @@ def test_refined_episode_near_lane_end_never_less_safe():
     the lane end, at low speed. Some steps fall back (the library's low-speed lane change
     needs more steering than the refiner allows); none collides or leaves the road."""
     from lfgc_opt.road import MergeRoad
-    from lfgc_opt.simulator import Scenario, VehicleSpec
+    from lfgc_opt.sim.simulator import Scenario, VehicleSpec
 
     road = MergeRoad(accel_lane_end=140.0)
     pol = FixedPolicy(CFG, road)

@@ -7,9 +7,9 @@ import warnings
 import pytest
 
 from lfgc_opt import registry
-from lfgc_opt.baselines import FrozenBeliefLFGC, RuleBasedMerger
 from lfgc_opt.config import LFGCConfig
 from lfgc_opt.controller import SampledLFGC
+from lfgc_opt.experiments.baselines import FrozenBeliefLFGC, RuleBasedMerger
 from lfgc_opt.policies import ExactGamePolicy
 from lfgc_opt.road import MergeRoad
 from lfgc_opt.validation import LFGCInputError
@@ -19,7 +19,9 @@ ROAD = MergeRoad()
 
 
 def test_names_are_one_tuple_everywhere():
-    from lfgc_opt import campaign_episode, cli, variants
+    from lfgc_opt import cli
+    from lfgc_opt.experiments import campaign_episode
+    from lfgc_opt.refine import variants
 
     assert variants.VARIANTS is registry.CONTROLLER_NAMES
     assert campaign_episode.VARIANTS is registry.CONTROLLER_NAMES
@@ -55,7 +57,7 @@ def test_policy_by_name_and_types():
 
 
 def test_nlp_time_budget_replaces_only_the_budget():
-    from lfgc_opt.refine import RefineConfig
+    from lfgc_opt.refine.refiner import RefineConfig
 
     rc = RefineConfig(w_x=0.7)
     ref = registry.make_controller("refined-sqp", CFG, ROAD, refine_cfg=rc, nlp_time_budget=3.0)
@@ -65,7 +67,7 @@ def test_nlp_time_budget_replaces_only_the_budget():
 
 def test_the_replay_path_hands_the_budget_to_the_refiner():
     # replay_us101.py --nlp-time-budget -> run_replay_experiment -> make_replay_controller
-    from lfgc_opt.replay_experiment import make_replay_controller
+    from lfgc_opt.experiments.replay_experiment import make_replay_controller
 
     ref = make_replay_controller("refined-ipopt", CFG, ROAD, None, nlp_time_budget=10.0)
     assert ref.refiner.rc.time_budget == 10.0
@@ -93,7 +95,7 @@ def test_unknown_policy_lists_the_known_names(bad):
 
 
 def test_auto_policy_falls_back_loudly_and_learned_raises(monkeypatch):
-    from lfgc_opt import learned
+    from lfgc_opt.learning import learned
     from lfgc_opt.policies import PredictorFallbackWarning
 
     def missing(cls, cfg=None, road=None, **kw):
@@ -112,7 +114,7 @@ def test_auto_policy_falls_back_loudly_and_learned_raises(monkeypatch):
 
 
 def test_lane_width_tolerance(monkeypatch):
-    from lfgc_opt import learned
+    from lfgc_opt.learning import learned
 
     nominal = MergeRoad().lane_width
 

@@ -15,7 +15,7 @@ import pytest
 from lfgc_opt.config import LFGCConfig
 from lfgc_opt.controller import Diagnostics, Plan
 from lfgc_opt.data.tracks import ReplayRoad, ReplayScenario, Track
-from lfgc_opt.replay_experiment import (
+from lfgc_opt.experiments.replay_experiment import (
     MidLaneChangeStart,
     classify_outcome,
     lane_change_elapsed,
@@ -24,7 +24,7 @@ from lfgc_opt.replay_experiment import (
     run_replay,
     run_replay_experiment,
 )
-from lfgc_opt.simulator import run_episode
+from lfgc_opt.sim.simulator import run_episode
 from lfgc_opt.trajectories import LANE, LC_ELAPSED, build_ego_library
 
 DT = 0.1
@@ -230,8 +230,8 @@ def test_impossible_scenario_is_an_error_row(cfg):
 def test_policy_choice(cfg, monkeypatch):
     """'auto' falls back to the exact game with the reason; a learned policy trained for
     3.7 m lanes is accepted on a 3.72 m road (within 2 %) and the note says so."""
-    import lfgc_opt.learned as learned
-    import lfgc_opt.replay_experiment as rx
+    import lfgc_opt.experiments.replay_experiment as rx
+    import lfgc_opt.learning.learned as learned
     from lfgc_opt.policies import ExactGamePolicy
     from lfgc_opt.road import MergeRoad
 
@@ -260,7 +260,7 @@ def test_policy_choice(cfg, monkeypatch):
 
 
 def test_refined_controller_missing_is_reported(tmp_path, monkeypatch):
-    import lfgc_opt.replay_experiment as rx
+    import lfgc_opt.experiments.replay_experiment as rx
 
     monkeypatch.setattr(rx, "controller_status", lambda name: "not available (test)")
     summary = run_replay_experiment(None, tmp_path, ("refined-sqp",), "exact", echo=None)

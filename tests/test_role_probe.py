@@ -16,11 +16,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-import lfgc_opt.simulator as sim
+import lfgc_opt.sim.simulator as sim
 from lfgc_opt import LFGCConfig, SampledLFGC, run_episode
 from lfgc_opt.drivers import Driver, IDMParams, idm_acceleration
 from lfgc_opt.road import MergeRoad
-from lfgc_opt.simulator import Scenario, VehicleSpec
+from lfgc_opt.sim.simulator import Scenario, VehicleSpec
 
 ROAD = MergeRoad(accel_lane_end=180.0)
 

@@ -18,11 +18,11 @@ import pytest
 
 from lfgc_opt.config import ControllerConfig, LFGCConfig
 from lfgc_opt.controller import Observation, SampledLFGC
+from lfgc_opt.learning.training import sample_scenario_states
 from lfgc_opt.policies import Policy
 from lfgc_opt.reward import boxes_overlap
 from lfgc_opt.road import MergeRoad
-from lfgc_opt.simulator import Scenario, VehicleSpec, run_episode
-from lfgc_opt.training import sample_scenario_states
+from lfgc_opt.sim.simulator import Scenario, VehicleSpec, run_episode
 from lfgc_opt.trajectories import build_ego_library, initial_ego_state
 from lfgc_opt.validation import LFGCInputError
 
@@ -257,7 +257,7 @@ def test_blocked_target_lane_the_ego_stops_before_the_end(v):
 # ------------------------------------------------------- the refiner never leaves the road
 @pytest.fixture(scope="module", params=["ipopt", "sqpmethod"])
 def refiner(request):
-    from lfgc_opt.refine import RefineConfig, TrajectoryRefiner
+    from lfgc_opt.refine.refiner import RefineConfig, TrajectoryRefiner
 
     # a generous budget: the verification, not the clock, must decide here
     return TrajectoryRefiner(CFG, REPRO_ROAD, solver=request.param,
@@ -314,8 +314,8 @@ def test_refiner_rejects_a_plan_that_cannot_stop_before_the_end(refiner):
 def test_refined_variants_on_the_reproducer(variant):
     """End to end with the variants by name: the executed plan of the reproducer's step
     is on the road at every 0.1 s, or the step is a flagged fallback."""
-    from lfgc_opt.refine import RefineConfig
-    from lfgc_opt.variants import make_controller
+    from lfgc_opt.refine.refiner import RefineConfig
+    from lfgc_opt.refine.variants import make_controller
 
     ctrl = make_controller(variant, CFG, REPRO_ROAD,
                            refine_cfg=RefineConfig(time_budget=2.0))
@@ -335,8 +335,8 @@ def test_sqp_wall_clock_stops_the_solve_within_the_budget():
     when the next iteration would overrun ``time_budget``. With a budget below one
     iteration it stops at the first callback (iteration 0) instead of iterating to
     ``max_iter_sqp``, and the step falls back to the sampled plan."""
-    from lfgc_opt.refine import RefineConfig, TrajectoryRefiner
-    from lfgc_opt.scenarios import LF_ROAD, leader_follower_scenario
+    from lfgc_opt.refine.refiner import RefineConfig, TrajectoryRefiner
+    from lfgc_opt.sim.scenarios import LF_ROAD, leader_follower_scenario
 
     sc = leader_follower_scenario("b")
     obs = Observation(0.0, initial_ego_state(sc.ego_x, 0.0, sc.ego_v),

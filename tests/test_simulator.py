@@ -16,7 +16,7 @@ import pytest
 
 from lfgc_opt.config import LFGCConfig
 from lfgc_opt.road import MergeRoad
-from lfgc_opt.simulator import (
+from lfgc_opt.sim.simulator import (
     MERGED_HEADING,
     POST_MERGE_HOLD,
     Scenario,
@@ -306,9 +306,9 @@ def test_stepping_a_world_by_hand_is_run_episode_bit_for_bit():
     gives the same EpisodeResult as run_episode (and the state is readable between
     steps: time advances by dt_fine, the ego re-plans every `substeps` fine steps)."""
     from lfgc_opt.controller import SampledLFGC
-    from lfgc_opt.idm_scenarios import IDM_ROAD, idm_scenario
     from lfgc_opt.registry import make_policy
-    from lfgc_opt.simulator import World
+    from lfgc_opt.sim.idm_scenarios import IDM_ROAD, idm_scenario
+    from lfgc_opt.sim.simulator import World
 
     pol = make_policy("auto", CFG, IDM_ROAD)
     sc = idm_scenario("a")
@@ -330,7 +330,7 @@ def test_stepping_a_world_by_hand_is_run_episode_bit_for_bit():
 
 
 def test_world_result_before_the_end_raises():
-    from lfgc_opt.simulator import World
+    from lfgc_opt.sim.simulator import World
 
     motion = straight(0.0, 20.0)
     world = World(scenario(motion, duration=1.0), CFG, Scripted(motion))
@@ -340,7 +340,7 @@ def test_world_result_before_the_end_raises():
 
 
 def test_a_world_stepped_into_the_barrier_matches_run_episode():
-    from lfgc_opt.simulator import World
+    from lfgc_opt.sim.simulator import World
 
     motion = straight(0.0, 20.0)
     sc = scenario(motion, lane_end=50.0)

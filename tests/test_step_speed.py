@@ -9,10 +9,10 @@ import pytest
 import lfgc_opt.controller as controller
 from lfgc_opt.config import LFGCConfig
 from lfgc_opt.controller import Observation, SampledLFGC, _fine_positions
-from lfgc_opt.learned import LearnedPolicy
+from lfgc_opt.learning.learned import LearnedPolicy
 from lfgc_opt.policies import Policy
 from lfgc_opt.reward import overlap_interval
-from lfgc_opt.scenarios import LF_ROAD
+from lfgc_opt.sim.scenarios import LF_ROAD
 from lfgc_opt.trajectories import acceleration_profiles
 
 CFG = LFGCConfig()

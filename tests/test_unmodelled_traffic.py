@@ -99,10 +99,10 @@ def test_environment_braking_threshold_by_hand():
 
 # -------------------------------------------------------------- traced episodes
 def _episode(family: str, seed: int, variant: str, **controller):
-    from lfgc_opt.campaign_episode import get_policy
-    from lfgc_opt.generator import ScenarioRanges, generate_scenario
+    from lfgc_opt.experiments.campaign_episode import get_policy
     from lfgc_opt.registry import make_controller
-    from lfgc_opt.simulator import run_episode
+    from lfgc_opt.sim.generator import ScenarioRanges, generate_scenario
+    from lfgc_opt.sim.simulator import run_episode
 
     cfg = LFGCConfig()
     cfg = replace(cfg, controller=replace(cfg.controller, **controller))
@@ -116,7 +116,7 @@ def _episode(family: str, seed: int, variant: str, **controller):
 
 def _held(sc, res) -> bool:
     """The footprint stays wholly in the target lane from the merge instant on."""
-    from lfgc_opt.simulator import footprint_in_lane
+    from lfgc_opt.sim.simulator import footprint_in_lane
 
     hold = res.t >= res.merge_time - 1e-9
     return bool(np.all(footprint_in_lane(sc.road, sc.road.target_lane, res.ego[hold, 1],
@@ -148,7 +148,7 @@ def test_a_merge_counts_only_if_it_holds():
     assert res.outcome == "success", res.info
     assert res.merge_time > 8.0
     assert _held(sc, res)
-    from lfgc_opt.simulator import footprint_in_lane
+    from lfgc_opt.sim.simulator import footprint_in_lane
 
     early = (res.t > 4.0) & (res.t < 4.6)
     inside = footprint_in_lane(sc.road, sc.road.target_lane, res.ego[early, 1],

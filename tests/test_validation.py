@@ -13,7 +13,7 @@ from lfgc_opt.controller import Observation
 from lfgc_opt.game import solve_pair_games
 from lfgc_opt.policies import ExactGamePolicy
 from lfgc_opt.road import MergeRoad
-from lfgc_opt.simulator import Scenario, VehicleSpec
+from lfgc_opt.sim.simulator import Scenario, VehicleSpec
 from lfgc_opt.trajectories import build_ego_library, initial_ego_state
 from lfgc_opt.validation import (
     LFGCInputError,

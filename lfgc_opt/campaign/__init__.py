@@ -51,7 +51,7 @@ Modules
 :mod:`~lfgc_opt.campaign.store` (the CSV store, its lock and repair, reading),
 :mod:`~lfgc_opt.campaign.runner` (:func:`run_campaign`, :func:`replay_episode`),
 :mod:`~lfgc_opt.campaign.summary` (rates and quantiles). The simulator's episode for a
-campaign is :mod:`lfgc_opt.campaign_episode`.
+campaign is :mod:`lfgc_opt.experiments.campaign_episode`.
 """
 
 from __future__ import annotations

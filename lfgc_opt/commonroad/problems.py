@@ -15,7 +15,8 @@ problem's initial time step, every other obstacle an environment vehicle, and th
 from the initial time step to the goal's last time step (the task's horizon; obstacles
 whose recording ends earlier are extrapolated at constant speed by the simulator, and the
 row lists those near the ego). It then runs through
-:func:`lfgc_opt.replay_experiment.run_replay`, so the controller, the configuration rules
+:func:`lfgc_opt.experiments.replay_experiment.run_replay`, so the controller, the
+configuration rules
 and the outcome classes are exactly those of the replay experiment.
 
 Success is judged twice: the project's outcome class, and commonroad-io's

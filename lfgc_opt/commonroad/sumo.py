@@ -14,7 +14,7 @@ Shared with the other two paths: the scenario's lanelet network is converted by
 vehicles by :func:`lfgc_opt.data.replay.select_interacting` at the initial time step,
 configuration rules, controller and predictor) by
 :func:`lfgc_opt.commonroad.problems.planning_tasks` and
-:func:`lfgc_opt.replay_experiment.replay_setup`.
+:func:`lfgc_opt.experiments.replay_experiment.replay_setup`.
 
 Facts about the packages that are handled here (see the data README):
 
@@ -34,7 +34,7 @@ Facts about the packages that are handled here (see the data README):
 - the ``sumo`` binary must be found: ``SUMO_HOME`` is set from the ``eclipse-sumo``
   package when it is missing and its ``bin`` is put on ``PATH``.
 
-Outcomes are the project's physical classes (:func:`lfgc_opt.simulator.classify_step`):
+Outcomes are the project's physical classes (:func:`lfgc_opt.sim.simulator.classify_step`):
 the first vehicle / barrier contact, infeasible motion (:mod:`lfgc_opt.motion`) or road
 departure of the executed motion decides; else a merge is a success and an unmerged ego
 at the end of the run fails to merge (``stopped_at_lane_end`` / ``time_limit``).
@@ -185,7 +185,7 @@ except Exception:  # noqa: BLE001 - optional dependency
 class LFGCSumoPlanner(_Base):
     """commonroad-sumo motion planner driven by an LFGC controller (road frame inside).
 
-    ``setup``: the task's :class:`~lfgc_opt.replay_experiment.ReplaySetup` (road,
+    ``setup``: the task's :class:`~lfgc_opt.experiments.replay_experiment.ReplaySetup` (road,
     configuration, initial ego state, interacting ids); ``frame``: the scenario's
     :class:`~lfgc_opt.data.commonroad.RoadFrame`. The fine planning states the ego follows
     are kept in ``states`` (one row per 0.1 s from step 0), the controller steps in ``log``.
@@ -533,7 +533,7 @@ def _metrics(planner: LFGCSumoPlanner, scenario, frame, n_steps: int,
     if len(above) and above[-1]:
         below = np.flatnonzero(~above)
         t_cross = float((below[-1] + 1) * dt) if len(below) else 0.0
-    # The project's physical outcome classes (lfgc_opt.simulator.classify_step): the first
+    # The project's physical outcome classes (lfgc_opt.sim.simulator.classify_step): the first
     # event of the executed motion decides -- a vehicle contact, the barrier at the lane
     # end, a motion no car can make (lfgc_opt.motion), the footprint off the road; else a
     # merge is a success, and an ego still in the merge lane when the run ends fails to

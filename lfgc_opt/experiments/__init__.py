@@ -13,7 +13,7 @@ This package replaced the module ``lfgc_opt.experiments`` of the flat layout: it
 imported on first use.
 """
 
-from .._moved import forward as _forward
+from ..compat import forward as _forward
 
 
 def __getattr__(name: str):

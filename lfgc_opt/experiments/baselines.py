@@ -1,7 +1,7 @@
 """Baseline controllers beside the LFGC, for ablations and campaigns.
 
 Every controller here has the simulator's controller interface: ``step(obs) -> Plan``,
-``reset()``, ``name`` and ``cfg`` (:func:`lfgc_opt.simulator.run_episode`).
+``reset()``, ``name`` and ``cfg`` (:func:`lfgc_opt.sim.simulator.run_episode`).
 
 Built by name with :func:`lfgc_opt.registry.make_controller` (the paper's controller
 itself is ``"sampled"``, old alias ``"lfgc"``):

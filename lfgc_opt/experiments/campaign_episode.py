@@ -4,8 +4,8 @@
 picklable module-level function of an :class:`~lfgc_opt.campaign.EpisodeSpec` alone.
 
 - ``spec.seed`` and the scenario ranges in ``spec.params`` (the fields of
-  :class:`~lfgc_opt.generator.ScenarioRanges`) rebuild the scenario with
-  :func:`~lfgc_opt.generator.generate_scenario`; the variants of one paired campaign
+  :class:`~lfgc_opt.sim.generator.ScenarioRanges`) rebuild the scenario with
+  :func:`~lfgc_opt.sim.generator.generate_scenario`; the variants of one paired campaign
   share the seed, hence the scenario;
 - ``spec.params`` may also hold the options :data:`OPTION_KEYS`: ``policy``, the
   controller's game predictor ('auto' (default): the shipped learned networks if
@@ -18,7 +18,7 @@ picklable module-level function of an :class:`~lfgc_opt.campaign.EpisodeSpec` al
   :data:`lfgc_opt.registry.CONTROLLER_NAMES` or an alias ('lfgc' = 'sampled'), built by
   :func:`lfgc_opt.registry.make_controller`;
 - with ``measurement_noise`` > 0 the controller is wrapped in
-  :class:`~lfgc_opt.generator.NoisyObservations`, seeded from ``spec.seed``.
+  :class:`~lfgc_opt.sim.generator.NoisyObservations`, seeded from ``spec.seed``.
 
 Policy weights are loaded once per worker process (module-level cache,
 :func:`get_policy`); each episode gets a policy object built for its road from them.
@@ -209,7 +209,7 @@ def fallback_row(controller) -> dict:
     empty for the others): ``opt_steps``, ``opt_fallbacks``, ``opt_fallbacks_excl_sampled``
     (steps where the sampled plan itself was a fallback excluded) and
     ``opt_fallback_reasons``, a JSON object reason -> count (see
-    :class:`lfgc_opt.variants.FallbackCounter`)."""
+    :class:`lfgc_opt.refine.variants.FallbackCounter`)."""
     inner = getattr(controller, "controller", controller)  # NoisyObservations wraps
     stats = getattr(inner, "fallback_stats", None)
     if stats is None:

@@ -4,7 +4,7 @@ traffic data").
 Every recorded merge (auxiliary / on-ramp lane -> NGSIM lane 5) becomes a closed-loop test:
 the merging vehicle is replaced by the LFGC ego, which starts from the human's recorded
 state at the start of the data window; every other vehicle follows its recorded track
-*non-reactively* (``driver="replay"`` of :mod:`lfgc_opt.simulator`, recorded length and
+*non-reactively* (``driver="replay"`` of :mod:`lfgc_opt.sim.simulator`, recorded length and
 width). The human's recorded trajectory is kept as the reference the LFGC is compared with.
 
 Conversion (:func:`replay_setup`, :func:`replay_to_scenario`):
@@ -41,7 +41,7 @@ Decisions (all documented in docs/us101.md):
   "continue" (finish the change from the recorded lateral state in ``T_lc - e0``) and
   "abort at step t". Without it a start on the marking could only begin a fresh 3 s lane
   change, too slow where the merge lane ends 15 m ahead (US101-20:441). The simulator's
-  :class:`~lfgc_opt.simulator.Scenario` has no field for it, so :class:`MidLaneChangeStart`
+  :class:`~lfgc_opt.sim.simulator.Scenario` has no field for it, so :class:`MidLaneChangeStart`
   wraps the controller and sets the elapsed time in the first observation.
 - **outcomes.** ``success`` (lane change completed into the target lane without collision),
   ``collision``, ``fail_to_merge`` (the ego's front reached the merge-lane end unmerged),
@@ -62,8 +62,9 @@ Decisions (all documented in docs/us101.md):
 ``summary.csv`` and ``table.txt`` to ``out_dir`` (rewritten atomically after every merge,
 so an interruption keeps the finished results).
 
-Layout: the conversion of a recording into a scenario is :mod:`lfgc_opt.replay_scenarios`,
-the figure :mod:`lfgc_opt.replay_plots` (both re-exported here). This module (~600 lines,
+Layout: the conversion of a recording into a scenario is
+:mod:`lfgc_opt.experiments.replay_scenarios`, the figure
+:mod:`lfgc_opt.experiments.replay_plots` (both re-exported here). This module (~600 lines,
 a third of it the docstring and the row/CSV column lists) keeps one replay's row and the
 experiment's writers together, since they share those columns.
 """
@@ -520,7 +521,7 @@ def run_replay_experiment(data_dir=None, out_dir="results/us101",
 
     ``data_dir``: CommonRoad US-101 directory; ``ngsim``: raw NGSIM files; ``controllers``:
     'sampled' and / or the refined variants ('refined-ipopt', 'refined-sqp', via
-    ``lfgc_opt.variants``; reported as not available if that module does not import);
+    ``lfgc_opt.refine.variants``; reported as not available if that module does not import);
     ``policy``: 'auto' / 'learned' / 'exact'; ``only``: run the merges whose name contains
     one of these strings; ``setup_kwargs`` go to :func:`replay_setup` (e.g.
     ``{"mid_lane_change": False}``); ``nlp_time_budget``: see :func:`make_replay_controller`.

@@ -1,12 +1,12 @@
 """Recorded merges (US-101, NGSIM / CommonRoad) as simulator scenarios (paper Sec. V-C).
 
 :func:`replay_setup` turns a :class:`~lfgc_opt.data.tracks.ReplayScenario` into a
-:class:`ReplaySetup`: the :class:`~lfgc_opt.simulator.Scenario` (recorded vehicles as
+:class:`ReplaySetup`: the :class:`~lfgc_opt.sim.simulator.Scenario` (recorded vehicles as
 ``replay`` drivers, the road of the recording), the human's recorded ego track and
 merge time, and the configuration of the replay. A recorded ego that starts past
 ``MID_LC_FRACTION`` of the lane width starts mid-lane-change; :class:`MidLaneChangeStart`
 gives the controller that lane-change state at the first step (the ``Scenario`` has no
-field for it). :mod:`lfgc_opt.replay_experiment` runs the replays.
+field for it). :mod:`lfgc_opt.experiments.replay_experiment` runs the replays.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ DEFAULT_PERIOD = "US-101 (CommonRoad)"
 class ReplayTrack:
     """A recorded trajectory re-timed to the episode: ``t`` in s from the window start.
 
-    The object :class:`~lfgc_opt.simulator.VehicleSpec` ``track`` expects (1-D arrays
+    The object :class:`~lfgc_opt.sim.simulator.VehicleSpec` ``track`` expects (1-D arrays
     ``t, x, y, v, psi``). ``t_first`` / ``t_last`` are the first / last *recorded* times
     (a sample prepended by backward extrapolation is not recorded data).
     """
@@ -96,7 +96,7 @@ def lane_change_elapsed(y0: float, lane_width: float, T_lc: float) -> float:
 class ReplaySetup:
     """Everything a replay needs besides the controller.
 
-    ``scenario`` for :func:`~lfgc_opt.simulator.run_episode`; ``cfg`` the configuration
+    ``scenario`` for :func:`~lfgc_opt.sim.simulator.run_episode`; ``cfg`` the configuration
     (as given: no per-replay adaptation); ``ego_lc_elapsed`` the elapsed
     lane-change time the ego starts with (``None``: lane keeping in the merge lane);
     ``human`` the human's recorded trajectory (the reference); ``human_merge_time`` the
@@ -164,7 +164,7 @@ def replay_setup(rs: ReplayScenario, cfg: LFGCConfig | None = None, *,
 
 
 def replay_to_scenario(rs: ReplayScenario, cfg: LFGCConfig | None = None, **kwargs) -> Scenario:
-    """The simulator :class:`~lfgc_opt.simulator.Scenario` of a recorded merge
+    """The simulator :class:`~lfgc_opt.sim.simulator.Scenario` of a recorded merge
     (:func:`replay_setup` ``.scenario``; ``kwargs`` go there)."""
     return replay_setup(rs, cfg, **kwargs).scenario
 

@@ -2,7 +2,7 @@
 
 :class:`LearnedPolicy` implements the :class:`~lfgc_opt.policies.Policy` interface with two
 small networks (leader, follower) trained by DAgger on the exact game
-(:mod:`lfgc_opt.training`). Each network classifies a pair state over vehicle k's 81
+(:mod:`lfgc_opt.learning.training`). Each network classifies a pair state over vehicle k's 81
 trajectories; ``choose`` returns the argmax.
 
 Features (:func:`pair_features`) are *relative*, never the absolute x: the game is
@@ -142,7 +142,7 @@ class ModelFileError(LFGCInputError):
 
 def _regen_hint() -> str:
     return (f"regenerate the models with `{REGENERATE}` "
-            "(equivalently `python -m lfgc_opt.training`)")
+            "(equivalently `python -m lfgc_opt.learning.training`)")
 
 
 # ------------------------------------------------------------------------- checksums
@@ -976,7 +976,7 @@ class LearnedPolicy(Policy):
     ``exact_regions``: lateral regions of k (names from :data:`REGIONS`) answered by the
     exact game even inside the domain; default: those of :data:`DEFAULT_EXACT_REGIONS` that
     the model file lists (training marks a region whose held-out first-control agreement
-    is below ``lfgc_opt.training.REGION_MIN_AGREEMENT``), or the environment variable
+    is below ``lfgc_opt.learning.training.REGION_MIN_AGREEMENT``), or the environment variable
     ``LFGC_OPT_EXACT_REGIONS`` if set; ``()`` trusts the network everywhere in its domain
     (faster, less faithful there).
     """
@@ -1157,7 +1157,7 @@ class LearnedPolicy(Policy):
                      backend: str = "numpy", ood: str = "exact",
                      exact_regions: tuple[str, ...] | None = None):
         """The models shipped in ``lfgc_opt.models`` (trained for ``LFGCConfig()`` and the
-        lane geometry of :data:`lfgc_opt.scenarios.LF_ROAD`).
+        lane geometry of :data:`lfgc_opt.sim.scenarios.LF_ROAD`).
 
         ``road`` must be the road the controller runs on (default ``MergeRoad()``, as for
         :class:`~lfgc_opt.controller.SampledLFGC`): the ego's distance to its lane end is

@@ -18,11 +18,11 @@ def model_card_markdown(m: dict) -> str:
         "Imitation of the exact leader-follower game (eqs. (8)-(11) "
         "`eq:lf_leader_opt_act`-`eq:lf_Q_follower` of the paper) by DAgger (eqs. (12)-(13) "
         "`eq:dataset_aggregation`)",
-        "(`lfgc_opt/training.py`); one MLP per role, "
+        "(`lfgc_opt/learning/training.py`); one MLP per role, "
         f"{m['n_features']} relative features -> {' -> '.join(map(str, m['hidden']))} (ReLU)"
         " -> 81 logits (vehicle k's trajectories). Files: `leader.pt`, `follower.pt`.",
         "",
-        f"Regenerate: `{m['command']}` (or `python -m lfgc_opt.training ...`).",
+        f"Regenerate: `{m['command']}` (or `python -m lfgc_opt.learning.training ...`).",
         "",
         "## Held-out agreement with the expert",
         "",
@@ -150,7 +150,7 @@ def _domain_and_region_lines(m: dict) -> list[str]:
             "",
             "## Training domain (out-of-domain queries go to the exact game)",
             "",
-            "Range of each quantity over every training state (`lfgc_opt.learned."
+            "Range of each quantity over every training state (`lfgc_opt.learning.learned."
             "DOMAIN_FEATURES`); `LearnedPolicy` answers a pair state outside any range "
             "(widened by `DOMAIN_MARGIN` = 2 % of the span) by the exact game, and counts it "
             "in `LearnedPolicy.diagnostics`. dx and d_end are clipped like features 0 and 1: "

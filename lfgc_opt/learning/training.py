@@ -1,7 +1,7 @@
 """DAgger (Ross et al. 2011) for the leader/follower policy networks (Sec. III-B).
 
 The expert is the exact game (:func:`lfgc_opt.game.solve_pair_games`), the learner the
-MLPs of :mod:`lfgc_opt.learned`. One network per role, trained as an 81-way classifier on
+MLPs of :mod:`lfgc_opt.learning.learned`. One network per role, trained as an 81-way classifier on
 the expert's tie-broken choice (cross-entropy).
 
 - Iteration 0 samples pair states from the forced-merge scenario family
@@ -24,11 +24,11 @@ the expert's tie-broken choice (cross-entropy).
 
 Everything is seeded (numpy ``Generator`` + ``torch.manual_seed``, one torch thread), so a
 run is reproducible on the same machine and library versions. ``python -m
-lfgc_opt.training --help`` shows the CLI (the package CLI exposes it as
+lfgc_opt.learning.training --help`` shows the CLI (the package CLI exposes it as
 ``lfgc-opt train-policies``).
 
-Layout: the states and labels are :mod:`lfgc_opt.training_data`, the model card
-:mod:`lfgc_opt.model_card` (their names are re-exported here). This module (~590 lines)
+Layout: the states and labels are :mod:`lfgc_opt.learning.training_data`, the model card
+:mod:`lfgc_opt.learning.model_card` (their names are re-exported here). This module (~590 lines)
 keeps the fitting, the DAgger loop and its CLI together: :func:`train_policies` alone is
 ~230 lines of one sequential procedure (iterations, aggregation, held-out evaluation,
 saving) that reads best in one piece.
@@ -165,7 +165,7 @@ def fit_network(features, targets, *, hidden, epochs: int, seed: int, init_state
 
 
 def _payload(fit: dict, cfg, road, role, domain=None) -> dict:
-    """An in-memory model payload (what :func:`lfgc_opt.learned.read_model` returns); the
+    """An in-memory model payload (what :func:`lfgc_opt.learning.learned.read_model` returns); the
     feature version follows from the input size (39: version 1, 40: version 2)."""
     sd = fit["state_dict"]
     n_lin = len(fit["hidden"]) + 1
@@ -221,7 +221,7 @@ def train_policies(out_dir=None, *, iterations: int = 5, samples_per_iteration: 
     width), the interacting vehicle anywhere from the acceleration lane to beyond the target
     lane (:func:`sample_k_lateral`; in the rollouts ``augment`` of the recorded states are
     moved laterally and ``straddle`` of the simulated vehicles drive off the lane centre),
-    speeds 0-35 m/s. The recorded domain (:func:`lfgc_opt.learned.domain_of` over every
+    speeds 0-35 m/s. The recorded domain (:func:`lfgc_opt.learning.learned.domain_of` over every
     training state) is written into the model files and the card; held-out agreement is
     reported per lateral region and lane-width bin. ``checkpoints``: also write each
     round's networks to ``out_dir/checkpoints/iter<k>/`` (a safety net for long runs).
@@ -554,7 +554,7 @@ def parse_hidden(text: str) -> tuple[int, ...]:
 
 
 def main(argv=None) -> int:
-    """``lfgc-opt train-policies`` / ``python -m lfgc_opt.training``: errors are one line
+    """``lfgc-opt train-policies`` / ``python -m lfgc_opt.learning.training``: errors are one line
     ``error: ...`` (exit status 2), ``--debug`` shows the traceback."""
     return run_cli(_main, argv)
 

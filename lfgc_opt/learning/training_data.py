@@ -7,7 +7,7 @@
 - labels: the exact game's choices for both roles (:func:`label_states`; the follower-optimal
   set :func:`lfgc_opt.game.optimal_set`), and the agreement metrics of a learner against them.
 
-:mod:`lfgc_opt.training` fits the networks and runs the DAgger loop.
+:mod:`lfgc_opt.learning.training` fits the networks and runs the DAgger loop.
 
 Size (~510 lines): the three sources of DAgger states and their labelling share the
 lane-width sampling and the agreement metrics; kept together deliberately.
@@ -436,7 +436,7 @@ def grouped_features(states, widths, cfg: LFGCConfig, road: MergeRoad,
 
 
 def grouped_domain_values(states, widths, road: MergeRoad) -> np.ndarray:
-    """:func:`lfgc_opt.learned.domain_values` of states on roads of different widths."""
+    """:func:`lfgc_opt.learning.learned.domain_values` of states on roads of different widths."""
     states = np.asarray(states, dtype=float)
     widths = np.asarray(widths, dtype=float)
     out = np.empty((len(states), 7))

@@ -14,7 +14,7 @@ This package replaced the module ``lfgc_opt.refine`` of the flat layout: its nam
 imported on first use so that importing :mod:`.solvers` alone stays light.
 """
 
-from .._moved import forward as _forward
+from ..compat import forward as _forward
 
 
 def __getattr__(name: str):

@@ -1,6 +1,6 @@
 """Stage-wise (optimal-control) layout of the refinement NLP for FATROP and HPIPM.
 
-The refinement NLP of :mod:`lfgc_opt.refine` stores all knot states, then all knot
+The refinement NLP of :mod:`lfgc_opt.refine.refiner` stores all knot states, then all knot
 controls; its rate rows, first-order-hold substeps and lateral-jerk residuals couple the
 controls of consecutive knots. FATROP (an OCP interior-point solver) and HPIPM (an OCP
 QP solver, inside ``sqpmethod``) need the stage structure: variables
@@ -16,7 +16,7 @@ Euler rollout over the knot interval, equal to ``S_{k+1}`` wherever the gap-clos
 rows hold). The original multiple-shooting defects become the gap-closing rows
 ``X_{k+1} - [F_k(X_k, W_k); U_k + W_k] = 0``. Same optimum, same bounds; the adapter
 maps the initial guess, bounds and solution between the two layouts, so
-:class:`~lfgc_opt.refine.TrajectoryRefiner` uses it like any ``nlpsol`` (primal warm
+:class:`~lfgc_opt.refine.refiner.TrajectoryRefiner` uses it like any ``nlpsol`` (primal warm
 starts only).
 """
 

@@ -19,7 +19,7 @@ safety probabilities of eqs. (23)-(25); the constraint implies eq. (26) `eq:mult
    every vehicle, and the interacting vehicles' closed-loop responses to it under both
    roles, predicted by the policy exactly as the sampled controller predicts them;
 3. **one NLP per outcome** (:class:`GapNLP`, the refinement NLP of
-   :mod:`lfgc_opt.refine` with another cost), over the ego's controls on the fine grid:
+   :mod:`lfgc_opt.refine.refiner` with another cost), over the ego's controls on the fine grid:
 
    - cost: minus the continuous expected reward, per fine sample with the discount
      lambda^(t/dT - 1) of eq. (22) `eq:opt_expect_reward` and the weight dt/dT: ``max(m, 1)``
@@ -92,7 +92,7 @@ def _gap_refine_config() -> RefineConfig:
 class OptimisedConfig:
     """Settings of :class:`OptimisedLFGC` (*choose*).
 
-    ``solver``: a name of :mod:`lfgc_opt.solvers` (default ``"ipopt"``: sqpmethod + qrqp
+    ``solver``: a name of :mod:`lfgc_opt.refine.solvers` (default ``"ipopt"``: sqpmethod + qrqp
     is 2-3x faster per NLP but stalls at its iteration limit on a third to a half of the
     gap NLPs, whose s-zone terms are only piecewise smooth); ``max_gaps``: outcomes
     solved per step (the best by the sampled objective); ``objective_margin``: only

@@ -1,7 +1,7 @@
 """NLP / QP solvers of the optimised controllers, chosen by name (issue 15, item 1).
 
-The refinement NLP (:mod:`lfgc_opt.refine`) and the gap-choosing optimised MPC
-(:mod:`lfgc_opt.optimised`) are CasADi ``nlpsol`` problems built once per controller.
+The refinement NLP (:mod:`lfgc_opt.refine.refiner`) and the gap-choosing optimised MPC
+(:mod:`lfgc_opt.refine.optimised`) are CasADi ``nlpsol`` problems built once per controller.
 A solver is named by a short string:
 
 ==================  =============================================================
@@ -24,7 +24,7 @@ tolerances of 1e-8 to pass the 1e-5 feasibility check of the refinement and then
 x0, u0, x1, ...; rows coupling only consecutive stages through the dynamics) that the
 refinement NLP's own layout (all states, then all controls; rate rows coupling
 consecutive controls) does not have -- CasADi rejects it at construction -- so for them
-the NLP is rebuilt in the stage-wise layout of :mod:`lfgc_opt.ocp` (same optimum).
+the NLP is rebuilt in the stage-wise layout of :mod:`lfgc_opt.refine.ocp` (same optimum).
 qpOASES prints its licence banner on every construction and is not offered.
 
 ``jit`` options (:func:`jit_options`) compile the solver's functions with gcc

@@ -6,9 +6,9 @@ re-exported here); the names:
 - ``"sampled"``: the paper's controller, :class:`~lfgc_opt.controller.SampledLFGC`;
 - ``"refined-ipopt"`` / ``"refined-sqp"`` (/ ``"refined-sqp-daqp"``, ``"refined-sqp-osqp"``):
   :class:`RefinedLFGC`, the same sampled controller (same policy, same decision)
-  followed by the CasADi refinement of :mod:`lfgc_opt.refine` with IPOPT or with
-  ``sqpmethod`` + ``qrqp`` (/ DAQP, OSQP; solver names: :mod:`lfgc_opt.solvers`);
-- ``"optimised"``: :class:`lfgc_opt.optimised.OptimisedLFGC`, the gap-choosing
+  followed by the CasADi refinement of :mod:`lfgc_opt.refine.refiner` with IPOPT or with
+  ``sqpmethod`` + ``qrqp`` (/ DAQP, OSQP; solver names: :mod:`lfgc_opt.refine.solvers`);
+- ``"optimised"``: :class:`lfgc_opt.refine.optimised.OptimisedLFGC`, the gap-choosing
   optimised MPC (one NLP per candidate outcome, the sampled plan as its fallback).
 
 Lane-change bookkeeping of a refined plan
@@ -150,7 +150,7 @@ def default_policy(cfg: LFGCConfig, road: MergeRoad, kind: str = "auto"):
     (the reason when 'auto' fell back to the exact game)."""
     choice = resolve_policy(kind, cfg, road)
     if choice.kind == "learned":
-        return choice.policy, "learned (lfgc_opt.learned)"
+        return choice.policy, "learned (lfgc_opt.learning.learned)"
     if choice.fallback is not None:
         why = choice.fallback.splitlines()[0]
         return choice.policy, f"exact game (learned policy unavailable: {why})"

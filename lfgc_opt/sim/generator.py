@@ -1,6 +1,6 @@
 """Randomised forced-merge scenarios for campaigns (seeded, feasible by construction).
 
-:func:`generate_scenario` draws one :class:`~lfgc_opt.simulator.Scenario` from a family
+:func:`generate_scenario` draws one :class:`~lfgc_opt.sim.simulator.Scenario` from a family
 described by :class:`ScenarioRanges` (every field is a documented range or a set of
 weights). The family, with the defaults:
 

@@ -18,10 +18,10 @@ case  drivers (vehicle 1, 2, 3)                              expected merge
 ====  =====================================================  ============================
 
 Initial conditions (*choose*: the paper does not give them). One geometry serves all
-four cases; it is the leader/follower geometry of :mod:`lfgc_opt.scenarios` plus
+four cases; it is the leader/follower geometry of :mod:`lfgc_opt.sim.scenarios` plus
 vehicle 4:
 
-- road :data:`IDM_ROAD` = :data:`~lfgc_opt.scenarios.LF_ROAD` (3.7 m lanes, two main
+- road :data:`IDM_ROAD` = :data:`~lfgc_opt.sim.scenarios.LF_ROAD` (3.7 m lanes, two main
   lanes, acceleration lane ending at x = 350 m);
 - ego at x = 0 in the acceleration lane, everyone at :data:`IDM_SPEED` = 25 m/s;
 - vehicles 1, 2, 3 at x = -8, -28, -48 m (:data:`IDM_POSITIONS`): 20 m between centres,

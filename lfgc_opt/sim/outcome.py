@@ -1,4 +1,4 @@
-"""The simulator's physical outcome classifier (see :mod:`lfgc_opt.simulator` for the
+"""The simulator's physical outcome classifier (see :mod:`lfgc_opt.sim.simulator` for the
 outcomes): oriented footprints of the ego and the other vehicles after each fine step,
 their signed distances, the barrier at the end of the acceleration lane, and
 :func:`classify_step`.

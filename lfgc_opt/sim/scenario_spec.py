@@ -2,7 +2,7 @@
 :class:`VehicleSpec` (initial state, driver, size, scripted lane change or recorded
 track), validated on construction -- a bad field raises
 :class:`~lfgc_opt.validation.LFGCInputError` naming it. The simulator is
-:mod:`lfgc_opt.simulator`.
+:mod:`lfgc_opt.sim.simulator`.
 """
 
 from __future__ import annotations

@@ -49,7 +49,7 @@ state ``ax`` at every fine step, re-plan switches included).
 
 Size (~550 lines, a third of it this docstring and :class:`World`'s lane-change and gap
 helpers that the drivers query): the world's state and its ``step()`` belong together;
-the inputs are in :mod:`lfgc_opt.scenario_spec`, the classifier in :mod:`lfgc_opt.outcome`.
+the inputs are in :mod:`lfgc_opt.sim.scenario_spec`, the classifier in :mod:`lfgc_opt.sim.outcome`.
 """
 
 from __future__ import annotations

@@ -79,7 +79,7 @@ class _AliasLoader(importlib.abc.Loader):
 
     def create_module(self, spec):
         warnings.warn(f"{spec.name} has moved to {self.new}; import it from there "
-                      f"(the old path is an alias, see lfgc_opt._moved)",
+                      f"(the old path is an alias, see lfgc_opt.compat)",
                       DeprecationWarning, stacklevel=_stacklevel())
         # the real module keeps its own __name__, __spec__ and __file__ (module_from_spec
         # does not override attributes that are already set)
@@ -87,6 +87,12 @@ class _AliasLoader(importlib.abc.Loader):
 
     def exec_module(self, module):
         pass  # already executed under its new name
+
+    def get_code(self, fullname):
+        """``python -m lfgc_opt.training`` (runpy): run the new module as ``__main__``
+        (under its own package, so that its relative imports resolve)."""
+        return compile(f"import runpy\nrunpy.run_module({self.new!r}, run_name='__main__', "
+                       f"alter_sys=True)\n", f"<alias of {self.new}>", "exec")
 
 
 class _MovedFinder(importlib.abc.MetaPathFinder):
