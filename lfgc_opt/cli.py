@@ -3,8 +3,17 @@
     lfgc-opt run                 one merge on the built-in default scenario (summary + figure)
     lfgc-opt experiment lf       the paper's leader/follower experiment (Sec. V-A)
     lfgc-opt experiment idm      the paper's IDM-driver experiment (Sec. V-B)
+    lfgc-opt experiment us101    the recorded US-101 merges replayed (Sec. V-C)
+    lfgc-opt experiment compare  sampled vs refined vs optimised on the same merges
+    lfgc-opt campaign            a randomised campaign of generated merges (docs/campaigns.md)
     lfgc-opt train-policies      DAgger training of the leader/follower networks (Sec. III-B)
     lfgc-opt commonroad solve    CommonRoad planning problems (extras; docs/commonroad.md)
+
+Each experiment of experiments/ is one subcommand with the script's flags and outputs
+(``python experiments/replay_us101.py ARGS`` = ``lfgc-opt experiment us101 ARGS``,
+``compare_variants.py`` = ``experiment compare``, ``campaign.py`` = ``campaign``,
+``lf_experiment.py`` / ``idm_experiment.py`` = ``experiment lf`` / ``idm``); the scripts
+call this module.
 
 A bad argument prints one line ``error: ...`` and exits with status 2 (``--debug`` or
 ``LFGC_DEBUG=1`` shows the traceback instead).
@@ -109,15 +118,32 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="results/run", help="output folder")
     r.set_defaults(func=_cmd_run)
 
+    from .experiments import campaign_cli, compare_variants, replay_us101
+
     e = sub.add_parser("experiment", help="reproduce a paper experiment")
-    e.add_argument("which", choices=["lf", "idm"],
-                   help="lf: leader/follower drivers (Sec. V-A); idm: IDM drivers (Sec. V-B)")
-    e.add_argument("--cases", default="abcd", help="case letters (default abcd)")
-    e.add_argument("--policy", default="auto", choices=POLICY_NAMES)
-    e.add_argument("--controller", default="sampled", choices=CONTROLLERS)
-    e.add_argument("--out", default=None, help="output folder (default results/<which>)")
-    e.add_argument("--no-plots", action="store_true", help="skip the figures")
-    e.set_defaults(func=_cmd_experiment)
+    which = e.add_subparsers(dest="which", required=True, parser_class=ArgumentParser,
+                             metavar="{lf,idm,us101,compare}")
+    for name, text in (("lf", "leader/follower drivers (Sec. V-A)"),
+                       ("idm", "IDM drivers (Sec. V-B)")):
+        c = which.add_parser(name, help=text, description=f"The paper's experiment: {text}.")
+        c.add_argument("--cases", default="abcd", help="case letters (default abcd)")
+        c.add_argument("--policy", default="auto", choices=POLICY_NAMES)
+        c.add_argument("--controller", default="sampled", choices=CONTROLLERS)
+        c.add_argument("--out", default=None, help=f"output folder (default results/{name})")
+        c.add_argument("--no-plots", action="store_true", help="skip the figures")
+        c.set_defaults(func=_cmd_experiment)
+    for name, mod, text in (("us101", replay_us101, "the recorded US-101 merges (Sec. V-C)"),
+                            ("compare", compare_variants, "controller variants compared")):
+        c = which.add_parser(name, help=text, description=mod.__doc__,
+                             formatter_class=argparse.RawDescriptionHelpFormatter)
+        mod.add_arguments(c)
+        c.set_defaults(func=mod.run)
+
+    c = sub.add_parser("campaign", help="randomised campaign of generated merges",
+                       description=campaign_cli.__doc__,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    campaign_cli.add_arguments(c)
+    c.set_defaults(func=lambda args: campaign_cli.run(args, c))
 
     from .commonroad.cli import add_commonroad_parser
 
