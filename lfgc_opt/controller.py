@@ -57,7 +57,7 @@ from .estimator import RoleEstimator
 from .game import EGO_DIM, PAIR_DIM
 from .policies import ExactGamePolicy, Policy
 from .reward import discount_weights, overlap_interval, own_step_reward
-from .road import MAX_ROAD_EXTENT, MergeRoad
+from .road import MAX_ROAD_EXTENT, MergeRoad, require_same_road
 from .trajectories import (
     AX,
     LANE,
@@ -400,6 +400,7 @@ class SampledLFGC:
         self.cfg = cfg or LFGCConfig()
         self.road = road or MergeRoad()
         self.policy = policy or ExactGamePolicy(self.cfg, self.road)
+        require_same_road(self.road, self.policy, "SampledLFGC", "policy")  # issue 13
         self.estimators: dict = {}
         self._pending: dict = {}  # vehicle id -> (2, 2) role-conditioned [x, v] predictions
         self._last_time: float | None = None

@@ -222,3 +222,26 @@ class MergeRoad:
             hi = np.where((ax_ <= 0) & (ay_ >= 0), p0, np.inf)
             sep |= (centre + half <= lo) | (centre - half >= hi)
         return ~sep
+
+
+def require_same_road(road: MergeRoad, part, owner: str, part_name: str,
+                      reference: str = "controller") -> None:
+    """Refuse a part built for another road: the road of ``part`` (a policy, refiner or
+    scenario: its ``.road``; or a :class:`MergeRoad` itself; a part without a road is not
+    checked) must equal ``road``, the controller's.
+
+    The road reaches the policy, the controller, the refiner and the scenario separately
+    (issue 13); a policy predicting for a 300 m acceleration lane inside a controller
+    planning for 200 m would give wrong predictions without any error. Raises
+    :class:`LFGCInputError` naming every field that differs with both values, e.g.
+    ``SampledLFGC: the policy's road differs from the controller's: accel_lane_end 250.0
+    (policy) vs 300.0 (controller)`` (``reference`` names the owner of ``road``).
+    """
+    other = part if isinstance(part, MergeRoad) else getattr(part, "road", None)
+    if other is None or other is road or other == road:
+        return
+    names = ("lane_width", "n_main_lanes", "accel_lane_end", "merge_start_x")
+    diffs = [f"{n} {getattr(other, n, None)!r} ({part_name}) vs {getattr(road, n)!r} "
+             f"({reference})" for n in names if getattr(other, n, None) != getattr(road, n)]
+    raise LFGCInputError(f"{owner}: the {part_name}'s road differs from the {reference}'s: "
+                         + ("; ".join(diffs) or f"{other!r} vs {road!r}"))

@@ -38,7 +38,7 @@ from ..registry import (  # noqa: F401 - make_controller re-exported
     make_controller,
     resolve_policy,
 )
-from ..road import MergeRoad
+from ..road import MergeRoad, require_same_road
 from .refiner import TrajectoryRefiner
 
 #: every controller name (one tuple, :data:`lfgc_opt.registry.CONTROLLER_NAMES`)
@@ -64,6 +64,7 @@ class RefinedLFGC:
         self.name = name
         self.cfg = sampled.cfg
         self.road = sampled.road
+        require_same_road(self.road, refiner, "RefinedLFGC", "refiner")
         self.last_result = None
         self.fallbacks = FallbackCounter()
 
