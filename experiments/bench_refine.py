@@ -233,7 +233,6 @@ def _scenarios(suite: str, args, cfg):
         return [(sc, cfg, sc.road, policy, None) for sc in scs], desc
     if suite == "us101":
         from lfgc_opt.experiments.replay_experiment import (
-            MidLaneChangeStart,
             load_replays,
             replay_policy,
             replay_setup,
@@ -247,11 +246,8 @@ def _scenarios(suite: str, args, cfg):
             setup = replay_setup(rs, cfg)
             road = setup.scenario.road
             pol, desc = replay_policy(args.policy, cfg, setup.cfg, road)
-            wrap = None
-            if setup.ego_lc_elapsed is not None:
-                def wrap(c, e0=setup.ego_lc_elapsed):
-                    return MidLaneChangeStart(c, e0)
-            out.append((setup.scenario, setup.cfg, road, pol, wrap))
+            # a mid-lane-change start is in the scenario (Scenario.ego_lc_elapsed)
+            out.append((setup.scenario, setup.cfg, road, pol, None))
         return out, desc
     raise SystemExit(f"unknown suite {suite!r}; expected lf, us101, dense")
 

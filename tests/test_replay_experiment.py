@@ -189,6 +189,56 @@ def test_mid_lane_change_start(cfg):
     assert seen[1][LC_ELAPSED] == -1.0  # only the first observation is changed
 
 
+def test_scenario_starts_the_ego_mid_lane_change(cfg):
+    """``Scenario.ego_lc_elapsed`` (issue 13) replaces the wrapper: the controller's first
+    observation carries the elapsed lane-change time, the later ones the plan's own
+    bookkeeping, and the episode is the wrapper's, value for value."""
+    import dataclasses
+
+    from lfgc_opt.controller import SampledLFGC
+    from lfgc_opt.policies import ExactGamePolicy
+    from lfgc_opt.sim.simulator import run_episode
+
+    setup = replay_setup(synthetic_replay(ego_y=1.8), cfg)
+    e0 = setup.ego_lc_elapsed
+    assert setup.scenario.ego_lc_elapsed == e0 is not None
+    road = setup.scenario.road
+
+    class Spy(SampledLFGC):
+        def __init__(self):
+            super().__init__(setup.cfg, road, ExactGamePolicy(setup.cfg, road))
+            self.seen = []
+
+        def step(self, obs):
+            self.seen.append(obs.ego.copy())
+            return super().step(obs)
+
+    spy = Spy()
+    new = run_episode(setup.scenario, spy, setup.cfg)
+    assert spy.seen[0][LC_ELAPSED] == pytest.approx(e0) and spy.seen[0][LANE] == 0.0
+    assert spy.seen[1][LC_ELAPSED] != pytest.approx(e0)  # the plan's bookkeeping after
+    plain = dataclasses.replace(setup.scenario, ego_lc_elapsed=None)
+    old = run_episode(plain, MidLaneChangeStart(
+        SampledLFGC(setup.cfg, road, ExactGamePolicy(setup.cfg, road)), e0), setup.cfg)
+    assert new.outcome == old.outcome and new.merge_time == old.merge_time
+    assert np.array_equal(new.ego, old.ego)
+    # without the elapsed time the same start is a fresh lane change (or none)
+    fresh = Spy()
+    run_episode(plain, fresh, setup.cfg)
+    assert fresh.seen[0][LC_ELAPSED] < 0
+
+
+@pytest.mark.parametrize("bad", [-0.1, float("nan"), 31.0, "1"])
+def test_scenario_ego_lc_elapsed_bad_values(bad, cfg):
+    import dataclasses
+
+    from lfgc_opt.validation import LFGCInputError
+
+    setup = replay_setup(synthetic_replay(ego_y=1.8), cfg)
+    with pytest.raises(LFGCInputError, match="ego_lc_elapsed must be None or a number"):
+        dataclasses.replace(setup.scenario, ego_lc_elapsed=bad)
+
+
 def test_big_gap_merges(cfg, tmp_path):
     """Target-lane vehicles 60 m ahead and behind: the LFGC merges, no collision."""
     rs = synthetic_replay(gap=60.0, n=81)

@@ -40,9 +40,10 @@ Decisions (all documented in docs/us101.md):
   least ``T_lc / 3`` remain. The controller's mid-lane-change library then offers
   "continue" (finish the change from the recorded lateral state in ``T_lc - e0``) and
   "abort at step t". Without it a start on the marking could only begin a fresh 3 s lane
-  change, too slow where the merge lane ends 15 m ahead (US101-20:441). The simulator's
-  :class:`~lfgc_opt.sim.simulator.Scenario` has no field for it, so :class:`MidLaneChangeStart`
-  wraps the controller and sets the elapsed time in the first observation.
+  change, too slow where the merge lane ends 15 m ahead (US101-20:441). The scenario carries
+  it (:attr:`Scenario.ego_lc_elapsed <lfgc_opt.sim.scenario_spec.Scenario>`), the
+  simulator puts it in the controller's first observation. (:class:`MidLaneChangeStart`,
+  the controller wrapper that did this before, is kept for old callers.)
 - **outcomes.** ``success`` (lane change completed into the target lane without collision),
   ``collision``, ``fail_to_merge`` (the ego's front reached the merge-lane end unmerged),
   and ``unresolved``: the data window ended before the ego merged or reached the lane end.
@@ -320,8 +321,6 @@ def run_replay(rs: ReplayScenario, controller: str = "sampled", policy="auto",
         else:
             pol, pol_note = policy, getattr(policy, "name", type(policy).__name__)
         ctrl = make_replay_controller(controller, setup.cfg, road, pol, nlp_time_budget)
-        if setup.ego_lc_elapsed is not None:
-            ctrl = MidLaneChangeStart(ctrl, setup.ego_lc_elapsed)
         t_wall = time.perf_counter()
         result = run_episode(setup.scenario, ctrl, setup.cfg, keep_diagnostics=True)
         wall = time.perf_counter() - t_wall

@@ -4,9 +4,9 @@
 :class:`ReplaySetup`: the :class:`~lfgc_opt.sim.simulator.Scenario` (recorded vehicles as
 ``replay`` drivers, the road of the recording), the human's recorded ego track and
 merge time, and the configuration of the replay. A recorded ego that starts past
-``MID_LC_FRACTION`` of the lane width starts mid-lane-change; :class:`MidLaneChangeStart`
-gives the controller that lane-change state at the first step (the ``Scenario`` has no
-field for it). :mod:`lfgc_opt.experiments.replay_experiment` runs the replays.
+``MID_LC_FRACTION`` of the lane width starts mid-lane-change
+(``Scenario.ego_lc_elapsed``: the simulator gives the controller that lane-change state
+at the first step). :mod:`lfgc_opt.experiments.replay_experiment` runs the replays.
 """
 
 from __future__ import annotations
@@ -155,7 +155,7 @@ def replay_setup(rs: ReplayScenario, cfg: LFGCConfig | None = None, *,
     duration = round((rs.frame_end - rs.frame_start) * rs.dt, 6)
     scenario = Scenario(
         name=rs.name, ego_x=x0, ego_v=max(v0, 0.0), vehicles=tuple(specs), road=road,
-        duration=duration, ego_y=y0, ego_psi=psi0,
+        duration=duration, ego_y=y0, ego_psi=psi0, ego_lc_elapsed=e0,
     )
     t_human = None if rs.human_merge_frame is None else (rs.human_merge_frame
                                                           - rs.frame_start) * rs.dt
@@ -174,6 +174,10 @@ def replay_to_scenario(rs: ReplayScenario, cfg: LFGCConfig | None = None, **kwar
 # --------------------------------------------------------------------------------------
 class MidLaneChangeStart:
     """Wraps a controller so that the ego starts ``elapsed`` seconds into a lane change.
+
+    Superseded by ``Scenario.ego_lc_elapsed`` (the simulator does the same for every
+    controller; kept for callers of the flat layout). On a scenario that sets
+    ``ego_lc_elapsed`` the wrapper changes nothing.
 
     On the first step of an episode the observed planning state gets
     ``lc_elapsed = elapsed`` and ``lane = 0`` (merge lane as origin); the plan the inner

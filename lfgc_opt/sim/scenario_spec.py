@@ -177,7 +177,15 @@ def _check_track(vid, track) -> None:
 
 @dataclass(frozen=True)
 class Scenario:
-    """A forced merge: the road, the ego's initial state and the highway vehicles."""
+    """A forced merge: the road, the ego's initial state and the highway vehicles.
+
+    ``ego_lc_elapsed`` [s] (default None): the ego starts that far into a lane change out
+    of the acceleration lane (a recorded ego on the marking, issue 13): the controller's
+    first observation has ``lc_elapsed = ego_lc_elapsed`` (lane 0 as origin), so its
+    mid-lane-change library continues or aborts that change; from the next step on the
+    simulator follows the plan's bookkeeping. Must lie in [0, 30] s (finite); the
+    controller clips it to its own lane-change duration.
+    """
 
     name: str
     ego_x: float
@@ -187,6 +195,7 @@ class Scenario:
     duration: float = 40.0
     ego_y: float = 0.0
     ego_psi: float = 0.0
+    ego_lc_elapsed: float | None = None
 
     def __post_init__(self):
         if not isinstance(self.name, str):
@@ -231,6 +240,10 @@ class Scenario:
             raise LFGCInputError(f"scenario {self.name!r} ego_y must lie between the "
                                  f"acceleration lane's right edge and the target-lane centre "
                                  f"[{y_lo:g}, {y_hi:g}] m, got {fmt(self.ego_y)}")
+        if self.ego_lc_elapsed is not None and not (
+                is_number(self.ego_lc_elapsed) and 0.0 <= self.ego_lc_elapsed <= 30.0):
+            raise LFGCInputError(f"scenario {self.name!r} ego_lc_elapsed must be None or a "
+                                 f"number of seconds in [0, 30], got {fmt(self.ego_lc_elapsed)}")
         if self.ego_x >= self.road.accel_lane_end:
             raise LFGCInputError(
                 f"impossible scenario {self.name!r}: the ego starts at x = {self.ego_x} m, "

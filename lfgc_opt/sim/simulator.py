@@ -73,7 +73,8 @@ from ..motion import (
     ego_poses,
 )
 from ..policies import ExactGamePolicy
-from ..trajectories import AX, X, Y, initial_ego_state
+from ..road import require_same_road
+from ..trajectories import AX, LANE, LC_ELAPSED, X, Y, initial_ego_state
 from ..validation import LFGCInputError
 from .outcome import (  # noqa: F401 - re-exported (the outcome classifier)
     MERGED_HEADING,
@@ -202,9 +203,13 @@ class World:
         scenario, cfg, road = self.scenario, self.cfg, self.road
         if controller is None:
             controller = SampledLFGC(cfg, road)
+        croad = getattr(controller, "road", None)  # a controller without one is not checked
+        if croad is not None:
+            require_same_road(croad, scenario, "World", "scenario")
         controller.reset()
         self.controller = controller
         self.driver_policy = driver_policy or ExactGamePolicy(cfg, road)
+        require_same_road(road, self.driver_policy, "World", "driver policy", "scenario")
         self.keep_diagnostics, self.post_merge = keep_diagnostics, post_merge
         self.drivers = [make_driver(s, self.driver_policy) for s in scenario.vehicles]
         self.inter = [i for i, s in enumerate(scenario.vehicles) if s.interacting]
@@ -240,9 +245,14 @@ class World:
     def observation(self) -> Observation:
         """What the controller sees now (planning states, sizes, measured accelerations)."""
         inter, env = self.inter, self.env
+        ego = self.ego_state.copy()
+        e0 = self.scenario.ego_lc_elapsed
+        if e0 is not None and self.step_index == 0 and ego[LC_ELAPSED] < 0 \
+                and round(ego[LANE]) == 0:  # Scenario.ego_lc_elapsed: start mid-lane-change
+            ego[LC_ELAPSED], ego[LANE] = float(e0), 0.0
         return Observation(
             time=self.t,
-            ego=self.ego_state.copy(),
+            ego=ego,
             interacting=self.states[inter].copy(),
             interacting_ids=tuple(self.ids[i] for i in inter),
             interacting_heading=self.psi[inter].copy(),
