@@ -162,3 +162,62 @@ def test_get_policy_is_bound_to_the_scenario_road():
         assert cached.road == road and cached.name == fresh.name
         for role in (0, 1):
             assert np.array_equal(cached.choose(ps, role), fresh.choose(ps, role))
+
+
+def test_config_file_options_vary_the_controller_configuration():
+    """``config`` / ``refine`` options (issue 13): any LFGCConfig field by section, any
+    RefineConfig field, reach the controller of the episode; without them the controller
+    has exactly the default configuration."""
+    from lfgc_opt.config import LFGCConfig
+
+    _, ctrl, _ = run_spec(_spec("sampled", 2, duration=2.0))
+    assert ctrl.cfg == LFGCConfig()
+    over = {"controller": {"epsilon": 0.2}, "library": {"N": 3}}
+    _, ctrl, r = run_spec(_spec("sampled", 2, duration=2.0, config=over))
+    assert ctrl.cfg.controller.epsilon == 0.2 and ctrl.cfg.library.N == 3
+    assert ctrl.cfg.estimator == LFGCConfig().estimator  # the rest stays default
+    assert r.outcome in ("success", "fail_to_merge")  # ran; the shorter horizon is used
+    pytest.importorskip("casadi")
+    _, ctrl, _ = run_spec(_spec("refined-ipopt", 2, duration=2.0, config=over,
+                                refine={"w_jerk": 1.5, "a_bounds": [-5.0, 2.5]}))
+    assert ctrl.refiner.rc.w_jerk == 1.5 and ctrl.refiner.rc.a_bounds == (-5.0, 2.5)
+    assert ctrl.cfg.controller.epsilon == 0.2 and ctrl.refiner.cfg.library.N == 3
+
+
+@pytest.mark.parametrize(("options", "needle"), [
+    ({"config": {"controler": {"epsilon": 0.1}}}, "unknown section(s) ['controler']"),
+    ({"config": {"controller": {"epsilonn": 0.1}}}, "unknown field(s) ['epsilonn']"),
+    ({"config": {"controller": {"epsilon": -1.0}}}, "epsilon"),
+    ({"config": [1]}, "option 'config' must be an object"),
+    ({"refine": {"w_jerk": -1.0}}, "RefineConfig.w_jerk must be >= 0"),
+    ({"refine": {"nope": 1}}, "option 'refine': unknown field(s) ['nope']"),
+])
+def test_bad_config_options_name_the_field(options, needle):
+    if "refine" in options:
+        pytest.importorskip("casadi")
+    with pytest.raises(LFGCInputError) as info:
+        split_params({**SMALL, **options})
+    assert needle in str(info.value)
+
+
+def test_campaign_config_file_with_controller_overrides(tmp_path):
+    """A config file's ``config`` key reaches the episodes through ``lfgc-opt campaign``
+    and is recorded in the rows' params."""
+    from lfgc_opt.cli import main
+
+    conf = tmp_path / "eps.json"
+    conf.write_text(json.dumps({"scenario": {"n_interacting": [1, 1], "duration": 6.0},
+                                "policy": "exact",
+                                "config": {"controller": {"epsilon": 0.05}}}))
+    out = tmp_path / "c"
+    assert main(["campaign", "--n", "1", "--variants", "lfgc", "--backend", "serial",
+                 "--config", str(conf), "--out", str(out), "--no-progress"]) == 0
+    import csv
+
+    with open(out / "episodes.csv", newline="") as f:
+        (row,) = list(csv.DictReader(f))
+    assert json.loads(row["params"])["config"] == {"controller": {"epsilon": 0.05}}
+    assert row["status"] == "ok"
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"config": {"controller": {"epsilonn": 0.05}}}))
+    assert main(["campaign", "--n", "1", "--config", str(bad), "--out", str(out)]) == 2

@@ -62,7 +62,8 @@ from .campaign_episode import (
 DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "experiments" / "configs" / "default.json"
 
 
-CONFIG_KEYS = ("scenario", "policy", "driver_policy", "policy_dir", "nlp_time_budget")
+CONFIG_KEYS = ("scenario", "policy", "driver_policy", "policy_dir", "nlp_time_budget",
+               "config", "refine")
 
 
 def load_config(path) -> dict:
@@ -89,7 +90,7 @@ def load_config(path) -> dict:
         raise CLIError(f"--config {str(path)!r}: 'scenario' must be an object of ranges, got "
                        f"{scenario!r}")
     params = dict(scenario)
-    for key in ("policy", "driver_policy", "policy_dir", "nlp_time_budget"):
+    for key in CONFIG_KEYS[1:]:  # the options of lfgc_opt.experiments.campaign_episode
         if key in raw:
             params[key] = raw[key]
     try:

@@ -13,7 +13,12 @@ picklable module-level function of an :class:`~lfgc_opt.campaign.EpisodeSpec` al
   simulated leader/follower drivers play ('exact' (default): the ground truth),
   ``policy_dir``, a folder of model files to use instead of the shipped networks, and
   ``nlp_time_budget``, the wall-clock budget [s] per NLP of the refined / optimised
-  variants (default: theirs; see :func:`lfgc_opt.registry.make_controller`);
+  variants (default: theirs; see :func:`lfgc_opt.registry.make_controller`),
+  ``config``, overrides of the controller's :class:`~lfgc_opt.config.LFGCConfig` by
+  section and field (``{"controller": {"epsilon": 0.1}, "library": {"N": 5}}``; JSON
+  lists become tuples), and ``refine``, fields of the refined variants'
+  :class:`~lfgc_opt.refine.refiner.RefineConfig` (``{"w_jerk": 1.0}``), so a campaign
+  varies any controller setting from its config file (issue 13);
 - ``spec.variant`` names the controller, one of
   :data:`lfgc_opt.registry.CONTROLLER_NAMES` or an alias ('lfgc' = 'sampled'), built by
   :func:`lfgc_opt.registry.make_controller`;
@@ -52,9 +57,9 @@ from ..validation import LFGCInputError
 
 #: the controller names (:data:`lfgc_opt.registry.CONTROLLER_NAMES`; aliases accepted too)
 VARIANTS = CONTROLLER_NAMES
-OPTION_KEYS = ("policy", "driver_policy", "policy_dir", "nlp_time_budget")
+OPTION_KEYS = ("policy", "driver_policy", "policy_dir", "nlp_time_budget", "config", "refine")
 DEFAULT_OPTIONS = {"policy": "auto", "driver_policy": "exact", "policy_dir": None,
-                   "nlp_time_budget": None}
+                   "nlp_time_budget": None, "config": None, "refine": None}
 #: Result keys measured on the wall clock (excluded from determinism checks).
 TIMING_KEYS = ("step_time_median", "step_time_p90", "step_time_max", "step_time_mean",
                "wall_time")
@@ -76,7 +81,55 @@ def split_params(params: dict) -> tuple[ScenarioRanges, dict]:
                                and math.isfinite(tb) and tb > 0):
         raise LFGCInputError(f"option 'nlp_time_budget' must be a number of seconds > 0 or "
                              f"None, got {tb!r}")
+    controller_config(options)  # validate now, not in every worker
     return ScenarioRanges.from_params(params), options
+
+
+def _with_fields(obj, fields, where: str):
+    """``dataclasses.replace(obj, **fields)`` with the field names checked (JSON lists
+    become tuples where the field holds a tuple)."""
+    import dataclasses
+
+    if not isinstance(fields, dict):
+        raise LFGCInputError(f"option {where} must be an object of fields, got {fields!r}")
+    known = {f.name for f in dataclasses.fields(obj)}
+    unknown = sorted(set(fields) - known)
+    if unknown:
+        raise LFGCInputError(f"option {where}: unknown field(s) {unknown}; expected some of "
+                             f"{', '.join(sorted(known))}")
+    values = {k: tuple(v) if isinstance(v, list) and isinstance(getattr(obj, k), tuple)
+              else v for k, v in fields.items()}
+    try:
+        return dataclasses.replace(obj, **values)
+    except (TypeError, ValueError) as exc:
+        raise LFGCInputError(f"option {where}: {exc}") from None
+
+
+def controller_config(options: dict):
+    """``(LFGCConfig, RefineConfig or None)`` of a spec's options: the defaults with the
+    ``config`` / ``refine`` overrides applied (no override: ``LFGCConfig()`` itself)."""
+    cfg = LFGCConfig()
+    over = options.get("config")
+    if over is not None:
+        if not isinstance(over, dict):
+            raise LFGCInputError(f"option 'config' must be an object of sections, got {over!r}")
+        sections = ("library", "reward", "geometry", "estimator", "controller", "prediction",
+                    "desired_speed", "probe")
+        unknown = sorted(set(over) - set(sections))
+        if unknown:
+            raise LFGCInputError(f"option 'config': unknown section(s) {unknown}; expected "
+                                 f"some of {', '.join(sections)}")
+        import dataclasses
+
+        cfg = dataclasses.replace(cfg, **{
+            sec: _with_fields(getattr(cfg, sec), fields, f"'config.{sec}'")
+            for sec, fields in over.items()})
+    refine_cfg = None
+    if options.get("refine") is not None:
+        from ..refine.refiner import RefineConfig
+
+        refine_cfg = _with_fields(RefineConfig(), options["refine"], "'refine'")
+    return cfg, refine_cfg
 
 
 def get_policy(kind: str, cfg: LFGCConfig, road: MergeRoad, policy_dir: str | None = None):
@@ -135,13 +188,13 @@ def run_spec(spec, keep_diagnostics: bool = False):
     """Build and simulate the episode of ``spec``; returns ``(scenario, controller,
     EpisodeResult)`` (for replays and plots; :func:`episode_fn` flattens it)."""
     ranges, options = split_params(spec.params)
-    cfg = LFGCConfig()
+    cfg, refine_cfg = controller_config(options)
     scenario = generate_scenario(spec.seed, ranges, cfg=cfg, name=f"seed-{spec.seed}")
     road = scenario.road
     policy = None
     if controller_name(spec.variant) in POLICY_CONTROLLERS:
         policy = get_policy(options["policy"], cfg, road, options["policy_dir"])
-    controller = make_controller(spec.variant, cfg, road, policy,
+    controller = make_controller(spec.variant, cfg, road, policy, refine_cfg=refine_cfg,
                                  nlp_time_budget=options["nlp_time_budget"])
     sx, sv = ranges.measurement_noise
     if sx > 0 or sv > 0:
