@@ -13,6 +13,16 @@ from __future__ import annotations
 import sys
 
 from lfgc_opt.cli import main as cli_main
+from lfgc_opt.experiments.campaign_cli import (  # noqa: F401 - the script's names, re-exported
+    CONFIG_KEYS,
+    DEFAULT_CONFIG,
+    check_dask_address,
+    check_policy_dir,
+    cmd_compare,
+    cmd_replay,
+    load_config,
+    print_table,
+)
 
 
 def main(argv=None) -> int:

@@ -13,6 +13,14 @@ from __future__ import annotations
 import sys
 
 from lfgc_opt.cli import main as cli_main
+from lfgc_opt.experiments.compare_variants import (  # noqa: F401 - the script's names
+    EPISODE_FIELDS,
+    ControlRecorder,
+    aggregate,
+    plot_case,
+    print_table,
+    run_one,
+)
 
 
 def main(argv=None) -> int:

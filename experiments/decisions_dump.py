@@ -50,11 +50,11 @@ def _result(r) -> dict:
 def dump(n_default: int, n_stress: int, n_random: int) -> dict:
     sys.path.insert(0, str(HERE))
     from bench_controller import random_observations
-    from campaign import load_config
 
     from lfgc_opt.campaign import make_specs
     from lfgc_opt.config import LFGCConfig
     from lfgc_opt.controller import SampledLFGC
+    from lfgc_opt.experiments.campaign_cli import load_config
     from lfgc_opt.experiments.campaign_episode import run_spec
     from lfgc_opt.learning.learned import LearnedPolicy
     from lfgc_opt.sim.scenarios import LF_ROAD, leader_follower_scenario

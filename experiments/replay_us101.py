@@ -14,7 +14,12 @@ from __future__ import annotations
 import sys
 
 from lfgc_opt.cli import main as cli_main
-from lfgc_opt.experiments.replay_us101 import exit_status  # noqa: F401 - the documented rule
+from lfgc_opt.experiments.replay_us101 import (  # noqa: F401 - the script's names
+    CONTROLLERS,
+    default_data_dir,
+    exit_status,
+    parse_args,
+)
 
 
 def main(argv=None) -> int:
