@@ -407,6 +407,31 @@ class ControllerConfig:
     sampled controller, but on US-101 25:441 refined-ipopt then stops before the end and
     refined-sqp is hit by the target-lane car behind after merging (session 4): off
     until that is understood.
+
+    ``braking_swerve`` (default False, an option): a vehicle in a main lane measured
+    braking harder than ``hard_braking`` (``environment_braking`` for environment
+    vehicles) is also predicted braking the same way at the centre of the lane beside it towards the
+    acceleration lane (:func:`~lfgc_opt.controller.braking_hypotheses`): a car braking that
+    hard may be about to change lanes. Measured (sampled, weaving seed 0, episode 273): a
+    target-lane car braked from 25 to 13 m/s ahead of the nearly merged ego, the ego turned
+    back into the acceleration lane to pass it there, and the car cut into that lane and
+    hit the ego's side. Off: the extra rows made 5.6 % of the weaving steps fall back
+    (0.6 % without) and episode 380 of the same campaign collided in the fallback
+    instead; episode 273 is fixed by the abort@1 rule of ``SampledLFGC._choosable``
+    (docs/design.md, "Traffic the model does not see coming").
+
+    ``terminal_lane_change`` (default False, an option): a terminal condition of the MPC,
+    used as a preference among the feasible candidates
+    (:func:`~lfgc_opt.controller.lane_change_completable`): a lane change still under way
+    at the end of the horizon must be completable beside the target-lane traffic
+    (constant speeds beyond the horizon); with ``terminal_waiting`` also a candidate
+    still waiting in the acceleration lane must end beside a free stretch of the target
+    lane. Aimed at the postponement of a lane change planned for the last control period
+    beside a car driving alongside (only its first second is inside the horizon;
+    dense_slow seed 0, episode 32 rode beside a car for 12 s and stopped at the lane end).
+    Off: with ``terminal_waiting`` the paper's IDM cases (b) and (c) no longer merge;
+    without it, no gain on dense_slow and one more weaving collision (measured numbers in
+    docs/design.md).
     """
 
     epsilon: float = 0.1
@@ -421,6 +446,9 @@ class ControllerConfig:
     replan_on_lane_change: bool = True
     abort_past_marking: bool = False
     lane_end_braking: bool = False
+    braking_swerve: bool = False
+    terminal_lane_change: bool = False
+    terminal_waiting: bool = False
 
     def __post_init__(self):
         require_in_range("ControllerConfig.epsilon", self.epsilon, 0.0, 1.0)
@@ -438,6 +466,9 @@ class ControllerConfig:
         require_bool("ControllerConfig.replan_on_lane_change", self.replan_on_lane_change)
         require_bool("ControllerConfig.abort_past_marking", self.abort_past_marking)
         require_bool("ControllerConfig.lane_end_braking", self.lane_end_braking)
+        require_bool("ControllerConfig.braking_swerve", self.braking_swerve)
+        require_bool("ControllerConfig.terminal_lane_change", self.terminal_lane_change)
+        require_bool("ControllerConfig.terminal_waiting", self.terminal_waiting)
 
 
 @dataclass(frozen=True)

@@ -63,7 +63,9 @@ from .trajectories import (
     LANE,
     LC_ELAPSED,
     STATE_FIELDS,
+    VX,
     EgoLibrary,
+    X,
     acceleration_profiles,
     build_ego_library,
 )
@@ -330,6 +332,7 @@ class _Scores:
     first_conflict: np.ndarray | None = None  # [s] earliest predicted c-zone contact, inf: none
     motion_ok: np.ndarray | None = None  # drivable: |psi| <= psi_max, course between samples
     lib_cfg: LibraryConfig | None = None  # None: the controller's own library
+    ready: np.ndarray | None = None  # ends the horizon ready to merge (terminal_lane_change)
 
     def no_contact(self) -> np.ndarray:
         """Probability of no contact: sum_k P_k(no collision) x [environment clear] x
@@ -690,14 +693,41 @@ class SampledLFGC:
         candidate, and the ego merged, turned back and stopped at the wall (dense_slow and
         weaving: "successes" under the old classifier, e.g. dense_slow seed 0, episode 16).
         Aborts stay available as an escape when every continuation is infeasible."""
-        if (self.cfg.controller.abort_past_marking or ego[LC_ELAPSED] < 0
-                or ego[1] < self.road.merge_boundary_y):
-            return sc.feasible
-        # Slot 0 mid lane change: "continue". (Extending the rule to lane keeping in the
-        # acceleration lane after an abort has begun, i.e. preferring "change@0" there,
-        # cost US-101 12:296 for refined-ipopt and -sqp: session 5, reverted.)
-        cont = sc.feasible & (sc.vi < sc.lib.n_profiles)
-        return cont if cont.any() else sc.feasible
+        choosable = sc.feasible
+        boundary = self.road.merge_boundary_y
+        if (not self.cfg.controller.abort_past_marking and ego[LC_ELAPSED] >= 0
+                and ego[1] < boundary):
+            # Before the marking: abort@1 -- an abort that begins at the next control
+            # sample -- with the centre past the marking by then is the same turn back into
+            # the dead-end lane, planned one step ahead; the next step starts from its
+            # lane keeping and is not held by the rule below (sampled, weaving seed 0,
+            # episode 273: abort@1 at y = 1.0 m began at y = 3.1 m, and the ego passed a
+            # hard-braking car on the acceleration-lane side as it cut in). Chosen only
+            # if nothing else is feasible. A later abort (abort@2, ...) is still under
+            # way at the next step, where the rule below prefers "continue" (refined-ipopt,
+            # dense_slow seed 1, episode 541 merges that way).
+            slot = sc.vi // sc.lib.n_profiles
+            y_next = sc.lib.plan_states()[0, sc.vi, 1, 1]
+            late = (slot == 2) & (y_next > boundary)
+            kept = sc.feasible & ~late
+            if kept.any():
+                choosable = kept
+        elif not (self.cfg.controller.abort_past_marking or ego[LC_ELAPSED] < 0
+                  or ego[1] < boundary):
+            # Slot 0 mid lane change: "continue". (Extending the rule to lane keeping in the
+            # acceleration lane after an abort has begun, i.e. preferring "change@0" there,
+            # cost US-101 12:296 for refined-ipopt and -sqp: session 5, reverted.)
+            cont = sc.feasible & (sc.vi < sc.lib.n_profiles)
+            choosable = cont if cont.any() else sc.feasible
+        if sc.ready is not None:
+            # The terminal condition (ControllerConfig.terminal_lane_change, off) is a
+            # preference among the feasible candidates, never a reason to fall back: as
+            # a hard constraint (with braking_swerve) 7 % of the weaving steps fell
+            # back and 3 of 1000 episodes collided there.
+            preferred = choosable & sc.ready
+            if preferred.any():
+                return preferred
+        return choosable
 
     def _physical(self) -> SampledLFGC:
         """This controller with the footprints as collision boxes (c-zone margins 0):
@@ -851,7 +881,10 @@ class SampledLFGC:
 
         eps = cfg.controller.epsilon
         feasible = road_safe & env_safe & (safety_prob >= m - eps - 1e-12)
-        return dict(objective=objective, pair_safe=pair_safe, env_safe=env_safe,
+        ready = (lane_change_completable(ego_ctrl[:, -1], obs, beliefs, preds, lat[0][:, -1],
+                                         cfg, road, waiting=cfg.controller.terminal_waiting)
+                 if cfg.controller.terminal_lane_change else None)
+        return dict(ready=ready, objective=objective, pair_safe=pair_safe, env_safe=env_safe,
                     edges_ok=edges_ok, barrier_clear=barrier_clear, overshoot=overshoot,
                     safety_prob=safety_prob, feasible=feasible, preds=preds,
                     desired_speed=v_des, first_conflict=np.minimum(first_pair, first_env),
@@ -1031,7 +1064,8 @@ class SampledLFGC:
         cc = self.cfg.controller
         hyp = braking_hypotheses(obs, cc.hard_braking,
                                  self.road if cc.lane_end_braking else None,
-                                 g.footprint_half[0], cc.environment_braking)
+                                 g.footprint_half[0], cc.environment_braking,
+                                 self.road if cc.braking_swerve else None)
         env = np.concatenate([obs.environment, hyp.rows])
         if len(env) == 0:
             return none
@@ -1139,6 +1173,66 @@ def _plausible_bounds(cfg: LFGCConfig, road: MergeRoad):
         _BOUNDS_CACHE.clear()
     _BOUNDS_CACHE[key] = (cfg, road, out)
     return out
+
+
+def lane_change_completable(end, obs: Observation, beliefs, preds, y_end, cfg: LFGCConfig,
+                            road: MergeRoad, step: float = 0.5,
+                            waiting: bool = True) -> np.ndarray:
+    """``(Kv,)`` True where the candidate ends the horizon ready to merge: a terminal
+    condition of the MPC (beyond the paper, whose eq. (22) `eq:opt_expect_reward` looks
+    only N dT ahead). Candidates that have merged by t = N dT always pass; with
+    ``waiting`` False, so do those not in a lane change at t = N dT.
+
+    ``end`` ``(Kv, 8)``: the candidates' planning states at t = N dT. One still in the
+    acceleration lane must end beside a free stretch of the target lane (tested at t = N dT);
+    one whose lane change is under way there, with ``lc_elapsed`` = e, must be able to
+    complete it: over the ``T_lc - e`` left (samples ``step`` s apart, from 0) the ego is
+    taken at the centre of its target lane, at its end speed,
+    and every vehicle at its predicted end position and speed (interacting: under each
+    role with probability above epsilon / m, the per-candidate predictions ``preds``
+    ``(m, 2, Kv, N+1, 2)``, lateral position ``y_end`` ``(m,)``; environment: constant
+    speed). The c-zones must not overlap. Why: a lane change that starts in the last
+    control period has only its first second inside the horizon, so next to a vehicle
+    driving alongside it is always "feasible" and always postponed (``change@3`` chosen
+    again every step; dense_slow seed 0, episode 32 rode beside a car for 12 s and
+    stopped at the lane end); and a plan that keeps the ego alongside a car leaves it no
+    merge at the next step either, so plans that open a gap beside it are preferred."""
+    g, lib = cfg.geometry, cfg.library
+    ok = np.ones(len(end), bool)
+    elapsed = end[:, LC_ELAPSED]
+    changing = elapsed >= 0.0
+    tested = end[:, LANE] < road.target_lane  # still to merge from the acceleration lane
+    if not waiting:
+        tested &= changing
+    if not tested.any():
+        return ok
+    remaining = np.where(tested, np.where(changing, np.maximum(lib.T_lc - elapsed, 0.0), 0.0),
+                         -1.0)
+    tau = np.arange(0.0, lib.T_lc + 1e-9, step)  # (S,)
+    active = tau <= remaining[:, None] + 1e-9  # (Kv, S)
+    xe = end[:, X:X + 1] + end[:, VX:VX + 1] * tau  # (Kv, S)
+    ye = road.lane_center(end[:, LANE] + 1.0)[:, None]  # (Kv, 1)
+    hl, hw = g.c_half
+    m = len(obs.interacting)
+    if m:
+        c_oth = _fill(obs.boxes("interacting", g.c_margin), g.c_half)[:, None, None, None, :]
+        xk = preds[:, :, :, -1, :1] + preds[:, :, :, -1, 1:2] * tau  # (m, 2, Kv, S)
+        hit = ((np.abs(xk - xe) < hl + c_oth[..., 0])
+               & (np.abs(np.reshape(y_end, (m, 1, 1, 1)) - ye) < hw + c_oth[..., 1])
+               & active).any(axis=-1)  # (m, 2, Kv)
+        included = beliefs > cfg.controller.epsilon / m
+        ok &= ~(hit & included[:, :, None]).any(axis=(0, 1))
+    env = obs.environment
+    if len(env):
+        x, y, _ = predict_environment(env, [lib.N * lib.dT], road,
+                                      cfg.prediction.lateral_speed_threshold)
+        vx = env[:, 2] * np.cos(env[:, 3])
+        c_env = _fill(obs.boxes("environment", g.c_margin), g.c_half)[:, None, None, :]
+        xk = (x[:, 0, None] + vx[:, None] * tau)[:, None, :]  # (e, 1, S)
+        hit = ((np.abs(xk - xe) < hl + c_env[..., 0])
+               & (np.abs(y[:, 0, None, None] - ye) < hw + c_env[..., 1]) & active).any(axis=-1)
+        ok &= ~hit.any(axis=0)
+    return ok
 
 
 def desired_speed(obs: Observation, cfg: LFGCConfig, road: MergeRoad) -> float:
@@ -1285,7 +1379,8 @@ def lane_changes_near(x, vy, ego_x: float, ego_v: float, threshold: float,
 def braking_hypotheses(obs: Observation, threshold: float | None,
                        road: MergeRoad | None = None,
                        default_half_length: float = 2.5,
-                       environment_threshold: float | None = None) -> BrakingHypotheses:
+                       environment_threshold: float | None = None,
+                       swerve_road: MergeRoad | None = None) -> BrakingHypotheses:
     """The vehicles of ``obs`` whose measured longitudinal acceleration is below
     ``-threshold`` (``ControllerConfig.hard_braking``; None: none), each predicted to
     keep its measured deceleration until it stops (:func:`predict_environment` with
@@ -1301,7 +1396,13 @@ def braking_hypotheses(obs: Observation, threshold: float | None,
     its front at the end (a = -v^2 / (2 D), D from its centre to its resting point,
     ``default_half_length`` where no footprint is given). Its constant-speed prediction,
     capped at the wall, stays; this one adds where an IDM driver braking for the end is
-    earlier than that (a car following it mid lane change rear-ended it)."""
+    earlier than that (a car following it mid lane change rear-ended it).
+
+    With ``swerve_road`` (``ControllerConfig.braking_swerve``), a hard-braking vehicle in a
+    main lane is also predicted braking the same way at the centre of the lane beside it
+    towards the acceleration lane: a car braking that hard may be about to change lanes
+    (weaving seed 0, episode 273: it braked from 25 to 13 m/s and then cut into the
+    acceleration lane beside the ego, which had turned back there to pass it)."""
     rows, accel, which, index = [np.zeros((0, 4))], [np.zeros(0)], [], []
     env = obs.environment
     if road is not None and len(env):
@@ -1329,6 +1430,17 @@ def braking_hypotheses(obs: Observation, threshold: float | None,
             accel.append(acc[k])
             which += [name] * len(k)
             index.append(k)
+            if swerve_road is not None:
+                lane = swerve_road.lane_of(rows[-1][:, 1])
+                j = np.flatnonzero(lane >= 1)
+                if len(j):
+                    beside = rows[-1][j].copy()
+                    beside[:, 1] = swerve_road.lane_center(lane[j] - 1)
+                    beside[:, 3] = 0.0
+                    rows.append(beside)
+                    accel.append(acc[k][j])
+                    which += [name] * len(j)
+                    index.append(k[j])
     return BrakingHypotheses(np.concatenate(rows), np.concatenate(accel), tuple(which),
                              np.concatenate(index).astype(np.intp) if index
                              else np.zeros(0, dtype=np.intp))

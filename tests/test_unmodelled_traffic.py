@@ -215,17 +215,111 @@ def test_the_fallback_never_picks_a_motion_the_car_cannot_drive():
     assert res.outcome not in ("infeasible_motion", "collision", "road_departure"), res.info
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "open (issue 10, session 5): sampled, weaving seed 0, episode 273 -- a target-lane car "
-    "braking hard starts into the acceleration lane beside the ego, which is turning back "
-    "there; at its onset lateral speed (0.5 m/s) the constant-vy lateral prediction "
-    "(controller.predict_lateral) has it cross in ~7 s, the ego plans to pass it and is hit "
-    "from the side. A lower bound on the crossing speed (lane_width / 3 s) fixed it but cost "
-    "US-101 13:118 (sampled, refined-ipopt) and 12:296 (refined-sqp), whose recorded "
-    "vehicles drift sideways without changing lanes, and moved the collision to weaving "
-    "seed 0, episode 644; reverted (docs/campaigns.md, Session 5)."))
+# ---------------------------------------------------------------- a hard braker may swerve
+def test_swerve_hypothesis_by_hand():
+    """A car braking at 6 m/s^2 in the target lane (y = 3.7 m) is also predicted braking
+    the same way at the acceleration lane's centre (y = 0), heading 0; a car in the
+    acceleration lane (lane 0) has no lane beside it towards the ramp, and an
+    environment car in lane 2 gets lane 1's centre."""
+    W = 3.7
+    road = MergeRoad()
+    obs = Observation(time=0.0, ego=np.array([0.0, 0.0, 20.0, 0.0, 0.0, 0.0, -1.0, 0.0]),
+                      interacting=np.array([[20.0, W, 15.0], [-30.0, 0.2, 18.0]]),
+                      interacting_ids=(1, 2), interacting_heading=np.array([-0.05, 0.0]),
+                      interacting_accel=np.array([-6.0, -7.0]),
+                      environment=np.array([[50.0, 2 * W, 25.0, 0.0]]),
+                      environment_accel=np.array([-2.0]))
+    plain = braking_hypotheses(obs, 4.5, environment_threshold=1.0)
+    assert plain.which == ("interacting", "interacting", "environment")
+    hyp = braking_hypotheses(obs, 4.5, environment_threshold=1.0, swerve_road=road)
+    np.testing.assert_allclose(hyp.rows, [[20.0, W, 15.0, -0.05], [-30.0, 0.2, 18.0, 0.0],
+                                          [20.0, 0.0, 15.0, 0.0], [50.0, 2 * W, 25.0, 0.0],
+                                          [50.0, W, 25.0, 0.0]])
+    np.testing.assert_allclose(hyp.accel, [-6.0, -7.0, -6.0, -2.0, -2.0])
+    assert hyp.which == ("interacting", "interacting", "interacting", "environment",
+                         "environment")
+    np.testing.assert_array_equal(hyp.index, [0, 1, 0, 0, 0])
+
+
 @pytest.mark.filterwarnings("ignore::UserWarning")
-def test_open_weaving_273_is_not_a_collision():
-    """Sampled, weaving seed 0, episode 273 (the reason above)."""
+def test_weaving_273_no_abort_that_begins_past_the_marking():
+    """Sampled, weaving seed 0, episode 273 (open in session 5): at y = 1.0 m the ego chose
+    abort@1, an abort that began 1 s later at y = 3.1 m, i.e. a turn back into the
+    acceleration lane from nearly merged; it then passed a target-lane car that had
+    braked from 25 to 13 m/s on the acceleration-lane side, and the car cut into that
+    lane and hit it. Such an abort is now treated like one chosen past the marking
+    (``SampledLFGC._choosable``): the ego merges. With aborts allowed past the marking
+    (``abort_past_marking``, both rules off) the collision comes back. The swerve
+    hypothesis (``braking_swerve``) also fixes it, but is off (docs/campaigns.md)."""
     _, res = _episode("weaving", 9069810847293981741, "lfgc")
-    assert res.outcome != "collision", res.info
+    assert res.outcome == "success", res.info
+    _, old = _episode("weaving", 9069810847293981741, "lfgc", abort_past_marking=True)
+    assert old.outcome == "collision" and old.info["collided_with"] == [1]
+    _, swerve = _episode("weaving", 9069810847293981741, "lfgc", abort_past_marking=True,
+                         braking_swerve=True)
+    assert swerve.outcome != "collision"
+
+
+# ---------------------------------------------------------------- terminal merge readiness
+def _end_state(x, v, lane, elapsed):
+    return np.array([x, lane * 3.7, v, 0.0, 0.0, 0.0, elapsed, float(lane)])
+
+
+def test_terminal_readiness_environment_by_hand():
+    """c-zones 8 x 2.5 m (half 4, 1.25). Ego candidates end at x = 100 m, 20 m/s. A car
+    observed in the target lane at 20 m/s is at x0 + 80 m at t = N dT = 4 s."""
+    from lfgc_opt.controller import lane_change_completable
+
+    cfg, road = LFGCConfig(), MergeRoad()
+    ends = np.array([_end_state(100.0, 20.0, 0, -1.0),   # waiting in the acceleration lane
+                     _end_state(100.0, 20.0, 0, 1.0),    # 2 s of its lane change left
+                     _end_state(100.0, 20.0, 0, 2.0),    # 1 s left
+                     _end_state(100.0, 20.0, 1, -1.0)])  # merged: always ready
+
+    def ready(x0, v):
+        obs = Observation(time=0.0, ego=ends[0], environment=np.array([[x0, 3.7, v, 0.0]]))
+        return lane_change_completable(ends, obs, np.zeros((0, 2)), np.zeros((0, 2, 4, 5, 2)),
+                                       np.zeros(0), cfg, road).tolist()
+
+    # At 105 m (|dx| = 5 < 8) beside every candidate that has not merged; at 90 m clear.
+    assert ready(25.0, 20.0) == [False, False, False, True]
+    assert ready(10.0, 20.0) == [True, True, True, True]
+    # At 115 m and 15 m/s: dx = 15 - 5 tau < 8 from tau = 1.4 s, so it blocks only the
+    # lane change with 2 s left (sampled at 1.5 s), not the one with 1 s left.
+    assert ready(115.0 - 60.0, 15.0) == [True, False, True, True]
+    # A car in lane 2 is never in the way of a merge into lane 1.
+    obs = Observation(time=0.0, ego=ends[0], environment=np.array([[25.0, 7.4, 20.0, 0.0]]))
+    assert lane_change_completable(ends, obs, np.zeros((0, 2)), np.zeros((0, 2, 4, 5, 2)),
+                                   np.zeros(0), cfg, road).all()
+
+
+def test_terminal_readiness_counts_the_roles_above_epsilon_over_m():
+    """One interacting vehicle predicted (per candidate) at x = 104 m under the leader
+    role and 80 m under the follower role at t = 4 s, both at 20 m/s, in the target lane:
+    the leader prediction blocks the waiting candidate only while P(leader) > eps / m."""
+    from lfgc_opt.controller import lane_change_completable
+
+    cfg, road = LFGCConfig(), MergeRoad()
+    ends = np.array([_end_state(100.0, 20.0, 0, -1.0)])
+    preds = np.zeros((1, 2, 1, 5, 2))
+    preds[0, 0, 0, -1] = (104.0, 20.0)
+    preds[0, 1, 0, -1] = (80.0, 20.0)
+    obs = Observation(time=0.0, ego=ends[0], interacting=np.array([[0.0, 3.7, 20.0]]),
+                      interacting_ids=(1,))
+    for p_leader, expect in ((0.5, False), (0.11, False), (0.09, True)):
+        beliefs = np.array([[p_leader, 1.0 - p_leader]])
+        got = lane_change_completable(ends, obs, beliefs, preds, np.array([3.7]), cfg, road)
+        assert bool(got[0]) is expect, p_leader
+
+
+def test_terminal_readiness_lane_change_part_only():
+    """``waiting=False`` (``terminal_waiting`` off) tests only the lane changes under way
+    at the end of the horizon: the waiting candidate beside the car passes."""
+    from lfgc_opt.controller import lane_change_completable
+
+    cfg, road = LFGCConfig(), MergeRoad()
+    ends = np.array([_end_state(100.0, 20.0, 0, -1.0), _end_state(100.0, 20.0, 0, 1.0)])
+    obs = Observation(time=0.0, ego=ends[0], environment=np.array([[25.0, 3.7, 20.0, 0.0]]))
+    got = lane_change_completable(ends, obs, np.zeros((0, 2)), np.zeros((0, 2, 2, 5, 2)),
+                                  np.zeros(0), cfg, road, waiting=False)
+    assert got.tolist() == [True, False]

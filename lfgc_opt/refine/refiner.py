@@ -741,7 +741,8 @@ class TrajectoryRefiner:
         hyp = braking_hypotheses(obs, cfg.controller.hard_braking,
                                  road if cfg.controller.lane_end_braking else None,
                                  cfg.geometry.footprint_half[0],
-                                 cfg.controller.environment_braking)
+                                 cfg.controller.environment_braking,
+                                 road if cfg.controller.braking_swerve else None)
         env, env_accel = self._environment_in_reach(
             np.concatenate([obs.environment, hyp.rows]), s0, ref,
             np.concatenate([np.zeros(len(obs.environment)), hyp.accel]))
