@@ -5,7 +5,11 @@ for Autonomous Vehicles in Forced Merge Scenarios", IEEE T-ITS 2023.
 
 The layout follows the algorithm: dynamics -> trajectories -> reward -> game -> policies
 -> estimator -> controller (sampled) -> refine (CasADi), with the simulator, scenarios and
-data loaders beside it. A minimal use::
+data loaders beside it (docs/design.md "Package layout"). ``__all__`` is the public API:
+the core plus the controllers beyond the paper (``RefinedLFGC``, ``RefineConfig``,
+``TrajectoryRefiner``, ``OptimisedLFGC``), the learned predictor (``LearnedPolicy``) and the
+steppable simulation (``World``); docs/api.md lists every name
+(``tests/test_public_api.py``). A minimal use::
 
     import lfgc_opt as lf
 
@@ -28,11 +32,15 @@ from .controller import Diagnostics, Observation, Plan, SampledLFGC
 from .dynamics import BicycleParams, bicycle_rhs, euler_step, longitudinal_step
 from .estimator import RoleEstimator
 from .game import ROLES, solve_pair_games
+from .learning.learned import LearnedPolicy
 from .policies import ExactGamePolicy, Policy
+from .refine.optimised import OptimisedConfig, OptimisedLFGC
+from .refine.refiner import RefineConfig, TrajectoryRefiner
+from .refine.variants import RefinedLFGC
 from .registry import CONTROLLER_NAMES, POLICY_NAMES, make_controller, make_policy
 from .road import MergeRoad
 from .sim.scenarios import LF_CASES, leader_follower_scenario
-from .sim.simulator import EpisodeResult, Scenario, VehicleSpec, run_episode
+from .sim.simulator import EpisodeResult, Scenario, VehicleSpec, World, run_episode
 from .trajectories import build_ego_library, build_highway_library, initial_ego_state
 from .validation import LFGCInputError
 
@@ -46,22 +54,29 @@ __all__ = [
     "EpisodeResult",
     "EstimatorConfig",
     "ExactGamePolicy",
-    "LF_CASES",
     "LFGCConfig",
     "LFGCInputError",
+    "LF_CASES",
+    "LearnedPolicy",
     "LibraryConfig",
     "MergeRoad",
     "Observation",
+    "OptimisedConfig",
+    "OptimisedLFGC",
     "POLICY_NAMES",
     "Plan",
     "Policy",
     "ROLES",
+    "RefineConfig",
+    "RefinedLFGC",
     "RewardConfig",
     "RoleEstimator",
     "SampledLFGC",
     "Scenario",
+    "TrajectoryRefiner",
     "VehicleGeometry",
     "VehicleSpec",
+    "World",
     "bicycle_rhs",
     "build_ego_library",
     "build_highway_library",

@@ -46,7 +46,7 @@ class IDMParams:
 
 
 def idm_acceleration(v, gap, dv, p: IDMParams):
-    """IDM acceleration, eq. (28) with the desired gap of eq. (29) `eq:IDM_3`.
+    """IDM acceleration, eq. (28) (after `eq:IDM_1`) with the desired gap of eq. (29) `eq:IDM_3`.
 
     ``gap``: bumper-to-bumper distance to the target vehicle (inf if none), ``dv``:
     v - v_target (closing speed). Clipped to [a_min, a_max].

@@ -56,6 +56,9 @@ class _NumpyOps:
 
 
 class _CasadiOps:
+    """The same operations on CasADi symbols (SX/MX): the one CasADi back end of the
+    model functions, used by the refiner's NLP through :func:`casadi_ops`."""
+
     def __init__(self):
         import casadi as ca
 
@@ -69,10 +72,16 @@ class _CasadiOps:
         return self.ca.vertcat(*parts)
 
 
+def casadi_ops() -> _CasadiOps:
+    """The CasADi operations for the ``ops`` argument of :func:`slip_angle` (imports
+    casadi on first use, so the numpy path never needs it)."""
+    return _CasadiOps()
+
+
 def _ops_for(z):
     if isinstance(z, np.ndarray) or np.isscalar(z) or isinstance(z, (list, tuple)):
         return _NumpyOps
-    return _CasadiOps()
+    return casadi_ops()
 
 
 def slip_angle(delta_f, params: BicycleParams, ops=_NumpyOps):

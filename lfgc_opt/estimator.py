@@ -11,7 +11,7 @@ likelihoods.
                       observation, f(s_{t-1}, u^0_{t-1}, u*_l(s_{t-1})), and mix
                       mu <- M^T mu (the sum over pi_lk of eq. (17)
                       `eq:belief_update_orignal`);
-    update(z):        r_l = z - x_pred[l] (eq. (18)),
+    update(z):        r_l = z - x_pred[l] (eq. (18), after `eq:belief_update_orignal`),
                       mu_l <- N(r_l; 0, W) mu_l / c (eq. (17) `eq:belief_update_orignal`,
                       or eq. (19) `eq:belief_update` with M = I).
 

@@ -21,8 +21,9 @@ Controllers (:data:`CONTROLLER_NAMES`)
 
 Policies (:data:`POLICY_NAMES`)
 -------------------------------
-``"exact"`` (the exact leader-follower game, eqs. (8)-(11)), ``"learned"`` (the shipped
-DAgger networks, eqs. (12)-(13); raises if unavailable) and ``"auto"`` (learned if
+``"exact"`` (the exact leader-follower game, eqs. (8)-(11)
+`eq:lf_leader_opt_act`..`eq:lf_Q_follower`), ``"learned"`` (the shipped DAgger networks,
+eqs. (12)-(13) `eq:dataset_aggregation`; raises if unavailable) and ``"auto"`` (learned if
 available and matching, else the exact game with a
 :class:`~lfgc_opt.policies.PredictorFallbackWarning` -- never silently).
 """

@@ -139,10 +139,10 @@ def test_old_module_paths_are_thecompat_modules():
         "from lfgc_opt.simulator import _ego_pose as A",
         "from lfgc_opt.sim.simulator import _ego_pose as B",
         "assert A is B",
-        "from lfgc_opt.refine import RefineConfig, TrajectoryRefiner, _CaOps",
+        "from lfgc_opt.refine import RefineConfig, TrajectoryRefiner, _wall_clock",
         "import lfgc_opt.refine.refiner as r",
-        "assert (RefineConfig, TrajectoryRefiner, _CaOps) == (r.RefineConfig, "
-        "r.TrajectoryRefiner, r._CaOps)",
+        "assert (RefineConfig, TrajectoryRefiner, _wall_clock) == (r.RefineConfig, "
+        "r.TrajectoryRefiner, r._wall_clock)",
         "from lfgc_opt.experiments import run_leader_follower_experiment, make_policy",
         "import lfgc_opt.experiments.paper as p",
         "assert run_leader_follower_experiment is p.run_leader_follower_experiment",

@@ -2,8 +2,8 @@
 
 - :func:`run_leader_follower_experiment`: Sec. V-A, interacting vehicles driven by the
   exact leader-follower game, cases (a)-(d);
-- :func:`run_idm_experiment`: Sec. V-B, IDM drivers (eqs. (27)-(29)), cases (a)-(d)
-  (the scenarios are in :mod:`lfgc_opt.sim.idm_scenarios`).
+- :func:`run_idm_experiment`: Sec. V-B, IDM drivers (eqs. (27)-(29) `eq:IDM_1`..`eq:IDM_3`),
+  cases (a)-(d) (the scenarios are in :mod:`lfgc_opt.sim.idm_scenarios`).
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""The data of DAgger (Sec. III-B, eqs. (12)-(13)): pair states and their expert labels.
+"""The data of DAgger (Sec. III-B, eqs. (12)-(13) `eq:dataset_aggregation`): pair states and
+their expert labels.
 
 - iteration 0: states of the forced-merge scenario family (:func:`sample_scenario_states`,
   :func:`sample_domain_states`), on lane widths drawn from :data:`LANE_WIDTH_RANGE`;

@@ -4,7 +4,8 @@
 The sampled LFGC (:class:`~lfgc_opt.controller.SampledLFGC`) maximises the expected
 discounted reward of eq. (22) `eq:opt_expect_reward` over 162 library trajectories
 under its chance constraint (the expectation, role-conditioned predictions and per-pair
-safety probabilities of eqs. (23)-(25); the constraint implies eq. (26) `eq:multi_veh_const`).
+safety probabilities of eqs. (23)-(25) (after `eq:opt_expect_reward`); the constraint
+implies eq. (26) `eq:multi_veh_const`).
 :class:`OptimisedLFGC` optimises the ego's controls on the fine grid instead, once per
 *candidate outcome*, and applies the best:
 

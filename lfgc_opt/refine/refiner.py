@@ -86,7 +86,7 @@ from ..controller import (
     predict_environment,
     predict_lateral,
 )
-from ..dynamics import euler_step, longitudinal_step, slip_angle
+from ..dynamics import casadi_ops, euler_step, longitudinal_step, slip_angle
 from ..motion import ego_poses, first_motion_violation
 from ..reward import boxes_overlap
 from ..road import MergeRoad
@@ -461,6 +461,7 @@ class TrajectoryRefiner:
     def _build(self) -> None:
         import casadi as ca
 
+        ops = casadi_ops()  # the model's CasADi operations (lfgc_opt.dynamics)
         rc, K, T, sub, dt = self.rc, self.n_knots, self.n_fine, self.sub, self.dt
         S = ca.SX.sym("S", 4, K)
         U = ca.SX.sym("U", 2, K)
@@ -531,13 +532,13 @@ class TrajectoryRefiner:
                 np.sqrt(rc.w_handover[2]) * e[2]]
         for i in range(T):
             a, delta, v = Uf[i][0], Uf[i][1], F[i][2]
-            beta = slip_angle(delta, self.params, _CaOps)
+            beta = slip_angle(delta, self.params, ops)
             res += [np.sqrt(rc.w_acc * dt) * a, np.sqrt(rc.w_steer * dt) * delta,
                     np.sqrt(rc.w_lat_acc * dt) * v**2 * ca.sin(beta) / l_r]
         dtc = rc.dt_ctrl
 
         def lat_acc(s, u):
-            return s[2] ** 2 * ca.sin(slip_angle(u[1], self.params, _CaOps)) / l_r
+            return s[2] ** 2 * ca.sin(slip_angle(u[1], self.params, ops)) / l_r
 
         res += [np.sqrt(rc.w_jerk * dt) * (U[0, 0] - u_prev[0]) / dt,
                 np.sqrt(rc.w_steer_rate * dt) * (U[1, 0] - u_prev[1]) / dt,
@@ -1268,19 +1269,3 @@ def _wall_clock(nx: int, ng: int, np_: int, budget: float):
             return [1 if self.stopped else 0]
 
     return WallClock()
-
-
-class _CaOps:
-    """CasADi operations for :func:`lfgc_opt.dynamics.slip_angle` on SX scalars."""
-
-    @staticmethod
-    def arctan(x):
-        import casadi as ca
-
-        return ca.atan(x)
-
-    @staticmethod
-    def tan(x):
-        import casadi as ca
-
-        return ca.tan(x)
