@@ -2,7 +2,8 @@
 `eq:lf_leader_opt_act`-`eq:lf_Q_follower`.
 
 For a pair state the ego has its library Gamma^0 (162 trajectories) and vehicle k its 81.
-With cumulative rewards R_sigma = sum_tau lambda^tau R_sigma(s_{t+tau+1}) (eq. (7), after `eq:opt_reward`):
+With cumulative rewards R_sigma = sum_tau lambda^tau R_sigma(s_{t+tau+1}) (eq. (7), after
+`eq:opt_reward`):
 
     follower:  Q_f(g_f) = min_{g_l} R_f(g_l, g_f),            g_f* in argmax Q_f   (9), (11)
     leader:    Q_l(g_l) = min_{g_f in Gamma_f*} R_l(g_l, g_f), g_l* in argmax Q_l   (8), (10)
