@@ -223,6 +223,21 @@ def quantiles(values: Iterable[float], qs: Sequence[float] = (0.5, 0.9)) -> dict
     return {q: float(v) for q, v in zip(levels, vals, strict=True)}
 
 
+def median_p90(step_times, scale: float = 1.0) -> tuple[float | None, float | None]:
+    """(median, 90th percentile) of per-step compute times, times ``scale`` (1e3 for
+    milliseconds); ``(None, None)`` for no steps.
+
+    The one definition of the step-time summary every experiment reports (the
+    simulator's summary, the campaign rows, the LF/IDM tables, the replays, the
+    comparison, SUMO): numpy's default linear interpolation, no NaN filtering (compute
+    times are always finite).
+    """
+    st = np.asarray(step_times, dtype=float)
+    if st.size == 0:
+        return None, None
+    return float(np.median(st) * scale), float(np.percentile(st, 90) * scale)
+
+
 def bootstrap_ci(
     values: Iterable[float],
     stat: Callable[..., float] = np.median,

@@ -170,3 +170,13 @@ def test_bootstrap_ci_ignores_nan_and_handles_empty():
     assert math.isnan(low) and math.isnan(high)
     with pytest.raises(ValueError, match="n_boot must be >= 1, got 0"):
         bootstrap_ci(x, n_boot=0)
+
+
+def test_median_p90_of_step_times_by_hand():
+    from lfgc_opt.stats import median_p90
+
+    # sorted 1, 2, 3, 4: median (2 + 3) / 2; p90 at position 0.9 * 3 = 2.7 -> 3 + 0.7 * 1
+    med, p90 = median_p90([0.004, 0.001, 0.003, 0.002], scale=1e3)
+    assert med == pytest.approx(2.5) and p90 == pytest.approx(3.7)
+    assert median_p90([]) == (None, None)
+    assert median_p90(np.array([0.5])) == (0.5, 0.5)

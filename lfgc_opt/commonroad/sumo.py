@@ -66,6 +66,7 @@ from ..config import LFGCConfig
 from ..controller import Observation
 from ..reporting import write_json, write_text
 from ..reward import boxes_overlap
+from ..stats import median_p90
 from ..trajectories import LANE, LC_ELAPSED, X, Y, initial_ego_state
 
 __all__ = [
@@ -683,6 +684,7 @@ def run_sumo_scenario(folder, controller: str = "sampled", policy="auto",
         ego_sid = getattr(sim, "ego_sumo_id", None)
         sumo_coll = [c for c in sim.collisions if ego_sid in (c["collider"], c["victim"])]
         comp = [r["compute_ms"] for r in planner.log]
+        comp_median, comp_p90 = median_p90(comp)
         # the controller's own desired-speed rule (DesiredSpeedConfig), one value per plan
         vdes = [float(r["desired_speed"]) for r in planner.log
                 if r.get("desired_speed") is not None and math.isfinite(r["desired_speed"])]
@@ -696,8 +698,8 @@ def run_sumo_scenario(folder, controller: str = "sampled", policy="auto",
             goal_horizon_steps=int(goal_end),
             merged_within_goal_horizon=(m["t_merge"] is not None
                                         and m["t_merge"] <= goal_end * rec.dt + 1e-9),
-            step_ms_median=float(np.median(comp)) if comp else None,
-            step_ms_p90=float(np.percentile(comp, 90)) if comp else None,
+            step_ms_median=comp_median,
+            step_ms_p90=comp_p90,
             sumo_step_ms_median=1e3 * float(np.median(sim.step_wall)) if n_steps else None,
             wall_s=wall, sumo_collisions=sumo_coll, sumo_collisions_all=len(sim.collisions),
             sumo_pending=getattr(sim, "pending", None),

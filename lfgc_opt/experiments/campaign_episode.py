@@ -52,7 +52,7 @@ from ..registry import (
 from ..road import MergeRoad
 from ..sim.generator import DRIVERS, NoisyObservations, ScenarioRanges, generate_scenario
 from ..sim.simulator import run_episode
-from ..stats import wilson_interval
+from ..stats import median_p90, wilson_interval
 from ..validation import LFGCInputError
 
 #: the controller names (:data:`lfgc_opt.registry.CONTROLLER_NAMES`; aliases accepted too)
@@ -227,6 +227,7 @@ def episode_fn(spec) -> dict:
     t0 = time.perf_counter()
     scenario, controller, r = run_spec(spec)
     st = r.step_times
+    st_median, st_p90 = median_p90(st)
     row = {
         "outcome": r.outcome,
         "end_reason": r.info.get("end_reason", r.outcome),
@@ -247,8 +248,8 @@ def episode_fn(spec) -> dict:
         "controller": spec.variant,
         "policy": r.info.get("policy"),
         "driver_policy": r.info.get("driver_policy"),
-        "step_time_median": float(np.median(st)) if len(st) else None,
-        "step_time_p90": float(np.percentile(st, 90)) if len(st) else None,
+        "step_time_median": st_median,
+        "step_time_p90": st_p90,
         "step_time_max": float(np.max(st)) if len(st) else None,
         "step_time_mean": float(np.mean(st)) if len(st) else None,
     }

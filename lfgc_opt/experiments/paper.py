@@ -28,6 +28,7 @@ from ..sim.idm_scenarios import describe_case as describe_idm_case
 from ..sim.plotting import plot_episode
 from ..sim.scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
 from ..sim.simulator import run_episode
+from ..stats import median_p90
 
 SUMMARY_COLUMNS = [
     ("case", "case"),
@@ -46,6 +47,7 @@ SUMMARY_COLUMNS = [
 def episode_row(case: str, result, expected_slot=None) -> dict:
     s = result.summary()
     st = result.step_times
+    st_median, st_p90 = median_p90(st, 1e3)
     return {
         "case": case,
         "drivers": ",".join(result.other_drivers),
@@ -54,8 +56,8 @@ def episode_row(case: str, result, expected_slot=None) -> dict:
         "expected_slot": expected_slot,
         "merge_time": s["merge_time"],
         "min_gap": s["min_gap"],
-        "step_ms_median": float(np.median(st) * 1e3) if len(st) else None,
-        "step_ms_p90": float(np.percentile(st, 90) * 1e3) if len(st) else None,
+        "step_ms_median": st_median,
+        "step_ms_p90": st_p90,
         "fallback_steps": s["fallback_steps"],
         "final_beliefs": s["final_beliefs"],
         "steps": s["steps"],

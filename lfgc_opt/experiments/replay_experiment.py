@@ -89,6 +89,7 @@ from ..registry import controller_status, make_controller, resolve_policy
 from ..reporting import csv_text, format_table, write_json, write_text
 from ..road import MergeRoad
 from ..sim.simulator import EpisodeResult, run_episode
+from ..stats import median_p90
 from .replay_plots import plot_replay
 from .replay_scenarios import (
     DEFAULT_PERIOD,
@@ -336,6 +337,7 @@ def run_replay(rs: ReplayScenario, controller: str = "sampled", policy="auto",
     if outcome not in ("success", "collision"):
         t_cross = None
     st = result.step_times
+    st_median, st_p90 = median_p90(st, 1e3)
     steps = _step_records(result)
     gap_detail = _min_gap_detail(result, setup)
     th = setup.human_merge_time
@@ -355,8 +357,8 @@ def run_replay(rs: ReplayScenario, controller: str = "sampled", policy="auto",
         human_min_gap=_human_min_gap(setup),
         min_ttc=float(result.min_ttc) if np.isfinite(result.min_ttc) else None,
         steps=int(len(st)),
-        step_ms_median=float(np.median(st) * 1e3) if len(st) else None,
-        step_ms_p90=float(np.percentile(st, 90) * 1e3) if len(st) else None,
+        step_ms_median=st_median,
+        step_ms_p90=st_p90,
         step_ms_max=float(np.max(st) * 1e3) if len(st) else None,
         wall_s=wall,
         fallback_steps=int(result.fallback_steps),

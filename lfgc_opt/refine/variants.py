@@ -39,6 +39,7 @@ from ..registry import (  # noqa: F401 - make_controller re-exported
     resolve_policy,
 )
 from ..road import MergeRoad, require_same_road
+from ..stats import median_p90
 from .refiner import TrajectoryRefiner
 
 #: every controller name (one tuple, :data:`lfgc_opt.registry.CONTROLLER_NAMES`)
@@ -197,11 +198,11 @@ def ride_metrics(ego, dt: float) -> dict:
 
 
 def step_time_stats(step_times) -> dict:
-    """Median and 90th percentile of per-step compute times, in milliseconds."""
-    st = np.asarray(step_times, dtype=float)
-    if st.size == 0:
-        return {"median_ms": float("nan"), "p90_ms": float("nan")}
-    return {"median_ms": float(np.median(st) * 1e3), "p90_ms": float(np.percentile(st, 90) * 1e3)}
+    """Median and 90th percentile of per-step compute times, in milliseconds (nan for no
+    steps): :func:`lfgc_opt.stats.median_p90` as the comparison's dict."""
+    med, p90 = median_p90(step_times, 1e3)
+    nan = float("nan")
+    return {"median_ms": nan if med is None else med, "p90_ms": nan if p90 is None else p90}
 
 
 # ------------------------------------------------------------------ random scenarios

@@ -74,6 +74,7 @@ from ..motion import (
 )
 from ..policies import ExactGamePolicy
 from ..road import require_same_road
+from ..stats import median_p90
 from ..trajectories import AX, LANE, LC_ELAPSED, X, Y, initial_ego_state
 from ..validation import LFGCInputError
 from .outcome import (  # noqa: F401 - re-exported (the outcome classifier)
@@ -128,6 +129,7 @@ class EpisodeResult:
 
     def summary(self) -> dict:
         st = self.step_times
+        st_median, st_p90 = median_p90(st)
         return {
             "scenario": self.scenario,
             "controller": self.controller,
@@ -137,8 +139,8 @@ class EpisodeResult:
             "min_gap": round(float(self.min_gap), 3),
             "min_ttc": round(float(self.min_ttc), 3) if np.isfinite(self.min_ttc) else None,
             "steps": int(len(st)),
-            "step_time_median": float(np.median(st)) if len(st) else None,
-            "step_time_p90": float(np.percentile(st, 90)) if len(st) else None,
+            "step_time_median": st_median,
+            "step_time_p90": st_p90,
             "fallback_steps": self.fallback_steps,
             "final_beliefs": {str(k): round(float(v[-1]), 4) for k, v in self.beliefs.items()
                               if len(v)},
