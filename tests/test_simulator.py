@@ -353,3 +353,16 @@ def test_a_world_stepped_into_the_barrier_matches_run_episode():
     assert world.outcome == "collision" and world.end_reason == "barrier"
     assert n + 1 == world.step_index == 24  # 2.4 s, the hand value of the test above
     _assert_same_result(ref, world.result())
+
+
+def test_jerk_x_rms_is_the_rms_of_the_road_x_jerk():
+    # a_x = j t: the road-x jerk is j at every fine step, so its RMS is j (m/s^3); the
+    # magnitude-of-jerk metric of the comparison is ride_metrics' ``jerk_rms`` instead
+    j, x0, v0 = 0.5, 0.0, 20.0
+
+    def motion(t):
+        return x0 + v0 * t + j * t**3 / 6, 0.0, v0 + j * t**2 / 2, 0.0, j * t
+
+    r = run_episode(scenario(motion, lane_end=1000.0, duration=4.0), Scripted(motion), CFG)
+    assert r.jerk_x_rms == pytest.approx(j, rel=1e-9)
+    assert not hasattr(r, "jerk_rms")

@@ -217,7 +217,8 @@ def episode_fn(spec) -> dict:
     'stopped_at_lane_end', 'time_limit'), ``merge_time`` [s] (None unless success),
     ``merge_slot``, ``min_gap`` [m] (oriented footprints, <= 0 on a collision with a
     vehicle), ``min_ttc`` [s] (None if never closing), ``steps``,
-    ``fallback_steps``, ``jerk_rms`` [m/s^3], ``collision_with`` (ids, or 'barrier'),
+    ``fallback_steps``, ``jerk_x_rms`` [m/s^3] (road-x jerk; ``jerk_rms`` before session 6),
+    ``collision_with`` (ids, or 'barrier'),
     ``ego_collision`` (the ego struck a vehicle or the barrier; False for a collision
     between highway vehicles), ``final_x`` [m], the scenario's features
     (:func:`scenario_features`),
@@ -237,7 +238,7 @@ def episode_fn(spec) -> dict:
         "min_ttc": _finite_or_none(r.min_ttc),
         "steps": int(len(st)),
         "fallback_steps": int(r.fallback_steps),
-        "jerk_rms": _finite_or_none(r.jerk_rms),
+        "jerk_x_rms": _finite_or_none(r.jerk_x_rms),
         "collision_with": ",".join(str(i) for i in r.info.get("collided_with", [])),
         "ego_collision": bool(r.info.get("ego_collision", False)),
         "barrier_strike": int(r.info.get("end_reason") == "barrier"),

@@ -164,9 +164,12 @@ def ride_metrics(ego, dt: float) -> dict:
     """Comfort metrics of an executed ego trajectory ``(T, 4)`` [x, y, v, psi] on a grid dt.
 
     ``psi`` is the direction of travel (the simulator's pose). By finite differences:
-    longitudinal acceleration ``a = dv/dt``, lateral acceleration ``a_lat = v dpsi/dt``,
-    longitudinal jerk ``da/dt``, lateral jerk ``da_lat/dt`` and the jerk magnitude
-    ``sqrt(j_long^2 + j_lat^2)``. RMS and peak of each; nan when fewer than 4 samples.
+    longitudinal (along the path) acceleration ``a = dv/dt``, lateral acceleration
+    ``a_lat = v dpsi/dt``, longitudinal jerk ``da/dt`` (``jerk_long_*``), lateral jerk
+    ``da_lat/dt`` (``jerk_lat_*``) and the jerk magnitude ``sqrt(j_long^2 + j_lat^2)``
+    (``jerk_*``: ``jerk_rms`` is longitudinal + lateral). RMS and peak of each; nan when
+    fewer than 4 samples. The simulator's ``EpisodeResult.jerk_x_rms`` is a third quantity,
+    the road-x jerk of the planning state (docs/design.md "Ride metrics").
     """
     e = np.asarray(ego, dtype=float)
     keys = ("jerk_rms", "jerk_peak", "jerk_long_rms", "jerk_long_peak", "jerk_lat_rms",

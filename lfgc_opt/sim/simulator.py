@@ -43,9 +43,11 @@ simulated vehicles), 'barrier', 'off_road', 'reverse', 'heading', 'sideways',
 vehicle's oriented footprints over the episode, counted for vehicles whose footprints
 overlap the ego's laterally (their y-extents overlap; a car in the next lane does not
 count), negative (minus the penetration depth) when they overlap: a collision with a
-vehicle always has ``min_gap <= 0``. ``jerk_rms``: RMS over the fine steps of
-d a_x / dt, a_x the executed longitudinal (road-x) acceleration of the ego (planning
-state ``ax`` at every fine step, re-plan switches included).
+vehicle always has ``min_gap <= 0``. ``jerk_x_rms``: RMS over the fine steps of
+d a_x / dt, a_x the executed road-x acceleration of the ego (planning state ``ax`` at
+every fine step, re-plan switches included). Named ``jerk_rms`` until session 6, which
+the comparison's :func:`~lfgc_opt.refine.variants.ride_metrics` uses for the magnitude
+of the longitudinal + lateral jerk (docs/design.md "Ride metrics": one name per meaning).
 
 Size (~550 lines, a third of it this docstring and :class:`World`'s lane-change and gap
 helpers that the drivers query): the world's state and its ``step()`` belong together;
@@ -124,7 +126,7 @@ class EpisodeResult:
     belief_t: np.ndarray  # control times
     beliefs: dict  # id -> array of P(leader) at belief_t
     diagnostics: list = field(default_factory=list)
-    jerk_rms: float = float("nan")
+    jerk_x_rms: float = float("nan")  # [m/s^3], module docstring
     info: dict = field(default_factory=dict)
 
     def summary(self) -> dict:
@@ -402,7 +404,7 @@ class World:
             belief_t=np.asarray(self._belief_t),
             beliefs={k: np.asarray(v) for k, v in self._beliefs.items()},
             diagnostics=list(self._diags),
-            jerk_rms=float(np.sqrt(np.mean(jerk**2))),
+            jerk_x_rms=float(np.sqrt(np.mean(jerk**2))),
             info={"collided_with": self.collided_with, "end_reason": end_reason,
                   "ego_collision": outcome == "collision"
                   and end_reason in ("vehicle", "barrier"),
