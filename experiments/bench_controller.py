@@ -226,8 +226,8 @@ def _main(argv) -> int:
     from lfgc_opt.config import LFGCConfig
     from lfgc_opt.controller import SampledLFGC
     from lfgc_opt.learning.learned import LearnedPolicy
-    from lfgc_opt.learning.training import random_scenario
     from lfgc_opt.policies import ExactGamePolicy, Policy
+    from lfgc_opt.sim.generator import dagger_scenario
     from lfgc_opt.sim.scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
     from lfgc_opt.sim.simulator import run_episode
 
@@ -251,9 +251,9 @@ def _main(argv) -> int:
                        "expected_slot": LF_CASES[case][1], "steps": len(res.step_times)}
     ep_times = []
     for i in range(args.episodes):
-        sc = random_scenario(rng, cfg, road, name=f"bench-{i}")
+        sc = dagger_scenario(rng, cfg, road, name=f"bench-{i}")
         while len(sc.vehicles) != 3:
-            sc = random_scenario(rng, cfg, road, name=f"bench-{i}")
+            sc = dagger_scenario(rng, cfg, road, name=f"bench-{i}")
         ep_times.extend(run_episode(sc, timed, cfg=cfg).step_times)
     obs3 = random_observations(args.steps, 3, rng, cfg, road)
     rand_cpu: dict = {b: [] for b in ctrl}

@@ -4,7 +4,7 @@ per solver.
 Suites (``--suites``, default all three):
 
 - ``lf``: the paper's four leader/follower cases (a)-(d) and ``--random`` seeded random
-  merges (``lfgc_opt.refine.variants.random_scenarios``);
+  merges (``lfgc_opt.sim.generator.comparison_scenarios``);
 - ``us101``: every recorded US-101 merge of ``--data-dir`` (CommonRoad; 20-31
   environment vehicles per step), set up as in ``experiments/replay_us101.py``;
 - ``dense``: ``--dense`` seeded dense scenarios (:func:`dense_scenarios`: 3 main lanes,
@@ -219,13 +219,14 @@ def summarise(records, solvers) -> dict:
 
 def _scenarios(suite: str, args, cfg):
     """[(scenario, cfg, road, policy, wrapper or None)] of a suite."""
-    from lfgc_opt.refine.variants import default_policy, random_scenarios
+    from lfgc_opt.refine.variants import default_policy
+    from lfgc_opt.sim.generator import comparison_scenarios
     from lfgc_opt.sim.scenarios import LF_ROAD, leader_follower_scenario
 
     if suite == "lf":
         policy, desc = default_policy(cfg, LF_ROAD, args.policy)
         scs = [leader_follower_scenario(c) for c in args.cases]
-        scs += random_scenarios(args.random, seed=args.seed, road=LF_ROAD)
+        scs += comparison_scenarios(args.random, seed=args.seed, road=LF_ROAD)
         return [(sc, cfg, sc.road, policy, None) for sc in scs], desc
     if suite == "dense":
         scs = dense_scenarios(args.dense, seed=args.seed)

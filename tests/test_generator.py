@@ -195,3 +195,30 @@ def test_zero_noise_is_identity():
     assert np.array_equal(rec.seen[0].interacting, _obs().interacting)
     with pytest.raises(LFGCInputError):
         NoisyObservations(rec, -1.0, 0.0)
+
+
+def test_the_pinned_samplers_live_in_the_generator_and_keep_their_ranges():
+    # issue 13: one home for random merges; the comparison's and DAgger's samplers keep
+    # their own distributions (their draws are pinned), the old names call them
+    from lfgc_opt.learning import training
+    from lfgc_opt.refine.variants import random_scenarios
+    from lfgc_opt.road import MergeRoad
+    from lfgc_opt.sim.generator import comparison_scenarios, dagger_scenario
+
+    assert training.random_scenario is dagger_scenario
+    assert [s.vehicles for s in random_scenarios(4, seed=2)] == \
+        [s.vehicles for s in comparison_scenarios(4, seed=2)]
+    road = MergeRoad(accel_lane_end=300.0)
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        sc = dagger_scenario(rng, LFGCConfig(), road)
+        offs = sorted(v.x - sc.ego_x for v in sc.vehicles)
+        assert 1 <= len(offs) <= 3 and -60.0 <= offs[0] and offs[-1] <= 40.0
+        assert all(b - a >= 12.0 for a, b in zip(offs, offs[1:]))
+        assert 100.0 <= road.accel_lane_end - sc.ego_x <= 350.0
+    for sc in comparison_scenarios(10, seed=1):
+        game = [v for v in sc.vehicles if v.interacting]
+        assert 1 <= len(game) <= 3 and all(v.driver in ("leader", "follower") for v in game)
+        assert all(a.x - b.x >= 16.0 - 0.02 for a, b in zip(game, game[1:]))
+    with pytest.raises(LFGCInputError, match="seed"):
+        comparison_scenarios(2, seed=-1)

@@ -1,7 +1,7 @@
 """Compare controller variants (sampled vs CasADi-refined vs optimised) on the same merges.
 
 Scenarios: the paper's four leader/follower cases (a)-(d) and ``--random`` seeded random
-merges (``lfgc_opt.refine.variants.random_scenarios``: 1-3 game-driven vehicles, random gaps and
+merges (``lfgc_opt.sim.generator.comparison_scenarios``: 1-3 game-driven vehicles, random gaps and
 speeds, sometimes a constant-speed environment vehicle). Every scenario is run with each
 variant (``--variants``, default sampled, refined-ipopt, refined-sqp); the simulated
 drivers play the exact game.
@@ -300,7 +300,8 @@ def run(args) -> int:
     """Run the comparison of the parsed flags ``args``; writes compare_variants.json/.csv."""
 
     from ..config import LFGCConfig
-    from ..refine.variants import VARIANTS, default_policy, random_scenarios
+    from ..refine.variants import VARIANTS, default_policy
+    from ..sim.generator import comparison_scenarios
     from ..sim.scenarios import LF_CASES, LF_ROAD, leader_follower_scenario
 
     variants = parse_names(args.variants, VARIANTS, "--variants")
@@ -311,7 +312,7 @@ def run(args) -> int:
     print(f"controller policy: {policy_desc}")
     print("simulated leader/follower drivers: exact game")
     jobs = [(leader_follower_scenario(c), LF_CASES[c][1], "lf") for c in args.cases]
-    jobs += [(s, None, "random") for s in random_scenarios(args.random, seed=args.seed,
+    jobs += [(s, None, "random") for s in comparison_scenarios(args.random, seed=args.seed,
                                                           road=LF_ROAD)]
     out_dir = Path(args.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

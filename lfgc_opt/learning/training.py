@@ -50,6 +50,9 @@ from tqdm.auto import tqdm
 from ..config import LFGCConfig
 from ..game import ROLES
 from ..road import MergeRoad
+from ..sim.generator import (  # noqa: F401 - the old name of DAgger's random merge
+    dagger_scenario as random_scenario,
+)
 from ..trajectories import highway_profiles
 from ..validation import (
     ArgumentParser,
@@ -94,7 +97,6 @@ from .training_data import (  # noqa: F401 - re-exported (this module's old name
     label_grouped,
     label_states,
     per_region_metrics,
-    random_scenario,
     road_with,
     sample_domain_states,
     sample_k_lateral,

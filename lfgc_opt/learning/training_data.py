@@ -28,7 +28,8 @@ from ..controller import SampledLFGC
 from ..game import EGO_DIM, PAIR_DIM, ROLES, optimal_set, reward_matrices, solve_pair_games
 from ..policies import Policy
 from ..road import MergeRoad
-from ..sim.simulator import Scenario, VehicleSpec, run_episode
+from ..sim.generator import dagger_scenario
+from ..sim.simulator import run_episode
 from ..trajectories import build_ego_library, initial_ego_state
 from .learned import (
     FEATURE_VERSION,
@@ -222,43 +223,6 @@ class RecordingPolicy(Policy):
         return np.concatenate(recs) if recs else np.zeros((0, PAIR_DIM))
 
 
-def random_scenario(rng: np.random.Generator, cfg: LFGCConfig, road: MergeRoad,
-                    name: str = "dagger", straddle: float = 0.0) -> Scenario:
-    """A randomised forced merge: 1-3 interacting vehicles in the target lane.
-
-    Traffic speed ~ U(16, 32) m/s (each vehicle +- N(0, 1.5)), ego speed traffic +
-    N(0, 3) in [10, 35]; the ego starts 100-350 m before the lane end; vehicles at
-    offsets in [-60, 40] m at least 12 m apart; drivers leader / follower (the exact
-    game), 15 % IDM / IDM-yield / constant speed. With probability ``straddle`` a vehicle
-    drives off the lane centre, at y = lane_width * U(0.55, 0.95) (over or near the
-    marking).
-    """
-    hv_lo, hv_hi = cfg.library.highway_v_limits
-    m = int(rng.choice([1, 2, 3], p=[0.2, 0.3, 0.5]))
-    traffic = rng.uniform(16.0, 32.0)
-    ego_v = float(np.clip(traffic + rng.normal(0.0, 3.0), 10.0, 35.0))
-    ego_x = road.accel_lane_end - rng.uniform(100.0, 350.0)
-    offs: list[float] = []
-    while len(offs) < m:
-        o = rng.uniform(-60.0, 40.0)
-        if all(abs(o - p) >= 12.0 for p in offs):
-            offs.append(o)
-    offs.sort(reverse=True)
-    vehicles = []
-    for i, o in enumerate(offs):
-        u = rng.random()
-        driver = ("leader" if u < 0.425 else "follower" if u < 0.85 else
-                  str(rng.choice(["idm", "idm_yield", "constant"])))
-        v = float(np.clip(traffic + rng.normal(0.0, 1.5), hv_lo, hv_hi))
-        y = None
-        if straddle > 0 and rng.random() < straddle:
-            y = float(road.lane_width * rng.uniform(0.55, 0.95))
-        vehicles.append(VehicleSpec(vehicle_id=i + 1, x=ego_x + o, v=v, lane=1, driver=driver,
-                                    T=float(rng.uniform(0.5, 2.5)), y=y))
-    return Scenario(name=name, ego_x=ego_x, ego_v=ego_v, vehicles=tuple(vehicles), road=road,
-                    duration=30.0)
-
-
 def collect_rollout_states(policy, n: int, rng: np.random.Generator,
                            cfg: LFGCConfig, road: MergeRoad, cap: int = 24,
                            max_episodes: int = 2000, progress: bool = False,
@@ -274,7 +238,7 @@ def collect_rollout_states(policy, n: int, rng: np.random.Generator,
     interacting vehicle is moved laterally (:func:`sample_k_lateral`) and, for a tenth of
     those, given a speed in [0, 35] m/s: the controller's prediction holds k's y, so these
     are the queries a vehicle at that position would cause. ``straddle``: see
-    :func:`random_scenario`.
+    :func:`lfgc_opt.sim.generator.dagger_scenario`.
     """
     def make(road_w):
         return policy if isinstance(policy, Policy) else policy(road_w)
@@ -293,7 +257,7 @@ def collect_rollout_states(policy, n: int, rng: np.random.Generator,
             ctrls[w] = (SampledLFGC(cfg, road_w, rec), rec)
             recs.append((rec, w))
         ctrl, rec = ctrls[w]
-        res = run_episode(random_scenario(rng, cfg, road_w, name=f"dagger-{episodes}",
+        res = run_episode(dagger_scenario(rng, cfg, road_w, name=f"dagger-{episodes}",
                                           straddle=straddle), ctrl, cfg=cfg)
         episodes += 1
         steps += len(res.step_times)

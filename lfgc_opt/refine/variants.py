@@ -211,35 +211,9 @@ def step_time_stats(step_times) -> dict:
 # ------------------------------------------------------------------ random scenarios
 def random_scenarios(n: int = 20, seed: int = 0, road: MergeRoad | None = None,
                      duration: float = 30.0) -> list:
-    """``n`` seeded forced-merge scenarios with 1-3 game-driven vehicles in the target lane.
+    """The comparison's ``n`` seeded random merges:
+    :func:`lfgc_opt.sim.generator.comparison_scenarios` (the one home of the random-merge
+    samplers; imported here on use, ``sim`` sits above ``refine``)."""
+    from ..sim.generator import comparison_scenarios
 
-    Ego at x = 0 with v ~ U[20, 28] m/s. The game-driven (leader/follower, drawn 50/50)
-    vehicles are numbered front to back: the front one at x ~ U[-25, 25] m, each next one
-    behind the previous by a centre gap ~ U[16, 34] m (>= two c-zone lengths), speeds ~
-    U[20, 28] m/s. With probability 1/2 a constant-speed environment (non-interacting)
-    vehicle drives in the second main lane near the ego. Road: the LF cases' road.
-    """
-    from ..sim.scenarios import LF_ROAD
-    from ..sim.simulator import Scenario, VehicleSpec
-
-    road = road or LF_ROAD
-    rng = np.random.default_rng(seed)
-    out = []
-    for i in range(n):
-        ego_v = float(rng.uniform(20.0, 28.0))
-        k = int(rng.integers(1, 4))
-        x = float(rng.uniform(-25.0, 25.0))
-        vehicles = []
-        for j in range(k):
-            if j:
-                x -= float(rng.uniform(16.0, 34.0))
-            vehicles.append(VehicleSpec(vehicle_id=j + 1, x=round(x, 2),
-                                        v=round(float(rng.uniform(20.0, 28.0)), 2), lane=1,
-                                        driver=str(rng.choice(["leader", "follower"]))))
-        if road.n_main_lanes >= 2 and rng.random() < 0.5:
-            vehicles.append(VehicleSpec(vehicle_id=k + 1, x=round(float(rng.uniform(-40, 40)), 2),
-                                        v=round(float(rng.uniform(20.0, 30.0)), 2), lane=2,
-                                        driver="constant", interacting=False))
-        out.append(Scenario(name=f"rand-{seed}-{i:02d}", ego_x=0.0, ego_v=round(ego_v, 2),
-                            vehicles=tuple(vehicles), road=road, duration=duration))
-    return out
+    return comparison_scenarios(n, seed=seed, road=road, duration=duration)

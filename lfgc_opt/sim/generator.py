@@ -76,9 +76,15 @@ Replay: a campaign row stores ``seed`` and the ranges (:meth:`ScenarioRanges.to_
 ``generate_scenario(seed, **params)`` rebuilds the same scenario. An explicit scenario
 round-trips through JSON with :func:`scenario_to_params` / :func:`scenario_from_params`.
 
-Size (~600 lines): one validated family of ranges (:class:`ScenarioRanges`, about half of
-the module with its checks) and the seeded draw that must stay in step with it; split
-only with a reason to change them separately.
+Two older samplers live here too, with their own distributions (their draws are pinned
+by the shipped networks and the comparison's tables): :func:`dagger_scenario` (DAgger's
+roll-outs, the controller benchmark) and :func:`comparison_scenarios` (the comparison of
+the controller variants). They share :func:`generate_scenario`'s seed handling.
+
+Size (~690 lines): one validated family of ranges (:class:`ScenarioRanges`, about half of
+the module with its checks), the seeded draw that must stay in step with it, and the two
+pinned samplers; the one home of every random merge (issue 13), split only with a reason
+to change them separately.
 """
 
 from __future__ import annotations
@@ -513,6 +519,91 @@ def generate_scenario(seed=0, ranges: ScenarioRanges | None = None, *,
         f"no feasible scenario in {r.max_tries} draws from these ranges (last draw: "
         f"{'; '.join(last)}); widen gap / accel_lane_length or narrow ego_speed"
     )
+
+
+# ------------------------------------------------ the pinned samplers (DAgger, comparison)
+# Two older random-merge samplers keep their own distributions because results are pinned
+# to their draws: the shipped networks were trained on dagger_scenario's roll-outs
+# (models/MODEL_CARD.md), and the comparison's tables (docs/refinement.md) on
+# comparison_scenarios. Rewriting either as a ScenarioRanges family would change the
+# random stream, so they live here beside generate_scenario, share its seed handling
+# (_as_rng) and are the only samplers outside it (issue 13: one home for random merges).
+
+
+def dagger_scenario(rng: np.random.Generator, cfg: LFGCConfig, road: MergeRoad,
+                    name: str = "dagger", straddle: float = 0.0) -> Scenario:
+    """A randomised forced merge of DAgger's roll-outs (and of the controller benchmark):
+    1-3 interacting vehicles in the target lane.
+
+    Traffic speed ~ U(16, 32) m/s (each vehicle +- N(0, 1.5)), ego speed traffic +
+    N(0, 3) in [10, 35]; the ego starts 100-350 m before the lane end; vehicles at
+    offsets in [-60, 40] m at least 12 m apart; drivers leader / follower (the exact
+    game), 15 % IDM / IDM-yield / constant speed. With probability ``straddle`` a vehicle
+    drives off the lane centre, at y = lane_width * U(0.55, 0.95) (over or near the
+    marking).
+    """
+    hv_lo, hv_hi = cfg.library.highway_v_limits
+    m = int(rng.choice([1, 2, 3], p=[0.2, 0.3, 0.5]))
+    traffic = rng.uniform(16.0, 32.0)
+    ego_v = float(np.clip(traffic + rng.normal(0.0, 3.0), 10.0, 35.0))
+    ego_x = road.accel_lane_end - rng.uniform(100.0, 350.0)
+    offs: list[float] = []
+    while len(offs) < m:
+        o = rng.uniform(-60.0, 40.0)
+        if all(abs(o - p) >= 12.0 for p in offs):
+            offs.append(o)
+    offs.sort(reverse=True)
+    vehicles = []
+    for i, o in enumerate(offs):
+        u = rng.random()
+        driver = ("leader" if u < 0.425 else "follower" if u < 0.85 else
+                  str(rng.choice(["idm", "idm_yield", "constant"])))
+        v = float(np.clip(traffic + rng.normal(0.0, 1.5), hv_lo, hv_hi))
+        y = None
+        if straddle > 0 and rng.random() < straddle:
+            y = float(road.lane_width * rng.uniform(0.55, 0.95))
+        vehicles.append(VehicleSpec(vehicle_id=i + 1, x=ego_x + o, v=v, lane=1, driver=driver,
+                                    T=float(rng.uniform(0.5, 2.5)), y=y))
+    return Scenario(name=name, ego_x=ego_x, ego_v=ego_v, vehicles=tuple(vehicles), road=road,
+                    duration=30.0)
+
+
+def comparison_scenarios(n: int = 20, seed=0, road: MergeRoad | None = None,
+                         duration: float = 30.0) -> list:
+    """``n`` seeded forced-merge scenarios with 1-3 game-driven vehicles in the target lane
+    (the random merges of ``experiments/compare_variants.py`` and ``bench_refine.py``).
+
+    Ego at x = 0 with v ~ U[20, 28] m/s. The game-driven (leader/follower, drawn 50/50)
+    vehicles are numbered front to back: the front one at x ~ U[-25, 25] m, each next one
+    behind the previous by a centre gap ~ U[16, 34] m (>= two c-zone lengths), speeds ~
+    U[20, 28] m/s. With probability 1/2 a constant-speed environment (non-interacting)
+    vehicle drives in the second main lane near the ego. Road: the LF cases' road.
+    ``seed``: a non-negative int (checked as for :func:`generate_scenario`); it names the
+    scenarios ``rand-<seed>-<i>``.
+    """
+    from .scenarios import LF_ROAD
+
+    road = road or LF_ROAD
+    rng = _as_rng(seed)
+    out = []
+    for i in range(n):
+        ego_v = float(rng.uniform(20.0, 28.0))
+        k = int(rng.integers(1, 4))
+        x = float(rng.uniform(-25.0, 25.0))
+        vehicles = []
+        for j in range(k):
+            if j:
+                x -= float(rng.uniform(16.0, 34.0))
+            vehicles.append(VehicleSpec(vehicle_id=j + 1, x=round(x, 2),
+                                        v=round(float(rng.uniform(20.0, 28.0)), 2), lane=1,
+                                        driver=str(rng.choice(["leader", "follower"]))))
+        if road.n_main_lanes >= 2 and rng.random() < 0.5:
+            vehicles.append(VehicleSpec(vehicle_id=k + 1, x=round(float(rng.uniform(-40, 40)), 2),
+                                        v=round(float(rng.uniform(20.0, 30.0)), 2), lane=2,
+                                        driver="constant", interacting=False))
+        out.append(Scenario(name=f"rand-{seed}-{i:02d}", ego_x=0.0, ego_v=round(ego_v, 2),
+                            vehicles=tuple(vehicles), road=road, duration=duration))
+    return out
 
 
 # ----------------------------------------------------------------- JSON round trip
