@@ -89,6 +89,21 @@ def slip_angle(delta_f, params: BicycleParams, ops=_NumpyOps):
     return ops.arctan(params.l_r / params.wheelbase * ops.tan(delta_f))
 
 
+def path_curvature(vx, vy, ax, ay):
+    """Curvature kappa = (vx ay - vy ax) / v^3 [1/m] of a planar path from its velocity
+    and acceleration (v = |(vx, vy)| > 0; the caller decides what a standstill means)."""
+    return (vx * ay - vy * ax) / np.hypot(vx, vy) ** 3
+
+
+def steering_for_curvature(kappa, params: BicycleParams):
+    """Front steering delta_f = atan((l_f + l_r) kappa) that drives the curvature kappa:
+    the quasi-static inverse of eq. (1) `eq:kinematic_bicycle` (slip-angle rate
+    neglected; its slip angle has tan(beta) = l_r kappa). The one inverse of the planning
+    states' curvature used by the refiner; ``trajectories`` (the library's heading and
+    steering) writes the same expression inline."""
+    return np.arctan(params.wheelbase * kappa)
+
+
 def bicycle_rhs(state, control, params: BicycleParams = BicycleParams()):
     """Continuous-time kinematic bicycle with front steering, eq. (1) `eq:kinematic_bicycle`.
 

@@ -235,3 +235,18 @@ def test_longitudinal_step_semigroup_and_limits(v, a, dt, frac):
     speeds = np.clip(v + a * ts, v_min, v_max)
     integral = np.sum(0.5 * (speeds[1:] + speeds[:-1]) * np.diff(ts))
     assert float(x1) == pytest.approx(integral, abs=1e-4 * max(1.0, dt))
+
+
+def test_curvature_and_steering_inverse_by_hand():
+    # a circle of radius 50 m at 20 m/s: kappa = 1/50, centripetal a = v^2 / R = 8 m/s^2
+    from lfgc_opt.dynamics import path_curvature, steering_for_curvature
+
+    assert path_curvature(20.0, 0.0, 0.0, 8.0) == pytest.approx(0.02)
+    assert path_curvature(0.0, 20.0, -8.0, 0.0) == pytest.approx(0.02)  # heading north
+    p = BicycleParams()  # wheelbase 5 m
+    delta = steering_for_curvature(0.02, p)
+    assert delta == pytest.approx(np.arctan(0.1))
+    # its slip angle of eq. (1) `eq:kinematic_bicycle`: tan(beta) = l_r / L tan(delta)
+    # = l_r kappa = 2.5 * 0.02
+    beta = float(np.arctan(p.l_r / p.wheelbase * np.tan(delta)))
+    assert np.tan(beta) == pytest.approx(0.05)

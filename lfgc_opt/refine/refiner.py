@@ -86,7 +86,14 @@ from ..controller import (
     predict_environment,
     predict_lateral,
 )
-from ..dynamics import casadi_ops, euler_step, longitudinal_step, slip_angle
+from ..dynamics import (
+    casadi_ops,
+    euler_step,
+    longitudinal_step,
+    path_curvature,
+    slip_angle,
+    steering_for_curvature,
+)
 from ..motion import ego_poses, first_motion_violation
 from ..reward import boxes_overlap
 from ..road import MergeRoad
@@ -261,16 +268,18 @@ class _Problem:
 # --------------------------------------------------------------------------- helpers
 def steering_from_planning_state(ego, params) -> tuple[float, float, float, float]:
     """(v, course, delta_f, a) of an 8-vector planning state (inverse of eq. (1)
-    `eq:kinematic_bicycle`)."""
+    `eq:kinematic_bicycle`, with :func:`lfgc_opt.dynamics.path_curvature` and
+    :func:`~lfgc_opt.dynamics.steering_for_curvature`; at a standstill, below 0.1 m/s:
+    course 0, no steering)."""
     vx, vy, ax, ay = float(ego[2]), float(ego[3]), float(ego[4]), float(ego[5])
     v = float(np.hypot(vx, vy))
     if v > 0.1:
         course = float(np.arctan2(vy, vx))
-        kappa = (vx * ay - vy * ax) / v**3
+        kappa = path_curvature(vx, vy, ax, ay)
         a = (vx * ax + vy * ay) / v
     else:
         course, kappa, a = 0.0, 0.0, ax
-    return v, course, float(np.arctan(params.wheelbase * kappa)), float(a)
+    return v, course, float(steering_for_curvature(kappa, params)), float(a)
 
 
 def bicycle_to_planning(states, controls, dt: float, params, bookkeeping) -> np.ndarray:
