@@ -69,9 +69,11 @@ COORDINATOR_FILES = ("lfgc_opt/controller.py", "lfgc_opt/config.py")
 
 
 def _sources():
-    for p in [ROOT / "README.md"] + [p for base in ("lfgc_opt", "docs", "experiments")
+    """README, the package, the docs, the scripts and the tests (this file aside: its
+    examples are bad on purpose)."""
+    for p in [ROOT / "README.md"] + [p for base in ("lfgc_opt", "docs", "experiments", "tests")
                                      for p in sorted((ROOT / base).rglob("*"))]:
-        if p.suffix in (".py", ".md") and p.is_file():
+        if p.suffix in (".py", ".md") and p.is_file() and p.resolve() != Path(__file__).resolve():
             yield p
 
 
@@ -97,6 +99,8 @@ def test_the_scanner_catches_citations_without_a_label():
 
 def test_every_equation_citation_in_the_code_and_docs_names_its_label():
     files = [p for p in _sources() if str(p.relative_to(ROOT)) not in COORDINATOR_FILES]
+    # the scan sees the repository's citations (a wrong root or glob would pass vacuously)
+    assert sum(len(CITATION.findall(p.read_text())) for p in files) > 100
     problems = _problems(files)
     assert not problems, "\n".join(problems)
 
