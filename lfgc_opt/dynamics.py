@@ -56,6 +56,9 @@ class _NumpyOps:
 
 
 class _CasadiOps:
+    """The same operations on CasADi symbols (SX/MX): the one CasADi back end of the
+    model functions, used by the refiner's NLP through :func:`casadi_ops`."""
+
     def __init__(self):
         import casadi as ca
 
@@ -69,15 +72,36 @@ class _CasadiOps:
         return self.ca.vertcat(*parts)
 
 
+def casadi_ops() -> _CasadiOps:
+    """The CasADi operations for the ``ops`` argument of :func:`slip_angle` (imports
+    casadi on first use, so the numpy path never needs it)."""
+    return _CasadiOps()
+
+
 def _ops_for(z):
     if isinstance(z, np.ndarray) or np.isscalar(z) or isinstance(z, (list, tuple)):
         return _NumpyOps
-    return _CasadiOps()
+    return casadi_ops()
 
 
 def slip_angle(delta_f, params: BicycleParams, ops=_NumpyOps):
     """beta = atan(l_r / (l_f + l_r) * tan(delta_f)), eq. (1) `eq:kinematic_bicycle`."""
     return ops.arctan(params.l_r / params.wheelbase * ops.tan(delta_f))
+
+
+def path_curvature(vx, vy, ax, ay):
+    """Curvature kappa = (vx ay - vy ax) / v^3 [1/m] of a planar path from its velocity
+    and acceleration (v = |(vx, vy)| > 0; the caller decides what a standstill means)."""
+    return (vx * ay - vy * ax) / np.hypot(vx, vy) ** 3
+
+
+def steering_for_curvature(kappa, params: BicycleParams):
+    """Front steering delta_f = atan((l_f + l_r) kappa) that drives the curvature kappa:
+    the quasi-static inverse of eq. (1) `eq:kinematic_bicycle` (slip-angle rate
+    neglected; its slip angle has tan(beta) = l_r kappa). The one inverse of the planning
+    states' curvature used by the refiner; ``trajectories`` (the library's heading and
+    steering) writes the same expression inline."""
+    return np.arctan(params.wheelbase * kappa)
 
 
 def bicycle_rhs(state, control, params: BicycleParams = BicycleParams()):

@@ -52,7 +52,7 @@ from ..registry import (
 from ..road import MergeRoad
 from ..sim.generator import DRIVERS, NoisyObservations, ScenarioRanges, generate_scenario
 from ..sim.simulator import run_episode
-from ..stats import wilson_interval
+from ..stats import median_p90, wilson_interval
 from ..validation import LFGCInputError
 
 #: the controller names (:data:`lfgc_opt.registry.CONTROLLER_NAMES`; aliases accepted too)
@@ -217,7 +217,8 @@ def episode_fn(spec) -> dict:
     'stopped_at_lane_end', 'time_limit'), ``merge_time`` [s] (None unless success),
     ``merge_slot``, ``min_gap`` [m] (oriented footprints, <= 0 on a collision with a
     vehicle), ``min_ttc`` [s] (None if never closing), ``steps``,
-    ``fallback_steps``, ``jerk_rms`` [m/s^3], ``collision_with`` (ids, or 'barrier'),
+    ``fallback_steps``, ``jerk_x_rms`` [m/s^3] (road-x jerk; ``jerk_rms`` before session 6),
+    ``collision_with`` (ids, or 'barrier'),
     ``ego_collision`` (the ego struck a vehicle or the barrier; False for a collision
     between highway vehicles), ``final_x`` [m], the scenario's features
     (:func:`scenario_features`),
@@ -227,6 +228,7 @@ def episode_fn(spec) -> dict:
     t0 = time.perf_counter()
     scenario, controller, r = run_spec(spec)
     st = r.step_times
+    st_median, st_p90 = median_p90(st)
     row = {
         "outcome": r.outcome,
         "end_reason": r.info.get("end_reason", r.outcome),
@@ -236,7 +238,7 @@ def episode_fn(spec) -> dict:
         "min_ttc": _finite_or_none(r.min_ttc),
         "steps": int(len(st)),
         "fallback_steps": int(r.fallback_steps),
-        "jerk_rms": _finite_or_none(r.jerk_rms),
+        "jerk_x_rms": _finite_or_none(r.jerk_x_rms),
         "collision_with": ",".join(str(i) for i in r.info.get("collided_with", [])),
         "ego_collision": bool(r.info.get("ego_collision", False)),
         "barrier_strike": int(r.info.get("end_reason") == "barrier"),
@@ -247,8 +249,8 @@ def episode_fn(spec) -> dict:
         "controller": spec.variant,
         "policy": r.info.get("policy"),
         "driver_policy": r.info.get("driver_policy"),
-        "step_time_median": float(np.median(st)) if len(st) else None,
-        "step_time_p90": float(np.percentile(st, 90)) if len(st) else None,
+        "step_time_median": st_median,
+        "step_time_p90": st_p90,
         "step_time_max": float(np.max(st)) if len(st) else None,
         "step_time_mean": float(np.mean(st)) if len(st) else None,
     }

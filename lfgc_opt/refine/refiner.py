@@ -86,7 +86,14 @@ from ..controller import (
     predict_environment,
     predict_lateral,
 )
-from ..dynamics import euler_step, longitudinal_step, slip_angle
+from ..dynamics import (
+    casadi_ops,
+    euler_step,
+    longitudinal_step,
+    path_curvature,
+    slip_angle,
+    steering_for_curvature,
+)
 from ..motion import ego_poses, first_motion_violation
 from ..reward import boxes_overlap
 from ..road import MergeRoad
@@ -261,16 +268,18 @@ class _Problem:
 # --------------------------------------------------------------------------- helpers
 def steering_from_planning_state(ego, params) -> tuple[float, float, float, float]:
     """(v, course, delta_f, a) of an 8-vector planning state (inverse of eq. (1)
-    `eq:kinematic_bicycle`)."""
+    `eq:kinematic_bicycle`, with :func:`lfgc_opt.dynamics.path_curvature` and
+    :func:`~lfgc_opt.dynamics.steering_for_curvature`; at a standstill, below 0.1 m/s:
+    course 0, no steering)."""
     vx, vy, ax, ay = float(ego[2]), float(ego[3]), float(ego[4]), float(ego[5])
     v = float(np.hypot(vx, vy))
     if v > 0.1:
         course = float(np.arctan2(vy, vx))
-        kappa = (vx * ay - vy * ax) / v**3
+        kappa = path_curvature(vx, vy, ax, ay)
         a = (vx * ax + vy * ay) / v
     else:
         course, kappa, a = 0.0, 0.0, ax
-    return v, course, float(np.arctan(params.wheelbase * kappa)), float(a)
+    return v, course, float(steering_for_curvature(kappa, params)), float(a)
 
 
 def bicycle_to_planning(states, controls, dt: float, params, bookkeeping) -> np.ndarray:
@@ -461,6 +470,7 @@ class TrajectoryRefiner:
     def _build(self) -> None:
         import casadi as ca
 
+        ops = casadi_ops()  # the model's CasADi operations (lfgc_opt.dynamics)
         rc, K, T, sub, dt = self.rc, self.n_knots, self.n_fine, self.sub, self.dt
         S = ca.SX.sym("S", 4, K)
         U = ca.SX.sym("U", 2, K)
@@ -531,13 +541,13 @@ class TrajectoryRefiner:
                 np.sqrt(rc.w_handover[2]) * e[2]]
         for i in range(T):
             a, delta, v = Uf[i][0], Uf[i][1], F[i][2]
-            beta = slip_angle(delta, self.params, _CaOps)
+            beta = slip_angle(delta, self.params, ops)
             res += [np.sqrt(rc.w_acc * dt) * a, np.sqrt(rc.w_steer * dt) * delta,
                     np.sqrt(rc.w_lat_acc * dt) * v**2 * ca.sin(beta) / l_r]
         dtc = rc.dt_ctrl
 
         def lat_acc(s, u):
-            return s[2] ** 2 * ca.sin(slip_angle(u[1], self.params, _CaOps)) / l_r
+            return s[2] ** 2 * ca.sin(slip_angle(u[1], self.params, ops)) / l_r
 
         res += [np.sqrt(rc.w_jerk * dt) * (U[0, 0] - u_prev[0]) / dt,
                 np.sqrt(rc.w_steer_rate * dt) * (U[1, 0] - u_prev[1]) / dt,
@@ -1269,19 +1279,3 @@ def _wall_clock(nx: int, ng: int, np_: int, budget: float):
             return [1 if self.stopped else 0]
 
     return WallClock()
-
-
-class _CaOps:
-    """CasADi operations for :func:`lfgc_opt.dynamics.slip_angle` on SX scalars."""
-
-    @staticmethod
-    def arctan(x):
-        import casadi as ca
-
-        return ca.atan(x)
-
-    @staticmethod
-    def tan(x):
-        import casadi as ca
-
-        return ca.tan(x)

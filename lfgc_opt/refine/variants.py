@@ -39,6 +39,7 @@ from ..registry import (  # noqa: F401 - make_controller re-exported
     resolve_policy,
 )
 from ..road import MergeRoad, require_same_road
+from ..stats import median_p90
 from .refiner import TrajectoryRefiner
 
 #: every controller name (one tuple, :data:`lfgc_opt.registry.CONTROLLER_NAMES`)
@@ -163,9 +164,12 @@ def ride_metrics(ego, dt: float) -> dict:
     """Comfort metrics of an executed ego trajectory ``(T, 4)`` [x, y, v, psi] on a grid dt.
 
     ``psi`` is the direction of travel (the simulator's pose). By finite differences:
-    longitudinal acceleration ``a = dv/dt``, lateral acceleration ``a_lat = v dpsi/dt``,
-    longitudinal jerk ``da/dt``, lateral jerk ``da_lat/dt`` and the jerk magnitude
-    ``sqrt(j_long^2 + j_lat^2)``. RMS and peak of each; nan when fewer than 4 samples.
+    longitudinal (along the path) acceleration ``a = dv/dt``, lateral acceleration
+    ``a_lat = v dpsi/dt``, longitudinal jerk ``da/dt`` (``jerk_long_*``), lateral jerk
+    ``da_lat/dt`` (``jerk_lat_*``) and the jerk magnitude ``sqrt(j_long^2 + j_lat^2)``
+    (``jerk_*``: ``jerk_rms`` is longitudinal + lateral). RMS and peak of each; nan when
+    fewer than 4 samples. The simulator's ``EpisodeResult.jerk_x_rms`` is a third quantity,
+    the road-x jerk of the planning state (docs/design.md "Ride metrics").
     """
     e = np.asarray(ego, dtype=float)
     keys = ("jerk_rms", "jerk_peak", "jerk_long_rms", "jerk_long_peak", "jerk_lat_rms",
@@ -197,45 +201,19 @@ def ride_metrics(ego, dt: float) -> dict:
 
 
 def step_time_stats(step_times) -> dict:
-    """Median and 90th percentile of per-step compute times, in milliseconds."""
-    st = np.asarray(step_times, dtype=float)
-    if st.size == 0:
-        return {"median_ms": float("nan"), "p90_ms": float("nan")}
-    return {"median_ms": float(np.median(st) * 1e3), "p90_ms": float(np.percentile(st, 90) * 1e3)}
+    """Median and 90th percentile of per-step compute times, in milliseconds (nan for no
+    steps): :func:`lfgc_opt.stats.median_p90` as the comparison's dict."""
+    med, p90 = median_p90(step_times, 1e3)
+    nan = float("nan")
+    return {"median_ms": nan if med is None else med, "p90_ms": nan if p90 is None else p90}
 
 
 # ------------------------------------------------------------------ random scenarios
 def random_scenarios(n: int = 20, seed: int = 0, road: MergeRoad | None = None,
                      duration: float = 30.0) -> list:
-    """``n`` seeded forced-merge scenarios with 1-3 game-driven vehicles in the target lane.
+    """The comparison's ``n`` seeded random merges:
+    :func:`lfgc_opt.sim.generator.comparison_scenarios` (the one home of the random-merge
+    samplers; imported here on use, ``sim`` sits above ``refine``)."""
+    from ..sim.generator import comparison_scenarios
 
-    Ego at x = 0 with v ~ U[20, 28] m/s. The game-driven (leader/follower, drawn 50/50)
-    vehicles are numbered front to back: the front one at x ~ U[-25, 25] m, each next one
-    behind the previous by a centre gap ~ U[16, 34] m (>= two c-zone lengths), speeds ~
-    U[20, 28] m/s. With probability 1/2 a constant-speed environment (non-interacting)
-    vehicle drives in the second main lane near the ego. Road: the LF cases' road.
-    """
-    from ..sim.scenarios import LF_ROAD
-    from ..sim.simulator import Scenario, VehicleSpec
-
-    road = road or LF_ROAD
-    rng = np.random.default_rng(seed)
-    out = []
-    for i in range(n):
-        ego_v = float(rng.uniform(20.0, 28.0))
-        k = int(rng.integers(1, 4))
-        x = float(rng.uniform(-25.0, 25.0))
-        vehicles = []
-        for j in range(k):
-            if j:
-                x -= float(rng.uniform(16.0, 34.0))
-            vehicles.append(VehicleSpec(vehicle_id=j + 1, x=round(x, 2),
-                                        v=round(float(rng.uniform(20.0, 28.0)), 2), lane=1,
-                                        driver=str(rng.choice(["leader", "follower"]))))
-        if road.n_main_lanes >= 2 and rng.random() < 0.5:
-            vehicles.append(VehicleSpec(vehicle_id=k + 1, x=round(float(rng.uniform(-40, 40)), 2),
-                                        v=round(float(rng.uniform(20.0, 30.0)), 2), lane=2,
-                                        driver="constant", interacting=False))
-        out.append(Scenario(name=f"rand-{seed}-{i:02d}", ego_x=0.0, ego_v=round(ego_v, 2),
-                            vehicles=tuple(vehicles), road=road, duration=duration))
-    return out
+    return comparison_scenarios(n, seed=seed, road=road, duration=duration)
