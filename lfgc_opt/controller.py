@@ -7,7 +7,8 @@ At every control step:
    `eq:belief_update_orignal`-`eq:belief_update`);
 2. build the ego library Gamma^0 (162 trajectories, Sec. II-D);
 3. for every candidate, predict each interacting vehicle k under each role l in closed
-   loop: the policy's first control re-applied at each predicted step (eq. (24));
+   loop: the policy's first control re-applied at each predicted step (eq. (24), after
+   `eq:opt_expect_reward`);
    environment vehicles are predicted at constant speed along their lane;
 4. score each candidate by the expected discounted reward summed over pairs (eqs. (22)
    `eq:opt_expect_reward` and (23)):
@@ -15,7 +16,8 @@ At every control step:
    (for environment vehicles the s-zone term only while in the ego's lane);
 5. keep the candidates meeting the chance constraint
    sum_k sum_l P_k(l) 1[pair (i, k, l) stays safe for tau = 1..N] >= m - epsilon (the
-   constraint of eq. (22) `eq:opt_expect_reward`, evaluated by eq. (25)),
+   constraint of eq. (22) `eq:opt_expect_reward`, evaluated by eq. (25), after
+   `eq:opt_expect_reward`),
    that stay on the road (edges, heading, clear of the end barrier), that can stop
    before the end of the acceleration lane from every state (``stop_before_end``, at
    ``ControllerConfig.emergency_decel``) and are clear of every environment vehicle,
@@ -971,7 +973,8 @@ class SampledLFGC:
         return best, info
 
     def _interacting_safety(self, obs, beliefs, preds, ex, ey, epsi, fine, lat=None):
-        """Eqs. (23)-(25) terms of the interacting vehicles for the candidates ``(Kv, N)``.
+        """Eqs. (23)-(25) (after `eq:opt_expect_reward`) terms of the interacting vehicles for
+        the candidates ``(Kv, N)``.
 
         Returns ``pair_safe`` = sum_k sum_l P_k(l) 1[the c-zones never overlap] and the
         expected discounted penalty sum_k sum_l P_k(l) sum_tau lambda^tau (w1 r1 + w5 r5).

@@ -13,8 +13,6 @@ nearest labelled equation before them and the word "after" or "of":
 import re
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[1]
 
 #: label -> LaTeX equation number in the paper.
@@ -62,9 +60,8 @@ def citation_problems(text: str, where: str = "") -> list[str]:
     return problems
 
 
-#: The coordinator's files this session (issue 13 leaves their citations to the
-#: coordinator): checked by the strict xfail below, so fixing them turns it into a failure
-#: that asks to drop the marker.
+#: The files the coordinator owned in session 6 (their citations were fixed last; kept as
+#: a separate test so a regression there names them).
 COORDINATOR_FILES = ("lfgc_opt/controller.py", "lfgc_opt/config.py")
 
 
@@ -105,8 +102,6 @@ def test_every_equation_citation_in_the_code_and_docs_names_its_label():
     assert not problems, "\n".join(problems)
 
 
-@pytest.mark.xfail(strict=True, reason="controller.py:10, :18, :941 cite (24), (25), "
-                   "(23)-(25) without a label; the coordinator's file this session")
 def test_the_coordinators_files_cite_with_labels():
     problems = _problems(ROOT / f for f in COORDINATOR_FILES)
     assert not problems, "\n".join(problems)
