@@ -195,3 +195,18 @@ def test_missing_commonroad_gives_install_hint(monkeypatch):
         load_commonroad_scenarios(DATA_DIR)
     with pytest.raises(ImportError, match=r"pip install lfgc-opt\[commonroad\]"):
         read_commonroad(DATA_DIR / "USA_US101-9_1_T-1.xml")
+
+
+def test_one_default_folder_for_the_us101_recordings(monkeypatch, tmp_path):
+    """The replay experiment and the SUMO path's non-reactive replays share one default:
+    ``$LFGC_US101_DIR``, else ../shared/data/us101-commonroad next to the checkout (the
+    SUMO path used to need the variable and reported ``no_recording`` without it)."""
+    from lfgc_opt.data.commonroad import REPO, default_us101_dir
+    from lfgc_opt.experiments.replay_us101 import default_data_dir
+
+    monkeypatch.setenv("LFGC_US101_DIR", str(tmp_path))
+    assert default_us101_dir() == tmp_path == default_data_dir()
+    monkeypatch.delenv("LFGC_US101_DIR")
+    expect = (REPO / ".." / "shared" / "data" / "us101-commonroad").resolve()
+    assert default_us101_dir() == expect == default_data_dir()
+    assert (REPO / "lfgc_opt" / "data" / "commonroad.py").is_file()

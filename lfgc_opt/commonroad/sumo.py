@@ -858,15 +858,18 @@ def run_interactive(folders: Sequence, out_dir="results/commonroad-sumo",
                     echo: Callable[[str], None] | None = print) -> dict:
     """Every interactive scenario folder with every controller: reactive SUMO traffic and,
     beside it, the non-reactive replay of the recorded traffic (``replay_dir``: the
-    CommonRoad US-101 recordings, default ``$LFGC_US101_DIR``); with ``counterfactual``
+    CommonRoad US-101 recordings, default :func:`~lfgc_opt.data.commonroad.default_us101_dir`:
+    ``$LFGC_US101_DIR``, else ``../shared/data/us101-commonroad``); with ``counterfactual``
     the new follower's speed is compared with the same run without the merge
     (:func:`follower_counterfactual`). Writes ``summary.json``,
     ``summary.csv`` and a figure per run to ``out_dir``."""
     cfg = cfg or LFGCConfig()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    if replay_dir is None:
-        replay_dir = os.environ.get("LFGC_US101_DIR")
+    if replay_dir is None:  # the replay experiment's default (it used to need the variable)
+        from ..data.commonroad import default_us101_dir
+
+        replay_dir = default_us101_dir()
     rows: list[dict] = []
     summary = {"experiment": "CommonRoad interactive scenarios with reactive SUMO traffic "
                              "(issue #11)", "folders": [str(f) for f in folders],

@@ -52,6 +52,18 @@ class CommonRoadDataError(LFGCInputError):
     the element and the value)."""
 
 
+#: the source checkout (the shared data sits in ../shared/data next to it)
+REPO = Path(__file__).resolve().parents[2]
+
+
+def default_us101_dir() -> Path:
+    """The CommonRoad US-101 recordings: ``$LFGC_US101_DIR``, else
+    ``../shared/data/us101-commonroad`` next to the source checkout. One default for the
+    replay experiment and for the SUMO path's non-reactive replays."""
+    env = os.environ.get("LFGC_US101_DIR")
+    return Path(env) if env else (REPO / ".." / "shared" / "data" / "us101-commonroad").resolve()
+
+
 def _check_values(path, what: str, arr, lo: float, hi: float) -> None:
     """Every entry of ``arr`` finite and within [lo, hi]; else name the first bad one."""
     a = np.asarray(arr, dtype=float)

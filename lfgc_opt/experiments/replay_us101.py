@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import sys
 from pathlib import Path
 
@@ -38,8 +37,10 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def default_data_dir() -> Path:
-    env = os.environ.get("LFGC_US101_DIR")
-    return Path(env) if env else (REPO / ".." / "shared" / "data" / "us101-commonroad").resolve()
+    """:func:`lfgc_opt.data.commonroad.default_us101_dir`."""
+    from ..data.commonroad import default_us101_dir
+
+    return default_us101_dir()
 
 
 def add_arguments(p) -> None:
