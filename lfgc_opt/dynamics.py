@@ -99,8 +99,8 @@ def steering_for_curvature(kappa, params: BicycleParams):
     """Front steering delta_f = atan((l_f + l_r) kappa) that drives the curvature kappa:
     the quasi-static inverse of eq. (1) `eq:kinematic_bicycle` (slip-angle rate
     neglected; its slip angle has tan(beta) = l_r kappa). The one inverse of the planning
-    states' curvature used by the refiner; ``trajectories`` (the library's heading and
-    steering) writes the same expression inline."""
+    states' curvature, used by the refiner and by ``trajectories`` (the library's heading
+    and steering)."""
     return np.arctan(params.wheelbase * kappa)
 
 

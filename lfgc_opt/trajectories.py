@@ -53,7 +53,7 @@ from functools import cached_property
 import numpy as np
 
 from .config import LibraryConfig
-from .dynamics import BicycleParams, longitudinal_step
+from .dynamics import BicycleParams, longitudinal_step, path_curvature, steering_for_curvature
 from .road import MergeRoad
 from .validation import require_finite
 
@@ -408,7 +408,8 @@ class EgoLibrary:
             course = np.where(still, np.take_along_axis(course, idx, axis=-1), course)
             course = np.where(still & (idx == 0) & ~first_moving, 0.0, course)
         with np.errstate(divide="ignore", invalid="ignore"):
-            kappa = np.where(v > STOPPED_SPEED, (self.vx * self.ay - self.vy * self.ax) / v**3, 0.0)
+            kappa = np.where(v > STOPPED_SPEED,
+                             path_curvature(self.vx, self.vy, self.ax, self.ay), 0.0)
         return course, kappa
 
     @cached_property
@@ -418,7 +419,7 @@ class EgoLibrary:
         `eq:kinematic_bicycle` open loop with these inputs drifts by ~0.2 m over a lane change --
         see docs/design.md)."""
         _, kappa = self._course_and_curvature
-        return np.arctan(self.bicycle.wheelbase * kappa)
+        return steering_for_curvature(kappa, self.bicycle)
 
     @cached_property
     def heading(self) -> np.ndarray:
