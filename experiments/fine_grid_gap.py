@@ -12,7 +12,9 @@ chosen-plan predictions (``Diagnostics.predictions``, (m, 2, N+1, 2)), before th
 controller's lane-end cap.
 Prints max |dx| [m] overall, per episode, how many fine samples differ by > 1 cm and how
 many of the differing predicted steps end at a speed limit.
-docs/design.md "Two fine-grid interpolations" records the result and why both stay.
+docs/design.md "Two fine-grid interpolations" records the result (session 6: the two are
+now one, ``controller.fine_positions`` with the speed limits; this script compares the
+session-5 interpolation, ``fine_positions`` without ``v_limits``, with it).
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from lfgc_opt.campaign.specs import EpisodeSpec
-from lfgc_opt.controller import _fine_positions
+from lfgc_opt.controller import fine_positions
 from lfgc_opt.experiments.campaign_episode import controller_config, run_spec, split_params
 from lfgc_opt.refine.refiner import fine_predictions
 
@@ -54,7 +56,7 @@ def main(argv=None) -> int:
             pr = np.asarray(getattr(d, "predictions", np.zeros((0, 2, lib.N + 1, 2))))
             if pr.size == 0:
                 continue
-            a = _fine_positions(pr[..., 0], pr[..., 1], lib.dT, lib.substeps)
+            a = fine_positions(pr[..., 0], pr[..., 1], lib.dT, lib.substeps)
             b = fine_predictions(pr, cfg, a.shape[-1])[..., 0]
             dx = np.abs(a - b)
             worst = max(worst, float(dx.max()))

@@ -1041,8 +1041,8 @@ class SampledLFGC:
         contact = coll[possible].any(axis=0)  # (Kv, N) at the control samples
         t_contact = lib_cfg.dT * np.arange(1, N + 1)
         if fine is not None:
-            pxf = np.minimum(_fine_positions(preds[..., 0], preds[..., 1], lib_cfg.dT, sub),
-                             cap)
+            pxf = np.minimum(fine_positions(preds[..., 0], preds[..., 1], lib_cfg.dT, sub,
+                                            lib_cfg.highway_v_limits), cap)
             dxf = pxf[..., 1:] - fx
             coll_f = (dxf > lo_f[sel]) & (dxf < hi_f[sel])
             hit |= coll_f.any(axis=-1)
@@ -1464,13 +1464,21 @@ def _aabb(half_long, half_lat, psi):
     return half_long * c + half_lat * s, half_long * s + half_lat * c
 
 
-def _fine_positions(x, v, dT: float, sub: int) -> np.ndarray:
+def fine_positions(x, v, dT: float, sub: int, v_limits=None, speeds: bool = False):
     """Control-sample predictions ``x, v (..., N+1)`` -> positions on the fine grid
-    ``(..., N*sub+1)``, each step at its constant acceleration (v_{t+1} - v_t) / dT.
+    ``(..., N*sub+1)``: the one interpolation of the predictions, used by the sampled
+    controller's 0.1 s safety check and by the NLP
+    (:func:`lfgc_opt.refine.refiner.fine_predictions`).
 
-    x + v s + (a / 2) s^2 per sample, the same operations as written (bit for bit), computed
-    with the batch as the inner (long) axis: with the 10 sub-samples innermost numpy
-    loops over runs of 10 and this took 0.35 ms per step instead of 0.13 ms."""
+    Each step of eq. (4) `eqn:double_int` runs at a constant acceleration until the speed
+    reaches a limit of ``v_limits`` (the highway library's, :func:`longitudinal_step`), then at
+    that speed. A step that ends at a limit it was not at has, from its end points alone,
+    the time it reached it t_h = 2 (v1 dT - (x1 - x0)) / (v1 - v0) and acceleration
+    (v1 - v0) / t_h, i.e. the exact positions; every other step (and every step without
+    ``v_limits``) is x0 + v0 s + (a / 2) s^2 with a = (v1 - v0) / dT, the same operations as
+    written (bit for bit). Computed with the batch as the inner (long) axis: with the 10
+    sub-samples innermost numpy loops over runs of 10 and this took 0.35 ms per step
+    instead of 0.13 ms. With ``speeds``, returns ``(positions, speeds)`` on the same grid."""
     lead, n = np.shape(x)[:-1], np.shape(x)[-1] - 1
     xt = np.reshape(x, (-1, n + 1)).T  # (N+1, M)
     vt = np.reshape(v, (-1, n + 1)).T
@@ -1484,7 +1492,34 @@ def _fine_positions(x, v, dT: float, sub: int) -> np.ndarray:
     xf += xt[:-1, None, :]
     xf += half_a[:, None, :] * (s * s)[None, :, None]
     out[-1] = xt[-1]
-    return out.T.copy().reshape(*lead, n * sub + 1)
+    if speeds:
+        vout = np.empty_like(out)
+        vf = vout[:-1].reshape(n, sub, xt.shape[1])
+        vf[:] = vt[:-1, None, :] + (2.0 * half_a)[:, None, :] * s[None, :, None]
+        vout[-1] = vt[-1]
+    if v_limits is not None:
+        v0, v1 = vt[:-1], vt[1:]
+        dv = v1 - v0
+        at_limit = ((v1 == v_limits[0]) & (dv < 0)) | ((v1 == v_limits[1]) & (dv > 0))
+        if at_limit.any():
+            k, col = np.nonzero(at_limit)
+            d0, d1, dvk = v0[k, col], v1[k, col], dv[k, col]
+            dx = xt[k + 1, col] - xt[k, col]
+            t_hit = np.clip(2.0 * (d1 * dT - dx) / dvk, 1e-12, dT)
+            sk = np.minimum(s[None, :], t_hit[:, None])  # (h, sub)
+            acc = (dvk / t_hit)[:, None]
+            xf[k, :, col] = (xt[k, col][:, None] + d0[:, None] * sk + 0.5 * acc * sk * sk
+                             + d1[:, None] * (s[None, :] - sk))
+            if speeds:
+                vf[k, :, col] = d0[:, None] + acc * sk
+    shape = (*lead, n * sub + 1)
+    if speeds:
+        return out.T.copy().reshape(shape), vout.T.copy().reshape(shape)
+    return out.T.copy().reshape(shape)
+
+
+#: the former name (session 5), before the speed limits were honoured
+_fine_positions = fine_positions
 
 
 def _scatter(index, values, size: int, fill) -> np.ndarray:

@@ -83,6 +83,7 @@ from ..controller import (
     Plan,
     braking_hypotheses,
     environment_in_reach,
+    fine_positions,
     predict_environment,
     predict_lateral,
 )
@@ -316,35 +317,21 @@ def bicycle_to_planning(states, controls, dt: float, params, bookkeeping) -> np.
 
 def fine_predictions(predictions, cfg: LFGCConfig, n_fine: int) -> np.ndarray:
     """Interacting-vehicle predictions ``(m, 2, N+1, 2)`` [x, v] at the control samples ->
-    ``(m, 2, n_fine, 2)`` on the fine grid.
-
-    Per control step the applied acceleration is recovered as the library level (or the
-    average (v_{tau+1} - v_tau) / dT) whose exact integration (eq. (4) `eqn:double_int` with the
-    speed limits, :func:`longitudinal_step`) best reproduces the next predicted [x, v]; the fine
-    samples are then integrated exactly from the step's start.
-    """
+    ``(m, 2, n_fine, 2)`` on the fine grid (``n_fine`` = N dT / dt_fine + 1): the sampled
+    controller's own interpolation, :func:`lfgc_opt.controller.fine_positions` (eq. (4)
+    `eqn:double_int` with the speed limits, exact), so the NLP and the safety check see the
+    same positions."""
     lib = cfg.library
     pr = np.asarray(predictions, dtype=float)
     m = pr.shape[0]
     out = np.zeros((m, 2, n_fine, 2))
     if m == 0:
         return out
-    sub, dt, lim = lib.substeps, lib.dt_fine, lib.highway_v_limits
-    levels = np.asarray(lib.accel_levels, dtype=float)
-    x0, v0 = pr[:, :, :-1, 0], pr[:, :, :-1, 1]  # (m, 2, N) step starts
-    x1, v1 = pr[:, :, 1:, 0], pr[:, :, 1:, 1]
-    cands = np.concatenate(
-        [np.broadcast_to(levels, x0.shape + (len(levels),)), ((v1 - v0) / lib.dT)[..., None]],
-        axis=-1,
-    )
-    xc, vc = longitudinal_step(x0[..., None], v0[..., None], cands, lib.dT, *lim)
-    err = np.abs(xc - x1[..., None]) + np.abs(vc - v1[..., None])
-    acc = np.take_along_axis(cands, np.argmin(err, axis=-1)[..., None], axis=-1)[..., 0]
-    i = np.arange(n_fine)
-    tau = np.minimum(i // sub, lib.N - 1)
-    xf, vf = longitudinal_step(x0[..., tau], v0[..., tau], acc[..., tau], (i - tau * sub) * dt,
-                               *lim)
-    out[..., 0], out[..., 1] = xf, vf
+    if n_fine != lib.N * lib.substeps + 1:
+        raise LFGCInputError(f"fine_predictions: n_fine = {n_fine}, the fine grid has "
+                             f"N * substeps + 1 = {lib.N * lib.substeps + 1} samples")
+    out[..., 0], out[..., 1] = fine_positions(pr[..., 0], pr[..., 1], lib.dT, lib.substeps,
+                                              lib.highway_v_limits, speeds=True)
     return out
 
 
