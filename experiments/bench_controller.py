@@ -134,7 +134,7 @@ BREAKDOWN_PARTS = (
     ("policy: checks, batching", "learned", "LearnedPolicy", "first_controls_stacked"),
     ("policy: checks, batching", "learned", "LearnedPolicy", "_stacked_controls"),
     ("predictions: memo", "controller", None, "_prediction_memo"),
-    ("safety: fine-grid positions", "controller", None, "_fine_positions"),
+    ("safety: fine-grid positions", "controller", None, "fine_positions"),
     ("safety: interacting vehicles", "controller", "SampledLFGC", "_interacting_safety"),
     ("safety: environment vehicles", "controller", "SampledLFGC", "_environment_safety"),
     ("emergency library", "controller", "SampledLFGC", "_emergency_library"),

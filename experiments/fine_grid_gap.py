@@ -3,7 +3,8 @@
     python experiments/fine_grid_gap.py CAMPAIGN_DIR [--n 20]
 
 The sampled controller's safety check on the 0.1 s grid interpolates each predicted step
-at its constant acceleration (v_{t+1} - v_t) / dT (``controller._fine_positions``); the
+at its constant acceleration (v_{t+1} - v_t) / dT (session 5; ``controller.fine_positions``
+without ``v_limits``); the
 refiner's NLP recovers each step's library acceleration and integrates it with the speed
 limits (``refine.refiner.fine_predictions``). Both agree at the control samples. This
 script re-runs the first ``n`` episodes of a campaign folder (``episodes.csv``: seed and

@@ -1518,10 +1518,6 @@ def fine_positions(x, v, dT: float, sub: int, v_limits=None, speeds: bool = Fals
     return out.T.copy().reshape(shape)
 
 
-#: the former name (session 5), before the speed limits were honoured
-_fine_positions = fine_positions
-
-
 def _scatter(index, values, size: int, fill) -> np.ndarray:
     """Values of the valid candidates ``index`` written into a ``size`` array of ``fill``."""
     out = np.full(size, fill, dtype=np.asarray(values).dtype)

@@ -8,7 +8,7 @@ import pytest
 
 import lfgc_opt.controller as controller
 from lfgc_opt.config import LFGCConfig
-from lfgc_opt.controller import Observation, SampledLFGC, _fine_positions
+from lfgc_opt.controller import Observation, SampledLFGC, fine_positions
 from lfgc_opt.learning.learned import LearnedPolicy
 from lfgc_opt.policies import Policy
 from lfgc_opt.reward import overlap_interval
@@ -126,11 +126,11 @@ def test_fine_positions_is_the_written_formula():
     s = np.arange(10) * (1.0 / 10)
     xf = x[..., :-1, None] + v[..., :-1, None] * s + 0.5 * a[..., None] * s**2
     ref = np.concatenate([xf.reshape(*xf.shape[:-2], -1), x[..., -1:]], axis=-1)
-    got = _fine_positions(x, v, 1.0, 10)
+    got = fine_positions(x, v, 1.0, 10)
     assert got.shape == ref.shape and got.tobytes() == ref.tobytes()
-    one = _fine_positions(np.array([[0.0, 11.0]]), np.array([[10.0, 12.0]]), 1.0, 2)
+    one = fine_positions(np.array([[0.0, 11.0]]), np.array([[10.0, 12.0]]), 1.0, 2)
     assert one.tolist() == [[0.0, 5.25, 11.0]]
-    assert _fine_positions(np.zeros((2, 0, 5)), np.zeros((2, 0, 5)), 1.0, 10).shape == (2, 0, 41)
+    assert fine_positions(np.zeros((2, 0, 5)), np.zeros((2, 0, 5)), 1.0, 10).shape == (2, 0, 41)
 
 
 def test_overlap_interval_normal_axis_by_sign_of_the_heading():
