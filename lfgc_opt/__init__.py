@@ -25,6 +25,7 @@ from .config import (
     EstimatorConfig,
     LFGCConfig,
     LibraryConfig,
+    RefineConfig,
     RewardConfig,
     VehicleGeometry,
 )
@@ -35,7 +36,7 @@ from .game import ROLES, solve_pair_games
 from .learning.learned import LearnedPolicy
 from .policies import ExactGamePolicy, Policy
 from .refine.optimised import OptimisedConfig, OptimisedLFGC
-from .refine.refiner import RefineConfig, TrajectoryRefiner
+from .refine.refiner import TrajectoryRefiner
 from .refine.variants import RefinedLFGC
 from .registry import CONTROLLER_NAMES, POLICY_NAMES, make_controller, make_policy
 from .road import MergeRoad

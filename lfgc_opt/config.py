@@ -634,3 +634,91 @@ class LFGCConfig:
             if not isinstance(value, kind):
                 raise LFGCInputError(f"LFGCConfig.{name} must be a {kind.__name__}, got "
                                      f"{fmt(value)}")
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """Parameters of the refinement NLP (all *choose*; SI units).
+
+    Grid: ``dt_ctrl`` control-knot spacing (a multiple of ``dt_fine`` dividing ``dT``);
+    ``path_samples``: path constraints on the ``"knots"`` (default) or on ``"all"`` fine
+    samples. Bounds: ``a_bounds`` (wider than the library levels -4..+2 so that
+    jerk-limited ramps can still realise the sampled plan's braking), ``delta_max``,
+    ``steer_rate_max``, ``jerk_max`` (a firm limit; comfort comes from the cost),
+    ``psi_max`` (keeps cos(psi) > 0 in the extents).
+    Cost weights: tracking ``w_x, w_y, w_v, w_psi`` (per m^2, (m/s)^2, rad^2 and second
+    of horizon), ``w_handover`` (extra tracking of x, y, v at t = dT, off by default),
+    comfort ``w_acc, w_jerk, w_steer, w_steer_rate, w_lat_acc, w_lat_jerk`` and
+    ``w_progress`` (per metre travelled). Safety: ``axis_scale`` (m, m) normalises the
+    longitudinal / lateral margins when the separating axis is chosen;
+    ``buffer_lon``/``buffer_lat`` are added to the separation constraints (relaxed to the
+    reference's own margin when smaller); ``lane_end_margin`` widens the lane-end mask;
+    ``lane_tol`` is the lateral tolerance around the target-lane centre once the lane
+    change is complete; ``role_threshold`` (None -> epsilon / m) selects the roles kept as
+    hard constraints. Budget: ``time_budget`` wall-clock seconds per solve (also IPOPT's
+    max_cpu_time / max_wall_time), ``max_iter_ipopt``, ``max_iter_sqp``, ``max_iter_qp``
+    (qrqp); ``accept_iteration_limit`` accepts an sqpmethod iterate at its iteration limit
+    (it is still verified). Verification tolerances: ``dyn_tol`` on the returned
+    trajectory re-integrated with ``euler_step``, ``defect_tol`` on the NLP's
+    multiple-shooting nodes, ``feas_tol`` on the NLP constraints at the solution,
+    ``bound_tol`` on bounds.
+    """
+
+    dt_ctrl: float = 0.2
+    a_bounds: tuple[float, float] = (-6.0, 3.0)
+    delta_max: float = 0.3
+    steer_rate_max: float = 0.3
+    jerk_max: float = 10.0
+    psi_max: float = 1.0
+    w_x: float = 0.3
+    w_y: float = 10.0
+    w_v: float = 0.5
+    w_psi: float = 50.0
+    w_handover: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    w_acc: float = 0.1
+    w_jerk: float = 0.3
+    w_steer: float = 1.0
+    w_steer_rate: float = 50.0
+    w_lat_acc: float = 0.5
+    w_lat_jerk: float = 0.3
+    w_progress: float = 0.05
+    axis_scale: tuple[float, float] = (4.0, 0.4)
+    path_samples: str = "knots"
+    buffer_lon: float = 0.3
+    buffer_lat: float = 0.05
+    lane_end_margin: float = 10.0
+    lane_tol: float = 0.15
+    role_threshold: float | None = None
+    time_budget: float = 0.05
+    max_iter_ipopt: int = 40
+    max_iter_sqp: int = 10
+    max_iter_qp: int = 50
+    accept_iteration_limit: bool = False
+    dyn_tol: float = 1e-6
+    defect_tol: float = 1e-4
+    feas_tol: float = 1e-5
+    bound_tol: float = 1e-6
+
+    def __post_init__(self):
+        require_positive("RefineConfig.dt_ctrl", self.dt_ctrl)
+        if not self.a_bounds[0] < 0 < self.a_bounds[1]:
+            raise LFGCInputError(f"RefineConfig.a_bounds must bracket 0, got {self.a_bounds}")
+        for name in ("delta_max", "steer_rate_max", "jerk_max", "psi_max", "time_budget",
+                     "lane_tol", "lane_end_margin", "dyn_tol", "defect_tol", "feas_tol",
+                     "bound_tol"):
+            require_positive(f"RefineConfig.{name}", getattr(self, name))
+        for name in ("w_x", "w_y", "w_v", "w_psi", "w_acc", "w_jerk", "w_steer",
+                     "w_steer_rate", "w_lat_acc", "w_lat_jerk", "w_progress", "buffer_lon",
+                     "buffer_lat"):
+            if not getattr(self, name) >= 0:
+                raise LFGCInputError(f"RefineConfig.{name} must be >= 0, got {getattr(self, name)}")
+        require_choice("RefineConfig.path_samples", self.path_samples, ("all", "knots"))
+        if len(self.w_handover) != 3 or min(self.w_handover) < 0:
+            raise LFGCInputError(f"RefineConfig.w_handover must be 3 weights >= 0, "
+                                 f"got {self.w_handover}")
+        if len(self.axis_scale) != 2 or min(self.axis_scale) <= 0:
+            raise LFGCInputError(f"RefineConfig.axis_scale must be 2 lengths > 0, "
+                                 f"got {self.axis_scale}")
+        for name in ("max_iter_ipopt", "max_iter_sqp", "max_iter_qp"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 0:
+                raise LFGCInputError(f"RefineConfig.{name} must be an integer >= 0")

@@ -17,7 +17,7 @@ picklable module-level function of an :class:`~lfgc_opt.campaign.EpisodeSpec` al
   ``config``, overrides of the controller's :class:`~lfgc_opt.config.LFGCConfig` by
   section and field (``{"controller": {"epsilon": 0.1}, "library": {"N": 5}}``; JSON
   lists become tuples), and ``refine``, fields of the refined variants'
-  :class:`~lfgc_opt.refine.refiner.RefineConfig` (``{"w_jerk": 1.0}``), so a campaign
+  :class:`~lfgc_opt.config.RefineConfig` (``{"w_jerk": 1.0}``), so a campaign
   varies any controller setting from its config file (issue 13);
 - ``spec.variant`` names the controller, one of
   :data:`lfgc_opt.registry.CONTROLLER_NAMES` or an alias ('lfgc' = 'sampled'), built by
@@ -126,7 +126,7 @@ def controller_config(options: dict):
             for sec, fields in over.items()})
     refine_cfg = None
     if options.get("refine") is not None:
-        from ..refine.refiner import RefineConfig
+        from ..config import RefineConfig
 
         refine_cfg = _with_fields(RefineConfig(), options["refine"], "'refine'")
     return cfg, refine_cfg

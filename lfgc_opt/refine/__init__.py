@@ -1,9 +1,10 @@
 """Controllers beyond the paper: the sampled plan refined by a CasADi NLP, and the
 optimised MPC.
 
-- :mod:`.refiner` - :class:`~.refiner.TrajectoryRefiner`, :class:`~.refiner.RefineConfig`
-  (the NLP around the sampled plan: bicycle (1) `eq:kinematic_bicycle`, cost of (22)
-  `eq:opt_expect_reward`);
+- :mod:`.refiner` - :class:`~.refiner.TrajectoryRefiner` and its
+  :class:`~lfgc_opt.config.RefineConfig` (defined in ``config.py`` with the other
+  configurations, importable from ``.refiner`` too): the NLP around the sampled plan
+  (bicycle (1) `eq:kinematic_bicycle`, cost of (22) `eq:opt_expect_reward`);
 - :mod:`.variants` - :class:`~.variants.RefinedLFGC` (sampled step, then the refiner) and
   the comparison helpers (ride metrics, random merges);
 - :mod:`.optimised` - :class:`~.optimised.OptimisedLFGC` (the continuous form of (22));
