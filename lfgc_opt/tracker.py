@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .dynamics import BicycleParams
+from .dynamics import BicycleParams, path_curvature
 from .validation import LFGCInputError, require_finite, require_positive
 
 #: Fine-grid trajectory arrays the tracker reads (``Plan.trajectory`` keys).
@@ -110,7 +110,11 @@ def path_reference(traj: dict, tau: float, bicycle: BicycleParams,
         return Reference(x, y, v, course, course, float(ax * np.cos(course)
                                                         + ay * np.sin(course)), 0.0)
     course = float(np.arctan2(vy, vx))
-    kappa = (vx * ay - vy * ax) / v**3
+    kappa = float(path_curvature(vx, vy, ax, ay))
+    # The slip angle of a steady arc of the CG path, sin(beta) = l_r kappa: exact for the
+    # tracker's bicycle; the library's heading uses the quasi-static tan(delta) = L kappa
+    # (dynamics.steering_for_curvature), whose ~0.01 rad inconsistency is the known strict
+    # xfail tests/test_trajectories.py::test_library_kinematics_agree_with_bicycle_model.
     a = (vx * ax + vy * ay) / v
     beta = float(np.arcsin(np.clip(bicycle.l_r * kappa, -0.99, 0.99)))
     if max_steer is not None:
