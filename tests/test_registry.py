@@ -139,3 +139,32 @@ def test_controller_status():
     assert registry.controller_status("refined-ipopt") == "available"
     with pytest.raises(LFGCInputError):
         registry.controller_status("nope")
+
+
+def test_refined_step_leaves_the_sampled_diagnostics_alone():
+    """Issue 13: RefinedLFGC used to write its refinement info into the sampled step's
+    Diagnostics object (the very object the sampled plan carries on a fallback)."""
+    from lfgc_opt.config import LFGCConfig
+    from lfgc_opt.registry import make_controller
+    from lfgc_opt.sim.scenarios import leader_follower_scenario
+    from lfgc_opt.sim.simulator import World
+
+    cfg = LFGCConfig()
+    sc = leader_follower_scenario("b")
+    ctrl = make_controller("refined-ipopt", cfg, sc.road, "exact", nlp_time_budget=10.0)
+    world = World(sc, cfg, ctrl)
+    obs = world.observation()
+    seen = {}
+    orig = ctrl.sampled.step
+
+    def spy(o):
+        plan = orig(o)
+        seen["plan"], seen["info"] = plan, dict(plan.diagnostics.info)
+        return plan
+
+    ctrl.sampled.step = spy
+    out = ctrl.step(obs)
+    assert "refine" in out.diagnostics.info and "sampled_time" in out.diagnostics.info
+    assert seen["plan"].diagnostics.info == seen["info"]  # untouched
+    assert "refine" not in seen["plan"].diagnostics.info
+    assert out.diagnostics is not seen["plan"].diagnostics

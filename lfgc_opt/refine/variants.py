@@ -27,6 +27,7 @@ instant as the sampled plan's and with the ego within 0.15 m of the target-lane 
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 
@@ -90,12 +91,13 @@ class RefinedLFGC:
         res = self.refiner.refine(obs, plan)
         self.last_result = res
         self.fallbacks.count(res.fallback, res.reason, plan.diagnostics.fallback)
-        out = res.plan
-        d = out.diagnostics
+        # The refined plan gets its own Diagnostics (a copy, with its own info dict): the
+        # sampled step's object, which the refiner hands back on a fallback, is not changed.
+        d = replace(res.plan.diagnostics, info=dict(res.plan.diagnostics.info))
         d.info["refine"] = res.info()
         d.info["sampled_time"] = t_sampled
         d.compute_time = time.perf_counter() - t0
-        return out
+        return replace(res.plan, diagnostics=d)
 
 
 def fallback_reason_key(reason: str) -> str:
