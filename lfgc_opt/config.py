@@ -48,12 +48,26 @@ class VehicleGeometry:
     *choose*: footprint 5 x 2 m and c-zone margin (3.0, 0.5) m (NOTES: the group's forced-
     merge code), i.e. c-zone 8.0 x 2.5 m; s-zone margin (11.0, 0.7) m, i.e. 16.0 x 2.7 m,
     so that a merge into a gap of less than 32 m between centres costs comfort.
+
+    ``road_margin`` (long, lat) [m]: the box the ego keeps within the lateral road edges
+    (r2 and the road part of S_safe) is the footprint plus this margin; None: the c-zone,
+    as before session 7. *choose*: (0, 0), the footprint -- the group's T-ITS 2022 reward
+    tests a 5 x 2 m box against the road (NOTES), and the plan is realised exactly (a
+    tracker with lateral error would add it here). The closed end of the acceleration
+    lane is still tested with the c-zone. Why: at a crawl a lane change turns the car by
+    up to ~0.4 rad while its centre is still near the lane centre, and the rotated
+    8 m c-zone's rear corner then reaches 0.5 m past the right edge of the acceleration
+    lane -- every lane change from rest was excluded, so an ego that stopped for a gap
+    could never merge (dense_slow, docs/design.md "Room to merge from rest"). The
+    policy networks' game keeps the c-zone for every player (not part of their
+    fingerprint: :func:`lfgc_opt.reward.own_step_reward`).
     """
 
     length: float = 5.0
     width: float = 2.0
     c_margin: tuple[float, float] = (3.0, 0.5)
     s_margin: tuple[float, float] = (11.0, 0.7)
+    road_margin: tuple[float, float] | None = (0.0, 0.0)
 
     def __post_init__(self):
         require_positive("VehicleGeometry.length", self.length)
@@ -61,7 +75,10 @@ class VehicleGeometry:
         # Plausible road vehicles (a 30 m road train, 5 m wide): more is a unit error.
         require_in_range("VehicleGeometry.length", self.length, 0.1, 30.0)
         require_in_range("VehicleGeometry.width", self.width, 0.1, 5.0)
-        for name, m in (("c_margin", self.c_margin), ("s_margin", self.s_margin)):
+        margins = [("c_margin", self.c_margin), ("s_margin", self.s_margin)]
+        if self.road_margin is not None:
+            margins.append(("road_margin", self.road_margin))
+        for name, m in margins:
             require_pair(f"VehicleGeometry.{name}", m, "(long, lat)")
             require_nonnegative(f"VehicleGeometry.{name}[0]", m[0])
             require_nonnegative(f"VehicleGeometry.{name}[1]", m[1])
@@ -72,6 +89,15 @@ class VehicleGeometry:
     def c_half(self) -> tuple[float, float]:
         """Half length and half width of the collision box."""
         return (0.5 * (self.length + self.c_margin[0]), 0.5 * (self.width + self.c_margin[1]))
+
+    @property
+    def road_half(self) -> tuple[float, float]:
+        """Half length and half width of the box kept within the road edges: the
+        footprint plus ``road_margin`` (None: the c-zone)."""
+        if self.road_margin is None:
+            return self.c_half
+        m = self.road_margin
+        return (0.5 * (self.length + m[0]), 0.5 * (self.width + m[1]))
 
     @property
     def s_half(self) -> tuple[float, float]:
@@ -339,11 +365,23 @@ class ControllerConfig:
     (the lateral plans with ``emergency_decel`` held over the horizon), see
     docs/design.md "Fallback".
 
-    ``stop_margin`` [m] (default 0): the resting point must lie that far before the
-    end. Meant to leave room for a merge from standstill; with 10 m the dense-slow
-    short-lane stress (150 episodes) merged less often (83 % vs 87 %), so it is off;
-    with 15 m and the slow lane changes of ``LibraryConfig.T_lc_max``: 84.0 % vs 88.7 %
-    (150 episodes, seed 0) -- still off.
+    ``stop_margin`` [m] (default 0): every state's resting point must lie that far before
+    the end. Tried (session 4) as room for a merge from standstill: with 10 m the
+    dense-slow stress (150 episodes) merged less often (83 % vs 87 %), with 15 m 84.0 %
+    vs 88.7 %: on every state it also blocks the lane change that would use the room.
+    ``merge_room`` keeps the room on the waiting states only.
+
+    ``merge_room`` [m] (*choose*: 16): the room a *waiting* ego keeps between its resting
+    point (the front of its c-zone) and the lane end, so that a lane change from a
+    standstill still fits when a gap opens (:func:`~lfgc_opt.controller.stop_margins`):
+    the states of a candidate that are followed by lane keeping must be able to stop
+    that far before the end; the states of a lane change under way need only stop
+    before it (``stop_margin``). Never more than the ego can still brake for at the
+    library's strongest deceleration, so it cannot make the current state infeasible.
+    16 m puts the centre 20 m before the end, where change@1 from rest is feasible (from
+    16 m on). Measured (sampled, 1000 episodes, seed 0, with ``road_margin`` (0, 0)):
+    dense_slow 88.3 % -> see docs/campaigns.md "Session 7"; 0 (off) restores the old
+    stop point, 4-5 m before the end, from which no lane change is drivable.
 
     ``emergency_decel`` [m/s^2, > 0] (*choose*: 6.0): the braking the vehicle can be
     relied on to deliver, not the library's -4 m/s^2 level (that level is locked by the
@@ -440,6 +478,7 @@ class ControllerConfig:
     emergency_decel: float = 6.0
     lane_end_commit: str = "centre"
     stop_margin: float = 0.0
+    merge_room: float = 16.0
     hard_braking: float | None = 4.5
     environment_braking: float | None = 1.0
     replan_on_hard_braking: bool = True
@@ -455,6 +494,7 @@ class ControllerConfig:
         require_bool("ControllerConfig.fine_safety_check", self.fine_safety_check)
         require_in_range("ControllerConfig.emergency_decel", self.emergency_decel, 0.5, 15.0)
         require_in_range("ControllerConfig.stop_margin", self.stop_margin, 0.0, 50.0)
+        require_in_range("ControllerConfig.merge_room", self.merge_room, 0.0, 100.0)
         require_choice("ControllerConfig.lane_end_commit", self.lane_end_commit,
                        ("centre", "footprint"))
         if self.hard_braking is not None:

@@ -58,7 +58,7 @@ from .dynamics import longitudinal_step
 from .estimator import RoleEstimator
 from .game import EGO_DIM, PAIR_DIM
 from .policies import ExactGamePolicy, Policy
-from .reward import discount_weights, overlap_interval, own_step_reward
+from .reward import discount_weights, overlap_interval, own_step_reward, road_status
 from .road import MAX_ROAD_EXTENT, MergeRoad, require_same_road
 from .trajectories import (
     AX,
@@ -834,7 +834,7 @@ class SampledLFGC:
         else:
             fx, fy, fpsi, fv, ft = fine
             gx, gy, gpsi, gv = fx, fy, fpsi, fv
-        edges, end_hit = road.box_road_status(gx, gy, gpsi, hl, hw)
+        edges, end_hit = road_status(gx, gy, gpsi, g, road)
         # r2 at the control samples (every sub-th fine sample).
         on_road = edges & ~end_hit
         sub = lib_cfg.substeps
@@ -858,9 +858,9 @@ class SampledLFGC:
         barrier_clear = ~end_hit.any(axis=1)
         if cfg.controller.stop_before_end:
             body = (0.0, 0.0) if cfg.controller.lane_end_commit == "centre" else g.footprint_half
+            margin = stop_margins(obs.ego, ego_ctrl[:, :, LC_ELAPSED], gx.shape[1], cfg, road)
             overshoot = road.stop_overshoot(gx, gy, gpsi, gv, cfg.controller.emergency_decel,
-                                            body, g.c_half,
-                                            margin=cfg.controller.stop_margin).max(axis=1)
+                                            body, g.c_half, margin=margin).max(axis=1)
         else:
             overshoot = np.zeros(len(edges_ok))
         road_safe = edges_ok & barrier_clear & (overshoot <= 0.0)
@@ -1236,6 +1236,38 @@ def lane_change_completable(end, obs: Observation, beliefs, preds, y_end, cfg: L
                & (np.abs(y[:, 0, None, None] - ye) < hw + c_env[..., 1]) & active).any(axis=-1)
         ok &= ~hit.any(axis=0)
     return ok
+
+
+def stop_margins(ego, lc_elapsed, n_grid: int, cfg: LFGCConfig, road: MergeRoad):
+    """The room [m] each checked state of each candidate must leave between its resting
+    point and the lane end (the ``margin`` of :meth:`MergeRoad.stop_overshoot`).
+
+    ``ControllerConfig.stop_margin`` everywhere, and on the *waiting* states -- those
+    followed by lane keeping at the next control sample (``lc_elapsed`` ``(Kv, N+1)`` of
+    the candidates' control samples < 0: no lane change under way, or back in the lane
+    after an abort) -- at least ``ControllerConfig.merge_room``: an ego that waits for a
+    gap must come to rest where a lane change from a standstill still fits before the
+    end (a 5 m car needs ~18 m: docs/design.md, "Room to merge from rest"). The states of
+    a lane change under way keep the plain margin: the lane change is what uses that
+    room. The merge room never asks for more than the ego can still brake for at the
+    library's strongest deceleration from where it is now (an ego that is already past
+    that point keeps what is left), so it never makes the current state infeasible.
+    Returns a scalar or an ``(Kv, n_grid)`` array (``n_grid`` checked states after t = 0,
+    on the control samples or the fine grid).
+    """
+    cc = cfg.controller
+    if cc.merge_room <= cc.stop_margin:
+        return cc.stop_margin
+    decel = -min(cfg.library.accel_levels)
+    rest_now = ego[0] + cfg.geometry.c_half[0] + ego[VX] ** 2 / (2.0 * decel) if decel > 0 \
+        else np.inf
+    room = min(cc.merge_room, max(road.accel_lane_end - rest_now, cc.stop_margin))
+    N = lc_elapsed.shape[1] - 1
+    sub = n_grid // N
+    # the control sample at or after each checked state (fine sample f -> ceil(f / sub))
+    nxt = (np.arange(1, n_grid + 1) + sub - 1) // sub
+    waiting = lc_elapsed[:, nxt] < 0
+    return np.where(waiting, room, cc.stop_margin)
 
 
 def desired_speed(obs: Observation, cfg: LFGCConfig, road: MergeRoad) -> float:

@@ -158,13 +158,20 @@ def longitudinal_step(x, v, a, dt: float, v_min: float, v_max: float):
     a = np.asarray(a, dtype=float)
     v_free = v + a * dt
     up, down = a > 0, a < 0
-    hits = up & (v_free > v_max)
-    hits |= down & (v_free < v_min)
+    # A vehicle outside the limits (a car below the highway floor in a jam, one above
+    # the top speed) keeps its speed where the action would push it further out: braking
+    # never raises the speed, accelerating never lowers it. Clipping to the limit instead
+    # predicted a car at 5 m/s that brakes at 8 m/s, faster than one that keeps its speed
+    # (dense_slow: a yielding car stopped behind a waiting ego was predicted to drive into
+    # every merge in front of it). Within the limits this is the plain clip.
+    lo, hi = np.minimum(v_min, v), np.maximum(v_max, v)
+    hits = up & (v_free > hi)
+    hits |= down & (v_free < lo)
     if not hits.any():  # the common case: no limit reached within dt
         # a (dt^2 / 2) is (a / 2) dt^2 bitwise (halving is exact) with one array op less;
         # this runs ~20 times per controller step (library rollout, predictions)
         return x + v * dt + a * (0.5 * dt**2), v_free
-    limit = np.where(up, v_max, v_min)
+    limit = np.where(up, hi, lo)
     t_hit = np.where(hits, np.minimum(np.maximum((limit - v) / np.where(a == 0, 1.0, a), 0.0),
                                       dt), dt)
     v_next = np.where(hits, limit, v_free)

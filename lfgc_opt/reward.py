@@ -93,15 +93,29 @@ def discount_weights(reward: RewardConfig, n: int) -> np.ndarray:
     return reward.discount ** np.arange(n)
 
 
+def road_status(x, y, psi, geometry, road: MergeRoad):
+    """The road part of r2 and S_safe for poses (broadcasts): ``(inside_edges,
+    hits_lane_end)`` of :meth:`MergeRoad.box_road_status`, the edges tested with
+    ``geometry.road_half`` (the c-zone unless ``VehicleGeometry.road_margin`` is set)
+    and the closed end of the acceleration lane with the c-zone. On the road = inside
+    the edges and clear of the end."""
+    hl, hw = geometry.c_half
+    edges, end_hit = road.box_road_status(x, y, psi, hl, hw)
+    if geometry.road_half != (hl, hw):
+        edges = road.box_road_status(x, y, psi, *geometry.road_half)[0]
+    return edges, end_hit
+
+
 def own_step_reward(x, y, v, psi, cfg: LFGCConfig, road: MergeRoad,
                     desired_speed: float, on_road=None) -> np.ndarray:
     """w2 r2 + w3 r3 + w4 r4 for one vehicle at each sample (broadcasts).
 
-    ``on_road``: the c-zone-on-road test of these poses if the caller has it already."""
+    ``on_road``: the on-road test of these poses if the caller has it already (the
+    controller passes its :func:`road_status`); by default the c-zone on the road, the
+    game's model of every player (part of the policy networks' fingerprint)."""
     w = cfg.reward
-    hl, hw = cfg.geometry.c_half
     if on_road is None:
-        on_road = road.box_on_road(x, y, psi, hl, hw)
+        on_road = road.box_on_road(x, y, psi, *cfg.geometry.c_half)
     off_road = ~np.asarray(on_road)
     r3 = -np.abs(np.asarray(y) - road.lane_center(road.target_lane)) / road.lane_width
     r4 = -np.abs(np.asarray(v) - desired_speed) / cfg.library.ego_v_limits[1]

@@ -173,7 +173,8 @@ class MergeRoad:
         marking). The resting point is the front of the ``front_half`` box (the c-zone):
         x + its world x extent + v^2 / (2 decel); the speed v >= vx makes it conservative.
         Broadcasts over arrays of poses. ``margin`` [m]: the resting point must be that
-        far before the end (the overshoot is measured from ``accel_lane_end - margin``).
+        far before the end (the overshoot is measured from ``accel_lane_end - margin``); a
+        scalar, or an array broadcasting against the poses (a margin per pose).
 
         The lane end is a wall: a pose with a positive overshoot has no way left to stop
         in the lane, so a plan through it depends on merging in time.
@@ -182,7 +183,9 @@ class MergeRoad:
         # Only poses whose resting point may reach the end (front extent <= hl + hw |psi|)
         # and that may be in the lane need the exact test.
         out = np.zeros(x.shape)
-        end = self.accel_lane_end - margin
+        end = self.accel_lane_end - np.asarray(margin, dtype=float)
+        if end.ndim:  # a margin per pose
+            end = np.broadcast_to(end, x.shape)
         a = np.abs(psi)
         rest_ub = x + front_half[0] + front_half[1] * a + v * v / (2.0 * decel)
         cand = (rest_ub > end) & (
@@ -192,7 +195,8 @@ class MergeRoad:
             c, s = np.abs(np.cos(pe)), np.abs(np.sin(pe))
             in_lane = ye - (body_half[0] * s + body_half[1] * c) < self.merge_boundary_y
             rest = xe + front_half[0] * c + front_half[1] * s + ve * ve / (2.0 * decel)
-            out[cand] = np.where(in_lane, np.maximum(rest - end, 0.0), 0.0)
+            end_c = end[cand] if end.ndim else end
+            out[cand] = np.where(in_lane, np.maximum(rest - end_c, 0.0), 0.0)
         return out
 
     def lane_end_cap(self, y, half_length) -> np.ndarray:

@@ -87,7 +87,7 @@ def split_params(params: dict) -> tuple[ScenarioRanges, dict]:
 
 def _with_fields(obj, fields, where: str):
     """``dataclasses.replace(obj, **fields)`` with the field names checked (JSON lists
-    become tuples where the field holds a tuple)."""
+    become tuples)."""
     import dataclasses
 
     if not isinstance(fields, dict):
@@ -97,8 +97,9 @@ def _with_fields(obj, fields, where: str):
     if unknown:
         raise LFGCInputError(f"option {where}: unknown field(s) {unknown}; expected some of "
                              f"{', '.join(sorted(known))}")
-    values = {k: tuple(v) if isinstance(v, list) and isinstance(getattr(obj, k), tuple)
-              else v for k, v in fields.items()}
+    # every configuration is frozen and hashable: JSON lists are tuples there (also for
+    # a field whose default is None, e.g. VehicleGeometry.road_margin)
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()}
     try:
         return dataclasses.replace(obj, **values)
     except (TypeError, ValueError) as exc:

@@ -86,6 +86,7 @@ from ..controller import (
     fine_positions,
     predict_environment,
     predict_lateral,
+    stop_margins,
 )
 from ..dynamics import (
     casadi_ops,
@@ -96,7 +97,7 @@ from ..dynamics import (
     steering_for_curvature,
 )
 from ..motion import ego_poses, first_motion_violation
-from ..reward import boxes_overlap
+from ..reward import boxes_overlap, road_status
 from ..road import MergeRoad
 from ..trajectories import EGO_DIM, LANE, LC_ELAPSED
 from ..validation import LFGCInputError, require_choice
@@ -176,6 +177,7 @@ class _Problem:
     sampled_checks: dict | None
     m: int
     ego0: np.ndarray | None = None  # the planning state at the plan start (obs.ego)
+    stop_margin: np.ndarray | float = 0.0  # (1, T-1) or scalar: controller.stop_margins
 
 
 # --------------------------------------------------------------------------- helpers
@@ -747,6 +749,10 @@ class TrajectoryRefiner:
                         probs=probs,
                         completion=completion, sampled_checks=None, m=m,
                         ego0=np.asarray(obs.ego, dtype=float).copy())
+        # The sampled controller's stop-before-the-end margins, per fine sample of the
+        # reference plan (its waiting states keep the merge room).
+        lc_ctrl = plan.plan_states[::self.cfg.library.substeps, LC_ELAPSED][None, :]
+        prob.stop_margin = stop_margins(obs.ego, lc_ctrl, len(ref) - 1, self.cfg, road)
         return prob
 
     def _environment_in_reach(self, env, s0, ref, accel) -> tuple[np.ndarray, np.ndarray]:
@@ -796,13 +802,14 @@ class TrajectoryRefiner:
         x, y, psi = (np.asarray(a, dtype=float) for a in (x, y, psi))
         single = x.ndim == 1
         x, y, psi = (np.atleast_2d(a)[:, 1:] for a in (x, y, psi))  # (B, T-1)
-        road_bad = (~self.road.box_on_road(x, y, psi, *ch)).sum(axis=1)
+        edges, end_hit = road_status(x, y, psi, self.cfg.geometry, self.road)
+        road_bad = (~edges | end_hit).sum(axis=1)
         cc, g = self.cfg.controller, self.cfg.geometry
         if cc.stop_before_end and v is not None:
             body = (0.0, 0.0) if cc.lane_end_commit == "centre" else g.footprint_half
             v = np.atleast_2d(np.asarray(v, dtype=float))[:, 1:]
             over = self.road.stop_overshoot(x, y, psi, v, cc.emergency_decel, body,
-                                            ch, margin=cc.stop_margin).max(axis=1)
+                                            ch, margin=prob.stop_margin).max(axis=1)
         else:
             over = np.zeros(len(x))
         sl = slice(1, None)
