@@ -158,13 +158,15 @@ def longitudinal_step(x, v, a, dt: float, v_min: float, v_max: float):
     a = np.asarray(a, dtype=float)
     v_free = v + a * dt
     up, down = a > 0, a < 0
-    # A vehicle outside the limits (a car below the highway floor in a jam, one above
-    # the top speed) keeps its speed where the action would push it further out: braking
-    # never raises the speed, accelerating never lowers it. Clipping to the limit instead
-    # predicted a car at 5 m/s that brakes at 8 m/s, faster than one that keeps its speed
-    # (dense_slow: a yielding car stopped behind a waiting ego was predicted to drive into
-    # every merge in front of it). Within the limits this is the plain clip.
-    lo, hi = np.minimum(v_min, v), np.maximum(v_max, v)
+    # A vehicle below the floor (a car in a jam under the highway library's 8 m/s) keeps
+    # its speed when it brakes: braking never raises the speed. Clipping to the floor
+    # instead predicted a car at 5 m/s that brakes at 8 m/s, faster than one that keeps
+    # its speed (dense_slow: a yielding car stopped behind a waiting ego was predicted to
+    # drive into every merge in front of it). Within the limits this is the plain clip.
+    # Above v_max the clip stays as it was: the policy networks' reach-gap features
+    # (learning.learned.FeatureMap) were built with it.
+    lo = np.minimum(v_min, v)
+    hi = v_max
     hits = up & (v_free > hi)
     hits |= down & (v_free < lo)
     if not hits.any():  # the common case: no limit reached within dt

@@ -40,9 +40,9 @@ def test_braking_below_the_floor_keeps_the_speed_by_hand():
     # 5 m/s (5 m), it is not lifted to the floor (8 m) as before
     x, v = longitudinal_step(0.0, 5.0, -4.0, 1.0, 8.0, 35.0)
     assert (float(x), float(v)) == (5.0, 5.0)
-    # accelerating above the top speed keeps it too: 40 m/s, 40 m
+    # above the top speed the clip is unchanged (the networks' features use it): 40 -> 35
     x, v = longitudinal_step(0.0, 40.0, 2.0, 1.0, 8.0, 35.0)
-    assert (float(x), float(v)) == (40.0, 40.0)
+    assert (float(x), float(v)) == (35.0, 35.0)
     # it may still accelerate from below the floor (5 -> 7 m/s, 6 m) ...
     x, v = longitudinal_step(0.0, 5.0, 2.0, 1.0, 8.0, 35.0)
     assert (float(x), float(v)) == pytest.approx((6.0, 7.0))
@@ -54,7 +54,7 @@ def test_braking_below_the_floor_keeps_the_speed_by_hand():
 
 def test_braking_never_predicts_faster_than_keeping():
     rng = np.random.default_rng(0)
-    v = rng.uniform(0.0, 40.0, 500)
+    v = rng.uniform(0.0, 35.0, 500)
     for dt in (0.1, 1.0):
         _, v_brake = longitudinal_step(0.0, v, -4.0, dt, 8.0, 35.0)
         x_brake, _ = longitudinal_step(0.0, v, -4.0, dt, 8.0, 35.0)

@@ -65,13 +65,19 @@ def test_no_candidate_leaves_the_lane_before_merge_start():
     assert not any(d.fallback for d in res.diagnostics)
 
 
+@pytest.mark.parametrize("road_margin", [(0.0, 0.0), None])
 @pytest.mark.parametrize("x0", [0.0, 60.0, 100.0])
-def test_every_feasible_candidate_respects_merge_start(x0):
-    """All candidates marked feasible keep their c-zone box (at every 0.1 s sample) off the
-    marker while any part of it is before the merge start."""
+def test_every_feasible_candidate_respects_merge_start(x0, road_margin):
+    """All candidates marked feasible keep their road box (at every 0.1 s sample) off the
+    marker while any part of it is before the merge start: the footprint by default
+    (``VehicleGeometry.road_margin`` = (0, 0)), the c-zone with ``road_margin=None``."""
+    from dataclasses import replace
+
     from lfgc_opt import Observation, build_ego_library, initial_ego_state
 
     cfg = LFGCConfig()
+    cfg = replace(cfg, geometry=replace(cfg.geometry, road_margin=road_margin))
+    HL, HW = cfg.geometry.road_half
     road = MergeRoad(merge_start_x=120.0)
     ctrl = SampledLFGC(cfg, road)
     ego = initial_ego_state(x0, 0.0, 25.0)

@@ -54,14 +54,23 @@ def _fine_poses(plan):
     return tr["x"][1:], tr["y"][1:], tr["psi"][1:], tr["v"][1:]
 
 
-def _overshoot(road, x, y, psi, v, decel=A_E):
+def _overshoot(road, x, y, psi, v, decel=A_E, margin=0.0):
     """Independent stop-before-the-end test: for the poses whose centre is still in the
-    acceleration lane, how far the front of the c-zone would come to rest past the end."""
+    acceleration lane, how far the front of the c-zone would come to rest past
+    ``accel_lane_end - margin``."""
     hl, hw = G.c_half
     front = x + hl * np.abs(np.cos(psi)) + hw * np.abs(np.sin(psi))
     rest = front + v**2 / (2 * decel)
     in_lane = y < road.merge_boundary_y
-    return np.where(in_lane, np.maximum(rest - road.accel_lane_end, 0.0), 0.0)
+    return np.where(in_lane, np.maximum(rest - (road.accel_lane_end - margin), 0.0), 0.0)
+
+
+def _on_road(road, x, y, psi):
+    """Independent road part of S_safe: the footprint (road box) within the edges and the
+    c-zone clear of the closed end of the acceleration lane."""
+    edges = road.box_road_status(x, y, psi, *G.road_half)[0]
+    end_hit = road.box_road_status(x, y, psi, *G.c_half)[1]
+    return edges & ~end_hit
 
 
 # ------------------------------------------------------------------ road helpers
@@ -148,7 +157,7 @@ def test_property_non_fallback_plans_stay_on_road_on_the_fine_grid():
             continue
         checked += 1
         x, y, psi, v = _fine_poses(plan)
-        on_road = road.box_on_road(x, y, psi, *G.c_half)
+        on_road = _on_road(road, x, y, psi)
         assert on_road.all(), (s.tolist(), plan.diagnostics.lateral_plan)
         assert np.all(np.abs(plan.trajectory["psi"]) <= PSI_MAX + 1e-12), s.tolist()
         assert np.all(_overshoot(road, x, y, psi, v) == 0.0), s.tolist()
@@ -158,8 +167,11 @@ def test_property_non_fallback_plans_stay_on_road_on_the_fine_grid():
 # ------------------------------------------------------------- the lane end is a wall
 def test_stop_rule_excludes_candidates_that_cannot_stop_before_the_end():
     """Lane keeping 100 m before the end at 25 m/s on an empty road: a candidate is
-    feasible iff the resting point (6 m/s^2) from each of its states is before the end;
-    the candidates that brake early are, those that keep the speed are not."""
+    feasible iff the resting point (6 m/s^2) from each of its states is before the end,
+    and from each of its *waiting* states (followed by lane keeping at the next control
+    sample) merge_room = 16 m before it (the ego can still brake for that: at -4 m/s^2
+    it rests at 200 + 4 + 625 / 8 = 282.1 m, 17.9 m before the end); the candidates that
+    brake early are, those that keep the speed are not."""
     road = MergeRoad(accel_lane_end=300.0)
     ego = initial_ego_state(200.0, 0.0, 25.0)
     ctrl = _controller(road)
@@ -168,10 +180,16 @@ def test_stop_rule_excludes_candidates_that_cannot_stop_before_the_end():
     lib = plan.library
     fine = build_ego_library(ego, CFG.library, road, dt=CFG.library.dt_fine)
     sl = slice(1, None)
+    sub = CFG.library.substeps
+    n_fine = fine.x.shape[2] - 1
+    next_sample = sub * ((np.arange(1, n_fine + 1) + sub - 1) // sub)
+    waiting = fine.lc_elapsed[0][:, next_sample] < 0
+    assert CFG.controller.merge_room == 16.0
+    margin = np.where(waiting, 16.0, 0.0)
     over = _overshoot(road, fine.x[0, :, sl], fine.y[0, :, sl], fine.heading[0, :, sl],
-                      fine.speed[0, :, sl]).max(axis=1)
-    on_road = road.box_on_road(fine.x[0, :, sl], fine.y[0, :, sl], fine.heading[0, :, sl],
-                               *G.c_half).all(axis=1)
+                      fine.speed[0, :, sl], margin=margin).max(axis=1)
+    on_road = _on_road(road, fine.x[0, :, sl], fine.y[0, :, sl],
+                       fine.heading[0, :, sl]).all(axis=1)
     heading = (np.abs(fine.heading[0]) <= PSI_MAX).all(axis=1)
     expected = lib.valid[0] & (over == 0.0) & on_road & heading
     np.testing.assert_array_equal(d.feasible, expected)
@@ -305,8 +323,13 @@ def test_refiner_rejects_a_plan_that_cannot_stop_before_the_end(refiner):
     assert road.box_on_road(states[:, 0], states[:, 1], states[:, 3], *G.c_half).all()
     ok, why, checks = refiner.verify(states, controls, prob)
     assert not ok and why.startswith("stop before the end"), why
-    # resting point of the last state: x + 4 + 25^2 / 12 past the end
-    expected = states[-1, 0] + G.c_half[0] + 25.0**2 / (2 * A_E) - road.accel_lane_end
+    # The reference plan waits (keeps its lane) to the end of the horizon, so the last
+    # state keeps merge_room = 16 m (the ego could still brake for it: at -4 m/s^2 from
+    # 110 m before the end at 25 m/s it rests 110 - 4 - 78.1 = 27.9 m before it); its
+    # resting point x + 4 + 25^2 / 12 lies that much further past end - 16.
+    assert plan.plan_states[-1, 6] < 0
+    expected = (states[-1, 0] + G.c_half[0] + 25.0**2 / (2 * A_E)
+                - (road.accel_lane_end - 16.0))
     assert checks["stop_overshoot"] == pytest.approx(expected)
 
 

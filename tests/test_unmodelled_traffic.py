@@ -198,11 +198,25 @@ def test_past_the_marking_the_ego_does_not_turn_back_for_comfort():
     marking, the s-zone term of a car behind made "abort" the best candidate; the ego
     turned back into the acceleration lane and stopped at the wall (the old classifier
     counted the brief merge as a success)."""
-    _, res = _episode("weaving", 8851499537974741642, "lfgc")
+    sc, res = _episode("weaving", 8851499537974741642, "lfgc")
     assert res.outcome == "success", res.info
+    boundary = sc.road.merge_boundary_y
+
+    def turned_back(r) -> bool:  # the centre crossed the marking, then came back
+        y = r.ego[:, 1]
+        past = np.flatnonzero(y > boundary)
+        return bool(past.size and (y[past[0]:] < boundary).any())
+
+    assert not turned_back(res)
     _, old = _episode("weaving", 8851499537974741642, "lfgc", abort_past_marking=True)
-    assert old.outcome == "fail_to_merge"
-    assert old.info["merged_at"] is None  # its brief merge did not hold
+    assert turned_back(old)
+    # Since session 7 the waiting ego keeps room before the end (merge_room) and merges
+    # again 10 s later; without that room the turn back ended at the wall.
+    assert old.outcome == "success" and old.merge_time > res.merge_time + 5.0
+    _, old0 = _episode("weaving", 8851499537974741642, "lfgc", abort_past_marking=True,
+                       merge_room=0.0)
+    assert turned_back(old0) and old0.outcome == "fail_to_merge"
+    assert old0.info["merged_at"] is None  # its brief merge did not hold
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")
