@@ -150,16 +150,19 @@ def test_stopped_ego_16_to_18m_before_the_end_merges_into_a_free_lane(gap):
     assert r_old.outcome != "success"
 
 
-def blocked_then_free(n_train: int = 20):
+def blocked_then_free(n_train: int = 12):
     """A train of constant-speed cars at 10 m/s, 12 m apart (7 m bumper gaps: no merge),
-    alongside the ego until its last car has passed; then the target lane is free."""
+    alongside the ego until its last car has passed (~16 s); then the target lane is
+    free. Environment vehicles (constant-speed predictions): the stop point and the merge
+    from rest are the controller's, not the game's (at rest the pair states leave the
+    networks' domain and the exact game would cost ~1 s per step)."""
     from lfgc_opt.sim.scenario_spec import VehicleSpec
 
-    cars = tuple(VehicleSpec(vehicle_id=k + 1, x=140.0 - 12.0 * k, v=10.0, lane=1,
-                             driver="constant", interacting=k < 3)
+    cars = tuple(VehicleSpec(vehicle_id=k + 1, x=150.0 - 12.0 * k, v=10.0, lane=1,
+                             driver="constant", interacting=False)
                  for k in range(n_train))
     return Scenario(name="blocked", ego_x=100.0, ego_v=12.0, vehicles=cars, road=ROAD,
-                    duration=40.0)
+                    duration=28.0)
 
 
 def test_the_waiting_ego_stops_with_room_and_merges_once_the_lane_is_free():
