@@ -106,8 +106,12 @@ class IDMDriver(Driver):
     ``yield_to_ego``.
 
     A yielding driver treats the ego as its target vehicle as soon as the ego is ahead of
-    it (the paper: "follow the ego vehicle with time headway T"), and the vehicle ahead in
-    its own lane when that one is closer.
+    it (the paper: "follow the ego vehicle with time headway T") and keeps following the
+    vehicle ahead in its own lane too: it applies the lower of the two IDM accelerations.
+    (Until session 7 it followed whichever of the two was *closer*: following the ego
+    in the acceleration lane at 19 m/s it closed on a car of its own lane at 7.5 m/s and
+    ran into it when that car braked -- dense_slow seed 1, episode 124, a collision
+    between two simulated drivers.)
     """
 
     def __init__(self, T: float = 1.0, yield_to_ego: bool = False, params: IDMParams | None = None):
@@ -119,12 +123,14 @@ class IDMDriver(Driver):
         self.kind = "idm_yield" if yield_to_ego else "idm"
 
     def acceleration(self, world, idx: int, commanded: float) -> float:
+        v = world.states[idx, 2]
         gap, dv = world.front_gap(idx)
+        a = float(idm_acceleration(v, gap, dv, self.params))
         if self.yield_to_ego:
             g_e, dv_e = world.gap_to_ego(idx)
-            if g_e < gap:
-                gap, dv = g_e, dv_e
-        return float(idm_acceleration(world.states[idx, 2], gap, dv, self.params))
+            if np.isfinite(g_e):
+                a = min(a, float(idm_acceleration(v, g_e, dv_e, self.params)))
+        return a
 
 
 DRIVER_KINDS = ("leader", "follower", "constant", "idm", "idm_yield", "replay")

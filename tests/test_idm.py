@@ -128,3 +128,60 @@ def test_run_idm_experiment_writes_summary_and_figure(tmp_path, case, policy):
     row = summary["cases"][0]
     assert row["case"] == case and row["expected_slot"] == IDM_CASES[case][1]
     assert summary["all_expected"]
+
+
+class _TwoTargets:
+    """A stand-in world: vehicle 0 with a car of its own lane and the ego ahead."""
+
+    def __init__(self, v, front, ego):
+        self.states = np.array([[0.0, 3.7, v]])
+        self._front, self._ego = front, ego
+
+    def front_gap(self, idx):
+        return self._front
+
+    def gap_to_ego(self, idx):
+        return self._ego
+
+
+def test_yielding_driver_brakes_for_the_more_constraining_of_ego_and_front_car():
+    """dense_slow seed 1, episode 124: a yielding IDM driver at 18.7 m/s followed the ego
+    (12.5 m ahead in the acceleration lane, 19 m/s) because it was *closer* than the car
+    of its own lane (19.4 m ahead at 11.2 m/s), and ran into that car when it braked.
+    It now applies the lower of the two IDM accelerations."""
+    from lfgc_opt.drivers import IDMDriver
+
+    v = 18.7
+    front, ego = (19.4, v - 11.2), (12.5, v - 19.0)
+    drv = IDMDriver(T=1.0, yield_to_ego=True)
+    a_front = float(idm_acceleration(v, *front, drv.params))
+    a_ego = float(idm_acceleration(v, *ego, drv.params))
+    assert a_front < a_ego  # the car of its own lane is the binding one
+    # by hand: s* = 2 + 18.7 + 18.7 * 7.5 / (2 sqrt(12)) = 40.94 m; (s* / 19.4)^2 = 4.45:
+    # a = 4 (1 - (18.7 / 32)^4 - 4.45) = -14.3 -> clipped to a_min = -8
+    assert a_front == pytest.approx(-8.0)
+    assert drv.acceleration(_TwoTargets(v, front, ego), 0, 0.0) == pytest.approx(a_front)
+    # with the ego the binding one (slower, closer) it follows the ego as before
+    slow_ego = (12.5, v - 10.0)
+    a_slow = float(idm_acceleration(v, *slow_ego, drv.params))
+    assert drv.acceleration(_TwoTargets(v, (60.0, 0.0), slow_ego), 0, 0.0) == pytest.approx(
+        min(a_slow, float(idm_acceleration(v, 60.0, 0.0, drv.params))))
+    # the plain IDM driver ignores the ego
+    plain = IDMDriver(T=1.0)
+    assert plain.acceleration(_TwoTargets(v, front, ego), 0, 0.0) == pytest.approx(a_front)
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_dense_slow_episode_124_has_no_collision_between_simulated_drivers():
+    from pathlib import Path
+
+    from lfgc_opt.campaign.specs import make_specs
+    from lfgc_opt.experiments.campaign_cli import load_config
+    from lfgc_opt.experiments.campaign_episode import episode_fn
+
+    cfg = Path(__file__).resolve().parents[1] / "experiments/configs/stress_dense_slow.json"
+    params = load_config(cfg)
+    params["nlp_time_budget"] = 10.0
+    spec = make_specs(["lfgc"], 125, seed=1, params=params)[124]
+    row = episode_fn(spec)
+    assert row["outcome"] == "success", row["end_reason"]
