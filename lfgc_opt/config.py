@@ -702,6 +702,16 @@ class RefineConfig:
     trajectory re-integrated with ``euler_step``, ``defect_tol`` on the NLP's
     multiple-shooting nodes, ``feas_tol`` on the NLP constraints at the solution,
     ``bound_tol`` on bounds.
+
+    ``merge_room`` [m] (default 0; None: the configuration's
+    ``ControllerConfig.merge_room``): the merge room of the refined (and optimised)
+    variants' sampled stage and verification. Off for them for now: the NLP does not
+    model the stop-before-the-end rule (its verification rejects 2-6 % of the refined
+    plans for it, the first fallback reason), and with the room on, refined-ipopt had
+    one collision in 10 000 stress episodes (weaving seed 0, episode 915: the ego came in
+    fast, every candidate was infeasible 21 m before the end, and the fallback turned
+    into the target lane in front of a car; with the room off it merges at 10 s).
+    Measured in docs/campaigns.md "Session 7".
     """
 
     dt_ctrl: float = 0.2
@@ -738,9 +748,12 @@ class RefineConfig:
     defect_tol: float = 1e-4
     feas_tol: float = 1e-5
     bound_tol: float = 1e-6
+    merge_room: float | None = 0.0
 
     def __post_init__(self):
         require_positive("RefineConfig.dt_ctrl", self.dt_ctrl)
+        if self.merge_room is not None:
+            require_in_range("RefineConfig.merge_room", self.merge_room, 0.0, 100.0)
         if not self.a_bounds[0] < 0 < self.a_bounds[1]:
             raise LFGCInputError(f"RefineConfig.a_bounds must bracket 0, got {self.a_bounds}")
         for name in ("delta_max", "steer_rate_max", "jerk_max", "psi_max", "time_budget",

@@ -122,9 +122,18 @@ def make_controller(name: str, cfg: LFGCConfig | None = None, road: MergeRoad | 
         from .experiments.baselines import FrozenBeliefLFGC
 
         return FrozenBeliefLFGC(cfg, road, policy)
-    sampled = SampledLFGC(cfg, road, policy)
     if name == "sampled":
-        return sampled
+        return SampledLFGC(cfg, road, policy)
+    from .refine.refiner import RefineConfig
+
+    # The optimisation variants' own merge room (RefineConfig.merge_room; off by default:
+    # their NLP does not model the stop-before-the-end rule yet).
+    room = (opt_cfg.refine_cfg if name == "optimised" and opt_cfg is not None
+            else refine_cfg or RefineConfig()).merge_room
+    if room is not None:
+        cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller,
+                                                                      merge_room=room))
+    sampled = SampledLFGC(cfg, road, policy)
     if name == "optimised":
         from .refine.optimised import OptimisedConfig, OptimisedLFGC
 
@@ -133,7 +142,7 @@ def make_controller(name: str, cfg: LFGCConfig | None = None, road: MergeRoad | 
             opt_cfg = dataclasses.replace(opt_cfg, refine_cfg=dataclasses.replace(
                 opt_cfg.refine_cfg, time_budget=nlp_time_budget))
         return OptimisedLFGC(sampled, opt_cfg)
-    from .refine.refiner import RefineConfig, TrajectoryRefiner
+    from .refine.refiner import TrajectoryRefiner
     from .refine.solvers import solver_spec
     from .refine.variants import RefinedLFGC
 
