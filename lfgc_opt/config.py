@@ -379,9 +379,11 @@ class ControllerConfig:
     before it (``stop_margin``). Never more than the ego can still brake for at the
     library's strongest deceleration, so it cannot make the current state infeasible.
     16 m puts the centre 20 m before the end, where change@1 from rest is feasible (from
-    16 m on). Measured (sampled, 1000 episodes, seed 0, with ``road_margin`` (0, 0)):
-    dense_slow 88.3 % -> see docs/campaigns.md "Session 7"; 0 (off) restores the old
-    stop point, 4-5 m before the end, from which no lane change is drivable.
+    16 m on). Measured (sampled, 1000 episodes per family and seed, with ``road_margin``
+    (0, 0)): dense_slow 88.3 / 88.8 % -> 99.6 / 99.7 %, default 97.6 / 98.8 % -> 99.5 /
+    99.7 %, 0 collisions (docs/campaigns.md "Session 7"); 0 (off) restores the old stop
+    point, 4-5 m before the end, from which no lane change is drivable. The refined and
+    optimised variants replace it by ``RefineConfig.merge_room`` (0 by default).
 
     ``emergency_decel`` [m/s^2, > 0] (*choose*: 6.0): the braking the vehicle can be
     relied on to deliver, not the library's -4 m/s^2 level (that level is locked by the
