@@ -8,6 +8,8 @@ second; one slow test runs the exact game.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -352,7 +354,13 @@ def test_make_controller_names():
     for name in VARIANTS:
         c = make_controller(name, CFG, ROAD, policy=FixedPolicy(CFG, ROAD))
         assert c.name == name
-        assert hasattr(c, "step") and hasattr(c, "reset") and c.cfg is CFG
+        # the configuration given, with the optimisation variants' own merge room
+        # (RefineConfig.merge_room, 0 by default)
+        assert hasattr(c, "step") and hasattr(c, "reset")
+        if name.startswith("refined") or name == "optimised":
+            assert c.cfg == replace(CFG, controller=replace(CFG.controller, merge_room=0.0))
+        else:
+            assert c.cfg is CFG
     assert isinstance(make_controller("refined-sqp", CFG, ROAD), RefinedLFGC)
     assert make_controller("refined-sqp", CFG, ROAD).refiner.solver_name == "sqpmethod"
 

@@ -45,7 +45,15 @@ def test_sampled_alias_builds_the_same_controller():
 def test_every_name_builds_a_controller_named_so(name):
     ctrl = registry.make_controller(name, CFG, ROAD, ExactGamePolicy(CFG, ROAD))
     assert ctrl.name == name
-    assert ctrl.cfg is CFG and ctrl.road is ROAD
+    assert ctrl.road is ROAD
+    if name.startswith("refined") or name == "optimised":
+        # the optimisation variants run with their own merge room (RefineConfig.merge_room,
+        # 0 by default); everything else is the configuration given
+        from dataclasses import replace
+
+        assert ctrl.cfg == replace(CFG, controller=replace(CFG.controller, merge_room=0.0))
+    else:
+        assert ctrl.cfg is CFG
     if name in registry.POLICY_CONTROLLERS:
         assert isinstance(ctrl.policy, ExactGamePolicy)
 
