@@ -36,7 +36,8 @@ def test_own_simulator_example_merges():
     "t = 5.3 s behind it is s-zone free only under that prediction, and once started "
     "(t = 6.3 s, x = 235 m) its continuation overlaps 13's s-zone at the first sample "
     "(continue -115.0 vs abort@0 -45.4): abort; later changes break the "
-    "stop-before-the-end rule and the ego stops at x = 304 m. With the predictions "
+    "stop-before-the-end rule and the ego stops at x = 304 m (session 7, with the merge "
+    "room: 290.6 m). With the predictions "
     "capped at 0 m/s^2 the same episode merges (test_highway_env.py::"
     "test_doc_example_merges_when_drivers_are_not_predicted_to_accelerate)"))
 def test_highway_env_example_runs():
