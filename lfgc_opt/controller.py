@@ -822,13 +822,13 @@ class SampledLFGC:
         epsi, ev = heading[:, after], speed[:, after]
         lam = discount_weights(w, N)
 
-        hl, hw = g.c_half
         # S_safe's road part on the grid that is checked (the fine grid with the fine
         # safety check: between two control samples a lane change can swing the c-zone
-        # past the lane end): the c-zone within the road edges and clear of the end
-        # barrier; kinematic feasibility |psi| <= psi_max (no sideways driving at low
-        # speed; the bound includes t = 0, where the plan's heading depends on its first
-        # command through the path curvature); the stop-before-the-end rule.
+        # past the lane end): the footprint within the road edges and the c-zone clear of
+        # the end barrier (reward.road_status); kinematic feasibility |psi| <= psi_max
+        # (no sideways driving at low speed; the bound includes t = 0, where the plan's
+        # heading depends on its first command through the path curvature); the
+        # stop-before-the-end rule.
         if fine is None:
             gx, gy, gpsi, gv = ex, ey, epsi, ev
         else:

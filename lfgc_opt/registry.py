@@ -128,8 +128,12 @@ def make_controller(name: str, cfg: LFGCConfig | None = None, road: MergeRoad | 
 
     # The optimisation variants' own merge room (RefineConfig.merge_room; off by default:
     # their NLP does not model the stop-before-the-end rule yet).
-    room = (opt_cfg.refine_cfg if name == "optimised" and opt_cfg is not None
-            else refine_cfg or RefineConfig()).merge_room
+    if name == "optimised":
+        from .refine.optimised import OptimisedConfig
+
+        room = (opt_cfg or OptimisedConfig()).refine_cfg.merge_room
+    else:
+        room = (refine_cfg or RefineConfig()).merge_room
     if room is not None:
         cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller,
                                                                       merge_room=room))

@@ -99,11 +99,7 @@ def road_status(x, y, psi, geometry, road: MergeRoad):
     ``geometry.road_half`` (the c-zone unless ``VehicleGeometry.road_margin`` is set)
     and the closed end of the acceleration lane with the c-zone. On the road = inside
     the edges and clear of the end."""
-    hl, hw = geometry.c_half
-    edges, end_hit = road.box_road_status(x, y, psi, hl, hw)
-    if geometry.road_half != (hl, hw):
-        edges = road.box_road_status(x, y, psi, *geometry.road_half)[0]
-    return edges, end_hit
+    return road.box_road_status(x, y, psi, *geometry.road_half, end_half=geometry.c_half)
 
 
 def own_step_reward(x, y, v, psi, cfg: LFGCConfig, road: MergeRoad,

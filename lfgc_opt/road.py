@@ -115,13 +115,16 @@ class MergeRoad:
         inside_edges, hits_end = self.box_road_status(x, y, psi, half_length, half_width)
         return inside_edges & ~hits_end
 
-    def box_road_status(self, x, y, psi, half_length, half_width):
+    def box_road_status(self, x, y, psi, half_length, half_width, end_half=None):
         """The two parts of :meth:`box_on_road`: ``(inside_edges, hits_lane_end)``.
 
         ``inside_edges``: every corner within the lateral road edges; ``hits_lane_end``:
         the box touches the closed part of the acceleration lane past its end (x >
         accel_lane_end, y < merge_boundary_y). The controller treats the latter as an
         obstacle -- the end barrier -- like a vehicle, not as a mere road departure.
+        ``end_half``: (half length, half width) of the box tested against the lane end
+        instead (default: the same box), e.g. the footprint for the edges and the c-zone
+        for the end (:func:`lfgc_opt.reward.road_status`).
         """
         x, y, psi = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (x, y, psi)))
         # Bounds of the world-axis extents without trigonometry (|sin psi| <= |psi|,
@@ -153,6 +156,9 @@ class MergeRoad:
                 ey = half_length * s + half_width * c
                 inside_edges[near_mark] &= ~((xm - ex < self.merge_start_x)
                                              & (ym - ey < qy - 1e-9) & (ym + ey > qy + 1e-9))
+        if end_half is not None and tuple(end_half) != (half_length, half_width):
+            half_length, half_width = end_half
+            ey_ub = half_length * a + half_width
         near_end = ((x + half_length + half_width * a > self.accel_lane_end)
                     & (y - ey_ub < self.merge_boundary_y))
         if near_end.any():

@@ -198,3 +198,31 @@ def test_the_optimisation_variants_keep_the_merge_room_off_unless_asked():
     assert make_controller("sampled", CFG, ROAD, "exact").cfg.controller.merge_room == 16.0
     with pytest.raises(LFGCInputError, match="merge_room"):
         RefineConfig(merge_room=-1.0)
+
+
+def test_one_road_test_call_gives_the_footprint_edges_and_the_c_zone_end():
+    # road_status is box_road_status with end_half: the same arrays as two separate calls
+    rng = np.random.default_rng(7)
+    x = rng.uniform(150.0, 205.0, 400)
+    y = rng.uniform(-2.5, 9.5, 400)
+    psi = rng.uniform(-0.5, 0.5, 400)
+    edges, end_hit = road_status(x, y, psi, CFG.geometry, ROAD)
+    np.testing.assert_array_equal(edges, ROAD.box_road_status(x, y, psi, 2.5, 1.0)[0])
+    np.testing.assert_array_equal(end_hit, ROAD.box_road_status(x, y, psi, 4.0, 1.25)[1])
+    assert edges.any() and (~edges).any() and end_hit.any() and (~end_hit).any()
+
+
+def test_new_settings_are_validated_and_named():
+    from lfgc_opt.config import ControllerConfig
+    from lfgc_opt.experiments.campaign_episode import controller_config
+    from lfgc_opt.validation import LFGCInputError
+
+    with pytest.raises(LFGCInputError, match="ControllerConfig.merge_room"):
+        ControllerConfig(merge_room=-1.0)
+    with pytest.raises(LFGCInputError, match=r"VehicleGeometry.road_margin\[1\]"):
+        VehicleGeometry(road_margin=(0.0, -0.5))
+    # a campaign config file gives lists: they become tuples, also where the default is None
+    cfg, _ = controller_config({"config": {"geometry": {"road_margin": [0.0, 0.4]}}})
+    assert cfg.geometry.road_margin == (0.0, 0.4)
+    assert cfg.geometry.road_half == (2.5, 1.2)
+    hash(cfg)
