@@ -126,8 +126,9 @@ def make_controller(name: str, cfg: LFGCConfig | None = None, road: MergeRoad | 
         return SampledLFGC(cfg, road, policy)
     from .refine.refiner import RefineConfig
 
-    # The optimisation variants' own merge room (RefineConfig.merge_room; off by default:
-    # their NLP does not model the stop-before-the-end rule yet).
+    # The optimisation variants' own merge room (RefineConfig.merge_room; None keeps the
+    # configuration's: the refined variants' default; the optimised variant keeps 0 until
+    # its campaigns are re-run with the room).
     if name == "optimised":
         from .refine.optimised import OptimisedConfig
 

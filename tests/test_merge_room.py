@@ -182,19 +182,22 @@ def test_the_waiting_ego_stops_with_room_and_merges_once_the_lane_is_free():
     assert r_old.outcome != "success"
 
 
-def test_the_optimisation_variants_keep_the_merge_room_off_unless_asked():
-    # RefineConfig.merge_room = 0 (their NLP does not model the stop rule yet; one
-    # refined collision in 10 000 stress episodes with the room on); None: the config's
+def test_the_refined_variants_keep_the_room_and_the_optimised_one_keeps_it_off():
+    # RefineConfig.merge_room = None: the configuration's room (the NLP models the stop
+    # rule since session 8, tests/test_refine_stop_rule.py); the optimised variant keeps
+    # 0 until its campaigns are re-run with the room; a number replaces the room.
     from lfgc_opt.config import RefineConfig
     from lfgc_opt.registry import make_controller
     from lfgc_opt.validation import LFGCInputError
 
     ref = make_controller("refined-ipopt", CFG, ROAD, "exact")
-    assert ref.cfg.controller.merge_room == 0.0
-    assert ref.refiner.cfg.controller.merge_room == 0.0
-    on = make_controller("refined-ipopt", CFG, ROAD, "exact",
-                         refine_cfg=RefineConfig(merge_room=None))
-    assert on.cfg.controller.merge_room == CFG.controller.merge_room == 16.0
+    assert ref.cfg.controller.merge_room == CFG.controller.merge_room == 16.0
+    assert ref.refiner.cfg.controller.merge_room == 16.0
+    off = make_controller("refined-ipopt", CFG, ROAD, "exact",
+                          refine_cfg=RefineConfig(merge_room=0.0))
+    assert off.cfg.controller.merge_room == off.refiner.cfg.controller.merge_room == 0.0
+    opt = make_controller("optimised", CFG, ROAD, "exact")
+    assert opt.cfg.controller.merge_room == 0.0
     assert make_controller("sampled", CFG, ROAD, "exact").cfg.controller.merge_room == 16.0
     with pytest.raises(LFGCInputError, match="merge_room"):
         RefineConfig(merge_room=-1.0)

@@ -354,10 +354,10 @@ def test_make_controller_names():
     for name in VARIANTS:
         c = make_controller(name, CFG, ROAD, policy=FixedPolicy(CFG, ROAD))
         assert c.name == name
-        # the configuration given, with the optimisation variants' own merge room
-        # (RefineConfig.merge_room, 0 by default)
+        # the configuration given, with the optimised variant's own merge room (its
+        # RefineConfig.merge_room, 0; the refined variants' None keeps the configuration's)
         assert hasattr(c, "step") and hasattr(c, "reset")
-        if name.startswith("refined") or name == "optimised":
+        if name == "optimised":
             assert c.cfg == replace(CFG, controller=replace(CFG.controller, merge_room=0.0))
         else:
             assert c.cfg is CFG

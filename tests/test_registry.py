@@ -46,9 +46,9 @@ def test_every_name_builds_a_controller_named_so(name):
     ctrl = registry.make_controller(name, CFG, ROAD, ExactGamePolicy(CFG, ROAD))
     assert ctrl.name == name
     assert ctrl.road is ROAD
-    if name.startswith("refined") or name == "optimised":
-        # the optimisation variants run with their own merge room (RefineConfig.merge_room,
-        # 0 by default); everything else is the configuration given
+    if name == "optimised":
+        # the optimised variant runs with its own merge room (its RefineConfig.merge_room,
+        # 0); everything else is the configuration given (refined: merge_room None)
         from dataclasses import replace
 
         assert ctrl.cfg == replace(CFG, controller=replace(CFG.controller, merge_room=0.0))

@@ -86,7 +86,8 @@ def _gap_refine_config() -> RefineConfig:
     return RefineConfig(w_x=0.0, w_y=0.3, w_v=0.0, w_psi=3.0, w_progress=0.0,
                         w_acc=0.01, w_jerk=0.03, w_steer=0.1, w_steer_rate=5.0,
                         w_lat_acc=0.05, w_lat_jerk=0.03,
-                        max_iter_sqp=15, accept_iteration_limit=True, time_budget=0.08)
+                        max_iter_sqp=15, accept_iteration_limit=True, time_budget=0.08,
+                        merge_room=0.0)
 
 
 @dataclass(frozen=True)

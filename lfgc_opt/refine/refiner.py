@@ -105,7 +105,7 @@ from .solvers import qpsol_options
 
 SOLVERS = ("ipopt", "sqpmethod", "fatrop")  # fatrop and sqpmethod + hpipm: lfgc_opt.ocp
 _SMOOTH_EPS2 = 1e-6  # |s|_s = sqrt(s^2 + eps^2), an upper bound of |s| (<= 1e-3 above)
-_N_PATH_ROWS = 5  # x + ex, x - ex, y + ey, y - ey, lane-end edge
+_N_PATH_ROWS = 6  # x + ex, x - ex, y + ey, y - ey, lane-end edge, resting point
 
 
 @dataclass
@@ -407,16 +407,21 @@ class TrajectoryRefiner:
         # quadrant's extreme point along n, so "edge >= hw" means the c-zone is clear of
         # it. It is smooth and, unlike the world-axis row y - e_y, also admits a turned
         # box whose lowest corner is still below the boundary but behind the lane end.
+        # The sixth, "rest", is the stop-before-the-end rule of the sampled controller
+        # (MergeRoad.stop_overshoot): the front of the c-zone plus the braking distance
+        # at ControllerConfig.emergency_decel; its bound (the lane end minus the state's
+        # margin, controller.stop_margins) is set per solve on the states in the lane.
         hl, hw = self.cfg.geometry.c_half
         xe, ymb = float(self.road.accel_lane_end), float(self.road.merge_boundary_y)
+        two_decel = 2.0 * self.cfg.controller.emergency_decel
         path = []
         for i in self.path_idx:
-            x, y, psi = F[i][0], F[i][1], F[i][3]
+            x, y, v, psi = F[i][0], F[i][1], F[i][2], F[i][3]
             sa = ca.sqrt(ca.sin(psi) ** 2 + _SMOOTH_EPS2)
             cp = ca.cos(psi)
             ex, ey = hl * cp + hw * sa, hl * sa + hw * cp
             edge = cp * (y - ymb) + ca.sin(psi) * (xe - x)
-            path += [x + ex, x - ex, y + ey, y - ey, edge]
+            path += [x + ex, x - ex, y + ey, y - ey, edge, x + ex + v * v / two_decel]
         # Speed on the samples between knots (the node bounds cover the knots).
         speed = [F[i][2] for i in range(1, T - 1) if i % sub]
         rates = [U[:, k + 1] - U[:, k] for k in range(K - 1)]
@@ -725,6 +730,16 @@ class TrajectoryRefiner:
                     + np.sin(psir) * (road.accel_lane_end - xr))
         use_edge = end & (psir >= 0)
         lbg[rows + 4] = np.where(use_edge, np.minimum(ch[1] + rc.buffer_lat, edge_ref), -inf)
+        # The stop rule's margins: the merge room on the waiting states, unless the sampled
+        # step had to give the room up (no feasible candidate kept it, or none was
+        # feasible at all): the room is a preference, the plain margin the constraint.
+        if d.fallback or (d.info or {}).get("room_relaxed"):
+            stop_margin = cfg.controller.stop_margin
+        else:
+            stop_margin = stop_margins(obs.ego, plan.plan_states[::cfg.library.substeps,
+                                                                 LC_ELAPSED][None, :],
+                                       T - 1, cfg, road)
+        ubg[rows + 5] = self._resting_point_bound(ref[pi], stop_margin, pi)
 
         # Lane-change completion: pin y to the target lane where the plan says "merged".
         book = plan.plan_states[:, [LC_ELAPSED, LANE]]
@@ -751,9 +766,37 @@ class TrajectoryRefiner:
                         ego0=np.asarray(obs.ego, dtype=float).copy())
         # The sampled controller's stop-before-the-end margins, per fine sample of the
         # reference plan (its waiting states keep the merge room).
-        lc_ctrl = plan.plan_states[::self.cfg.library.substeps, LC_ELAPSED][None, :]
-        prob.stop_margin = stop_margins(obs.ego, lc_ctrl, len(ref) - 1, self.cfg, road)
+        prob.stop_margin = stop_margin
         return prob
+
+    def _resting_point_bound(self, ref_pi, margin, pi) -> np.ndarray:
+        """Upper bounds of the "rest" path rows on the constrained samples ``pi``: the lane
+        end minus the state's stop margin (``margin``: scalar or ``(1, T-1)`` over the fine
+        samples 1..T-1) where the reference's centre is still in the acceleration lane
+        (``lane_end_commit = "centre"``; a band of ``buffer_lat`` + 0.5 m above the marking
+        covers a refined lane change that lags the reference) and its resting point may
+        come within ``2 lane_end_margin`` of the end, +inf elsewhere. Relaxed to the
+        reference's own resting point where that is further, so the reference always
+        satisfies the rows (the verification decides whether a plan that still overshoots
+        is accepted)."""
+        cc, rc, road = self.cfg.controller, self.rc, self.road
+        n = len(pi)
+        if not cc.stop_before_end:
+            return np.full(n, np.inf)
+        hl, hw = self.cfg.geometry.c_half
+        x, y, v, psi = ref_pi.T
+        rest = (x + hl * np.cos(psi) + hw * np.sqrt(np.sin(psi) ** 2 + _SMOOTH_EPS2)
+                + v * v / (2.0 * cc.emergency_decel))
+        margin = np.asarray(margin, dtype=float)
+        m = margin.reshape(-1)[pi - 1] if margin.ndim else np.full(n, float(margin))
+        bound = road.accel_lane_end - m
+        low = y  # the lowest point of the body that decides "still in the lane"
+        if cc.lane_end_commit != "centre":  # the footprint's lowest corner
+            bl, bw = self.cfg.geometry.footprint_half
+            low = y - (bl * np.abs(np.sin(psi)) + bw * np.abs(np.cos(psi)))
+        active = ((low < road.merge_boundary_y + rc.buffer_lat + 0.5)
+                  & (rest > bound - 2.0 * rc.lane_end_margin))
+        return np.where(active, np.maximum(bound, rest), np.inf)
 
     def _environment_in_reach(self, env, s0, ref, accel) -> tuple[np.ndarray, np.ndarray]:
         """The environment vehicles that can touch the ego's c-zone within the horizon

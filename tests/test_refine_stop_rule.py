@@ -1,0 +1,123 @@
+"""The stop-before-the-end rule inside the refinement NLP (issue 10, session 8).
+
+The sampled controller keeps a candidate only if, from every state still in the
+acceleration lane, the ego can stop before the lane end at ``emergency_decel`` with the
+state's margin (:func:`lfgc_opt.controller.stop_margins`, the merge room on waiting
+states). The refiner's verification applies the same rule; before session 8 the NLP did
+not, so its progress term pushed the refined plan past the resting point and the
+verification rejected it ("stop before the end", the first refinement fallback reason).
+Each path sample now carries a sixth row, the resting point
+x + hl cos(psi) + hw |sin(psi)|_s + v^2 / (2 emergency_decel), bounded by the lane end
+minus the state's margin.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lfgc_opt.config import LFGCConfig, RefineConfig
+from lfgc_opt.controller import SampledLFGC
+from lfgc_opt.refine.refiner import _N_PATH_ROWS, TrajectoryRefiner
+from lfgc_opt.registry import make_controller
+from lfgc_opt.road import MergeRoad
+from lfgc_opt.sim.simulator import run_episode
+
+from test_merge_room import blocked_then_free
+
+CFG = LFGCConfig()
+ROAD = MergeRoad(accel_lane_end=200.0)
+HL, HW = CFG.geometry.c_half  # 4.0, 1.25
+DECEL = CFG.controller.emergency_decel  # 6.0
+
+
+@pytest.fixture(scope="module")
+def refiner():
+    return TrajectoryRefiner(CFG, ROAD, refine_cfg=RefineConfig(time_budget=2.0),
+                             warmup=False)
+
+
+def test_the_resting_point_row_by_hand(refiner):
+    # straight at 12 m/s from x = 150, psi = 0: the row at knot k is x_k + 4 + 144 / 12
+    K = refiner.n_knots
+    S = np.zeros((K, 4))
+    S[:, 0] = 150.0 + 12.0 * 0.2 * np.arange(K)
+    S[:, 2] = 12.0
+    z = refiner.pack(S, np.zeros((K, 2)))
+    g = np.asarray(refiner._f_g(z, np.zeros(refiner.np_))).ravel()
+    base = refiner.n_dyn + refiner.n_rate
+    rest = g[base + 5:base + refiner.n_path:_N_PATH_ROWS]
+    assert len(rest) == len(refiner.path_idx) == K - 1
+    # psi = 0: |sin|_s = sqrt(0 + 1e-6) = 1e-3, so hw adds 1.25e-3 m
+    np.testing.assert_allclose(rest, S[1:, 0] + HL + HW * 1e-3 + 144.0 / (2 * DECEL),
+                               atol=1e-9)
+
+
+def test_the_resting_point_bound_by_hand(refiner):
+    # (x, y, v, psi) of the reference on four constrained samples, margin 16 m:
+    # rest = x + 4.00125 + v^2 / 12; the bound is 200 - 16 = 184 where the reference is
+    # in the lane and its resting point is within 2 x 10 m of that, relaxed to the
+    # reference's own resting point where it is further, +inf elsewhere.
+    ref = np.array([[150.0, 0.0, 10.0, 0.0],   # rest 162.34 < 164: +inf (far)
+                    [170.0, 0.0, 10.0, 0.0],   # rest 182.34: 184
+                    [180.0, 0.0, 10.0, 0.0],   # rest 192.34 > 184: relaxed to it
+                    [180.0, ROAD.merge_boundary_y + 1.0, 10.0, 0.0]])  # merged: +inf
+    pi = np.array([2, 4, 6, 8])
+    margin = np.full((1, refiner.n_fine - 1), 16.0)
+    ub = refiner._resting_point_bound(ref, margin, pi)
+    rest3 = 180.0 + HL + HW * 1e-3 + 100.0 / 12.0
+    np.testing.assert_allclose(ub, [np.inf, 184.0, rest3, np.inf])
+    # the margin is read per fine sample (pi - 1): 0 on the second one -> 200 (182.34
+    # is within 20 m of 200)
+    margin[0, 3] = 0.0
+    assert refiner._resting_point_bound(ref, margin, pi)[1] == 200.0
+    # a scalar margin, and the rule switched off
+    assert refiner._resting_point_bound(ref, 0.0, pi)[1] == 200.0
+    from dataclasses import replace
+
+    off = TrajectoryRefiner(replace(CFG, controller=replace(CFG.controller,
+                                                            stop_before_end=False)),
+                            ROAD, warmup=False)
+    assert np.isinf(off._resting_point_bound(ref, margin, pi)).all()
+
+
+def test_refined_ego_waits_with_room_and_no_stop_rule_fallback():
+    """A blocked target lane (a train of cars at 10 m/s), then a free one: with the merge
+    room on, the refined ego stops with its room, merges, and the refiner's plans obey the
+    stop rule themselves (no "stop before the end" fallback and none at all; before
+    session 8, 4 of the 22 steps fell back for it, overshooting by 0.01-0.07 m)."""
+    sc = blocked_then_free()
+    ctrl = make_controller("refined-ipopt", CFG, ROAD, "exact",
+                           refine_cfg=RefineConfig(merge_room=None, time_budget=2.0))
+    r = run_episode(sc, ctrl, CFG, keep_diagnostics=True)
+    assert r.outcome == "success"
+    x, y, v = r.ego[:, 0], r.ego[:, 1], r.ego[:, 2]
+    waiting = (y < ROAD.merge_boundary_y) & (v < 0.5)
+    assert waiting.any()
+    assert (x[waiting] + HL).max() <= ROAD.accel_lane_end - CFG.controller.merge_room + 0.5
+    reasons = [d.info["refine"]["reason"] for d in r.diagnostics]
+    assert not [s for s in reasons if "stop before the end" in s], reasons
+    assert not any(d.info["refine"]["fallback"] for d in r.diagnostics), reasons
+    # the sampled controller on the same scenario stops in the same place (within 2 m)
+    rs = run_episode(sc, SampledLFGC(CFG, ROAD), CFG)
+    ws = (rs.ego[:, 1] < ROAD.merge_boundary_y) & (rs.ego[:, 2] < 0.5)
+    assert abs(x[waiting].max() - rs.ego[ws, 0].max()) < 2.0
+
+
+def test_the_refiner_keeps_the_room_the_step_kept(refiner):
+    """The refiner's stop margins follow the sampled step: the merge room on the waiting
+    states, the plain margin where the step had to give the room up (``room_relaxed``:
+    feasible candidates existed, none kept it) or fell back."""
+    from lfgc_opt.controller import Observation
+    from lfgc_opt.trajectories import initial_ego_state
+
+    obs = Observation(0.0, initial_ego_state(150.0, 0.0, 12.0))
+    plan = SampledLFGC(CFG, ROAD).step(obs)
+    assert not plan.diagnostics.fallback and "room_relaxed" not in plan.diagnostics.info
+    margin = refiner.prepare(obs, plan).stop_margin
+    assert np.shape(margin) == (1, refiner.n_fine - 1) and margin.max() == 16.0
+    plan.diagnostics.info["room_relaxed"] = True
+    assert refiner.prepare(obs, plan).stop_margin == CFG.controller.stop_margin == 0.0
+    del plan.diagnostics.info["room_relaxed"]
+    plan.diagnostics.fallback = True
+    assert refiner.prepare(obs, plan).stop_margin == 0.0
