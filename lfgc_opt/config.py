@@ -377,13 +377,17 @@ class ControllerConfig:
     the states of a candidate that are followed by lane keeping must be able to stop
     that far before the end; the states of a lane change under way need only stop
     before it (``stop_margin``). Never more than the ego can still brake for at the
-    library's strongest deceleration, so it cannot make the current state infeasible.
+    library's strongest deceleration. A preference, not a constraint (session 8): the
+    step takes the best feasible candidate that keeps the room, and only if none does,
+    the best feasible one (``Diagnostics.info["room_relaxed"]``); feasibility itself
+    needs only ``stop_margin``.
     16 m puts the centre 20 m before the end, where change@1 from rest is feasible (from
     16 m on). Measured (sampled, 1000 episodes per family and seed, with ``road_margin``
     (0, 0)): dense_slow 88.3 / 88.8 % -> 99.6 / 99.7 %, default 97.6 / 98.8 % -> 99.5 /
     99.7 %, 0 collisions (docs/campaigns.md "Session 7"); 0 (off) restores the old stop
     point, 4-5 m before the end, from which no lane change is drivable. The refined and
-    optimised variants replace it by ``RefineConfig.merge_room`` (0 by default).
+    optimised variants may replace it by ``RefineConfig.merge_room`` (refined: None, the
+    same 16 m; optimised: 0).
 
     ``emergency_decel`` [m/s^2, > 0] (*choose*: 6.0): the braking the vehicle can be
     relied on to deliver, not the library's -4 m/s^2 level (that level is locked by the
@@ -705,15 +709,16 @@ class RefineConfig:
     multiple-shooting nodes, ``feas_tol`` on the NLP constraints at the solution,
     ``bound_tol`` on bounds.
 
-    ``merge_room`` [m] (default 0; None: the configuration's
-    ``ControllerConfig.merge_room``): the merge room of the refined (and optimised)
-    variants' sampled stage and verification. Off for them for now: the NLP does not
-    model the stop-before-the-end rule (its verification rejects 2-6 % of the refined
-    plans for it, the first fallback reason), and with the room on, refined-ipopt had
-    one collision in 10 000 stress episodes (weaving seed 0, episode 915: the ego came in
-    fast, every candidate was infeasible 21 m before the end, and the fallback turned
-    into the target lane in front of a car; with the room off it merges at 10 s).
-    Measured in docs/campaigns.md "Session 7".
+    ``merge_room`` [m] (default None: the configuration's ``ControllerConfig.merge_room``,
+    16 m; a number replaces it): the merge room of the refined variants' sampled stage
+    and verification. The NLP carries the stop-before-the-end rule with the same
+    per-state margins (the "rest" path row, :meth:`TrajectoryRefiner._resting_point_bound`),
+    so a refined plan keeps the room the sampled plan keeps. Session 7 kept it at 0 for
+    the refined variants because, without that row, the verification rejected 2-6 % of
+    the refined plans for overshooting the rule and one stress episode collided (weaving
+    seed 0, episode 915); with the row both are gone (docs/campaigns.md "Session 8").
+    The optimised variant keeps 0 (:func:`lfgc_opt.refine.optimised._gap_refine_config`)
+    until its campaigns are re-run with the room.
     """
 
     dt_ctrl: float = 0.2
@@ -750,7 +755,7 @@ class RefineConfig:
     defect_tol: float = 1e-4
     feas_tol: float = 1e-5
     bound_tol: float = 1e-6
-    merge_room: float | None = 0.0
+    merge_room: float | None = None
 
     def __post_init__(self):
         require_positive("RefineConfig.dt_ctrl", self.dt_ctrl)

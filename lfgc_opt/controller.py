@@ -264,6 +264,23 @@ class Observation:
             f"Observation.interacting_heading[{k}] = {heading[k]:g} rad: |psi| >= pi/2 is a "
             f"vehicle going the wrong way (the model needs every vehicle moving forwards)")
 
+    def without(self, interacting: np.ndarray, environment: np.ndarray) -> Observation:
+        """This observation without the interacting / environment vehicles whose boolean
+        masks are True (every per-vehicle field is subset alike)."""
+        ki, ke = ~np.asarray(interacting, bool), ~np.asarray(environment, bool)
+
+        def sub(a, keep):
+            return None if a is None else np.asarray(a)[keep]
+
+        return replace(self, interacting=self.interacting[ki],
+                       interacting_ids=tuple(v for v, k in zip(self.interacting_ids, ki) if k),
+                       environment=self.environment[ke],
+                       interacting_size=sub(self.interacting_size, ki),
+                       environment_size=sub(self.environment_size, ke),
+                       interacting_heading=sub(self.interacting_heading, ki),
+                       interacting_accel=sub(self.interacting_accel, ki),
+                       environment_accel=sub(self.environment_accel, ke))
+
     def boxes(self, which: str, margin) -> np.ndarray:
         """Half sizes ``(n, 2)`` of footprint + ``margin`` for 'interacting'/'environment';
         NaN rows mean "use the configured footprint" and are filled by the caller."""
@@ -335,14 +352,45 @@ class _Scores:
     motion_ok: np.ndarray | None = None  # drivable: |psi| <= psi_max, course between samples
     lib_cfg: LibraryConfig | None = None  # None: the controller's own library
     ready: np.ndarray | None = None  # ends the horizon ready to merge (terminal_lane_change)
+    keeps_room: np.ndarray | None = None  # waiting states keep the merge room (None: no room)
+
+    def with_room(self) -> np.ndarray:
+        """The feasible candidates that keep the merge room, or all feasible candidates if
+        none does (the room is a preference: ``ControllerConfig.merge_room``)."""
+        if self.keeps_room is None:
+            return self.feasible
+        kept = self.feasible & self.keeps_room
+        return kept if kept.any() else self.feasible
+
+    def keeps_room_any(self) -> bool:
+        """Some candidate is feasible and keeps the merge room (or no room is asked)."""
+        if self.keeps_room is None:
+            return bool(self.feasible.any())
+        return bool((self.feasible & self.keeps_room).any())
+
+    def room_relaxed(self) -> bool:
+        """Some candidate is feasible but none of them keeps the merge room."""
+        return bool(self.feasible.any() and not self.keeps_room_any())
 
     def no_contact(self) -> np.ndarray:
         """Probability of no contact: sum_k P_k(no collision) x [environment clear] x
         [end barrier clear] (the barrier counts as an obstacle like a vehicle)."""
         return self.pair_safe * self.env_safe * self.barrier_clear
 
-    def fallback_keys(self, physical: _Scores | None = None):
+    def fallback_keys(self, physical: _Scores | None = None,
+                      ahead: tuple[_Scores, _Scores] | None = None):
         """Lexicographic fallback keys, most important first (docs/design.md).
+
+        ``ahead``: ``(physical, c-zone)`` scores of the same candidates without the vehicles
+        wholly behind the ego in its own lane (:meth:`SampledLFGC.rear_in_lane`), or None
+        if there are none. The contacts the ego would cause come first: the probability of
+        no footprint contact and of no c-zone contact with the other vehicles are the
+        first keys after drivability, then the stop-before-the-end violation, then the
+        keys below with every vehicle. A driver behind the ego in its lane sees it and
+        brakes for it (and can brake harder than the game's -4 m/s^2 that predicts its
+        contact); without this split a stop in the lane with such a car behind ranked
+        below a lane change into a gap whose car was closing at 26 m/s (refined-ipopt,
+        weaving seed 0, episode 119: the lane change collided).
 
         First drivability (the heading bound and the course between samples): a plan
         the car cannot drive is no escape (weaving seed 0, episode 216: a sideways
@@ -366,8 +414,13 @@ class _Scores:
             no_touch = physical.no_contact()
             first_touch = inf if physical.first_conflict is None else physical.first_conflict
         motion = np.ones(n) if self.motion_ok is None else self.motion_ok.astype(float)
-        return (motion, no_touch, self.no_contact(), -self.overshoot, first_touch, first,
-                self.edges_ok.astype(float), self.objective)
+        no_contact = self.no_contact()
+        if ahead is None:
+            no_touch_ahead, no_contact_ahead = no_touch, no_contact
+        else:
+            no_touch_ahead, no_contact_ahead = (a.no_contact() for a in ahead)
+        return (motion, no_touch_ahead, no_contact_ahead, -self.overshoot, no_touch,
+                no_contact, first_touch, first, self.edges_ok.astype(float), self.objective)
 
     def collision_binds(self) -> bool:
         """Every candidate has a predicted contact with some vehicle (of positive
@@ -613,31 +666,47 @@ class SampledLFGC:
         sc = self._score(obs, beliefs, lib, fine)
         fallback = not sc.feasible.any()
         info = {"desired_speed": sc.desired_speed}
-        if not fallback:
+        if sc.keeps_room_any():
             choosable = self._choosable(sc, obs.ego)
             cv = int(np.argmax(np.where(choosable, sc.objective, -np.inf)))
             cv, probe = self._probe_roles(obs, beliefs, sc.preds, sc.objective, choosable, cv)
             if probe:
                 info["probe"] = probe
         else:
-            # No library candidate is feasible: if the lane end is what binds (some
-            # candidate cannot stop before it or touches the barrier) and the ego has not
-            # merged, add the emergency-braking candidates; take the best feasible one,
+            # No library candidate is feasible with the merge room: if the lane end is
+            # what binds (some candidate cannot stop before it or touches the barrier)
+            # and the ego has not merged, if every candidate has a predicted contact, or
+            # if only the room is missing, add the emergency-braking candidates. Take, in
+            # this order, the best feasible candidate that keeps the room (library
+            # first, then emergency), the best feasible one without it
+            # (info["room_relaxed"]: the room is a preference, ControllerConfig.merge_room),
             # else fall back (docs/design.md) to the safest of both sets, ranked
             # lexicographically.
             cands = [sc]
-            if (sc.wall_binds() and not _merged(obs.ego, road)) or sc.collision_binds():
+            if ((sc.wall_binds() and not _merged(obs.ego, road)) or sc.collision_binds()
+                    or sc.feasible.any()):
                 em_lib, em_fine, em_cfg = self._emergency_library(obs.ego)
                 cands.append(self._score(obs, beliefs, em_lib, em_fine))
                 cands[1].lib_cfg = em_cfg
-            best = None
+            best, rear = None, None
             for j, c in enumerate(cands):
-                if c.feasible.any():  # an emergency stop that meets every constraint
-                    key = (1, 1.0, 1.0, 0.0, 0.0, np.inf, np.inf, 1,
-                           float(np.max(np.where(c.feasible, c.objective, -np.inf))))
-                    i = int(np.argmax(np.where(c.feasible, c.objective, -np.inf)))
+                if c.feasible.any():  # meets every constraint (with the room: level 2)
+                    ok = self._choosable(c, obs.ego) if j == 0 else c.with_room()
+                    level = 2 if c.keeps_room_any() else 1
+                    key = (level, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0, np.inf, np.inf, 1,
+                           float(np.max(np.where(ok, c.objective, -np.inf))))
+                    i = int(np.argmax(np.where(ok, c.objective, -np.inf)))
                 else:
-                    keys = c.fallback_keys(self._physical()._score(obs, beliefs, c.lib, c.fine))
+                    physical = self._physical()
+                    ahead = None
+                    if rear is None:
+                        rear = self.rear_in_lane(obs)
+                    if rear[0].any() or rear[1].any():
+                        obs_ahead, b_ahead = obs.without(*rear), beliefs[~rear[0]]
+                        ahead = (physical._score(obs_ahead, b_ahead, c.lib, c.fine),
+                                 self._score(obs_ahead, b_ahead, c.lib, c.fine))
+                    keys = c.fallback_keys(physical._score(obs, beliefs, c.lib, c.fine),
+                                           ahead)
                     i = int(np.lexsort(keys[::-1])[-1])
                     key = (0,) + tuple(float(k[i]) for k in keys)
                 if best is None or key > best[0]:
@@ -650,6 +719,8 @@ class SampledLFGC:
             # An emergency stop that meets every constraint is a feasible plan of the
             # extended candidate set, not a fallback.
             fallback = key[0] == 0
+            if key[0] == 1:
+                info["room_relaxed"] = True
         lib, fine = sc.lib, sc.fine
         chosen = int(sc.vi[cv])
 
@@ -694,8 +765,9 @@ class SampledLFGC:
         comfort (s-zone) term of a car behind in the target lane made it the best
         candidate, and the ego merged, turned back and stopped at the wall (dense_slow and
         weaving: "successes" under the old classifier, e.g. dense_slow seed 0, episode 16).
-        Aborts stay available as an escape when every continuation is infeasible."""
-        choosable = sc.feasible
+        Aborts stay available as an escape when every continuation is infeasible. The
+        candidates that keep the merge room come first (:meth:`_Scores.with_room`)."""
+        choosable = feasible = sc.with_room()
         boundary = self.road.merge_boundary_y
         if (not self.cfg.controller.abort_past_marking and ego[LC_ELAPSED] >= 0
                 and ego[1] < boundary):
@@ -711,7 +783,7 @@ class SampledLFGC:
             slot = sc.vi // sc.lib.n_profiles
             y_next = sc.lib.plan_states()[0, sc.vi, 1, 1]
             late = (slot == 2) & (y_next > boundary)
-            kept = sc.feasible & ~late
+            kept = feasible & ~late
             if kept.any():
                 choosable = kept
         elif not (self.cfg.controller.abort_past_marking or ego[LC_ELAPSED] < 0
@@ -719,8 +791,8 @@ class SampledLFGC:
             # Slot 0 mid lane change: "continue". (Extending the rule to lane keeping in the
             # acceleration lane after an abort has begun, i.e. preferring "change@0" there,
             # cost US-101 12:296 for refined-ipopt and -sqp: session 5, reverted.)
-            cont = sc.feasible & (sc.vi < sc.lib.n_profiles)
-            choosable = cont if cont.any() else sc.feasible
+            cont = feasible & (sc.vi < sc.lib.n_profiles)
+            choosable = cont if cont.any() else feasible
         if sc.ready is not None:
             # The terminal condition (ControllerConfig.terminal_lane_change, off) is a
             # preference among the feasible candidates, never a reason to fall back: as
@@ -730,6 +802,23 @@ class SampledLFGC:
             if preferred.any():
                 return preferred
         return choosable
+
+    def rear_in_lane(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
+        """Masks ``(interacting, environment)`` of the vehicles wholly behind the ego in the
+        ego's lane: the front of their footprint behind the rear of the ego's, their
+        centre in the lane of the ego's centre (:meth:`MergeRoad.lane_of`). The fallback
+        ranks the contacts with them last (:meth:`_Scores.fallback_keys`)."""
+        g, road = self.cfg.geometry, self.road
+        lane = road.lane_of(obs.ego[1])
+        back = obs.ego[0] - g.footprint_half[0]
+
+        def rear(rows, which):
+            if len(rows) == 0:
+                return np.zeros(0, bool)
+            hl = _fill(obs.boxes(which, (0.0, 0.0)), g.footprint_half)[:, 0]
+            return (road.lane_of(rows[:, 1]) == lane) & (rows[:, 0] + hl < back)
+
+        return rear(obs.interacting, "interacting"), rear(obs.environment, "environment")
 
     def _physical(self) -> SampledLFGC:
         """This controller with the footprints as collision boxes (c-zone margins 0):
@@ -856,11 +945,20 @@ class SampledLFGC:
             heading_ok &= (~moving | (np.abs(dy) <= np.tan(lib_cfg.psi_max) * dx)).all(axis=1)
         edges_ok = edges.all(axis=1) & heading_ok
         barrier_clear = ~end_hit.any(axis=1)
+        # The stop rule with the plain margin is a constraint (S_safe); the merge room of
+        # the waiting states (stop_margins) is a preference among the feasible
+        # candidates (keeps_room, _choosable): it serves the merge, not safety, and must
+        # never leave the ego without a feasible plan (weaving seed 0, episode 119).
+        keeps_room = None
         if cfg.controller.stop_before_end:
-            body = (0.0, 0.0) if cfg.controller.lane_end_commit == "centre" else g.footprint_half
+            cc = cfg.controller
+            body = (0.0, 0.0) if cc.lane_end_commit == "centre" else g.footprint_half
+            overshoot = road.stop_overshoot(gx, gy, gpsi, gv, cc.emergency_decel, body,
+                                            g.c_half, margin=cc.stop_margin).max(axis=1)
             margin = stop_margins(obs.ego, ego_ctrl[:, :, LC_ELAPSED], gx.shape[1], cfg, road)
-            overshoot = road.stop_overshoot(gx, gy, gpsi, gv, cfg.controller.emergency_decel,
-                                            body, g.c_half, margin=margin).max(axis=1)
+            if np.ndim(margin):
+                keeps_room = road.stop_overshoot(gx, gy, gpsi, gv, cc.emergency_decel, body,
+                                                 g.c_half, margin=margin).max(axis=1) <= 0.0
         else:
             overshoot = np.zeros(len(edges_ok))
         road_safe = edges_ok & barrier_clear & (overshoot <= 0.0)
@@ -890,7 +988,7 @@ class SampledLFGC:
                     edges_ok=edges_ok, barrier_clear=barrier_clear, overshoot=overshoot,
                     safety_prob=safety_prob, feasible=feasible, preds=preds,
                     desired_speed=v_des, first_conflict=np.minimum(first_pair, first_env),
-                    motion_ok=heading_ok)
+                    motion_ok=heading_ok, keeps_room=keeps_room)
 
     def _probe_roles(self, obs, beliefs, preds, objective, feasible, cv):
         """Role ambiguity (:class:`~lfgc_opt.config.RoleProbeConfig`): if a vehicle

@@ -167,11 +167,12 @@ def test_property_non_fallback_plans_stay_on_road_on_the_fine_grid():
 # ------------------------------------------------------------- the lane end is a wall
 def test_stop_rule_excludes_candidates_that_cannot_stop_before_the_end():
     """Lane keeping 100 m before the end at 25 m/s on an empty road: a candidate is
-    feasible iff the resting point (6 m/s^2) from each of its states is before the end,
-    and from each of its *waiting* states (followed by lane keeping at the next control
-    sample) merge_room = 16 m before it (the ego can still brake for that: at -4 m/s^2
-    it rests at 200 + 4 + 625 / 8 = 282.1 m, 17.9 m before the end); the candidates that
-    brake early are, those that keep the speed are not."""
+    feasible iff the resting point (6 m/s^2) from each of its states is before the end.
+    Among them the step chooses one whose *waiting* states (followed by lane keeping at
+    the next control sample) also rest merge_room = 16 m before it (the ego can still
+    brake for that: at -4 m/s^2 it rests at 200 + 4 + 625 / 8 = 282.1 m, 17.9 m before
+    the end): the room is a preference, not a constraint (session 8). The candidates
+    that brake early keep it, those that keep the speed cannot stop at all."""
     road = MergeRoad(accel_lane_end=300.0)
     ego = initial_ego_state(200.0, 0.0, 25.0)
     ctrl = _controller(road)
@@ -186,15 +187,20 @@ def test_stop_rule_excludes_candidates_that_cannot_stop_before_the_end():
     waiting = fine.lc_elapsed[0][:, next_sample] < 0
     assert CFG.controller.merge_room == 16.0
     margin = np.where(waiting, 16.0, 0.0)
-    over = _overshoot(road, fine.x[0, :, sl], fine.y[0, :, sl], fine.heading[0, :, sl],
-                      fine.speed[0, :, sl], margin=margin).max(axis=1)
+    args = (road, fine.x[0, :, sl], fine.y[0, :, sl], fine.heading[0, :, sl],
+            fine.speed[0, :, sl])
+    over = _overshoot(*args, margin=0.0).max(axis=1)
+    over_room = _overshoot(*args, margin=margin).max(axis=1)
     on_road = _on_road(road, fine.x[0, :, sl], fine.y[0, :, sl],
                        fine.heading[0, :, sl]).all(axis=1)
     heading = (np.abs(fine.heading[0]) <= PSI_MAX).all(axis=1)
     expected = lib.valid[0] & (over == 0.0) & on_road & heading
     np.testing.assert_array_equal(d.feasible, expected)
     assert expected.any() and not expected[lib.valid[0]].all()
-    assert not d.fallback and d.feasible[d.chosen]
+    with_room = expected & (over_room == 0.0)
+    assert with_room.any() and not with_room[expected].all()
+    assert not d.fallback and with_room[d.chosen]
+    assert "room_relaxed" not in d.info
 
 
 @pytest.mark.parametrize("fine_check", [True, False])
@@ -286,18 +292,26 @@ def test_refiner_rejects_off_road_plan_even_if_the_sampled_one_is(refiner):
     """Issue 10: ``verify`` accepted an off-road refined plan of the reproducer (9 fine
     samples of the c-zone off the road) because it was "not worse" than the off-road
     sampled plan. Now the road is an absolute requirement: the refiner falls back to the
-    (flagged) sampled plan, and the refined trajectory it solved is rejected as such."""
+    (flagged) sampled plan, and the refined trajectory it solved is rejected as such.
+
+    Since session 8 the NLP also carries the stop-before-the-end rows, and for this
+    plan (which can neither stay on the road nor stop before the end) the solver ends
+    without an accepted solution (IPOPT: no feasible point in 40 iterations; sqpmethod:
+    infeasible) before the verification is reached. The verification is checked on the
+    refiner's own warm start instead: the sampled plan's controls, rate-limited and
+    rolled out on the bicycle (dynamically consistent, within bounds), off the road."""
     obs = Observation(0.0, REPRO_EGO)
     plan = SampledLFGC(CFG, REPRO_ROAD).step(obs)
     assert plan.diagnostics.fallback
     refiner.reset()
     res = refiner.refine(obs, plan)
     assert res.fallback and res.plan is plan, res.reason
-    assert res.reason == "verify: road"
-    # the solved trajectory: dynamically consistent, within bounds, off the road
+    assert res.reason.startswith(("verify: road", "solver_status", "infeasible")), res.reason
+    prob = refiner.prepare(obs, plan)
+    _, U = refiner.unpack(refiner._quintic_guess(prob))
+    res.states, res.controls = refiner.rollout(prob.s0, U), refiner.fine_controls(U)
     x, y, psi = res.states[1:, 0], res.states[1:, 1], res.states[1:, 3]
     assert not REPRO_ROAD.box_on_road(x, y, psi, *G.c_half).all()
-    prob = refiner.prepare(obs, plan)
     ok, why, checks = refiner.verify(res.states, res.controls, prob)
     assert not ok and why == "road" and checks["road"] > 0
     # ... even if the sampled plan were off the road at every sample ("not worse")

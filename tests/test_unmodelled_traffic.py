@@ -160,12 +160,16 @@ def test_a_merge_counts_only_if_it_holds():
 def test_refined_ego_keeps_clear_of_a_car_braking_for_the_lane_end():
     """Refined-ipopt, weaving seed 0, episode 558: an IDM car ahead in the acceleration
     lane brakes at ~2.3 m/s^2 for the lane end; planned against its constant speed the
-    ego rear-ended it."""
+    ego rear-ended it. Since session 8 (the refiner's stop-before-the-end rows, the
+    merge room, the fallback order) the episode no longer reaches that car even without
+    the braking prediction (environment_braking=None: success, with and without the
+    room), so the counterfactual that collided is gone; the hypothesis itself is tested
+    by hand in test_environment_braking_threshold_by_hand. What is left is the episode,
+    with the room (the default) and without it."""
     _, res = _episode("weaving", 3091525510702628753, "refined-ipopt")
     assert res.outcome == "success", res.info
-    _, old = _episode("weaving", 3091525510702628753, "refined-ipopt",
-                      environment_braking=None)
-    assert old.outcome == "collision" and old.info["collided_with"] == [102]
+    _, room_off = _episode("weaving", 3091525510702628753, "refined-ipopt", merge_room=0.0)
+    assert room_off.outcome == "success", room_off.info
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")

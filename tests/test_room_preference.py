@@ -1,0 +1,131 @@
+"""The merge room is a preference, and the fallback ranks the contacts the ego causes
+first (issue 10, session 8).
+
+With the refiner carrying the stop rule (tests/test_refine_stop_rule.py) the refined
+variants keep the merge room like the sampled one. Two stress episodes had collided with
+the room on (refined-ipopt, weaving seed 0):
+
+- episode 915 (session 7): merges at 11.9 s now;
+- episode 119 (session 8, with the NLP's stop rows): the ego, postponing its lane change
+  beside a car whose two roles were predicted alike, had a weaver close behind it in its
+  own lane. Every candidate that could still stop before the end was predicted to be hit
+  by the weaver (predicted as "leader": +2 m/s^2, then -4), every other one could not
+  stop. The fallback ranked footprint contacts with *all* vehicles first, so a lane change
+  into a gap whose car closed at 26 m/s (c-zone contact with both target-lane cars)
+  outranked the stop in the lane (footprint contact only with the car behind), and the
+  lane change collided.
+
+Two changes: the room no longer makes a candidate infeasible -- the step prefers the
+feasible candidates that keep it (``_Scores.with_room``) -- and the fallback's first keys
+leave out the vehicles wholly behind the ego in its lane (``SampledLFGC.rear_in_lane``,
+``_Scores.fallback_keys``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lfgc_opt.config import LFGCConfig
+from lfgc_opt.controller import Observation, SampledLFGC, _Scores
+from lfgc_opt.road import MergeRoad
+from lfgc_opt.trajectories import initial_ego_state
+
+from test_unmodelled_traffic import _episode
+
+CFG = LFGCConfig()
+ROAD = MergeRoad(accel_lane_end=300.0)
+
+
+def _scores(n, **arrays) -> _Scores:
+    base = dict(lib=None, fine=None, vi=np.arange(n), K=n, objective=np.zeros(n),
+                pair_safe=np.ones(n), env_safe=np.ones(n), edges_ok=np.ones(n, bool),
+                barrier_clear=np.ones(n, bool), overshoot=np.zeros(n),
+                safety_prob=np.ones(n), feasible=np.ones(n, bool), preds=None,
+                first_conflict=np.full(n, np.inf), motion_ok=np.ones(n, bool))
+    base.update(arrays)
+    return _Scores(**base)
+
+
+def test_the_room_is_a_preference_among_the_feasible_candidates():
+    feasible = np.array([True, True, False, True])
+    s = _scores(4, feasible=feasible, keeps_room=np.array([False, True, True, False]))
+    np.testing.assert_array_equal(s.with_room(), [False, True, False, False])
+    assert not s.room_relaxed()
+    # none of the feasible ones keeps the room: all feasible ones stay choosable
+    s = _scores(4, feasible=feasible, keeps_room=np.array([False, False, True, False]))
+    np.testing.assert_array_equal(s.with_room(), feasible)
+    assert s.room_relaxed()
+    # no room configured (or nothing feasible: a fallback, not a relaxation)
+    assert _scores(4, feasible=feasible).with_room() is feasible
+    assert not _scores(4, feasible=np.zeros(4, bool),
+                       keeps_room=np.zeros(4, bool)).room_relaxed()
+
+
+def test_the_fallback_ranks_the_contacts_the_ego_causes_first():
+    # m = 3 vehicles, two candidates, neither feasible. 0: stop in the lane -- footprint
+    # contact with the car behind only (2 of 3 clear), no c-zone contact ahead; 1: a lane
+    # change -- no footprint contact, but c-zone contact with both cars of the target
+    # lane (1 of 3 clear), and it cannot stop before the end (overshoot 8 m).
+    c = _scores(2, pair_safe=np.array([2.0, 1.0]), overshoot=np.array([0.0, 8.0]),
+                objective=np.array([-900.0, -1000.0]), feasible=np.zeros(2, bool))
+    physical = _scores(2, pair_safe=np.array([2.0, 3.0]))
+    # without the car behind (m' = 2): physical 2 / 2 for both, c-zone 2 / 2 vs 0 / 2
+    ahead = (_scores(2, pair_safe=np.array([2.0, 2.0])),
+             _scores(2, pair_safe=np.array([2.0, 0.0])))
+
+    def best(keys):
+        return int(np.lexsort(keys[::-1])[-1])
+
+    assert best(c.fallback_keys(physical)) == 1  # the old ranking: the lane change
+    assert best(c.fallback_keys(physical, ahead)) == 0  # now: the stop in the lane
+    # with no car behind, the keys rank as before (the first keys are the same arrays)
+    k = c.fallback_keys(physical)
+    assert k[1] is k[4] and k[2] is k[5]
+
+
+def test_rear_in_lane_by_hand():
+    ego = initial_ego_state(100.0, 0.0, 20.0)  # footprint x in [97.5, 102.5]
+    w = ROAD.lane_width
+    inter = np.array([[80.0, 0.0, 20.0],     # behind in the ego's lane: front at 82.5
+                      [96.0, 0.3, 20.0],     # front at 98.5 > 97.5: beside, not behind
+                      [80.0, w, 20.0],       # behind, but in the target lane
+                      [120.0, 0.0, 20.0]])   # ahead
+    env = np.array([[60.0, -0.4, 20.0, 0.0], [60.0, 2 * w, 20.0, 0.0]])
+    obs = Observation(0.0, ego, inter, (1, 2, 3, 4), env,
+                      interacting_size=np.array([[5.0, 2.0], [5.0, 2.0], [5.0, 2.0],
+                                                 [5.0, 2.0]]))
+    ri, re = SampledLFGC(CFG, ROAD).rear_in_lane(obs)
+    np.testing.assert_array_equal(ri, [True, False, False, False])
+    np.testing.assert_array_equal(re, [True, False])
+    # a 12 m truck whose centre is 16 m behind reaches to 4 m behind the ego's centre:
+    # its front (x + 6 = 90) is behind the ego's rear (97.5)
+    truck = Observation(0.0, ego, np.array([[84.0, 0.0, 20.0]]), (9,),
+                        interacting_size=np.array([[12.0, 2.5]]))
+    assert SampledLFGC(CFG, ROAD).rear_in_lane(truck)[0].tolist() == [True]
+    # Observation.without keeps every per-vehicle field aligned
+    sub = obs.without(ri, re)
+    assert sub.interacting_ids == (2, 3, 4)
+    np.testing.assert_array_equal(sub.interacting, inter[1:])
+    np.testing.assert_array_equal(sub.environment, env[1:])
+    assert sub.interacting_size.shape == (3, 2)
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+@pytest.mark.parametrize("seed, outcomes", [
+    (8222523999674531389, ("success", "fail_to_merge")),  # weaving s0 ep 119
+    (2294834526333020629, ("success",)),                  # weaving s0 ep 915
+])
+def test_the_refined_collisions_with_the_room_on_are_gone(seed, outcomes):
+    sc, res = _episode("weaving", seed, "refined-ipopt")
+    assert res.outcome in outcomes, (res.outcome, res.info.get("end_reason"))
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_episode_119_collides_when_the_fallback_counts_the_car_behind(monkeypatch):
+    # the same episode with every vehicle ranked alike (no car "behind in the lane"):
+    # the fallback turns into the target lane at 10.1 s and collides
+    monkeypatch.setattr(SampledLFGC, "rear_in_lane", lambda self, obs: (
+        np.zeros(len(obs.interacting), bool), np.zeros(len(obs.environment), bool)))
+    _, res = _episode("weaving", 8222523999674531389, "refined-ipopt")
+    assert res.outcome == "collision"
