@@ -953,12 +953,12 @@ class SampledLFGC:
         if cfg.controller.stop_before_end:
             cc = cfg.controller
             body = (0.0, 0.0) if cc.lane_end_commit == "centre" else g.footprint_half
-            overshoot = road.stop_overshoot(gx, gy, gpsi, gv, cc.emergency_decel, body,
-                                            g.c_half, margin=cc.stop_margin).max(axis=1)
             margin = stop_margins(obs.ego, ego_ctrl[:, :, LC_ELAPSED], gx.shape[1], cfg, road)
+            excess = road.resting_excess(gx, gy, gpsi, gv, cc.emergency_decel, body,
+                                         g.c_half, max_margin=float(np.max(margin)))
+            overshoot = np.maximum(excess.max(axis=1) + cc.stop_margin, 0.0)
             if np.ndim(margin):
-                keeps_room = road.stop_overshoot(gx, gy, gpsi, gv, cc.emergency_decel, body,
-                                                 g.c_half, margin=margin).max(axis=1) <= 0.0
+                keeps_room = (excess + margin).max(axis=1) <= 0.0
         else:
             overshoot = np.zeros(len(edges_ok))
         road_safe = edges_ok & barrier_clear & (overshoot <= 0.0)

@@ -185,24 +185,35 @@ class MergeRoad:
         The lane end is a wall: a pose with a positive overshoot has no way left to stop
         in the lane, so a plan through it depends on merging in time.
         """
+        margin = np.asarray(margin, dtype=float)
+        excess = self.resting_excess(x, y, psi, v, decel, body_half, front_half,
+                                     max_margin=float(np.max(margin)))
+        return np.maximum(excess + margin, 0.0)
+
+    def resting_excess(self, x, y, psi, v, decel: float, body_half, front_half,
+                       max_margin: float = 0.0) -> np.ndarray:
+        """The resting point of :meth:`stop_overshoot` minus ``accel_lane_end`` [m] for
+        each pose (positive: past the end), -inf for the poses whose ``body_half`` box
+        no longer reaches into the acceleration lane and for those whose resting point
+        is certainly more than ``max_margin`` before the end (so any margin up to
+        ``max_margin`` gives ``max(excess + margin, 0)`` = the overshoot). One
+        evaluation serves several margins (the controller's plain stop margin and the
+        merge room)."""
         x, y, psi, v = np.broadcast_arrays(*(np.asarray(a, dtype=float) for a in (x, y, psi, v)))
-        # Only poses whose resting point may reach the end (front extent <= hl + hw |psi|)
-        # and that may be in the lane need the exact test.
-        out = np.zeros(x.shape)
-        end = self.accel_lane_end - np.asarray(margin, dtype=float)
-        if end.ndim:  # a margin per pose
-            end = np.broadcast_to(end, x.shape)
+        # Only poses whose resting point may come within max_margin of the end (front
+        # extent <= hl + hw |psi|) and that may be in the lane need the exact test.
+        out = np.full(x.shape, -np.inf)
+        end = self.accel_lane_end
         a = np.abs(psi)
         rest_ub = x + front_half[0] + front_half[1] * a + v * v / (2.0 * decel)
-        cand = (rest_ub > end) & (
+        cand = (rest_ub > end - max_margin) & (
             y - (body_half[0] * a + body_half[1]) < self.merge_boundary_y)
         if cand.any():
             xe, ye, pe, ve = x[cand], y[cand], psi[cand], v[cand]
             c, s = np.abs(np.cos(pe)), np.abs(np.sin(pe))
             in_lane = ye - (body_half[0] * s + body_half[1] * c) < self.merge_boundary_y
             rest = xe + front_half[0] * c + front_half[1] * s + ve * ve / (2.0 * decel)
-            end_c = end[cand] if end.ndim else end
-            out[cand] = np.where(in_lane, np.maximum(rest - end_c, 0.0), 0.0)
+            out[cand] = np.where(in_lane, rest - end, -np.inf)
         return out
 
     def lane_end_cap(self, y, half_length) -> np.ndarray:

@@ -71,6 +71,13 @@ def test_stop_overshoot_takes_a_margin_per_pose_by_hand():
     out = ROAD.stop_overshoot(np.full(2, 180.0), np.zeros(2), np.zeros(2), np.zeros(2), 6.0,
                               (0.0, 0.0), CFG.geometry.c_half, margin=np.array([10.0, 20.0]))
     assert out == pytest.approx([0.0, 4.0])
+    # the signed excess behind it: 184 - 200 = -16 m, -inf once merged (y = 5 m) or when
+    # the resting point is certainly further than max_margin before the end
+    ex = ROAD.resting_excess(np.array([180.0, 180.0, 100.0]), np.array([0.0, 5.0, 0.0]),
+                             0.0, 0.0, 6.0, (0.0, 0.0), CFG.geometry.c_half, max_margin=20.0)
+    assert ex[0] == pytest.approx(-16.0) and np.isneginf(ex[1:]).all()
+    assert np.isneginf(ROAD.resting_excess(180.0, 0.0, 0.0, 0.0, 6.0, (0.0, 0.0),
+                                           CFG.geometry.c_half, max_margin=10.0))
 
 
 def test_stop_margins_by_hand():
