@@ -804,10 +804,16 @@ class SampledLFGC:
         return choosable
 
     def rear_in_lane(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
-        """Masks ``(interacting, environment)`` of the vehicles wholly behind the ego in the
-        ego's lane: the front of their footprint behind the rear of the ego's, their
-        centre in the lane of the ego's centre (:meth:`MergeRoad.lane_of`). The fallback
-        ranks the contacts with them last (:meth:`_Scores.fallback_keys`)."""
+        """Masks ``(interacting, environment)`` of the *interacting* vehicles wholly behind
+        the ego in the ego's lane: the front of their footprint behind the rear of the
+        ego's, their centre in the lane of the ego's centre (:meth:`MergeRoad.lane_of`).
+        The fallback ranks the contacts with them last (:meth:`_Scores.fallback_keys`).
+
+        Interacting vehicles only: the model itself has them respond to the ego (the
+        game), while an environment vehicle is predicted at its own speed, deaf to the
+        ego, and a contact predicted with it from behind is as credible as any other
+        (US-101 18:352: a recorded, non-reactive car behind the ego in the acceleration
+        lane ran into the ego that stopped for it; the environment mask is all False)."""
         g, road = self.cfg.geometry, self.road
         lane = road.lane_of(obs.ego[1])
         back = obs.ego[0] - g.footprint_half[0]
@@ -818,7 +824,7 @@ class SampledLFGC:
             hl = _fill(obs.boxes(which, (0.0, 0.0)), g.footprint_half)[:, 0]
             return (road.lane_of(rows[:, 1]) == lane) & (rows[:, 0] + hl < back)
 
-        return rear(obs.interacting, "interacting"), rear(obs.environment, "environment")
+        return rear(obs.interacting, "interacting"), np.zeros(len(obs.environment), bool)
 
     def _physical(self) -> SampledLFGC:
         """This controller with the footprints as collision boxes (c-zone margins 0):

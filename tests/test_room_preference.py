@@ -17,8 +17,11 @@ the room on (refined-ipopt, weaving seed 0):
 
 Two changes: the room no longer makes a candidate infeasible -- the step prefers the
 feasible candidates that keep it (``_Scores.with_room``) -- and the fallback's first keys
-leave out the vehicles wholly behind the ego in its lane (``SampledLFGC.rear_in_lane``,
-``_Scores.fallback_keys``).
+leave out the interacting vehicles wholly behind the ego in its lane
+(``SampledLFGC.rear_in_lane``, ``_Scores.fallback_keys``). Environment vehicles are not
+left out: the model predicts them deaf to the ego, and in the US-101 replay 18:352 a
+recorded (non-reactive) car behind the ego in the acceleration lane ran into it when a
+first version of the rule, which left them out as well, stopped the ego in the lane.
 """
 
 from __future__ import annotations
@@ -97,14 +100,16 @@ def test_rear_in_lane_by_hand():
                                                  [5.0, 2.0]]))
     ri, re = SampledLFGC(CFG, ROAD).rear_in_lane(obs)
     np.testing.assert_array_equal(ri, [True, False, False, False])
-    np.testing.assert_array_equal(re, [True, False])
+    # environment vehicles are never masked: predicted at their own speed, deaf to the
+    # ego (US-101 18:352: a recorded car behind the ego ran into it when it stopped)
+    np.testing.assert_array_equal(re, [False, False])
     # a 12 m truck whose centre is 16 m behind reaches to 4 m behind the ego's centre:
     # its front (x + 6 = 90) is behind the ego's rear (97.5)
     truck = Observation(0.0, ego, np.array([[84.0, 0.0, 20.0]]), (9,),
                         interacting_size=np.array([[12.0, 2.5]]))
     assert SampledLFGC(CFG, ROAD).rear_in_lane(truck)[0].tolist() == [True]
     # Observation.without keeps every per-vehicle field aligned
-    sub = obs.without(ri, re)
+    sub = obs.without(ri, np.array([True, False]))
     assert sub.interacting_ids == (2, 3, 4)
     np.testing.assert_array_equal(sub.interacting, inter[1:])
     np.testing.assert_array_equal(sub.environment, env[1:])
