@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_merge_room import blocked_then_free
 
 from lfgc_opt.config import LFGCConfig, RefineConfig
 from lfgc_opt.controller import SampledLFGC
@@ -22,8 +23,6 @@ from lfgc_opt.refine.refiner import _N_PATH_ROWS, TrajectoryRefiner
 from lfgc_opt.registry import make_controller
 from lfgc_opt.road import MergeRoad
 from lfgc_opt.sim.simulator import run_episode
-
-from test_merge_room import blocked_then_free
 
 CFG = LFGCConfig()
 ROAD = MergeRoad(accel_lane_end=200.0)

@@ -28,13 +28,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_unmodelled_traffic import _episode
 
 from lfgc_opt.config import LFGCConfig
 from lfgc_opt.controller import Observation, SampledLFGC, _Scores
 from lfgc_opt.road import MergeRoad
 from lfgc_opt.trajectories import initial_ego_state
-
-from test_unmodelled_traffic import _episode
 
 CFG = LFGCConfig()
 ROAD = MergeRoad(accel_lane_end=300.0)
