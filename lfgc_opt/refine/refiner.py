@@ -764,8 +764,7 @@ class TrajectoryRefiner:
                         probs=probs,
                         completion=completion, sampled_checks=None, m=m,
                         ego0=np.asarray(obs.ego, dtype=float).copy())
-        # The sampled controller's stop-before-the-end margins, per fine sample of the
-        # reference plan (its waiting states keep the merge room).
+        # The same margins for the verification (per fine sample, or the plain scalar).
         prob.stop_margin = stop_margin
         return prob
 
