@@ -120,3 +120,38 @@ def test_the_refiner_keeps_the_room_the_step_kept(refiner):
     del plan.diagnostics.info["room_relaxed"]
     plan.diagnostics.fallback = True
     assert refiner.prepare(obs, plan).stop_margin == 0.0
+
+
+@pytest.mark.parametrize("j", [11, 12])
+def test_a_completion_between_knots_is_pinned_from_the_knot_before(refiner, j):
+    """A plan that completes its lane change at an odd fine sample (between two 0.2 s
+    knots) is pinned to the target lane from the knot before that sample when the
+    reference is already within the knots' tolerance there (US-101 13:97 and 25:441: the
+    unpinned sample was 0.2 m off the centre and the verification rejected the refined
+    plan, session 8); at an even sample from that knot itself. ``j``: the fine sample of
+    a lane change at which the controller re-plans (first merged sample 30 - j)."""
+    from lfgc_opt.controller import Observation
+    from lfgc_opt.trajectories import LANE, LC_ELAPSED, initial_ego_state
+
+    road = MergeRoad(accel_lane_end=400.0)
+    ref = TrajectoryRefiner(CFG, road, refine_cfg=RefineConfig(time_budget=2.0),
+                            warmup=False)
+    p0 = SampledLFGC(CFG, road).step(Observation(0.0, initial_ego_state(100.0, 0.0, 20.0)))
+    assert p0.diagnostics.lateral_plan == "change@0"
+    obs = Observation(0.0, p0.plan_states[j].copy())
+    plan = SampledLFGC(CFG, road).step(obs)
+    st = plan.plan_states
+    merged = (st[:, LC_ELAPSED] < 0) & (np.rint(st[:, LANE]) == road.target_lane)
+    first = int(np.argmax(merged))
+    assert first == 30 - j
+    prob = ref.prepare(obs, plan)
+    yt = road.lane_center(road.target_lane)
+    tol = 0.8 * ref.rc.lane_tol
+    pinned = [k for k in range(1, ref.n_knots)
+              if prob.lbx[4 * k + 1] == pytest.approx(yt - tol)
+              and prob.ubx[4 * k + 1] == pytest.approx(yt + tol)]
+    assert pinned == list(range(first // ref.sub, ref.n_knots))
+    # the reference is within the tolerance at the knot before the odd sample
+    assert abs(prob.ref[(first // ref.sub) * ref.sub, 1] - yt) <= tol
+    res = ref.refine(obs, plan)
+    assert not res.fallback, res.reason

@@ -747,13 +747,20 @@ class TrajectoryRefiner:
         already = obs.ego[LC_ELAPSED] < 0 and round(obs.ego[LANE]) == road.target_lane
         completion = merged & (not already)
         completion[0] = False
-        # As bounds on the y nodes: at every knot at or after the first merged sample (a
-        # completion between two knots is pinned at the next knot; the verification
-        # checks every fine sample).
+        # As bounds on the y nodes: at every knot at or after the first merged sample. A
+        # completion between two knots is pinned from the knot before it when the
+        # reference is already within the knots' tolerance there: otherwise that sample
+        # lies between an unpinned and a pinned knot, and the verification, which checks
+        # every fine sample, rejected refined plans 0.2 m off the centre there (US-101
+        # 13:97 and 25:441, re-plans mid lane change at odd fine samples; session 8).
         yt = float(road.lane_center(road.target_lane))
         if completion.any():
             first = int(np.argmax(completion))
             k0 = -(-first // self.sub)
+            before = first // self.sub
+            if (before < k0 and before >= 1
+                    and abs(ref[before * self.sub, 1] - yt) <= 0.8 * rc.lane_tol):
+                k0 = before
             ks = np.arange(max(k0, 1), self.n_knots)
             # 80 % of the tolerance on the knots leaves room for the samples in between.
             lbx[4 * ks + 1] = yt - 0.8 * rc.lane_tol
