@@ -264,10 +264,14 @@ class Observation:
             f"Observation.interacting_heading[{k}] = {heading[k]:g} rad: |psi| >= pi/2 is a "
             f"vehicle going the wrong way (the model needs every vehicle moving forwards)")
 
-    def without(self, interacting: np.ndarray, environment: np.ndarray) -> Observation:
+    def without(self, interacting: np.ndarray, environment: np.ndarray | None = None
+                ) -> Observation:
         """This observation without the interacting / environment vehicles whose boolean
-        masks are True (every per-vehicle field is subset alike)."""
-        ki, ke = ~np.asarray(interacting, bool), ~np.asarray(environment, bool)
+        masks are True (every per-vehicle field is subset alike; ``environment`` None:
+        every environment vehicle is kept)."""
+        ki = ~np.asarray(interacting, bool)
+        ke = (np.ones(len(self.environment), bool) if environment is None
+              else ~np.asarray(environment, bool))
 
         def sub(a, keep):
             return None if a is None else np.asarray(a)[keep]
@@ -368,10 +372,6 @@ class _Scores:
             return bool(self.feasible.any())
         return bool((self.feasible & self.keeps_room).any())
 
-    def room_relaxed(self) -> bool:
-        """Some candidate is feasible but none of them keeps the merge room."""
-        return bool(self.feasible.any() and not self.keeps_room_any())
-
     def no_contact(self) -> np.ndarray:
         """Probability of no contact: sum_k P_k(no collision) x [environment clear] x
         [end barrier clear] (the barrier counts as an obstacle like a vehicle)."""
@@ -381,8 +381,9 @@ class _Scores:
                       ahead: tuple[_Scores, _Scores] | None = None):
         """Lexicographic fallback keys, most important first (docs/design.md).
 
-        ``ahead``: ``(physical, c-zone)`` scores of the same candidates without the vehicles
-        wholly behind the ego in its own lane (:meth:`SampledLFGC.rear_in_lane`), or None
+        ``ahead``: ``(physical, c-zone)`` scores of the same candidates without the
+        interacting vehicles wholly behind the ego in its own lane
+        (:meth:`SampledLFGC.rear_in_lane`), or None
         if there are none. The contacts the ego would cause come first: the probability of
         no footprint contact and of no c-zone contact with the other vehicles are the
         first keys after drivability, then the stop-before-the-end violation, then the
@@ -701,8 +702,8 @@ class SampledLFGC:
                     ahead = None
                     if rear is None:
                         rear = self.rear_in_lane(obs)
-                    if rear[0].any() or rear[1].any():
-                        obs_ahead, b_ahead = obs.without(*rear), beliefs[~rear[0]]
+                    if rear.any():
+                        obs_ahead, b_ahead = obs.without(rear), beliefs[~rear]
                         ahead = (physical._score(obs_ahead, b_ahead, c.lib, c.fine),
                                  self._score(obs_ahead, b_ahead, c.lib, c.fine))
                     keys = c.fallback_keys(physical._score(obs, beliefs, c.lib, c.fine),
@@ -803,28 +804,24 @@ class SampledLFGC:
                 return preferred
         return choosable
 
-    def rear_in_lane(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
-        """Masks ``(interacting, environment)`` of the *interacting* vehicles wholly behind
-        the ego in the ego's lane: the front of their footprint behind the rear of the
-        ego's, their centre in the lane of the ego's centre (:meth:`MergeRoad.lane_of`).
-        The fallback ranks the contacts with them last (:meth:`_Scores.fallback_keys`).
+    def rear_in_lane(self, obs: Observation) -> np.ndarray:
+        """Mask ``(m,)`` of the interacting vehicles wholly behind the ego in the ego's
+        lane: the front of their footprint behind the rear of the ego's, their centre in
+        the lane of the ego's centre (:meth:`MergeRoad.lane_of`). The fallback ranks the
+        contacts with them last (:meth:`_Scores.fallback_keys`).
 
         Interacting vehicles only: the model itself has them respond to the ego (the
         game), while an environment vehicle is predicted at its own speed, deaf to the
         ego, and a contact predicted with it from behind is as credible as any other
         (US-101 18:352: a recorded, non-reactive car behind the ego in the acceleration
-        lane ran into the ego that stopped for it; the environment mask is all False)."""
-        g, road = self.cfg.geometry, self.road
-        lane = road.lane_of(obs.ego[1])
-        back = obs.ego[0] - g.footprint_half[0]
-
-        def rear(rows, which):
-            if len(rows) == 0:
-                return np.zeros(0, bool)
-            hl = _fill(obs.boxes(which, (0.0, 0.0)), g.footprint_half)[:, 0]
-            return (road.lane_of(rows[:, 1]) == lane) & (rows[:, 0] + hl < back)
-
-        return rear(obs.interacting, "interacting"), np.zeros(len(obs.environment), bool)
+        lane ran into the ego that stopped for it when environment vehicles were masked
+        too)."""
+        g, road, inter = self.cfg.geometry, self.road, obs.interacting
+        if len(inter) == 0:
+            return np.zeros(0, bool)
+        hl = _fill(obs.boxes("interacting", (0.0, 0.0)), g.footprint_half)[:, 0]
+        return ((road.lane_of(inter[:, 1]) == road.lane_of(obs.ego[1]))
+                & (inter[:, 0] + hl < obs.ego[0] - g.footprint_half[0]))
 
     def _physical(self) -> SampledLFGC:
         """This controller with the footprints as collision boxes (c-zone margins 0):

@@ -53,15 +53,16 @@ def test_the_room_is_a_preference_among_the_feasible_candidates():
     feasible = np.array([True, True, False, True])
     s = _scores(4, feasible=feasible, keeps_room=np.array([False, True, True, False]))
     np.testing.assert_array_equal(s.with_room(), [False, True, False, False])
-    assert not s.room_relaxed()
-    # none of the feasible ones keeps the room: all feasible ones stay choosable
+    assert s.keeps_room_any()
+    # none of the feasible ones keeps the room: all feasible ones stay choosable (the
+    # step's "room_relaxed" level)
     s = _scores(4, feasible=feasible, keeps_room=np.array([False, False, True, False]))
     np.testing.assert_array_equal(s.with_room(), feasible)
-    assert s.room_relaxed()
-    # no room configured (or nothing feasible: a fallback, not a relaxation)
+    assert not s.keeps_room_any()
+    # no room configured: any feasible candidate; nothing feasible: a fallback
     assert _scores(4, feasible=feasible).with_room() is feasible
-    assert not _scores(4, feasible=np.zeros(4, bool),
-                       keeps_room=np.zeros(4, bool)).room_relaxed()
+    assert _scores(4, feasible=feasible).keeps_room_any()
+    assert not _scores(4, feasible=np.zeros(4, bool)).keeps_room_any()
 
 
 def test_the_fallback_ranks_the_contacts_the_ego_causes_first():
@@ -97,21 +98,21 @@ def test_rear_in_lane_by_hand():
     obs = Observation(0.0, ego, inter, (1, 2, 3, 4), env,
                       interacting_size=np.array([[5.0, 2.0], [5.0, 2.0], [5.0, 2.0],
                                                  [5.0, 2.0]]))
-    ri, re = SampledLFGC(CFG, ROAD).rear_in_lane(obs)
+    # environment vehicles (the two env rows, one behind in the lane) are never masked:
+    # predicted at their own speed, deaf to the ego (US-101 18:352)
+    ri = SampledLFGC(CFG, ROAD).rear_in_lane(obs)
     np.testing.assert_array_equal(ri, [True, False, False, False])
-    # environment vehicles are never masked: predicted at their own speed, deaf to the
-    # ego (US-101 18:352: a recorded car behind the ego ran into it when it stopped)
-    np.testing.assert_array_equal(re, [False, False])
     # a 12 m truck whose centre is 16 m behind reaches to 4 m behind the ego's centre:
     # its front (x + 6 = 90) is behind the ego's rear (97.5)
     truck = Observation(0.0, ego, np.array([[84.0, 0.0, 20.0]]), (9,),
                         interacting_size=np.array([[12.0, 2.5]]))
-    assert SampledLFGC(CFG, ROAD).rear_in_lane(truck)[0].tolist() == [True]
+    assert SampledLFGC(CFG, ROAD).rear_in_lane(truck).tolist() == [True]
     # Observation.without keeps every per-vehicle field aligned
     sub = obs.without(ri, np.array([True, False]))
     assert sub.interacting_ids == (2, 3, 4)
     np.testing.assert_array_equal(sub.interacting, inter[1:])
     np.testing.assert_array_equal(sub.environment, env[1:])
+    np.testing.assert_array_equal(obs.without(ri).environment, env)  # kept by default
     assert sub.interacting_size.shape == (3, 2)
 
 
@@ -129,7 +130,7 @@ def test_the_refined_collisions_with_the_room_on_are_gone(seed, outcomes):
 def test_episode_119_collides_when_the_fallback_counts_the_car_behind(monkeypatch):
     # the same episode with every vehicle ranked alike (no car "behind in the lane"):
     # the fallback turns into the target lane at 10.1 s and collides
-    monkeypatch.setattr(SampledLFGC, "rear_in_lane", lambda self, obs: (
-        np.zeros(len(obs.interacting), bool), np.zeros(len(obs.environment), bool)))
+    monkeypatch.setattr(SampledLFGC, "rear_in_lane",
+                        lambda self, obs: np.zeros(len(obs.interacting), bool))
     _, res = _episode("weaving", 8222523999674531389, "refined-ipopt")
     assert res.outcome == "collision"
