@@ -134,3 +134,31 @@ def test_episode_119_collides_when_the_fallback_counts_the_car_behind(monkeypatc
                         lambda self, obs: np.zeros(len(obs.interacting), bool))
     _, res = _episode("weaving", 8222523999674531389, "refined-ipopt")
     assert res.outcome == "collision"
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_a_step_without_the_room_is_a_feasible_plan_not_a_fallback(monkeypatch):
+    """Sampled, weaving seed 0, episode 787: at t = 10.8 s no library or emergency
+    candidate keeps the merge room, but some can stop before the end. The step takes the
+    best of those (``room_relaxed``, not a fallback) and the episode merges; with the
+    room as a constraint (before session 8) that step was a fallback."""
+    from lfgc_opt import controller
+
+    seed = 1040569557450331229
+    _, res = _episode("weaving", seed, "lfgc")
+    assert res.outcome == "success"
+    relaxed = [d for d in res.diagnostics if d.info.get("room_relaxed")]
+    assert [round(d.time, 1) for d in relaxed] == [10.8]
+    assert not relaxed[0].fallback and relaxed[0].feasible[relaxed[0].chosen]
+
+    score = controller.SampledLFGC.score_candidates
+
+    def room_as_constraint(self, *a, **k):
+        t = score(self, *a, **k)
+        if t["keeps_room"] is not None:
+            t["feasible"] = t["feasible"] & t["keeps_room"]
+        return t
+
+    monkeypatch.setattr(controller.SampledLFGC, "score_candidates", room_as_constraint)
+    _, old = _episode("weaving", seed, "lfgc")
+    assert [round(d.time, 1) for d in old.diagnostics if d.fallback] == [10.8]
