@@ -1390,7 +1390,15 @@ def desired_speed(obs: Observation, cfg: LFGCConfig, road: MergeRoad) -> float:
                                                      <= rule.traffic_range)
     if not near.any():
         return float(v_free)
-    return float(min(v_free, np.median(v[near])))
+    return float(min(v_free, _median(v[near])))
+
+
+def _median(a: np.ndarray) -> float:
+    """``np.median`` of a short 1-D array, bit for bit (the mean of the two middle values
+    for an even count), without its generic machinery (~15 us a call)."""
+    s = np.sort(a)
+    n = len(s)
+    return s[n // 2] if n % 2 else (s[n // 2 - 1] + s[n // 2]) / 2.0
 
 
 def predict_lateral(y, vy, times, road: MergeRoad,

@@ -89,10 +89,12 @@ def slip_angle(delta_f, params: BicycleParams, ops=_NumpyOps):
     return ops.arctan(params.l_r / params.wheelbase * ops.tan(delta_f))
 
 
-def path_curvature(vx, vy, ax, ay):
+def path_curvature(vx, vy, ax, ay, speed=None):
     """Curvature kappa = (vx ay - vy ax) / v^3 [1/m] of a planar path from its velocity
-    and acceleration (v = |(vx, vy)| > 0; the caller decides what a standstill means)."""
-    return (vx * ay - vy * ax) / np.hypot(vx, vy) ** 3
+    and acceleration (v = |(vx, vy)| > 0; the caller decides what a standstill means).
+    ``speed``: ``np.hypot(vx, vy)`` if the caller has it already."""
+    v = np.hypot(vx, vy) if speed is None else speed
+    return (vx * ay - vy * ax) / v ** 3
 
 
 def steering_for_curvature(kappa, params: BicycleParams):

@@ -91,11 +91,26 @@ def solve_quintic(start, end, duration):
     T = np.asarray(duration, dtype=float)
     p0, v0, a0 = start[..., 0], start[..., 1], start[..., 2]
     p1, v1, a1 = end[..., 0], end[..., 1], end[..., 2]
+    return _quintic_coefficients(p0, v0, a0, p1, v1, a1, T)
+
+
+def _quintic_coefficients(p0, v0, a0, p1, v1, a1, T):
+    """The closed form of :func:`solve_quintic` on its boundary values (arrays that
+    broadcast). Written into one preallocated ``(..., 6)`` array: the library is built
+    every control step, and stacking six broadcast views cost more than the algebra."""
     T2, T3 = T * T, T * T * T
     c3 = (20 * (p1 - p0) - (8 * v1 + 12 * v0) * T - (3 * a0 - a1) * T2) / (2 * T3)
     c4 = (30 * (p0 - p1) + (14 * v1 + 16 * v0) * T + (3 * a0 - 2 * a1) * T2) / (2 * T3 * T)
     c5 = (12 * (p1 - p0) - 6 * (v1 + v0) * T - (a0 - a1) * T2) / (2 * T3 * T2)
-    return np.stack(np.broadcast_arrays(p0, v0, 0.5 * a0, c3, c4, c5), axis=-1)
+    out = np.empty(np.broadcast_shapes(np.shape(p0), np.shape(v0), np.shape(c3),
+                                       np.shape(c4), np.shape(c5)) + (6,))
+    out[..., 0] = p0
+    out[..., 1] = v0
+    out[..., 2] = 0.5 * a0
+    out[..., 3] = c3
+    out[..., 4] = c4
+    out[..., 5] = c5
+    return out
 
 
 def eval_quintic(coeffs, t):
@@ -104,9 +119,15 @@ def eval_quintic(coeffs, t):
     t = np.asarray(t, dtype=float)
     c0, c1, c2, c3, c4, c5 = (c[..., k] for k in range(6))
     p = c0 + t * (c1 + t * (c2 + t * (c3 + t * (c4 + t * c5))))
+    return (p,) + _quintic_rates(c1, c2, c3, c4, c5, t)
+
+
+def _quintic_rates(c1, c2, c3, c4, c5, t):
+    """Velocity and acceleration of the quintic (the part of :func:`eval_quintic` that
+    :func:`lane_change_durations` needs)."""
     v = c1 + t * (2 * c2 + t * (3 * c3 + t * (4 * c4 + t * 5 * c5)))
     a = 2 * c2 + t * (6 * c3 + t * (12 * c4 + t * 20 * c5))
-    return p, v, a
+    return v, a
 
 
 def _piece_eval(coeffs, duration, goal, tau):
@@ -117,7 +138,8 @@ def _piece_eval(coeffs, duration, goal, tau):
     d = duration.reshape(duration.shape + extra)
     g = goal.reshape(goal.shape + extra)
     c = coeffs.reshape(duration.shape + extra + (6,))
-    p, v, a = eval_quintic(c, np.clip(tau, 0.0, d))
+    # maximum/minimum: np.clip bitwise, without its Python-level wrapper (18 calls a step)
+    p, v, a = eval_quintic(c, np.minimum(np.maximum(tau, 0.0), d))
     done = tau >= d
     return np.where(done, g, p), np.where(done, 0.0, v), np.where(done, 0.0, a)
 
@@ -127,8 +149,9 @@ def _piece(start, goal, duration):
     (..., 3) to rest on ``goal`` in ``duration`` (eq. (5) `eqn:5th_order_poly`)."""
     duration = np.maximum(np.asarray(duration, dtype=float), 1e-6)
     goal = np.asarray(goal, dtype=float)
-    end = np.stack([goal, np.zeros_like(goal), np.zeros_like(goal)], axis=-1)
-    return solve_quintic(start, end, duration), duration, goal
+    start = np.asarray(start, dtype=float)
+    return (_quintic_coefficients(start[..., 0], start[..., 1], start[..., 2], goal, 0.0, 0.0,
+                                  duration), duration, goal)
 
 
 def lane_change_durations(start, goal, T_min, v_start, cfg: LibraryConfig, n_grid: int = 13,
@@ -175,10 +198,11 @@ def lane_change_durations(start, goal, T_min, v_start, cfg: LibraryConfig, n_gri
     T_max = np.maximum(T_min, cfg.T_lc_max)
     frac = np.linspace(0.0, 1.0, n_grid)
     Ts = T_min[..., None] + (T_max - T_min)[..., None] * frac  # (..., G)
-    end = np.stack([goal, np.zeros_like(goal), np.zeros_like(goal)], axis=-1)
-    coeffs = solve_quintic(start[..., None, :], end[..., None, :], Ts)  # (..., G, 6)
+    st = start[..., None, :]
+    coeffs = _quintic_coefficients(st[..., 0], st[..., 1], st[..., 2], goal[..., None], 0.0,
+                                   0.0, Ts)  # (..., G, 6)
     tau = Ts[..., None] * np.linspace(0.0, 1.0, n_s)  # (..., G, S)
-    _, vy, ay = eval_quintic(coeffs[..., None, :], tau)
+    vy, ay = _quintic_rates(*(coeffs[..., None, k] for k in range(1, 6)), tau)
     v_top = max(cfg.accel_levels)
     vx = np.minimum(v_start[..., None, None] + v_top * tau, cfg.ego_v_limits[1])
     ok = ((np.abs(vy) <= bound * vx + 1e-9)
@@ -409,7 +433,7 @@ class EgoLibrary:
             course = np.where(still & (idx == 0) & ~first_moving, 0.0, course)
         with np.errstate(divide="ignore", invalid="ignore"):
             kappa = np.where(v > STOPPED_SPEED,
-                             path_curvature(self.vx, self.vy, self.ax, self.ay), 0.0)
+                             path_curvature(self.vx, self.vy, self.ax, self.ay, v), 0.0)
         return course, kappa
 
     @cached_property

@@ -474,6 +474,8 @@ class FeatureMap:
         n_reach = 2 * N
         self.order = np.concatenate([self.lin_cols, self.ind_cols,
                                      np.arange(self.reach0, self.reach0 + n_reach)])
+        # The three products in one (the controller calls this on every predicted step).
+        self.A_all = np.ascontiguousarray(np.hstack([self.A_lin, self.A_ind, self.A_r]))
 
     def __call__(self, pair_states, out=None) -> np.ndarray:
         ps = np.asarray(pair_states, dtype=float)
@@ -481,13 +483,14 @@ class FeatureMap:
         # The same operations in the same order as the readable version (bitwise the same
         # features), with the clips as maximum/minimum in place and the reach-gap
         # temporaries reused: this runs on every policy call of the controller.
-        lin = ps @ self.A_lin
+        nl, ni = len(self.lin_cols), len(self.ind_cols)
+        prod = ps @ self.A_all
+        lin = prod[:, :nl]
         lin += self.b_lin
         np.maximum(lin, self.lo, out=lin)
         np.minimum(lin, self.hi, out=lin)
-        nl, ni = len(self.lin_cols), len(self.ind_cols)
         f[:, :nl] = lin
-        ind = ps @ self.A_ind
+        ind = prod[:, nl:nl + ni]
         ind += self.b_ind
         np.greater_equal(ind, 0.0, out=f[:, nl:nl + ni])
         vx = ps[:, VX:VX + 1]
@@ -505,7 +508,7 @@ class FeatureMap:
         np.subtract(self.T, th, out=tmp)
         tmp *= self.lim
         disp += tmp
-        r = ps @ self.A_r
+        r = prod[:, nl + ni:]
         r -= disp
         np.maximum(r, -150.0, out=r)
         np.minimum(r, 150.0, out=r)
