@@ -386,8 +386,8 @@ class ControllerConfig:
     (0, 0)): dense_slow 88.3 / 88.8 % -> 99.6 / 99.7 %, default 97.6 / 98.8 % -> 99.5 /
     99.7 %, 0 collisions (docs/campaigns.md "Session 7"); 0 (off) restores the old stop
     point, 4-5 m before the end, from which no lane change is drivable. The refined and
-    optimised variants may replace it by ``RefineConfig.merge_room`` (refined: None, the
-    same 16 m; optimised: 0).
+    optimised variants may replace it by ``RefineConfig.merge_room`` (refined and
+    optimised: None, the same 16 m).
 
     ``emergency_decel`` [m/s^2, > 0] (*choose*: 6.0): the braking the vehicle can be
     relied on to deliver, not the library's -4 m/s^2 level (that level is locked by the
@@ -717,8 +717,10 @@ class RefineConfig:
     the refined variants because, without that row, the verification rejected 2-6 % of
     the refined plans for overshooting the rule and one stress episode collided (weaving
     seed 0, episode 915); with the row both are gone (docs/campaigns.md "Session 8").
-    The optimised variant keeps 0 (:func:`lfgc_opt.refine.optimised._gap_refine_config`)
-    until its campaigns are re-run with the room.
+    The optimised variant keeps it too since session 9
+    (:func:`lfgc_opt.refine.optimised._gap_refine_config`; with 0 it collided in 2 of 100
+    dense_slow episodes, docs/optimised.md), with the room a preference among its
+    outcomes as in the sampled step.
     """
 
     dt_ctrl: float = 0.2

@@ -739,6 +739,9 @@ class SampledLFGC:
             plan_states = np.stack([traj[name] for name in STATE_FIELDS], axis=-1)
         names = lateral_plan_names(obs.ego, cfg, road)
         objective, safety_prob, feasible = sc.diagnostics_arrays()
+        if sc.keeps_room is not None:
+            # which candidates keep the merge room (the optimised variant's gap references)
+            info["keeps_room"] = _scatter(sc.vi, sc.keeps_room, sc.K, False)
         diag = Diagnostics(
             time=obs.time,
             chosen=chosen,

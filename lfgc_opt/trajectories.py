@@ -102,8 +102,7 @@ def _quintic_coefficients(p0, v0, a0, p1, v1, a1, T):
     c3 = (20 * (p1 - p0) - (8 * v1 + 12 * v0) * T - (3 * a0 - a1) * T2) / (2 * T3)
     c4 = (30 * (p0 - p1) + (14 * v1 + 16 * v0) * T + (3 * a0 - 2 * a1) * T2) / (2 * T3 * T)
     c5 = (12 * (p1 - p0) - 6 * (v1 + v0) * T - (a0 - a1) * T2) / (2 * T3 * T2)
-    out = np.empty(np.broadcast_shapes(np.shape(p0), np.shape(v0), np.shape(c3),
-                                       np.shape(c4), np.shape(c5)) + (6,))
+    out = np.empty(np.shape(c5) + (6,))  # c5 depends on every input: the broadcast shape
     out[..., 0] = p0
     out[..., 1] = v0
     out[..., 2] = 0.5 * a0

@@ -189,10 +189,11 @@ def test_the_waiting_ego_stops_with_room_and_merges_once_the_lane_is_free():
     assert r_old.outcome != "success"
 
 
-def test_the_refined_variants_keep_the_room_and_the_optimised_one_keeps_it_off():
+def test_the_refined_and_optimised_variants_keep_the_room():
     # RefineConfig.merge_room = None: the configuration's room (the NLP models the stop
-    # rule since session 8, tests/test_refine_stop_rule.py); the optimised variant keeps
-    # 0 until its campaigns are re-run with the room; a number replaces the room.
+    # rule since session 8, tests/test_refine_stop_rule.py); the optimised variant too
+    # since session 9 (with 0 it collided in 2 of 100 dense_slow episodes); a number
+    # replaces the room.
     from lfgc_opt.config import RefineConfig
     from lfgc_opt.registry import make_controller
     from lfgc_opt.validation import LFGCInputError
@@ -204,7 +205,7 @@ def test_the_refined_variants_keep_the_room_and_the_optimised_one_keeps_it_off()
                           refine_cfg=RefineConfig(merge_room=0.0))
     assert off.cfg.controller.merge_room == off.refiner.cfg.controller.merge_room == 0.0
     opt = make_controller("optimised", CFG, ROAD, "exact")
-    assert opt.cfg.controller.merge_room == 0.0
+    assert opt.cfg.controller.merge_room == opt.nlp.cfg.controller.merge_room == 16.0
     assert make_controller("sampled", CFG, ROAD, "exact").cfg.controller.merge_room == 16.0
     with pytest.raises(LFGCInputError, match="merge_room"):
         RefineConfig(merge_room=-1.0)

@@ -236,6 +236,48 @@ def test_optimised_falls_back_instead_of_an_unsafe_plan(monkeypatch):
     assert ctrl.fallback_stats()["reasons"] == {"optimised: unsafe": len(rec.log)}
 
 
+@pytest.mark.parametrize("loss, applied", [(9.0, True), (11.0, False)])
+def test_the_sampled_plan_competes_within_max_loss(monkeypatch, loss, applied):
+    """The best NLP plan is applied unless the sampled plan scores more than
+    ``OptimisedConfig.max_loss`` (10) above it: here every solved plan's re-scored
+    objective is set to the sampled one minus ``loss``. 9 below: the NLP plan; 11 below:
+    the sampled plan, reason ``optimised: sampled plan scores higher``."""
+    ctrl = _optimised()
+    rec = Recorder(ctrl)
+    score = ctrl.score_plan
+    sampled_objective = {}
+    real_sampled_step = ctrl.sampled.step
+
+    def sampled_step(obs):
+        p = real_sampled_step(obs)
+        sampled_objective["v"] = float(p.diagnostics.objective[p.diagnostics.chosen])
+        return p
+
+    def lowered(*args, **kwargs):
+        s = score(*args, **kwargs)
+        return dataclasses.replace(s, objective=sampled_objective["v"] - loss)
+
+    monkeypatch.setattr(ctrl.sampled, "step", sampled_step)
+    monkeypatch.setattr(ctrl, "score_plan", lowered)
+    sc = dataclasses.replace(leader_follower_scenario("b"), duration=1.5)
+    run_episode(sc, rec, driver_policy=POLICY)
+    assert rec.log
+    for _, sampled, out in rec.log:
+        info = out.diagnostics.info["optimised"]
+        solved = [e for e in info["gaps"] if e["objective"] is not None]
+        assert solved  # the NLPs themselves succeeded
+        d = sampled.diagnostics
+        if applied:
+            assert out is not sampled and not info["fallback"]
+            assert info["objective"] == pytest.approx(float(d.objective[d.chosen]) - loss)
+        else:
+            assert out is sampled and info["fallback"]
+            assert info["reason"] == "optimised: sampled plan scores higher"
+    if not applied:
+        assert ctrl.fallback_stats()["reasons"] == {
+            "optimised: sampled plan scores higher": len(rec.log)}
+
+
 def test_optimised_chooses_another_gap_than_the_sampled_decision():
     """A hand-made merge (one leader-driven vehicle 1 m behind the ego, a car in the
     second main lane): the sampled controller merges in front of it now (slot 1: the
@@ -260,6 +302,60 @@ def test_optimised_chooses_another_gap_than_the_sampled_decision():
                             out.trajectory["psi"], out.trajectory["v"])
     assert s.safe
     assert out.plan_states[-1, 1] < ROAD.merge_boundary_y  # it did stay
+
+
+def test_gap_references_prefer_the_merge_room():
+    """The merge room is a preference in the optimised variant as in the sampled step:
+    within an outcome the best candidate that keeps the room is the reference, and only
+    an outcome without one takes its best candidate, marked ``room_relaxed`` so the NLP
+    and its verification hold it to the plain stop margin. Checked against a brute-force
+    pass over the feasible candidates with a crafted room mask (the best candidate of
+    every outcome said not to keep the room, and one outcome none at all)."""
+    sc = Scenario(name="hand-gap", ego_x=0.0, ego_v=23.15, road=ROAD, duration=1.0,
+                  vehicles=(VehicleSpec(1, x=-1.02, v=21.17, lane=1, driver="leader"),
+                            VehicleSpec(2, x=29.69, v=22.75, lane=2, driver="constant",
+                                        interacting=False)))
+    rec = Recorder(_optimised())
+    run_episode(sc, rec, driver_policy=POLICY)
+    obs, sampled, _ = rec.log[0]
+    ctrl, d = rec.ctrl, sampled.diagnostics
+    beliefs = _beliefs(obs, sampled)
+    feas = np.flatnonzero(np.asarray(d.feasible) & np.isfinite(d.objective))
+    lib_cfg = CFG.library
+    from lfgc_opt.trajectories import build_ego_library
+
+    lib = build_ego_library(obs.ego, lib_cfg, ROAD, dt=lib_cfg.dt_fine).subsample(
+        lib_cfg.substeps)
+    ego_ctrl = lib.plan_states()[0, feas]
+    preds = ctrl.sampled.predict_interacting(
+        ego_ctrl, obs.interacting, ctrl.sampled.interacting_lateral(obs)[0][:, ::lib_cfg.substeps])
+    gaps = merge_gap(ego_ctrl, preds, beliefs, ROAD.merge_boundary_y)
+    assert len(set(gaps)) >= 2
+    room = np.ones(len(d.feasible), bool)
+    for g in set(gaps):  # the best of each outcome does not keep the room
+        members = feas[gaps == g]
+        room[members[np.argmax(d.objective[members])]] = False
+    bare = sorted(set(gaps))[0]
+    room[feas[gaps == bare]] = False  # ... and one outcome has none that does
+    d.info["keeps_room"] = room
+    _, refs = ctrl.gap_references(obs, sampled, beliefs)
+    assert {r[0] for r in refs} == set(gaps)
+    for gap, idx, obj, _, keeps in refs:
+        members = feas[gaps == gap]
+        kept = members[room[members]]
+        expect = kept[np.argmax(d.objective[kept])] if len(kept) else \
+            members[np.argmax(d.objective[members])]
+        assert idx == expect and keeps == bool(len(kept)) and obj == d.objective[idx]
+    assert [r[4] for r in refs] == sorted((r[4] for r in refs), reverse=True)
+    assert not refs[-1][4] and refs[-1][0] == bare
+    names = [f"n{k}" for k in range(len(d.feasible))]
+    fine = build_ego_library(obs.ego, lib_cfg, ROAD, dt=lib_cfg.dt_fine)
+    relaxed = ctrl._reference_plan(fine, refs[-1][1], refs[-1][3], sampled, names, False)
+    kept = ctrl._reference_plan(fine, refs[0][1], refs[0][3], sampled, names, True)
+    assert relaxed.diagnostics.info == {"room_relaxed": True}
+    assert kept.diagnostics.info == {}
+    # the NLP's stop margin follows: plain for the relaxed reference
+    assert ctrl.nlp.prepare(obs, relaxed).stop_margin == CFG.controller.stop_margin
 
 
 # ------------------------------------------------------------------- campaign options

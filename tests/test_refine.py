@@ -8,8 +8,6 @@ second; one slow test runs the exact game.
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 
@@ -354,13 +352,10 @@ def test_make_controller_names():
     for name in VARIANTS:
         c = make_controller(name, CFG, ROAD, policy=FixedPolicy(CFG, ROAD))
         assert c.name == name
-        # the configuration given, with the optimised variant's own merge room (its
-        # RefineConfig.merge_room, 0; the refined variants' None keeps the configuration's)
+        # the configuration given (RefineConfig.merge_room None keeps the configuration's
+        # room, for the refined and, since session 9, the optimised variant)
         assert hasattr(c, "step") and hasattr(c, "reset")
-        if name == "optimised":
-            assert c.cfg == replace(CFG, controller=replace(CFG.controller, merge_room=0.0))
-        else:
-            assert c.cfg is CFG
+        assert c.cfg is CFG
     assert isinstance(make_controller("refined-sqp", CFG, ROAD), RefinedLFGC)
     assert make_controller("refined-sqp", CFG, ROAD).refiner.solver_name == "sqpmethod"
 

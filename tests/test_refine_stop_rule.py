@@ -155,3 +155,36 @@ def test_a_completion_between_knots_is_pinned_from_the_knot_before(refiner, j):
     assert abs(prob.ref[(first // ref.sub) * ref.sub, 1] - yt) <= tol
     res = ref.refine(obs, plan)
     assert not res.fallback, res.reason
+
+
+def test_the_stop_rule_is_verified_to_the_nlp_feasibility_tolerance(refiner):
+    """The verification holds the stop rule to ``RefineConfig.feas_tol``, like the NLP
+    row that carries it. An ego at rest where the merge room binds exactly (x = 185 m:
+    room min(16, 200 - 185 - 4) = 11 m, resting point 189 m = the bound) and a plan that
+    creeps forward by 8e-8 m (a = 1e-8 m/s^2 over the 4 s) is accepted; strictly, a gap
+    plan standing at the room's limit failed for 1e-7 m (optimised, dense_slow: 18 % of
+    the steps fell back for it). Creeping 1 mm forward (a = 1.25e-4) is rejected."""
+    from lfgc_opt.controller import Observation
+    from lfgc_opt.trajectories import initial_ego_state
+
+    # a car standing beside the ego blocks the lane change: the plan waits
+    beside = np.array([[185.0, ROAD.lane_center(1), 0.0, 0.0]])
+    obs = Observation(0.0, initial_ego_state(185.0, 0.0, 0.0), environment=beside)
+    plan = SampledLFGC(CFG, ROAD).step(obs)
+    d = plan.diagnostics
+    assert not d.fallback and "room_relaxed" not in d.info and d.lateral_plan == "keep"
+    prob = refiner.prepare(obs, plan)
+    assert np.max(prob.stop_margin) == pytest.approx(11.0)
+    prob.u_prev = np.zeros(2)
+    verdicts = {}
+    for a in (1e-8, 1.25e-4):
+        U = np.zeros((refiner.n_knots, 2))
+        U[:, 0] = a
+        states = refiner.rollout(prob.s0, U)
+        ok, why, checks = refiner.verify(states, refiner.fine_controls(U), prob)
+        verdicts[a] = (ok, why, checks["stop_overshoot"])
+    ok, why, over = verdicts[1e-8]
+    assert 0.0 < over <= RefineConfig().feas_tol and ok, verdicts
+    ok, why, over = verdicts[1.25e-4]
+    assert over == pytest.approx(1e-3, rel=0.05) and not ok, verdicts
+    assert why.startswith("stop before the end"), why

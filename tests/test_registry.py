@@ -46,14 +46,9 @@ def test_every_name_builds_a_controller_named_so(name):
     ctrl = registry.make_controller(name, CFG, ROAD, ExactGamePolicy(CFG, ROAD))
     assert ctrl.name == name
     assert ctrl.road is ROAD
-    if name == "optimised":
-        # the optimised variant runs with its own merge room (its RefineConfig.merge_room,
-        # 0); everything else is the configuration given (refined: merge_room None)
-        from dataclasses import replace
-
-        assert ctrl.cfg == replace(CFG, controller=replace(CFG.controller, merge_room=0.0))
-    else:
-        assert ctrl.cfg is CFG
+    # the configuration given (RefineConfig.merge_room None keeps the configuration's
+    # room, for the refined and, since session 9, the optimised variant)
+    assert ctrl.cfg is CFG
     if name in registry.POLICY_CONTROLLERS:
         assert isinstance(ctrl.policy, ExactGamePolicy)
 

@@ -87,7 +87,7 @@ def _gap_refine_config() -> RefineConfig:
                         w_acc=0.01, w_jerk=0.03, w_steer=0.1, w_steer_rate=5.0,
                         w_lat_acc=0.05, w_lat_jerk=0.03,
                         max_iter_sqp=15, accept_iteration_limit=True, time_budget=0.08,
-                        merge_room=0.0)
+                        merge_room=None)
 
 
 @dataclass(frozen=True)
@@ -104,12 +104,22 @@ class OptimisedConfig:
     constraints and in the re-scoring); ``refine_cfg``: the NLP's grid, bounds, comfort
     weights and
     budgets (default :func:`_gap_refine_config`).
+
+    ``max_loss`` (*choose*: 10.0, units of eq. (22) `eq:opt_expect_reward`; None: the
+    sampled plan never competes): the sampled plan competes with the solved outcomes on
+    the same terms (the merge room first, then the expected reward); the best NLP plan
+    is applied unless the sampled plan keeps the room where it does not, or scores more
+    than ``max_loss`` above it. The margin leaves the NLP plans their smoothness (a
+    smooth plan typically scores 0.1-5 below the bang-bang library plan it refines: with
+    no margin the sampled plan won 55 % of the LF-case steps); a plan that ran into the
+    s-zones (dense_slow seed 0, episode 606: -157 against the sampled -44) loses.
     """
 
     solver: str = "ipopt"
     max_gaps: int = 3
     max_vehicles: int = 4
     objective_margin: float = 20.0
+    max_loss: float | None = 10.0
     refine_cfg: RefineConfig = field(default_factory=_gap_refine_config)
 
     def __post_init__(self):
@@ -117,6 +127,10 @@ class OptimisedConfig:
         if not self.objective_margin >= 0:
             raise LFGCInputError(f"OptimisedConfig.objective_margin must be >= 0, "
                                  f"got {self.objective_margin!r}")
+        if self.max_loss is not None and not (isinstance(self.max_loss, (int, float))
+                                              and self.max_loss >= 0):
+            raise LFGCInputError(f"OptimisedConfig.max_loss must be a number >= 0 or None, "
+                                 f"got {self.max_loss!r}")
         for name in ("max_gaps", "max_vehicles"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
@@ -270,6 +284,7 @@ class PlanScore:
     env_safe: bool
     safe: bool
     predictions: np.ndarray  # (m, 2, N+1, 2)
+    keeps_room: bool = True  # the merge room kept (ControllerConfig.merge_room)
 
 
 class OptimisedLFGC:
@@ -336,15 +351,20 @@ class OptimisedLFGC:
                                v[None, ::sub], times, fine)
         road_safe = bool(t["edges_ok"][0] and t["barrier_clear"][0]
                          and t["overshoot"][0] <= 0.0)
+        room = t["keeps_room"]
         return PlanScore(objective=float(t["objective"][0]),
                          safety_probability=float(t["safety_prob"][0]), road_safe=road_safe,
                          env_safe=bool(t["env_safe"][0]), safe=bool(t["feasible"][0]),
-                         predictions=t["preds"][:, :, 0])
+                         predictions=t["preds"][:, :, 0],
+                         keeps_room=True if room is None else bool(room[0]))
 
     # ------------------------------------------------------------- outcomes
     def gap_references(self, obs: Observation, plan: Plan, beliefs: np.ndarray):
-        """``(fine library, [(gap, candidate index, objective, predictions)])``: the best
-        chance-feasible library candidate of every outcome, best first."""
+        """``(fine library, [(gap, candidate index, objective, predictions, keeps room)])``:
+        the best chance-feasible library candidate of every outcome, best first. The merge
+        room is a preference as in the sampled step: within an outcome a candidate that
+        keeps it beats one that does not (``Diagnostics.info["keeps_room"]``); outcomes are
+        ranked by that flag, then by the objective."""
         lib_cfg = self.cfg.library
         d = plan.diagnostics
         fine = build_ego_library(obs.ego, lib_cfg, self.road, dt=lib_cfg.dt_fine)
@@ -356,19 +376,27 @@ class OptimisedLFGC:
         y_pred = self.sampled.interacting_lateral(obs)[0][:, ::lib_cfg.substeps]
         preds = self.sampled.predict_interacting(ego_ctrl, obs.interacting, y_pred)
         gaps = merge_gap(ego_ctrl, preds, beliefs, self.road.merge_boundary_y)
+        room = (d.info or {}).get("keeps_room")
+        room = np.ones(len(d.feasible), bool) if room is None else np.asarray(room)
         best: dict = {}
         for j, (idx, gap) in enumerate(zip(feas, gaps)):
-            obj = float(d.objective[idx])
-            if gap not in best or obj > best[gap][2]:
-                best[gap] = (int(gap), int(idx), obj, preds[:, :, j])
-        refs = sorted(best.values(), key=lambda r: -r[2])
+            key = (bool(room[idx]), float(d.objective[idx]))
+            if gap not in best or key > (best[gap][4], best[gap][2]):
+                best[gap] = (int(gap), int(idx), key[1], preds[:, :, j], key[0])
+        refs = sorted(best.values(), key=lambda r: (not r[4], -r[2]))
         return fine, refs
 
-    def _reference_plan(self, fine, idx: int, preds, plan: Plan, names) -> Plan:
+    def _reference_plan(self, fine, idx: int, preds, plan: Plan, names,
+                        keeps_room: bool = True) -> Plan:
+        """Library candidate ``idx`` as the NLP's reference plan. One that does not keep
+        the merge room is marked ``room_relaxed``: the NLP and its verification then
+        hold it to the plain stop margin, as the refiner does for such a sampled plan
+        (else every such reference failed the verification's stop rule)."""
         traj = fine.take(0, idx)
         ps = np.stack([traj[n] for n in STATE_FIELDS], axis=-1)
         diag = replace(plan.diagnostics, chosen=idx, predictions=preds,
-                       lateral_plan=names[idx // fine.n_profiles], info={})
+                       lateral_plan=names[idx // fine.n_profiles],
+                       info={} if keeps_room else {"room_relaxed": True})
         return Plan(trajectory=traj, plan_states=ps, first_control=np.array(
             [traj["a"][0], traj["delta"][0]]), diagnostics=diag, library=plan.library)
 
@@ -387,15 +415,18 @@ class OptimisedLFGC:
         if d.fallback:
             return self._fallback(plan, info, "optimised: sampled plan is a fallback", t0, True)
         fine, refs = self.gap_references(obs, plan, beliefs)
-        for gap, idx, _, _ in refs:
+        for gap, idx, *_ in refs:
             if idx == d.chosen:
                 info["sampled_gap"] = gap
         names = lateral_plan_names(obs.ego, self.cfg, self.road)
         best = None
-        top = refs[0][2] if refs else 0.0
-        todo = [r for r in refs[: self.ocfg.max_gaps] if r[2] >= top - self.ocfg.objective_margin]
-        for gap, idx, obj_ref, preds in todo:
-            ref_plan = self._reference_plan(fine, idx, preds, plan, names)
+        # the outcomes to solve: the best ones by the objective among those that keep the
+        # room if any does (the room first, as in the sampled step)
+        pool = [r for r in refs if r[4]] or refs
+        top = max((r[2] for r in pool), default=0.0)
+        todo = [r for r in pool[: self.ocfg.max_gaps] if r[2] >= top - self.ocfg.objective_margin]
+        for gap, idx, obj_ref, preds, room in todo:
+            ref_plan = self._reference_plan(fine, idx, preds, plan, names, room)
             self.nlp.restore(self._memory)
             res = self.nlp.refine(obs, ref_plan)
             entry = {"gap": gap, "reference": idx, "reference_objective": obj_ref,
@@ -411,12 +442,26 @@ class OptimisedLFGC:
                 entry["reason"] = (f"unsafe: road {sc.road_safe}, environment {sc.env_safe}, "
                                    f"safety probability {sc.safety_probability:.3f}")
                 continue
-            if best is None or sc.objective > best[0].objective:
+            if best is None or ((sc.keeps_room, sc.objective)
+                                > (best[0].keeps_room, best[0].objective)):
                 best = (sc, gap, res, self.nlp.snapshot())
         if best is None:
             reasons = [fallback_reason_key(e["reason"]) for e in info["gaps"]]
             return self._fallback(plan, info, f"optimised: {(reasons or ['no outcome'])[0]}",
                                   t0, False)
+        # The sampled plan competes on the same terms (the room first, then eq. (22)),
+        # within OptimisedConfig.max_loss. Without it, a "stay" plan creeping along the
+        # marking into the s-zones (objective -157 against the sampled -44) was applied
+        # because it was the only solved outcome, and the ego ended beside the
+        # target-lane traffic where no candidate was feasible (dense_slow seed 0,
+        # episode 606: a barrier strike after two sampled fallbacks).
+        if self.ocfg.max_loss is not None:
+            room = (d.info or {}).get("keeps_room")
+            sampled_room = True if room is None else bool(room[d.chosen])
+            loss = float(d.objective[d.chosen]) - best[0].objective
+            if (sampled_room and not best[0].keeps_room) or loss > self.ocfg.max_loss:
+                return self._fallback(plan, info, "optimised: sampled plan scores higher",
+                                      t0, False)
         sc, gap, res, snap = best
         self._memory = snap
         for k, vid in enumerate(obs.interacting_ids):  # the belief update reads these

@@ -940,8 +940,11 @@ class TrajectoryRefiner:
             checks["motion"] = why
             if why is not None:
                 return False, f"motion: {why} at t = {(i + 1) * self.dt:.1f} s", checks
-        if checks["stop_overshoot"] > 0.0:
-            return False, f"stop before the end ({checks['stop_overshoot']:.2f} m)", checks
+        # The stop rule is an NLP row ("rest"): held to the NLP's feasibility tolerance.
+        # Strictly, a plan standing at the room's limit failed by 1e-7 m (the gap NLP of
+        # the optimised variant, dense_slow: 18 % of its steps fell back for it).
+        if checks["stop_overshoot"] > rc.feas_tol:
+            return False, f"stop before the end ({checks['stop_overshoot']:.3g} m)", checks
         clean = (checks["road"] == 0 and not checks["inter"][prob.included].any()
                  and not checks["env"].any()
                  and checks["safety_probability"] >= prob.m - self.cfg.controller.epsilon)
