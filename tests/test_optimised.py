@@ -350,10 +350,12 @@ def test_gap_references_prefer_the_merge_room():
     assert not refs[-1][4] and refs[-1][0] == bare
     names = [f"n{k}" for k in range(len(d.feasible))]
     fine = build_ego_library(obs.ego, lib_cfg, ROAD, dt=lib_cfg.dt_fine)
-    relaxed = ctrl._reference_plan(fine, refs[-1][1], refs[-1][3], sampled, names, False)
-    kept = ctrl._reference_plan(fine, refs[0][1], refs[0][3], sampled, names, True)
-    assert relaxed.diagnostics.info == {"room_relaxed": True}
-    assert kept.diagnostics.info == {}
+    relaxed = ctrl._reference_plan(fine, refs[-1][1], refs[-1][3], sampled, names, False,
+                                   refs[-1][0])
+    kept = ctrl._reference_plan(fine, refs[0][1], refs[0][3], sampled, names, True,
+                                refs[0][0])
+    assert relaxed.diagnostics.info == {"outcome": refs[-1][0], "room_relaxed": True}
+    assert kept.diagnostics.info == {"outcome": refs[0][0]}
     # the NLP's stop margin follows: plain for the relaxed reference
     assert ctrl.nlp.prepare(obs, relaxed).stop_margin == CFG.controller.stop_margin
 

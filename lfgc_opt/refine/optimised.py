@@ -61,7 +61,7 @@ import numpy as np
 from ..controller import Observation, Plan, SampledLFGC, fill_half_sizes, lateral_plan_names
 from ..trajectories import STATE_FIELDS, build_ego_library
 from ..validation import LFGCInputError
-from .refiner import RefineConfig, TrajectoryRefiner, fine_predictions
+from .refiner import _N_PATH_ROWS, RefineConfig, TrajectoryRefiner, _extents, fine_predictions
 from .solvers import solver_spec
 from .variants import FallbackCounter, fallback_reason_key
 
@@ -247,7 +247,24 @@ class GapNLP(TrajectoryRefiner):
     def prepare(self, obs: Observation, plan: Plan):
         prob = super().prepare(obs, plan)
         prob.p[self.p_extra_start:] = self.gap_parameters(obs, plan, prob.probs)
+        if (plan.diagnostics.info or {}).get("outcome") == STAY:
+            self._keep_in_lane(prob)
         return prob
+
+    def _keep_in_lane(self, prob) -> None:
+        """A "stay" outcome keeps its c-zone below the lane marking: the upper lateral
+        path row at most ``merge_boundary_y - buffer_lat``, relaxed to the reference's
+        own extent where that is higher (a reference still settling from an offset).
+        The own reward's r3 pulls towards the target lane; without this bound a stay
+        plan crept along the marking (y = 0.3-1.2 m for seconds, its c-zone in the
+        target lane) and left the ego where no library candidate was feasible (dense_slow
+        seed 0, episodes 201 and 249: collisions after a sampled fallback)."""
+        pi = self.path_idx
+        ref = prob.ref[pi]
+        _, eyr = _extents(ref[:, 3], self.cfg.geometry.c_half)
+        cap = np.maximum(self.road.merge_boundary_y - self.rc.buffer_lat, ref[:, 1] + eyr)
+        rows = self.n_dyn + self.n_rate + _N_PATH_ROWS * np.arange(len(pi)) + 2
+        prob.ubg[rows] = np.minimum(prob.ubg[rows], cap)
 
 
 def merge_gap(ego_ctrl: np.ndarray, preds: np.ndarray, beliefs: np.ndarray,
@@ -387,16 +404,20 @@ class OptimisedLFGC:
         return fine, refs
 
     def _reference_plan(self, fine, idx: int, preds, plan: Plan, names,
-                        keeps_room: bool = True) -> Plan:
-        """Library candidate ``idx`` as the NLP's reference plan. One that does not keep
-        the merge room is marked ``room_relaxed``: the NLP and its verification then
-        hold it to the plain stop margin, as the refiner does for such a sampled plan
-        (else every such reference failed the verification's stop rule)."""
+                        keeps_room: bool = True, outcome: int | None = None) -> Plan:
+        """Library candidate ``idx`` as the NLP's reference plan of ``outcome``
+        (``info["outcome"]``; :data:`STAY` keeps the c-zone in the lane,
+        :meth:`GapNLP._keep_in_lane`). One that does not keep the merge room is marked
+        ``room_relaxed``: the NLP and its verification then hold it to the plain stop
+        margin, as the refiner does for such a sampled plan (else every such reference
+        failed the verification's stop rule)."""
         traj = fine.take(0, idx)
         ps = np.stack([traj[n] for n in STATE_FIELDS], axis=-1)
+        info = {"outcome": outcome}
+        if not keeps_room:
+            info["room_relaxed"] = True
         diag = replace(plan.diagnostics, chosen=idx, predictions=preds,
-                       lateral_plan=names[idx // fine.n_profiles],
-                       info={} if keeps_room else {"room_relaxed": True})
+                       lateral_plan=names[idx // fine.n_profiles], info=info)
         return Plan(trajectory=traj, plan_states=ps, first_control=np.array(
             [traj["a"][0], traj["delta"][0]]), diagnostics=diag, library=plan.library)
 
@@ -426,7 +447,7 @@ class OptimisedLFGC:
         top = max((r[2] for r in pool), default=0.0)
         todo = [r for r in pool[: self.ocfg.max_gaps] if r[2] >= top - self.ocfg.objective_margin]
         for gap, idx, obj_ref, preds, room in todo:
-            ref_plan = self._reference_plan(fine, idx, preds, plan, names, room)
+            ref_plan = self._reference_plan(fine, idx, preds, plan, names, room, gap)
             self.nlp.restore(self._memory)
             res = self.nlp.refine(obs, ref_plan)
             entry = {"gap": gap, "reference": idx, "reference_objective": obj_ref,
