@@ -360,6 +360,43 @@ def test_gap_references_prefer_the_merge_room():
     assert ctrl.nlp.prepare(obs, relaxed).stop_margin == CFG.controller.stop_margin
 
 
+def test_a_stay_outcome_keeps_its_c_zone_in_the_lane():
+    """The NLP of a STAY outcome bounds the c-zone's upper edge by the lane marking
+    (minus ``buffer_lat``), relaxed to the reference's own extent; other outcomes keep
+    the refinement's bound (the road's upper edge)."""
+    from lfgc_opt.refine.refiner import _N_PATH_ROWS, _extents
+
+    sc = Scenario(name="hand-gap", ego_x=0.0, ego_v=23.15, road=ROAD, duration=1.0,
+                  vehicles=(VehicleSpec(1, x=-1.02, v=21.17, lane=1, driver="leader"),
+                            VehicleSpec(2, x=29.69, v=22.75, lane=2, driver="constant",
+                                        interacting=False)))
+    rec = Recorder(_optimised())
+    run_episode(sc, rec, driver_policy=POLICY)
+    obs, sampled, _ = rec.log[0]
+    ctrl = rec.ctrl
+    fine, refs = ctrl.gap_references(obs, sampled, _beliefs(obs, sampled))
+    names = [f"n{k}" for k in range(len(sampled.diagnostics.feasible))]
+    stay = [r for r in refs if r[0] == STAY]
+    merge = [r for r in refs if r[0] != STAY]
+    assert stay and merge
+    nlp = ctrl.nlp
+    rows = nlp.n_dyn + nlp.n_rate + _N_PATH_ROWS * np.arange(len(nlp.path_idx)) + 2
+    bound = ROAD.merge_boundary_y - nlp.rc.buffer_lat
+    for gap, idx, _, preds, room in stay + merge:
+        ref_plan = ctrl._reference_plan(fine, idx, preds, sampled, names, room, gap)
+        prob = nlp.prepare(obs, ref_plan)
+        ref = prob.ref[nlp.path_idx]
+        top = ref[:, 1] + _extents(ref[:, 3], CFG.geometry.c_half)[1]
+        ub = prob.ubg[rows]
+        base = nlp.prepare(obs, ctrl._reference_plan(fine, idx, preds, sampled, names, room))
+        if gap == STAY:
+            assert np.all(ub <= np.maximum(bound, top) + 1e-12)
+            assert np.all(ub >= top - 1e-12)  # the reference satisfies its rows
+            assert (ub < base.ubg[rows]).any()  # tighter than the road's edge
+        else:
+            np.testing.assert_array_equal(ub, base.ubg[rows])
+
+
 # ------------------------------------------------------------------- campaign options
 def test_campaign_nlp_time_budget_option():
     from lfgc_opt.experiments.campaign_episode import split_params
