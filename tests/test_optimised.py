@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from lfgc_opt.config import LFGCConfig
+from lfgc_opt.controller import SampledLFGC
 from lfgc_opt.experiments.campaign_episode import fallback_row, fallback_table
 from lfgc_opt.policies import Policy
 from lfgc_opt.refine.optimised import (
@@ -395,6 +396,32 @@ def test_a_stay_outcome_keeps_its_c_zone_in_the_lane():
             assert (ub < base.ubg[rows]).any()  # tighter than the road's edge
         else:
             np.testing.assert_array_equal(ub, base.ubg[rows])
+
+
+def test_a_plan_must_hand_over_a_state_with_a_drivable_stop():
+    """``OptimisedLFGC.handover_can_stop``: the state an NLP plan hands over at t = dT
+    must leave the sampled fallback a drivable emergency stop in the lane. The state of
+    dense_slow seed 0, episode 346 at t = 13 s (3.4 m/s, 0.10 m/s sideways, -0.17 m/s^2
+    lateral, 7.4 m before the end) does not: its lane-keeping stop turns the yaw past
+    psi_max; the same state without the lateral motion does; a lane change under way
+    is not tested."""
+    from lfgc_opt.road import MergeRoad
+
+    road = MergeRoad(accel_lane_end=136.029268)
+    ctrl = OptimisedLFGC(SampledLFGC(CFG, road, FixedPolicy(CFG, road)), OCFG)
+    sub = CFG.library.substeps
+    bad = np.array([128.627, 0.146, 3.445, 0.102, -2.04, -0.169, -1.0, 0.0])
+    calm = bad.copy()
+    calm[[1, 3, 5]] = 0.0
+    changing = bad.copy()
+    changing[6] = 1.0  # lc_elapsed >= 0: a lane change under way
+    for state, expect in ((bad, False), (calm, True), (changing, True)):
+        ps = np.zeros((sub + 1, 8))
+        ps[sub] = state
+        assert ctrl.handover_can_stop(ps) is expect, state
+    # the reason: the emergency stop's yaw from the bad state
+    em_lib, em_fine, _ = ctrl.sampled._emergency_library(bad)
+    assert np.abs(em_fine.heading[0, 0]).max() > CFG.library.psi_max
 
 
 # ------------------------------------------------------------------- campaign options

@@ -58,8 +58,15 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..controller import Observation, Plan, SampledLFGC, fill_half_sizes, lateral_plan_names
-from ..trajectories import STATE_FIELDS, build_ego_library
+from ..controller import (
+    Observation,
+    Plan,
+    SampledLFGC,
+    _merged,
+    fill_half_sizes,
+    lateral_plan_names,
+)
+from ..trajectories import LC_ELAPSED, STATE_FIELDS, build_ego_library
 from ..validation import LFGCInputError
 from .refiner import _N_PATH_ROWS, RefineConfig, TrajectoryRefiner, _extents, fine_predictions
 from .solvers import solver_spec
@@ -375,6 +382,29 @@ class OptimisedLFGC:
                          predictions=t["preds"][:, :, 0],
                          keeps_room=True if room is None else bool(room[0]))
 
+    def handover_can_stop(self, plan_states) -> bool:
+        """Whether the state a plan hands over at the next control sample leaves the
+        sampled controller (the fallback of the next step) a drivable stop in its lane:
+        the emergency stop in the lane (lane keeping, ``emergency_decel`` held) from that
+        state keeps |psi| <= ``psi_max`` and the course bound between the 0.1 s samples,
+        the motion test of :meth:`SampledLFGC.score_candidates`. Not tested during a lane
+        change or once merged. Why: an NLP plan handed over 3.4 m/s with 0.1 m/s of
+        lateral velocity 7 m before the end; from there every library and emergency stop
+        in the lane turned the yaw past ``psi_max`` (a lateral quintic followed while
+        braking to a stop), the fallback ranked them undrivable and drove on into the
+        barrier (dense_slow seed 0, episode 346)."""
+        lib_cfg = self.cfg.library
+        st = np.asarray(plan_states[lib_cfg.substeps], dtype=float)
+        if st[LC_ELAPSED] >= 0 or _merged(st, self.road):
+            return True
+        em_lib, em_fine, _ = self.sampled._emergency_library(st)
+        lib = em_fine if em_fine is not None else em_lib
+        x, y, psi = lib.x[0, 0], lib.y[0, 0], lib.heading[0, 0]  # slot 0, profile 0
+        dx, dy = np.diff(x), np.diff(y)
+        moving = np.hypot(dx, dy) > 1e-3
+        return bool(np.all(np.abs(psi) <= lib_cfg.psi_max)
+                    and np.all(~moving | (np.abs(dy) <= np.tan(lib_cfg.psi_max) * dx)))
+
     # ------------------------------------------------------------- outcomes
     def gap_references(self, obs: Observation, plan: Plan, beliefs: np.ndarray):
         """``(fine library, [(gap, candidate index, objective, predictions, keeps room)])``:
@@ -470,7 +500,8 @@ class OptimisedLFGC:
             reasons = [fallback_reason_key(e["reason"]) for e in info["gaps"]]
             return self._fallback(plan, info, f"optimised: {(reasons or ['no outcome'])[0]}",
                                   t0, False)
-        # The sampled plan competes on the same terms (the room first, then eq. (22)),
+        # The sampled plan competes on the same terms (the room first, then eq. (22)
+        # `eq:opt_expect_reward`),
         # within OptimisedConfig.max_loss. Without it, a "stay" plan creeping along the
         # marking into the s-zones (objective -157 against the sampled -44) was applied
         # because it was the only solved outcome, and the ego ended beside the
@@ -484,6 +515,9 @@ class OptimisedLFGC:
                 return self._fallback(plan, info, "optimised: sampled plan scores higher",
                                       t0, False)
         sc, gap, res, snap = best
+        if not self.handover_can_stop(res.plan.plan_states):
+            return self._fallback(plan, info, "optimised: no drivable stop after the handover",
+                                  t0, False)
         self._memory = snap
         for k, vid in enumerate(obs.interacting_ids):  # the belief update reads these
             self.sampled._pending[vid] = sc.predictions[k, :, 1, :]
