@@ -501,8 +501,8 @@ class OptimisedLFGC:
             return self._fallback(plan, info, f"optimised: {(reasons or ['no outcome'])[0]}",
                                   t0, False)
         # The sampled plan competes on the same terms (the room first, then eq. (22)
-        # `eq:opt_expect_reward`),
-        # within OptimisedConfig.max_loss. Without it, a "stay" plan creeping along the
+        # `eq:opt_expect_reward`), within OptimisedConfig.max_loss. Without it, a "stay"
+        # plan creeping along the
         # marking into the s-zones (objective -157 against the sampled -44) was applied
         # because it was the only solved outcome, and the ego ended beside the
         # target-lane traffic where no candidate was feasible (dense_slow seed 0,
