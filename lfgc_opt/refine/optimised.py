@@ -502,11 +502,10 @@ class OptimisedLFGC:
                                   t0, False)
         # The sampled plan competes on the same terms (the room first, then eq. (22)
         # `eq:opt_expect_reward`), within OptimisedConfig.max_loss. Without it, a "stay"
-        # plan creeping along the
-        # marking into the s-zones (objective -157 against the sampled -44) was applied
-        # because it was the only solved outcome, and the ego ended beside the
-        # target-lane traffic where no candidate was feasible (dense_slow seed 0,
-        # episode 606: a barrier strike after two sampled fallbacks).
+        # plan creeping along the marking into the s-zones (objective -157 against the
+        # sampled -44) was applied because it was the only solved outcome, and the ego
+        # ended beside the target-lane traffic where no candidate was feasible
+        # (dense_slow seed 0, episode 606: a barrier strike after two sampled fallbacks).
         if self.ocfg.max_loss is not None:
             room = (d.info or {}).get("keeps_room")
             sampled_room = True if room is None else bool(room[d.chosen])
