@@ -945,10 +945,8 @@ class SampledLFGC:
             # heading of a sample below STOPPED_SPEED is held, so a (slow) lane change
             # that brakes to walking pace would move sideways unseen by the check above.
             # Every fine step longer than 1 mm must keep |dy| <= tan(psi_max) dx.
-            dx = np.diff(fx, axis=1, prepend=ego_ctrl[:, :1, 0])
-            dy = np.diff(fy, axis=1, prepend=ego_ctrl[:, :1, 1])
-            moving = np.hypot(dx, dy) > 1e-3
-            heading_ok &= (~moving | (np.abs(dy) <= np.tan(lib_cfg.psi_max) * dx)).all(axis=1)
+            heading_ok &= course_within_bound(fx, fy, ego_ctrl[:, :1, 0], ego_ctrl[:, :1, 1],
+                                              lib_cfg.psi_max)
         edges_ok = edges.all(axis=1) & heading_ok
         barrier_clear = ~end_hit.any(axis=1)
         # The stop rule with the plain margin is a constraint (S_safe); the merge room of
@@ -1660,6 +1658,18 @@ def fine_positions(x, v, dT: float, sub: int, v_limits=None, speeds: bool = Fals
     if speeds:
         return out.T.copy().reshape(shape), vout.T.copy().reshape(shape)
     return out.T.copy().reshape(shape)
+
+
+def course_within_bound(x, y, x0, y0, psi_max: float) -> np.ndarray:
+    """Per row: every step between consecutive samples of the path ``x``, ``y``
+    ``(K, T)`` (from the start ``x0``, ``y0`` ``(K, 1)``) that is longer than 1 mm keeps
+    |dy| <= tan(psi_max) dx -- the course bound as the simulator judges the motion (the
+    heading of a sample below ``STOPPED_SPEED`` is held, so a slow sideways drift is not
+    seen by the heading bound). Returns ``(K,)`` bool."""
+    dx = np.diff(x, axis=1, prepend=x0)
+    dy = np.diff(y, axis=1, prepend=y0)
+    moving = np.hypot(dx, dy) > 1e-3
+    return (~moving | (np.abs(dy) <= np.tan(psi_max) * dx)).all(axis=1)
 
 
 def _scatter(index, values, size: int, fill) -> np.ndarray:

@@ -279,6 +279,18 @@ def test_the_sampled_plan_competes_within_max_loss(monkeypatch, loss, applied):
             "optimised: sampled plan scores higher": len(rec.log)}
 
 
+def _hand_gap_first_step() -> Recorder:
+    """The optimised controller's first step (recorded) on a hand-made merge: one
+    leader-driven vehicle 1 m behind the ego, a car in the second main lane."""
+    sc = Scenario(name="hand-gap", ego_x=0.0, ego_v=23.15, road=ROAD, duration=1.0,
+                  vehicles=(VehicleSpec(1, x=-1.02, v=21.17, lane=1, driver="leader"),
+                            VehicleSpec(2, x=29.69, v=22.75, lane=2, driver="constant",
+                                        interacting=False)))
+    rec = Recorder(_optimised())
+    run_episode(sc, rec, driver_policy=POLICY)
+    return rec
+
+
 def test_optimised_chooses_another_gap_than_the_sampled_decision():
     """A hand-made merge (one leader-driven vehicle 1 m behind the ego, a car in the
     second main lane): the sampled controller merges in front of it now (slot 1: the
@@ -286,12 +298,7 @@ def test_optimised_chooses_another_gap_than_the_sampled_decision():
     expected reward by staying in the acceleration lane this step (the smooth plan
     of that outcome beats its smooth merge plan). The applied plan is safe and is the
     best of the solved outcomes."""
-    sc = Scenario(name="hand-gap", ego_x=0.0, ego_v=23.15, road=ROAD, duration=1.0,
-                  vehicles=(VehicleSpec(1, x=-1.02, v=21.17, lane=1, driver="leader"),
-                            VehicleSpec(2, x=29.69, v=22.75, lane=2, driver="constant",
-                                        interacting=False)))
-    rec = Recorder(_optimised())
-    run_episode(sc, rec, driver_policy=POLICY)
+    rec = _hand_gap_first_step()
     obs, sampled, out = rec.log[0]
     info = out.diagnostics.info["optimised"]
     assert info["sampled_gap"] == 1
@@ -312,12 +319,7 @@ def test_gap_references_prefer_the_merge_room():
     and its verification hold it to the plain stop margin. Checked against a brute-force
     pass over the feasible candidates with a crafted room mask (the best candidate of
     every outcome said not to keep the room, and one outcome none at all)."""
-    sc = Scenario(name="hand-gap", ego_x=0.0, ego_v=23.15, road=ROAD, duration=1.0,
-                  vehicles=(VehicleSpec(1, x=-1.02, v=21.17, lane=1, driver="leader"),
-                            VehicleSpec(2, x=29.69, v=22.75, lane=2, driver="constant",
-                                        interacting=False)))
-    rec = Recorder(_optimised())
-    run_episode(sc, rec, driver_policy=POLICY)
+    rec = _hand_gap_first_step()
     obs, sampled, _ = rec.log[0]
     ctrl, d = rec.ctrl, sampled.diagnostics
     beliefs = _beliefs(obs, sampled)
@@ -367,12 +369,7 @@ def test_a_stay_outcome_keeps_its_c_zone_in_the_lane():
     the refinement's bound (the road's upper edge)."""
     from lfgc_opt.refine.refiner import _N_PATH_ROWS, _extents
 
-    sc = Scenario(name="hand-gap", ego_x=0.0, ego_v=23.15, road=ROAD, duration=1.0,
-                  vehicles=(VehicleSpec(1, x=-1.02, v=21.17, lane=1, driver="leader"),
-                            VehicleSpec(2, x=29.69, v=22.75, lane=2, driver="constant",
-                                        interacting=False)))
-    rec = Recorder(_optimised())
-    run_episode(sc, rec, driver_policy=POLICY)
+    rec = _hand_gap_first_step()
     obs, sampled, _ = rec.log[0]
     ctrl = rec.ctrl
     fine, refs = ctrl.gap_references(obs, sampled, _beliefs(obs, sampled))

@@ -63,6 +63,7 @@ from ..controller import (
     Plan,
     SampledLFGC,
     _merged,
+    course_within_bound,
     fill_half_sizes,
     lateral_plan_names,
 )
@@ -399,11 +400,10 @@ class OptimisedLFGC:
             return True
         em_lib, em_fine, _ = self.sampled._emergency_library(st)
         lib = em_fine if em_fine is not None else em_lib
-        x, y, psi = lib.x[0, 0], lib.y[0, 0], lib.heading[0, 0]  # slot 0, profile 0
-        dx, dy = np.diff(x), np.diff(y)
-        moving = np.hypot(dx, dy) > 1e-3
+        x, y, psi = lib.x[0, :1], lib.y[0, :1], lib.heading[0, 0]  # slot 0, profile 0
         return bool(np.all(np.abs(psi) <= lib_cfg.psi_max)
-                    and np.all(~moving | (np.abs(dy) <= np.tan(lib_cfg.psi_max) * dx)))
+                    and course_within_bound(x[:, 1:], y[:, 1:], x[:, :1], y[:, :1],
+                                            lib_cfg.psi_max)[0])
 
     # ------------------------------------------------------------- outcomes
     def gap_references(self, obs: Observation, plan: Plan, beliefs: np.ndarray):
