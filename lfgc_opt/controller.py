@@ -444,6 +444,10 @@ def _merged(ego, road: MergeRoad) -> bool:
     return bool(ego[LC_ELAPSED] < 0 and round(ego[LANE]) == road.target_lane)
 
 
+#: public name of :func:`_merged` (the optimised MPC's handover check reads it)
+ego_merged = _merged
+
+
 class SampledLFGC:
     """The paper's controller: pick the best of the sampled ego trajectories (eq. (22)
     `eq:opt_expect_reward`).

@@ -62,8 +62,8 @@ from ..controller import (
     Observation,
     Plan,
     SampledLFGC,
-    _merged,
     course_within_bound,
+    ego_merged,
     fill_half_sizes,
     lateral_plan_names,
 )
@@ -396,7 +396,7 @@ class OptimisedLFGC:
         barrier (dense_slow seed 0, episode 346)."""
         lib_cfg = self.cfg.library
         st = np.asarray(plan_states[lib_cfg.substeps], dtype=float)
-        if st[LC_ELAPSED] >= 0 or _merged(st, self.road):
+        if st[LC_ELAPSED] >= 0 or ego_merged(st, self.road):
             return True
         em_lib, em_fine, _ = self.sampled._emergency_library(st)
         lib = em_fine if em_fine is not None else em_lib
