@@ -843,6 +843,27 @@ class SampledLFGC:
                                             SampledLFGC(cfg, self.road, self.policy))
         return cached[2]
 
+    def emergency_config(self):
+        """The library's :class:`~lfgc_opt.config.LibraryConfig` with its strongest
+        braking level replaced by ``-ControllerConfig.emergency_decel`` (if stronger)."""
+        lib_cfg = self.cfg.library
+        levels = list(lib_cfg.accel_levels)
+        weakest = int(np.argmin(levels))
+        levels[weakest] = min(levels[weakest], -self.cfg.controller.emergency_decel)
+        return replace(lib_cfg, accel_levels=tuple(levels))
+
+    def emergency_stop(self, ego) -> EgoLibrary:
+        """The emergency stop from planning state ``ego``: ``emergency_decel`` held over
+        the horizon (the profile of :meth:`emergency_config` that holds its strongest
+        level) with every lateral plan, on the 0.1 s grid: ``(1, L, T)``, slot 0 the stop
+        in the lane. The same trajectories as those profiles of
+        :meth:`_emergency_library`."""
+        em_cfg = self.emergency_config()
+        profiles = acceleration_profiles(em_cfg.accel_levels, em_cfg.N, em_cfg.ego_free_steps)
+        stop = int(np.flatnonzero((profiles == min(em_cfg.accel_levels)).all(axis=1))[0])
+        return build_ego_library(ego, em_cfg, self.road, dt=em_cfg.dt_fine,
+                                 profile=stop).precompute("heading", "speed")
+
     def _emergency_library(self, ego):
         """Emergency-braking candidates: ``ego``'s library with its strongest braking
         level replaced by ``-ControllerConfig.emergency_decel`` (the defaults: levels
@@ -854,10 +875,9 @@ class SampledLFGC:
         (lateral slot x profile), so indices and lateral-plan names carry over.
         Returns ``(control-sample library, fine library or None, its LibraryConfig)``."""
         lib_cfg = self.cfg.library
-        levels = list(lib_cfg.accel_levels)
+        em_cfg = self.emergency_config()
+        levels = list(em_cfg.accel_levels)
         weakest = int(np.argmin(levels))
-        levels[weakest] = min(levels[weakest], -self.cfg.controller.emergency_decel)
-        em_cfg = replace(lib_cfg, accel_levels=tuple(levels))
         # Only the profiles that brake hard from now on are new (the others start like
         # a library profile): those are built, then laid out in the library's slots
         # (the other slots are invalid copies), which keeps the cost at ~1/3.

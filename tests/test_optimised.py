@@ -106,6 +106,13 @@ def test_merge_gap_hand_computed():
     assert gaps.tolist() == [2, STAY]
 
 
+@pytest.mark.parametrize("bad", [-1.0, "10", float("nan")])
+def test_max_loss_is_validated(bad):
+    with pytest.raises(LFGCInputError, match=r"OptimisedConfig.max_loss must be a number >= 0"):
+        OptimisedConfig(max_loss=bad)
+    assert OptimisedConfig(max_loss=None).max_loss is None  # None: no competition
+
+
 def test_solver_names():
     assert solver_spec("ipopt") == ("ipopt", None)
     assert solver_spec("sqp") == ("sqpmethod", "qrqp")
@@ -416,9 +423,13 @@ def test_a_plan_must_hand_over_a_state_with_a_drivable_stop():
         ps = np.zeros((sub + 1, 8))
         ps[sub] = state
         assert ctrl.handover_can_stop(ps) is expect, state
-    # the reason: the emergency stop's yaw from the bad state
-    em_lib, em_fine, _ = ctrl.sampled._emergency_library(bad)
-    assert np.abs(em_fine.heading[0, 0]).max() > CFG.library.psi_max
+    # the reason: the emergency stop's yaw from the bad state; the stop is the one of
+    # the sampled controller's emergency candidates (slot 0, the profile held at -6)
+    stop = ctrl.sampled.emergency_stop(bad)
+    assert np.abs(stop.heading[0, 0]).max() > CFG.library.psi_max
+    _, em_fine, _ = ctrl.sampled._emergency_library(bad)
+    np.testing.assert_array_equal(stop.heading[0, 0], em_fine.heading[0, 0])
+    assert stop.vx[0, 0, -1] == 0.0 and (np.diff(stop.vx[0, 0]) <= 0).all()
 
 
 # ------------------------------------------------------------------- campaign options

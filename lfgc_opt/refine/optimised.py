@@ -55,6 +55,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 import numpy as np
 
@@ -299,6 +300,16 @@ def merge_gap(ego_ctrl: np.ndarray, preds: np.ndarray, beliefs: np.ndarray,
     return np.where(any_cross, n_ahead, STAY)
 
 
+class GapReference(NamedTuple):
+    """The reference of one outcome (:meth:`OptimisedLFGC.gap_references`)."""
+
+    gap: int  # the outcome label (merge_gap)
+    index: int  # its library candidate
+    objective: float  # the sampled objective of that candidate
+    predictions: np.ndarray  # (m, 2, N+1, 2) the responses predicted to it
+    keeps_room: bool  # the candidate keeps the merge room
+
+
 @dataclass
 class PlanScore:
     """The sampled controller's verdict on one plan (see :meth:`OptimisedLFGC.score_plan`)."""
@@ -398,20 +409,19 @@ class OptimisedLFGC:
         st = np.asarray(plan_states[lib_cfg.substeps], dtype=float)
         if st[LC_ELAPSED] >= 0 or ego_merged(st, self.road):
             return True
-        em_lib, em_fine, _ = self.sampled._emergency_library(st)
-        lib = em_fine if em_fine is not None else em_lib
-        x, y, psi = lib.x[0, :1], lib.y[0, :1], lib.heading[0, 0]  # slot 0, profile 0
+        lib = self.sampled.emergency_stop(st)
+        x, y, psi = lib.x[0, :1], lib.y[0, :1], lib.heading[0, 0]  # slot 0: in the lane
         return bool(np.all(np.abs(psi) <= lib_cfg.psi_max)
                     and course_within_bound(x[:, 1:], y[:, 1:], x[:, :1], y[:, :1],
                                             lib_cfg.psi_max)[0])
 
     # ------------------------------------------------------------- outcomes
     def gap_references(self, obs: Observation, plan: Plan, beliefs: np.ndarray):
-        """``(fine library, [(gap, candidate index, objective, predictions, keeps room)])``:
-        the best chance-feasible library candidate of every outcome, best first. The merge
-        room is a preference as in the sampled step: within an outcome a candidate that
-        keeps it beats one that does not (``Diagnostics.info["keeps_room"]``); outcomes are
-        ranked by that flag, then by the objective."""
+        """``(fine library, [GapReference])``: the best chance-feasible library candidate
+        of every outcome, best first. The merge room is a preference as in the sampled
+        step: within an outcome a candidate that keeps it beats one that does not
+        (``Diagnostics.info["keeps_room"]``); outcomes are ranked by that flag, then by
+        the objective."""
         lib_cfg = self.cfg.library
         d = plan.diagnostics
         fine = build_ego_library(obs.ego, lib_cfg, self.road, dt=lib_cfg.dt_fine)
@@ -427,10 +437,12 @@ class OptimisedLFGC:
         room = np.ones(len(d.feasible), bool) if room is None else np.asarray(room)
         best: dict = {}
         for j, (idx, gap) in enumerate(zip(feas, gaps)):
-            key = (bool(room[idx]), float(d.objective[idx]))
-            if gap not in best or key > (best[gap][4], best[gap][2]):
-                best[gap] = (int(gap), int(idx), key[1], preds[:, :, j], key[0])
-        refs = sorted(best.values(), key=lambda r: (not r[4], -r[2]))
+            ref = GapReference(int(gap), int(idx), float(d.objective[idx]), preds[:, :, j],
+                               bool(room[idx]))
+            if gap not in best or ((ref.keeps_room, ref.objective)
+                                   > (best[gap].keeps_room, best[gap].objective)):
+                best[gap] = ref
+        refs = sorted(best.values(), key=lambda r: (not r.keeps_room, -r.objective))
         return fine, refs
 
     def _reference_plan(self, fine, idx: int, preds, plan: Plan, names,
@@ -473,9 +485,10 @@ class OptimisedLFGC:
         best = None
         # the outcomes to solve: the best ones by the objective among those that keep the
         # room if any does (the room first, as in the sampled step)
-        pool = [r for r in refs if r[4]] or refs
-        top = max((r[2] for r in pool), default=0.0)
-        todo = [r for r in pool[: self.ocfg.max_gaps] if r[2] >= top - self.ocfg.objective_margin]
+        pool = [r for r in refs if r.keeps_room] or refs
+        top = max((r.objective for r in pool), default=0.0)
+        todo = [r for r in pool[: self.ocfg.max_gaps]
+                if r.objective >= top - self.ocfg.objective_margin]
         for gap, idx, obj_ref, preds, room in todo:
             ref_plan = self._reference_plan(fine, idx, preds, plan, names, room, gap)
             self.nlp.restore(self._memory)
