@@ -58,7 +58,13 @@ from .dynamics import longitudinal_step
 from .estimator import RoleEstimator
 from .game import EGO_DIM, PAIR_DIM
 from .policies import ExactGamePolicy, Policy
-from .reward import discount_weights, overlap_interval, own_step_reward, road_status
+from .reward import (
+    boxes_overlap_aligned,
+    discount_weights,
+    overlap_interval,
+    own_step_reward,
+    road_status,
+)
 from .road import MAX_ROAD_EXTENT, MergeRoad, require_same_road
 from .trajectories import (
     AX,
@@ -1223,12 +1229,9 @@ class SampledLFGC:
         half_len = boxes((0.0, 0.0), g.footprint_half)[near, 0]
 
         def overlaps(x, y, psi, t, half_self, half_env):
-            px, py, ppsi = (a[:, None, :] for a in predict_environment(env, t, road, thr,
-                                                                       half_len, accel))
-            half = _aabb(half_env[:, 0, None, None], half_env[:, 1, None, None], ppsi)
-            lo, hi = overlap_interval(py - y, psi, half_self, half)  # (e, Kv, T)
-            dx = px - x
-            return (dx > lo) & (dx < hi), py
+            px, py, ppsi = predict_environment(env, t, road, thr, half_len, accel)  # (e, T)
+            half = _aabb(half_env[:, 0, None], half_env[:, 1, None], ppsi)
+            return boxes_overlap_aligned(px, py, half, x, y, psi, half_self), py[:, None, :]
 
         c, _ = overlaps(ex, ey, epsi, times, g.c_half, c_env)  # (e, Kv, N)
         s, py = overlaps(ex, ey, epsi, times, g.s_half, s_env)

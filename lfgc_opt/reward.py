@@ -45,6 +45,14 @@ def boxes_overlap(x1, y1, psi1, half1, x2, y2, psi2, half2) -> np.ndarray:
     return overlap
 
 
+#: Share of non-empty pairs below which :func:`overlap_interval` evaluates the interval on
+#: those pairs only (gathered), above which on the whole broadcast array. Measured on the
+#: controller's calls: in dense traffic ~9 % of (vehicle, candidate, sample) pairs are
+#: laterally close enough to overlap; the gathered pass costs about a quarter of the
+#: dense one per element.
+SPARSE_OVERLAP_SHARE = 0.25
+
+
 def overlap_interval(dy, psi, half_self, half_other):
     """Interval (lo, hi) of longitudinal offsets dx = x_other - x_self for which an oriented
     box (heading ``psi``, |psi| < pi/2) and an axis-aligned box at lateral offset
@@ -53,14 +61,48 @@ def overlap_interval(dy, psi, half_self, half_other):
     The four separating-axis conditions of :func:`boxes_overlap` are linear in dx for fixed
     dy, so each gives an interval and the overlap set is their intersection. This turns
     the 162 x 81 x N pairwise test of the game into two comparisons per pair.
+
+    Pairs too far apart laterally to overlap at any dx (|dy| >= the lateral reach ``ry``)
+    get the empty interval (inf, -inf) without the rest of the computation; when they are
+    most of the array (dense traffic: vehicles in other lanes) the interval is computed on
+    the remaining pairs only (:data:`SPARSE_OVERLAP_SHARE`), element by element the same
+    operations, so the same values bit for bit.
     """
-    dy = np.asarray(dy, dtype=float)
     c, s = np.cos(psi), np.sin(psi)
+    return overlap_interval_cs(dy, c, s, half_self, half_other)
+
+
+def overlap_interval_cs(dy, c, s, half_self, half_other):
+    """:func:`overlap_interval` from cos(psi) and sin(psi) (a caller that has them for
+    other pairs of the same poses: :func:`boxes_overlap_aligned`)."""
+    dy = np.asarray(dy, dtype=float)
     ac, as_ = np.abs(c), np.abs(s)
     a1, b1 = half_self
     a2, b2 = half_other
-    rx = a1 * ac + b1 * as_ + a2
     ry = a1 * as_ + b1 * ac + b2
+    shape = np.broadcast_shapes(ry.shape, dy.shape, np.shape(a2))
+    empty = np.broadcast_to(np.abs(dy) >= ry, shape)
+    n_near = empty.size - int(np.count_nonzero(empty))
+    if n_near > SPARSE_OVERLAP_SHARE * empty.size:
+        lo, hi = _interval(dy, c, s, ac, as_, a1, b1, a2, b2)
+        return np.where(empty, np.inf, lo), np.where(empty, -np.inf, hi)
+    lo = np.full(shape, np.inf)
+    hi = np.full(shape, -np.inf)
+    if n_near:
+        near = np.nonzero(~empty)
+
+        def at(a):
+            a = np.asarray(a)
+            return a if a.ndim == 0 else np.broadcast_to(a, shape)[near]
+
+        lo[near], hi[near] = _interval(*(at(a) for a in (dy, c, s, ac, as_, a1, b1, a2, b2)))
+    return lo, hi
+
+
+def _interval(dy, c, s, ac, as_, a1, b1, a2, b2):
+    """The (lo, hi) of :func:`overlap_interval` before the lateral-reach test, from the
+    heading's cos / sin (and their absolute values) and the half sizes (broadcast)."""
+    rx = a1 * ac + b1 * as_ + a2
     ru = a1 + a2 * ac + b2 * as_
     rn = b1 + a2 * as_ + b2 * ac
     # Each product / quotient once (this runs on every candidate sample of every vehicle
@@ -77,14 +119,41 @@ def overlap_interval(dy, psi, half_self, half_other):
     l4 = np.minimum(below, above)
     h4 = np.maximum(below, above)
     flat = s == 0
-    if flat.any():  # psi = 0: the normal axis is the y axis, dx plays no part
+    if np.any(flat):  # psi = 0: the normal axis is the y axis, dx plays no part
         inside = np.abs(dyc) < rn
         l4 = np.where(flat, np.where(inside, -np.inf, np.inf), l4)
         h4 = np.where(flat, np.where(inside, np.inf, -np.inf), h4)
-    lo = np.maximum(lo, l4)
-    hi = np.minimum(hi, h4)
-    empty = np.abs(dy) >= ry
-    return np.where(empty, np.inf, lo), np.where(empty, -np.inf, hi)
+    return np.maximum(lo, l4), np.minimum(hi, h4)
+
+
+def boxes_overlap_aligned(px, py, half_other, x, y, psi, half_self) -> np.ndarray:
+    """Overlap ``(e, K, T)`` of K oriented boxes at (``x``, ``y``, ``psi``) ``(K, T)``
+    with e axis-aligned boxes at (``px``, ``py``) ``(e, T)`` (half sizes ``half_other``:
+    two ``(e, T)`` arrays; ``half_self``: the oriented boxes' (half length, half width)),
+    sample by sample: ``lo < px - x < hi`` with :func:`overlap_interval`.
+
+    The same booleans as the dense test, computed only for the (box e, sample t) pairs
+    that some of the K boxes can reach: a pair whose box lies farther from the K boxes'
+    x (or y) range at t than the largest longitudinal (lateral) reach of any of them
+    cannot overlap (the bound uses the very sums the interval is built from, so it is
+    exact in floating point). In recorded or dense traffic most vehicles are ahead,
+    behind or lanes away at most samples."""
+    c, s = np.cos(psi), np.sin(psi)
+    ac, as_ = np.abs(c), np.abs(s)
+    a1, b1 = half_self
+    hx, hy = half_other
+    reach_x = (a1 * ac + b1 * as_).max(axis=0) + hx  # (e, T), >= every interval's rx
+    reach_y = (a1 * as_ + b1 * ac).max(axis=0) + hy  # >= every ry
+    keep = ((px - x.max(axis=0) < reach_x) & (px - x.min(axis=0) > -reach_x)
+            & (py - y.max(axis=0) < reach_y) & (py - y.min(axis=0) > -reach_y))
+    out = np.zeros((px.shape[0], x.shape[0], px.shape[1]), bool)
+    pe, pt = np.nonzero(keep)
+    if len(pe):
+        lo, hi = overlap_interval_cs(py[pe, pt, None] - y[:, pt].T, c[:, pt].T, s[:, pt].T,
+                                     half_self, (hx[pe, pt, None], hy[pe, pt, None]))
+        dx = px[pe, pt, None] - x[:, pt].T  # (P, K)
+        out[pe, :, pt] = (dx > lo) & (dx < hi)
+    return out
 
 
 # ------------------------------------------------------------------------- rewards

@@ -246,3 +246,61 @@ def test_vehicle_geometry_boxes():
     assert g.footprint_half == (2.0, 0.9)
     assert g.c_half == pytest.approx((3.0, 1.0))
     assert g.s_half == pytest.approx((5.0, 1.2))
+
+
+def _random_pairs(rng, shape, flat_share=0.2):
+    dy = rng.uniform(-8.0, 8.0, shape)
+    psi = rng.uniform(-0.6, 0.6, shape[-2:])
+    psi[rng.random(psi.shape) < flat_share] = 0.0  # the s == 0 branch
+    half_other = (rng.uniform(1.0, 9.0, shape[:1] + (1,) * (len(shape) - 1)),
+                  rng.uniform(0.5, 2.0, shape[:1] + (1,) * (len(shape) - 1)))
+    return dy, psi, (4.0, 1.25), half_other
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_overlap_interval_gathered_pass_is_the_dense_one_bit_for_bit(seed, monkeypatch):
+    """The interval on the laterally close pairs only (the sparse pass) returns the very
+    floats of the whole-array pass, empty intervals (inf, -inf) included."""
+    from lfgc_opt import reward
+
+    dy, psi, h_self, h_other = _random_pairs(np.random.default_rng(seed), (7, 30, 40))
+    monkeypatch.setattr(reward, "SPARSE_OVERLAP_SHARE", 1.0)  # always gathered
+    sparse = overlap_interval(dy, psi, h_self, h_other)
+    monkeypatch.setattr(reward, "SPARSE_OVERLAP_SHARE", -1.0)  # always dense
+    dense = overlap_interval(dy, psi, h_self, h_other)
+    empty = np.isinf(dense[0])
+    assert 0.05 < empty.mean() < 0.95  # both kinds of pairs are exercised
+    for a, b in zip(sparse, dense):
+        assert a.shape == b.shape == dy.shape
+        assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_boxes_overlap_aligned_equals_the_dense_interval_test(seed):
+    """The culled (vehicle, sample) test gives the dense test's booleans exactly, and
+    agrees with the separating-axis test away from touching configurations."""
+    from lfgc_opt.reward import boxes_overlap_aligned
+
+    rng = np.random.default_rng(seed)
+    e, K, T = 12, 25, 30
+    # vehicles spread over 300 m and four lanes (most far from the candidates), candidates
+    # near the origin
+    px = rng.uniform(-150.0, 150.0, (e, 1)) + rng.uniform(0.0, 30.0, (e, 1)) * np.arange(T) * 0.1
+    py = rng.choice([0.0, 3.7, 7.4, 11.1], (e, 1)) + rng.uniform(-0.5, 0.5, (e, T))
+    hx, hy = rng.uniform(2.0, 9.0, (e, T)), rng.uniform(0.8, 1.8, (e, T))
+    x = rng.uniform(-20.0, 20.0, (K, 1)) + rng.uniform(0.0, 30.0, (K, 1)) * np.arange(T) * 0.1
+    y = rng.uniform(-0.5, 4.2, (K, T))
+    psi = rng.uniform(-0.3, 0.3, (K, T))
+    half_self = (5.5, 1.5)
+    got = boxes_overlap_aligned(px, py, (hx, hy), x, y, psi, half_self)
+    lo, hi = overlap_interval(py[:, None] - y, psi, half_self, (hx[:, None], hy[:, None]))
+    dx = px[:, None] - x
+    want = (dx > lo) & (dx < hi)
+    assert got.shape == (e, K, T)
+    assert np.array_equal(got, want)
+    assert 0 < want.sum() < want.size
+    sat = boxes_overlap(x, y, psi, half_self, px[:, None], py[:, None], 0.0,
+                        (hx[:, None], hy[:, None]))
+    margin = np.minimum(np.abs(dx - lo), np.abs(dx - hi))
+    clear = ~np.isfinite(margin) | (margin > 1e-6)
+    assert np.array_equal(got[clear], sat[clear])
