@@ -1228,13 +1228,15 @@ class SampledLFGC:
         accel, comfort = accel[near], comfort[near]
         half_len = boxes((0.0, 0.0), g.footprint_half)[near, 0]
 
-        def overlaps(x, y, psi, t, half_self, half_env):
-            px, py, ppsi = predict_environment(env, t, road, thr, half_len, accel)  # (e, T)
+        def overlaps(x, y, psi, pred, half_self, half_env):
+            px, py, ppsi = pred  # (e, T) each, predict_environment at the samples of x
             half = _aabb(half_env[:, 0, None], half_env[:, 1, None], ppsi)
-            return boxes_overlap_aligned(px, py, half, x, y, psi, half_self), py[:, None, :]
+            return boxes_overlap_aligned(px, py, half, x, y, psi, half_self)
 
-        c, _ = overlaps(ex, ey, epsi, times, g.c_half, c_env)  # (e, Kv, N)
-        s, py = overlaps(ex, ey, epsi, times, g.s_half, s_env)
+        pred = predict_environment(env, times, road, thr, half_len, accel)
+        c = overlaps(ex, ey, epsi, pred, g.c_half, c_env)  # (e, Kv, N)
+        s = overlaps(ex, ey, epsi, pred, g.s_half, s_env)
+        py = pred[1][:, None, :]
         # The comfort (s-zone) term counts against vehicles in the lane the ego is in at
         # that sample; vehicles in other lanes constrain only through the hard collision
         # test (a wide truck one lane over must not forbid the target lane).
@@ -1244,7 +1246,8 @@ class SampledLFGC:
         clear = ~contact.any(axis=1)
         if fine is not None:
             fx, fy, fpsi, ft = fine
-            contact = overlaps(fx, fy, fpsi, ft, g.c_half, c_env)[0].any(axis=0)  # (Kv, T)
+            pred = predict_environment(env, ft, road, thr, half_len, accel)
+            contact = overlaps(fx, fy, fpsi, pred, g.c_half, c_env).any(axis=0)  # (Kv, T)
             t_contact = np.asarray(ft, dtype=float)
             clear &= ~contact.any(axis=1)
         return clear, pen, _first_time(contact, t_contact)
