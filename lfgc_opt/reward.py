@@ -46,11 +46,12 @@ def boxes_overlap(x1, y1, psi1, half1, x2, y2, psi2, half2) -> np.ndarray:
 
 
 #: Share of non-empty pairs below which :func:`overlap_interval` evaluates the interval on
-#: those pairs only (gathered), above which on the whole broadcast array. Measured on the
-#: controller's calls: in dense traffic ~9 % of (vehicle, candidate, sample) pairs are
-#: laterally close enough to overlap; the gathered pass costs about a quarter of the
-#: dense one per element.
-SPARSE_OVERLAP_SHARE = 0.25
+#: those pairs only (gathered), above which on the whole broadcast array. Measured
+#: (session 10): in dense traffic ~9 % of the (vehicle, candidate, sample) pairs are
+#: laterally close enough to overlap; the gathered pass wins below ~15 % on the 162 x 44
+#: arrays of one vehicle (186 vs 230 us at 5 %, equal at 15-20 %) and up to ~30 % on
+#: arrays of 10^5 pairs (1.1 vs 3.7 ms at 5 %).
+SPARSE_OVERLAP_SHARE = 0.15
 
 
 def overlap_interval(dy, psi, half_self, half_other):
