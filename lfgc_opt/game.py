@@ -63,17 +63,19 @@ class GameSolution:
     k_first_accel: np.ndarray
 
 
-def reward_matrices(pair_states, cfg: LFGCConfig, road: MergeRoad, own_ego: bool = True):
+def reward_matrices(pair_states, cfg: LFGCConfig, road: MergeRoad, own_ego: bool = True,
+                    libraries=None):
     """Own rewards and the pair penalty matrix for a batch of pair states.
 
     Returns ``own_ego (B, 162)`` (-inf for padded trajectories; None with
     ``own_ego=False``, for callers that only need k's side), ``own_k (B, 81)``,
     ``penalty (B, 162, 81)`` (>= 0), ``valid (B, 162)`` and k's library.
+    ``libraries``: the (ego, highway) libraries of these pair states if already built
+    (:func:`pair_libraries`).
     """
     ps = np.asarray(pair_states, dtype=float)
     lib_cfg = cfg.library
-    ego = build_ego_library(ps[:, :EGO_DIM], lib_cfg, road)
-    oth = build_highway_library(ps[:, EGO_DIM:], lib_cfg)
+    ego, oth = pair_libraries(ps, cfg, road) if libraries is None else libraries
     lam = discount_weights(cfg.reward, lib_cfg.N)
     sl = slice(1, None)  # the states after each step, tau = 0..N-1
     ex, ey, epsi = ego.x[..., sl], ego.y[..., sl], ego.heading[..., sl]
@@ -119,6 +121,33 @@ def reward_matrices(pair_states, cfg: LFGCConfig, road: MergeRoad, own_ego: bool
     if own_e is not None:
         own_e = np.where(ego.valid, own_e, -np.inf)
     return own_e, own_k, penalty, ego.valid, oth
+
+
+def pair_libraries(pair_states, cfg: LFGCConfig, road: MergeRoad):
+    """The ego library (:func:`build_ego_library`, heading and speed computed) and vehicle
+    k's library (:func:`build_highway_library`) of each pair state ``(B, 11)``: built once
+    per distinct ego state (a batch pairs the same ego state with several vehicles and both roles; a
+    library row depends on its own state only, so the rows are the same either way)."""
+    ps = np.asarray(pair_states, dtype=float)
+    e_states = ps[:, :EGO_DIM]
+    _, first, inverse = np.unique(e_states, axis=0, return_index=True, return_inverse=True)
+    if len(first) < len(ps):
+        ego = build_ego_library(e_states[first], cfg.library, road)
+        ego = ego.precompute("heading", "speed").view_rows(inverse.reshape(-1))
+    else:
+        ego = build_ego_library(e_states, cfg.library, road).precompute("heading", "speed")
+    return ego, build_highway_library(ps[:, EGO_DIM:], cfg.library)
+
+
+def _chunked_libraries(ps, cfg, road, chunk):
+    """:func:`pair_libraries` of ``ps`` built in one pass, cut into ``chunk``-row pieces
+    (one library call per batch instead of one per chunk)."""
+    if len(ps) == 0:
+        return
+    ego, oth = pair_libraries(ps, cfg, road)
+    for i in range(0, len(ps), chunk):
+        rows = np.arange(i, min(i + chunk, len(ps)))
+        yield i, (ego.view_rows(rows), oth.view_rows(rows))
 
 
 def _argmax_first(q):
@@ -172,17 +201,34 @@ def k_choices(pair_states, role, cfg: LFGCConfig, road: MergeRoad, chunk: int = 
     r = role_index(role)
     ps = np.atleast_2d(np.asarray(pair_states, dtype=float))
     out = []
-    for i in range(0, len(ps), chunk):
-        part = ps[i:i + chunk]
-        if r == FOLLOWER:
-            _, own_k, pen, valid, _ = reward_matrices(part, cfg, road, own_ego=False)
-            q_k = own_k - np.where(valid[:, :, None], pen, -np.inf).max(axis=1)
-        else:
-            own_e, own_k, pen, valid, _ = reward_matrices(part, cfg, road)
-            best_e = _optimal_set(own_e - pen.max(axis=2)) & valid
-            q_k = own_k - np.where(best_e[:, :, None], pen, -np.inf).max(axis=1)
-        out.append(_argmax_first(q_k))
+    for i, libs in _chunked_libraries(ps, cfg, road, chunk):
+        mats = reward_matrices(ps[i:i + chunk], cfg, road, own_ego=r != FOLLOWER,
+                               libraries=libs)
+        out.append(_k_choice(r, *mats[:4]))
     return np.concatenate(out) if out else np.zeros(0, np.intp)
+
+
+def k_choices_both(pair_states, cfg: LFGCConfig, road: MergeRoad, chunk: int = 16):
+    """:func:`k_choices` under both roles for the same pair states, ``(2, n)`` (leader
+    row, follower row): the reward matrices, nearly all of the cost, are built once for
+    both games (the same values as two :func:`k_choices` calls)."""
+    ps = np.atleast_2d(np.asarray(pair_states, dtype=float))
+    out = []
+    for i, libs in _chunked_libraries(ps, cfg, road, chunk):
+        mats = reward_matrices(ps[i:i + chunk], cfg, road, libraries=libs)[:4]
+        out.append(np.stack([_k_choice(r, *mats) for r in (LEADER, FOLLOWER)]))
+    return np.concatenate(out, axis=1) if out else np.zeros((2, 0), np.intp)
+
+
+def _k_choice(r, own_e, own_k, pen, valid):
+    """k's choice in each game of the reward matrices (eqs. (10) `eq:lf_Q_leader` and
+    (11) `eq:lf_Q_follower`, k in role ``r``)."""
+    if r == FOLLOWER:
+        q_k = own_k - np.where(valid[:, :, None], pen, -np.inf).max(axis=1)
+    else:
+        best_e = _optimal_set(own_e - pen.max(axis=2)) & valid
+        q_k = own_k - np.where(best_e[:, :, None], pen, -np.inf).max(axis=1)
+    return _argmax_first(q_k)
 
 
 def _optimal_set(q):

@@ -14,7 +14,7 @@ from abc import ABC, abstractmethod
 import numpy as np
 
 from .config import LFGCConfig
-from .game import PAIR_DIM, k_choices, role_index
+from .game import PAIR_DIM, k_choices, k_choices_both, role_index
 from .road import MergeRoad
 from .trajectories import highway_profiles
 from .validation import require_finite
@@ -108,3 +108,23 @@ class ExactGamePolicy(Policy):
         ps = self._check(pair_states)
         uniq, inverse = np.unique(ps, axis=0, return_inverse=True)
         return k_choices(uniq, role_index(role), self.cfg, self.road)[inverse.reshape(-1)]
+
+    def choose_both(self, leader_pairs, follower_pairs) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`choose` under the leader role for ``leader_pairs`` and under the follower
+        role for ``follower_pairs``: the distinct pair states of both are solved together,
+        each with one set of reward matrices for both games (:func:`k_choices_both`), so a
+        pair state asked under both roles (every candidate's first step, and every step
+        where the two roles' predictions agree) costs one build instead of two."""
+        pl, pf = self._check(leader_pairs), self._check(follower_pairs)
+        n = len(pl)
+        if n == 0 or len(pf) == 0:
+            return (self.choose(pl, 0) if n else np.zeros(0, np.intp),
+                    self.choose(pf, 1) if len(pf) else np.zeros(0, np.intp))
+        uniq, inverse = np.unique(np.concatenate([pl, pf]), axis=0, return_inverse=True)
+        inverse = inverse.reshape(-1)
+        both = k_choices_both(uniq, self.cfg, self.road)
+        return both[0, inverse[:n]], both[1, inverse[n:]]
+
+    def first_controls(self, leader_pairs, follower_pairs) -> tuple[np.ndarray, np.ndarray]:
+        cl, cf = self.choose_both(leader_pairs, follower_pairs)
+        return self.profiles[cl, 0], self.profiles[cf, 0]

@@ -484,6 +484,10 @@ class EgoLibrary:
                                        else value[index])
         return view
 
+    def view_rows(self, rows) -> EgoLibrary:
+        """The libraries of the batch rows ``rows`` (indices, repeats allowed)."""
+        return self._view(np.asarray(rows, dtype=np.intp))
+
     def precompute(self, *names: str) -> EgoLibrary:
         """Compute the named derived quantities now (so that views made afterwards, e.g.
         by :meth:`subsample`, slice them instead of recomputing); returns ``self``."""
@@ -718,6 +722,12 @@ class HighwayLibrary:
     a: np.ndarray
     y: np.ndarray
     profiles: np.ndarray
+
+    def view_rows(self, rows) -> HighwayLibrary:
+        """The libraries of the batch rows ``rows`` (indices, repeats allowed)."""
+        rows = np.asarray(rows, dtype=np.intp)
+        return HighwayLibrary(times=self.times, x=self.x[rows], v=self.v[rows],
+                              a=self.a[rows], y=self.y[rows], profiles=self.profiles)
 
 
 def build_highway_library(states, cfg: LibraryConfig, dt: float | None = None) -> HighwayLibrary:

@@ -246,6 +246,48 @@ def test_exact_policy_dedup_equals_solving_every_row(role):
     assert got.shape == (len(ps),)
 
 
+def test_k_choices_both_is_two_k_choices_calls():
+    """One set of reward matrices for both games gives each game's choices, for any chunk
+    size, with ego states repeated across rows (the libraries are built once per
+    distinct ego state)."""
+    ps = _batch()
+    ref = [solve_pair_games(ps, r, CFG, ROAD).k_choice for r in (LEADER, FOLLOWER)]
+    assert not np.array_equal(ref[0], ref[1])  # the roles differ somewhere
+    assert len(np.unique(ps[:, :8], axis=0)) < len(ps)  # repeated ego states
+    for chunk in (1, 4, 16):
+        got = game.k_choices_both(ps, CFG, ROAD, chunk=chunk)
+        assert got.shape == (2, len(ps))
+        np.testing.assert_array_equal(got[0], ref[0])
+        np.testing.assert_array_equal(got[1], ref[1])
+    assert game.k_choices_both(ps[:0], CFG, ROAD).shape == (2, 0)
+
+
+def test_pair_libraries_repeat_the_rows_of_a_distinct_ego_state_bit_for_bit():
+    ps = _batch()
+    ego, oth = game.pair_libraries(ps, CFG, ROAD)
+    direct = build_ego_library(ps[:, :8], CFG.library, ROAD)
+    for name in ("x", "y", "vx", "heading", "speed", "valid"):
+        np.testing.assert_array_equal(getattr(ego, name), getattr(direct, name))
+    np.testing.assert_array_equal(oth.x[3], game.build_highway_library(ps[3, 8:], CFG.library).x[0])
+
+
+def test_exact_policy_choose_both_equals_choose_per_role():
+    """Leader and follower rows solved together (shared distinct states) give the
+    per-role answers; an empty side is allowed."""
+    base = _batch()
+    lead, foll = base[[0, 1, 2, 5, 5]], base[[1, 2, 3, 4, 6, 0]]
+    pol = ExactGamePolicy(CFG, ROAD)
+    cl, cf = pol.choose_both(lead, foll)
+    np.testing.assert_array_equal(cl, pol.choose(lead, LEADER))
+    np.testing.assert_array_equal(cf, pol.choose(foll, FOLLOWER))
+    al, af = pol.first_controls(lead, foll)
+    np.testing.assert_array_equal(al, pol.first_control(lead, LEADER))
+    np.testing.assert_array_equal(af, pol.first_control(foll, FOLLOWER))
+    el, ef = pol.choose_both(lead[:0], foll)
+    assert el.shape == (0,)
+    np.testing.assert_array_equal(ef, cf)
+
+
 # ------------------------------------------------------------------------------- errors
 @pytest.mark.parametrize("role", ["boss", "Leader", "", 2, -1])
 def test_unknown_role_raises(role):

@@ -1089,6 +1089,27 @@ class LearnedPolicy(Policy):
 
     def _exact_choice(self, ps: np.ndarray, out: np.ndarray, role: int) -> np.ndarray:
         """Rows ``out`` of ``ps`` answered by the exact game (counted)."""
+        exact = self._count_exact(ps, out)
+        t0 = time.perf_counter()
+        res = exact.choose(ps[out], role)
+        self.diagnostics["exact_seconds"] += time.perf_counter() - t0
+        return res
+
+    def _exact_choices_both(self, ps_l, out_l, ps_f, out_f):
+        """:meth:`_exact_choice` of the leader rows ``out_l`` of ``ps_l`` and the follower
+        rows ``out_f`` of ``ps_f`` in one exact-game call, which builds the reward
+        matrices of a pair state once for both roles (the same answers)."""
+        exact = self._count_exact(ps_l, out_l) if out_l.any() else None
+        if out_f.any():
+            exact = self._count_exact(ps_f, out_f)
+        t0 = time.perf_counter()
+        res = exact.choose_both(ps_l[out_l], ps_f[out_f])
+        self.diagnostics["exact_seconds"] += time.perf_counter() - t0
+        return res
+
+    def _count_exact(self, ps: np.ndarray, out: np.ndarray):
+        """Count the rows ``out`` of ``ps`` (out of the domain, or in an exact region) in
+        :attr:`diagnostics`, warn once per policy, and return the exact game."""
         if self._exact is None:
             from ..policies import ExactGamePolicy
 
@@ -1115,11 +1136,8 @@ class LearnedPolicy(Policy):
                 f"{self.paths.get('leader')}); those rows are answered by the exact game "
                 f"(correct, but a few ms per distinct row instead of microseconds). Counted in "
                 f"LearnedPolicy.diagnostics; this warning is shown once per policy.",
-                OutOfDomainWarning, stacklevel=4)
-        t0 = time.perf_counter()
-        res = self._exact.choose(ps[out], role)
-        d["exact_seconds"] += time.perf_counter() - t0
-        return res
+                OutOfDomainWarning, stacklevel=5)
+        return self._exact
 
     def _apply_fallback(self, ps: np.ndarray, choice: np.ndarray, role: int) -> np.ndarray:
         self.diagnostics["rows"] += len(ps)
@@ -1246,11 +1264,11 @@ class LearnedPolicy(Policy):
         if self.ood == "exact" and n:
             out = self._outside(both)
             if out.any():
-                for r in (0, 1):  # per role, as _apply_fallback does
-                    rows = slice(r * n, (r + 1) * n)
-                    o = out[rows]
-                    if o.any():
-                        choice[rows][o] = self._exact_choice(both[rows], o, r)
+                # both roles' rows in one exact-game call (counted per role, leader first)
+                ol, of = out[:n], out[n:]
+                cl, cf = self._exact_choices_both(both[:n], ol, both[n:], of)
+                choice[:n][ol] = cl
+                choice[n:][of] = cf
         return self._first[choice]
 
     def logits(self, pair_states, role) -> np.ndarray:
