@@ -21,8 +21,8 @@ from .validation import require_finite
 
 #: What choosing the exact game instead of the learned networks costs (measured with
 #: ``experiments/bench_controller.py`` at m = 3 interacting vehicles, see docs/policies.md).
-EXACT_GAME_COST = ("the exact game costs ~0.9 s per controller step at m = 3 instead of "
-                   "~5 ms with the learned networks (about 200x slower)")
+EXACT_GAME_COST = ("the exact game costs ~0.3 s per controller step at m = 3 instead of "
+                   "~6 ms with the learned networks (about 50x slower)")
 
 
 class PredictorFallbackWarning(UserWarning):

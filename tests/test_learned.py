@@ -567,7 +567,7 @@ def test_auto_policy_warns_when_the_networks_do_not_apply():
 def test_make_policy_auto_warns_too():
     from lfgc_opt.experiments.paper import make_policy
 
-    with pytest.warns(PredictorFallbackWarning, match="200x slower"):
+    with pytest.warns(PredictorFallbackWarning, match="50x slower"):
         pol = make_policy("auto", CFG, MergeRoad(lane_width=5.0))
     assert isinstance(pol, ExactGamePolicy)
 

@@ -27,7 +27,7 @@ Lane width: the shipped policy networks were trained for 3.7 m lanes
 road with the lateral coordinates scaled by 3.7 / 4 (``RoadFrame.lateral_scale``; the
 plan is scaled back before tracking; vehicle widths are not scaled, which makes the
 lateral clearances conservative) and says so with a warning; ``policy="exact"`` plans on
-the true 4 m road with the exact game (~0.5-0.9 s per re-plan instead of ~5 ms).
+the true 4 m road with the exact game (~0.3-0.9 s per re-plan instead of ~5 ms).
 
 Facts of highway-env 1.12 handled here: ``MergeEnv._reward`` fails with
 ``ContinuousAction``, so the road is stepped directly (``road.act(); road.step(dt)``);
