@@ -551,7 +551,7 @@ def test_lane_width_range_fingerprint():
 def test_auto_policy_warns_when_the_networks_do_not_apply():
     road = MergeRoad(lane_width=5.0)  # outside every trained lane width
     with pytest.warns(PredictorFallbackWarning,
-                      match=r"road\.lane_width.*exact game.*0\.9 s per controller step.*"
+                      match=r"road\.lane_width.*exact game.*0\.3 s per controller step.*"
                             r"policy='exact'") as rec:
         pol, desc = default_policy(CFG, road, "auto")
     assert isinstance(pol, ExactGamePolicy) and "exact game" in desc
