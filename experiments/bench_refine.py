@@ -21,6 +21,14 @@ sensitive to other jobs on a shared machine than the wall clock). Targets (issue
 refined step median <= 10 ms, p99 <= 30 ms for at least one solver on the US-101 and
 dense suites.
 
+Then (unless ``--no-closed-loop``) the refined controller itself, ``refined-<solver>``
+of :func:`lfgc_opt.registry.make_controller`, runs every scenario of every suite once per
+solver (one refinement per step, as in a campaign): ``closed_loop`` in the JSON, the
+step time as the controller is used (wall clock and CPU time of the calling thread) and
+the outcomes. That is the figure the targets are about; ``step`` above is the sum of
+the parts measured with repeats (nine refinements between two sampled steps evict
+the sampled step's caches, so it reads ~0.5-1 ms higher).
+
 Prints a table per suite and solver and writes JSON (``--out``, default
 ``results/bench_refine.json``).
 
@@ -253,6 +261,61 @@ def _scenarios(suite: str, args, cfg):
     raise SystemExit(f"unknown suite {suite!r}; expected lf, us101, dense")
 
 
+class _Timed:
+    """Wraps a controller for ``run_episode``: wall clock and CPU time of each step."""
+
+    def __init__(self, controller):
+        self._inner, self.wall, self.cpu = controller, [], []
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+    def step(self, obs):
+        c0, t0 = time.thread_time(), time.perf_counter()
+        try:
+            return self._inner.step(obs)
+        finally:
+            self.wall.append((time.perf_counter() - t0) * 1e3)
+            self.cpu.append((time.thread_time() - c0) * 1e3)
+
+
+def closed_loop(args, cfg, solvers) -> dict:
+    """The refined controller ``refined-<solver>`` on every scenario of every suite: its
+    step time as used (one refinement per step) and the outcomes. Prints a table."""
+    from lfgc_opt.registry import REFINED_SOLVERS, make_controller
+    from lfgc_opt.sim.simulator import run_episode
+
+    names = {v: k for k, v in REFINED_SOLVERS.items()}
+    out: dict = {}
+    print("\nclosed loop: the refined controller, one refinement per step")
+    print(f"{'suite':6s} {'controller':18s} {'steps':>5s} {'step p50':>8s} {'p99':>7s} "
+          f"{'cpu p50':>8s} {'p99':>7s}  success  target (median <= "
+          f"{TARGET_STEP_MS['median']:g}, p99 <= {TARGET_STEP_MS['p99']:g} ms)")
+    for suite in [x.strip() for x in args.suites.split(",") if x.strip()]:
+        items, _ = _scenarios(suite, args, cfg)
+        for s in solvers:
+            if s not in names:
+                continue
+            wall, cpu, outcomes = [], [], []
+            for sc, cfg_s, road, pol, _wrap in items:
+                ctrl = _Timed(make_controller(names[s], cfg_s, road, pol))
+                outcomes.append(run_episode(sc, ctrl, cfg_s).outcome)
+                wall += ctrl.wall
+                cpu += ctrl.cpu
+            st, sc_ = _pct(wall), _pct(cpu)
+            met = bool(st["median_ms"] <= TARGET_STEP_MS["median"]
+                       and st["p99_ms"] <= TARGET_STEP_MS["p99"])
+            out.setdefault(suite, {})[s] = {
+                "controller": names[s], "step": st, "step_cpu": sc_,
+                "success": sum(o == "success" for o in outcomes), "episodes": len(outcomes),
+                "outcomes": outcomes, "target_met_step": met}
+            print(f"{suite:6s} {names[s]:18s} {st['n']:5d} {st['median_ms']:8.2f} "
+                  f"{st['p99_ms']:7.1f} {sc_['median_ms']:8.2f} {sc_['p99_ms']:7.1f}  "
+                  f"{out[suite][s]['success']:3d}/{len(outcomes):<3d}  "
+                  f"{'met' if met else 'NOT met'}", flush=True)
+    return out
+
+
 def main(argv=None) -> int:
     """Errors are one line ``error: ...`` (exit status 2); ``--debug`` or ``LFGC_DEBUG=1``
     shows the traceback."""
@@ -275,6 +338,8 @@ def _main(argv) -> int:
     ap.add_argument("--repeats", type=positive_int, default=3)
     ap.add_argument("--execute", default=None, help="solver whose plan is executed "
                     "(default: the first of --solvers)")
+    ap.add_argument("--no-closed-loop", dest="closed_loop", action="store_false",
+                    help="skip the closed-loop runs of the refined controllers")
     ap.add_argument("--out", default="results/bench_refine.json")
     ap.add_argument("--debug", action="store_true", help="show tracebacks of errors")
     args = ap.parse_args(argv)
@@ -327,8 +392,12 @@ def _main(argv) -> int:
     print("times in ms, median of", args.repeats, "repeats per step; load average",
           f"{load0[0]:.2f} -> {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
 
+    closed = {}
+    if args.closed_loop:
+        closed = closed_loop(args, cfg, solvers)
     out = {
         "benchmark": "refine", "policy": policies, "repeats": args.repeats,
+        "closed_loop": closed,
         "solvers": solvers, "executed_solver": execute, "scenarios": outcomes,
         "summary": summ, "targets": TARGET_STEP_MS, "records": records, "wall_time_s": wall,
         "machine": {"platform": platform.platform(), "python": sys.version.split()[0],
