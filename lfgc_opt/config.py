@@ -464,6 +464,19 @@ class ControllerConfig:
     instead; episode 273 is fixed by the abort@1 rule of ``SampledLFGC._choosable``
     (docs/design.md, "Traffic the model does not see coming").
 
+    ``cut_in`` [m/s] (default None, an option): every environment vehicle ahead of the
+    ego in the acceleration lane that is not observed moving sideways also gets the
+    hypothesis of changing into the target lane from now at this lateral speed and its
+    observed speed (:func:`~lfgc_opt.controller.braking_hypotheses`; a hard constraint,
+    no comfort term): a slower car ahead in a lane that ends has to merge too, and may
+    do so without looking (the weaving family's cut-ins, docs/optimised.md). Measured
+    (session 10, 1.0 m/s, weaving, 1000 episodes per run): the optimised variant
+    99.2 / 99.6 % success on seeds 0 / 1 with 1 + 1 collisions (without: 99.6 / 99.6 %,
+    2 + 2; episodes 287 and 134 no longer collide, 100 and 599 still do); the sampled
+    controller on seed 0 99.0 % (without: 99.5 %), 0 collisions either way. Off: it
+    costs the sampled controller success without a collision to remove, and for the
+    optimised variant the other families, the replays and SUMO are not re-run with it.
+
     ``terminal_lane_change`` (default False, an option): a terminal condition of the MPC,
     used as a preference among the feasible candidates
     (:func:`~lfgc_opt.controller.lane_change_completable`): a lane change still under way
@@ -492,6 +505,7 @@ class ControllerConfig:
     abort_past_marking: bool = False
     lane_end_braking: bool = False
     braking_swerve: bool = False
+    cut_in: float | None = None
     terminal_lane_change: bool = False
     terminal_waiting: bool = False
 
@@ -513,6 +527,8 @@ class ControllerConfig:
         require_bool("ControllerConfig.abort_past_marking", self.abort_past_marking)
         require_bool("ControllerConfig.lane_end_braking", self.lane_end_braking)
         require_bool("ControllerConfig.braking_swerve", self.braking_swerve)
+        if self.cut_in is not None:
+            require_in_range("ControllerConfig.cut_in", self.cut_in, 0.05, 5.0)
         require_bool("ControllerConfig.terminal_lane_change", self.terminal_lane_change)
         require_bool("ControllerConfig.terminal_waiting", self.terminal_waiting)
 

@@ -1200,7 +1200,8 @@ class SampledLFGC:
         hyp = braking_hypotheses(obs, cc.hard_braking,
                                  self.road if cc.lane_end_braking else None,
                                  g.footprint_half[0], cc.environment_braking,
-                                 self.road if cc.braking_swerve else None)
+                                 self.road if cc.braking_swerve else None,
+                                 None if cc.cut_in is None else (self.road, cc.cut_in))
         env = np.concatenate([obs.environment, hyp.rows])
         if len(env) == 0:
             return none
@@ -1555,7 +1556,8 @@ def braking_hypotheses(obs: Observation, threshold: float | None,
                        road: MergeRoad | None = None,
                        default_half_length: float = 2.5,
                        environment_threshold: float | None = None,
-                       swerve_road: MergeRoad | None = None) -> BrakingHypotheses:
+                       swerve_road: MergeRoad | None = None,
+                       cut_in: tuple[MergeRoad, float] | None = None) -> BrakingHypotheses:
     """The vehicles of ``obs`` whose measured longitudinal acceleration is below
     ``-threshold`` (``ControllerConfig.hard_braking``; None: none), each predicted to
     keep its measured deceleration until it stops (:func:`predict_environment` with
@@ -1577,9 +1579,26 @@ def braking_hypotheses(obs: Observation, threshold: float | None,
     main lane is also predicted braking the same way at the centre of the lane beside it
     towards the acceleration lane: a car braking that hard may be about to change lanes
     (weaving seed 0, episode 273: it braked from 25 to 13 m/s and then cut into the
-    acceleration lane beside the ego, which had turned back there to pass it)."""
+    acceleration lane beside the ego, which had turned back there to pass it).
+
+    With ``cut_in`` = (road, lateral speed) (``ControllerConfig.cut_in``), every
+    environment vehicle ahead of the ego in the acceleration lane that is not moving
+    sideways is also predicted changing into the target lane from now at that lateral
+    speed (its row with the heading asin(lateral speed / v), which
+    :func:`predict_environment` turns into the lane change; acceleration 0)."""
     rows, accel, which, index = [np.zeros((0, 4))], [np.zeros(0)], [], []
     env = obs.environment
+    if cut_in is not None and len(env):
+        c_road, v_lat = cut_in
+        k = np.flatnonzero((env[:, 1] < c_road.merge_boundary_y) & (env[:, 0] > obs.ego[0])
+                           & (env[:, 2] > v_lat) & (np.abs(env[:, 3]) < 1e-3))
+        if len(k):
+            turn = env[k].copy()
+            turn[:, 3] = np.arcsin(v_lat / env[k, 2])
+            rows.append(turn)
+            accel.append(np.zeros(len(k)))
+            which += ["environment"] * len(k)
+            index.append(k)
     if road is not None and len(env):
         half = _fill(obs.boxes("environment", (0.0, 0.0)),
                      (default_half_length, 0.0))[:, 0]

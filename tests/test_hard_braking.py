@@ -233,3 +233,72 @@ def test_lane_end_braking_hypothesis_by_hand():
     np.testing.assert_allclose(x[0], [190.0, 197.5, 197.5])  # stops at the resting point
     assert len(braking_hypotheses(obs, 4.5).rows) == 0  # without the road: none
     assert not LFGCConfig().controller.lane_end_braking
+
+
+def test_cut_in_hypothesis_for_cars_ahead_in_the_acceleration_lane():
+    """ControllerConfig.cut_in: a car ahead of the ego in the acceleration lane, not moving
+    sideways, is also predicted changing into the target lane at the given lateral speed
+    (heading asin(v_lat / v)), reaching its centre after 3.7 m / 1 m/s = 3.7 s; cars
+    behind the ego, in the target lane or already changing lanes get none."""
+    road = MergeRoad()
+    env = np.array([[40.0, 0.0, 10.0, 0.0],     # ahead in lane 0: a hypothesis
+                    [-30.0, 0.0, 25.0, 0.0],    # behind the ego: none
+                    [50.0, W, 20.0, 0.0],       # in the target lane: none
+                    [70.0, 0.3, 12.0, 0.1]])    # already changing lanes: predicted as such
+    obs = Observation(time=0.0, ego=initial_ego_state(0.0, 0.0, 20.0),
+                      interacting=np.zeros((0, 3)), interacting_ids=(), environment=env,
+                      environment_size=np.array([[4.5, 1.8]] * 4))
+    assert len(braking_hypotheses(obs, None).rows) == 0  # off by default
+    hyp = braking_hypotheses(obs, None, cut_in=(road, 1.0))
+    assert hyp.which == ("environment",) and hyp.index.tolist() == [0]
+    np.testing.assert_allclose(hyp.rows, [[40.0, 0.0, 10.0, np.arcsin(0.1)]])
+    np.testing.assert_allclose(hyp.accel, [0.0])
+    np.testing.assert_allclose(hyp.boxes(obs, (0.0, 0.0)), [[2.25, 0.9]])
+    t = np.array([0.0, 1.0, 3.7, 4.0])
+    x, y, _ = predict_environment(hyp.rows, t, road, accel=hyp.accel)
+    np.testing.assert_allclose(y[0], [0.0, 1.0, W, W], atol=1e-9)
+    np.testing.assert_allclose(x[0], 40.0 + 10.0 * np.cos(np.arcsin(0.1)) * t)
+
+
+def _plans_with_and_without_cut_in(obs):
+    """(cfg, plan) of the sampled step on ``obs`` with ``cut_in`` None and 1.0 m/s."""
+    from lfgc_opt.policies import ExactGamePolicy
+
+    out = {}
+    for cut_in in (None, 1.0):
+        cfg = LFGCConfig()
+        cfg = replace(cfg, controller=replace(cfg.controller, cut_in=cut_in))
+        out[cut_in] = cfg, SampledLFGC(cfg, MergeRoad(), ExactGamePolicy(cfg, MergeRoad())
+                                       ).step(obs)
+    return out
+
+
+def test_cut_in_hypothesis_forbids_passing_beside_the_car():
+    """With the option, the ego in the target lane may not drive past a slower car 30 m
+    ahead in the acceleration lane (it may cut in); without it, it may."""
+    ego = initial_ego_state(0.0, W, 25.0, lane=1)
+    obs = Observation(time=0.0, ego=ego, interacting=np.zeros((0, 3)), interacting_ids=(),
+                      environment=np.array([[30.0, 0.0, 15.0, 0.0]]))
+    feasible = {}
+    for cut_in, (_, plan) in _plans_with_and_without_cut_in(obs).items():
+        d = plan.diagnostics
+        feasible[cut_in] = (int(d.feasible.sum()), float(plan.plan_states[-1, 2]),
+                            bool(d.fallback))
+    assert feasible[None][2] is False and feasible[1.0][2] is False
+    assert feasible[1.0][0] < feasible[None][0]  # passing beside it is no longer allowed
+    assert feasible[1.0][1] < feasible[None][1]  # the chosen plan is slower: it stays back
+
+
+def test_cut_in_hypothesis_is_an_obstacle_of_the_refinement_nlp():
+    """The refiner reads the same hypotheses: with ControllerConfig.cut_in the car ahead
+    in the acceleration lane is one more obstacle row, moving into the target lane."""
+    from lfgc_opt.refine.refiner import TrajectoryRefiner
+
+    obs = Observation(time=0.0, ego=initial_ego_state(0.0, 0.0, 20.0),
+                      interacting=np.zeros((0, 3)), interacting_ids=(),
+                      environment=np.array([[40.0, 0.0, 15.0, 0.0]]))
+    rows = {cut_in: TrajectoryRefiner(cfg, MergeRoad()).prepare(obs, plan).obs_y
+            for cut_in, (cfg, plan) in _plans_with_and_without_cut_in(obs).items()}
+    assert rows[None].shape[0] == 1 and rows[1.0].shape[0] == 2
+    np.testing.assert_allclose(rows[1.0][0], 0.0)  # the car itself, held in its lane
+    assert rows[1.0][1, 0] == 0.0 and rows[1.0][1, -1] == pytest.approx(W)  # the cut-in

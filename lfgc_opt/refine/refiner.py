@@ -658,7 +658,9 @@ class TrajectoryRefiner:
                                  road if cfg.controller.lane_end_braking else None,
                                  cfg.geometry.footprint_half[0],
                                  cfg.controller.environment_braking,
-                                 road if cfg.controller.braking_swerve else None)
+                                 road if cfg.controller.braking_swerve else None,
+                                 None if cfg.controller.cut_in is None
+                                 else (road, cfg.controller.cut_in))
         env, env_accel = self._environment_in_reach(
             np.concatenate([obs.environment, hyp.rows]), s0, ref,
             np.concatenate([np.zeros(len(obs.environment)), hyp.accel]))
