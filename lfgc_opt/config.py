@@ -473,9 +473,10 @@ class ControllerConfig:
     (session 10, 1.0 m/s, weaving, 1000 episodes per run): the optimised variant
     99.2 / 99.6 % success on seeds 0 / 1 with 1 + 1 collisions (without: 99.6 / 99.6 %,
     2 + 2; episodes 287 and 134 no longer collide, 100 and 599 still do); the sampled
-    controller on seed 0 99.0 % (without: 99.5 %), 0 collisions either way. Off: it
-    costs the sampled controller success without a collision to remove, and for the
-    optimised variant the other families, the replays and SUMO are not re-run with it.
+    controller on seed 0 99.0 % (without: 99.5 %), 0 collisions either way. Off here:
+    it costs the sampled controller success without a collision to remove. The
+    optimised variant sets its own (``OptimisedConfig.cut_in`` = 1.0): the same US-101
+    (12/12) and SUMO (6/8) outcomes, and no other family has such cars.
 
     ``terminal_lane_change`` (default False, an option): a terminal condition of the MPC,
     used as a preference among the feasible candidates

@@ -138,6 +138,10 @@ def make_controller(name: str, cfg: LFGCConfig | None = None, road: MergeRoad | 
     if room is not None:
         cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller,
                                                                       merge_room=room))
+    if name == "optimised" and (opt_cfg or OptimisedConfig()).cut_in is not None:
+        # the optimised variant's own cut-in hypothesis (OptimisedConfig.cut_in)
+        cfg = dataclasses.replace(cfg, controller=dataclasses.replace(
+            cfg.controller, cut_in=(opt_cfg or OptimisedConfig()).cut_in))
     sampled = SampledLFGC(cfg, road, policy)
     if name == "optimised":
         from .refine.optimised import OptimisedConfig, OptimisedLFGC

@@ -8,6 +8,8 @@ second; one slow test runs the exact game.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -353,9 +355,14 @@ def test_make_controller_names():
         c = make_controller(name, CFG, ROAD, policy=FixedPolicy(CFG, ROAD))
         assert c.name == name
         # the configuration given (RefineConfig.merge_room None keeps the configuration's
-        # room, for the refined and, since session 9, the optimised variant)
+        # room, for the refined and, since session 9, the optimised variant; the
+        # optimised variant adds its cut-in hypothesis, OptimisedConfig.cut_in)
         assert hasattr(c, "step") and hasattr(c, "reset")
-        assert c.cfg is CFG
+        if name == "optimised":
+            assert c.cfg.controller.cut_in == 1.0
+            assert c.cfg == replace(CFG, controller=replace(CFG.controller, cut_in=1.0))
+        else:
+            assert c.cfg is CFG
     assert isinstance(make_controller("refined-sqp", CFG, ROAD), RefinedLFGC)
     assert make_controller("refined-sqp", CFG, ROAD).refiner.solver_name == "sqpmethod"
 

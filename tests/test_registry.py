@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 
 import pytest
@@ -47,8 +48,13 @@ def test_every_name_builds_a_controller_named_so(name):
     assert ctrl.name == name
     assert ctrl.road is ROAD
     # the configuration given (RefineConfig.merge_room None keeps the configuration's
-    # room, for the refined and, since session 9, the optimised variant)
-    assert ctrl.cfg is CFG
+    # room, for the refined and, since session 9, the optimised variant); the optimised
+    # variant adds its own cut-in hypothesis (OptimisedConfig.cut_in, session 10)
+    if name == "optimised":
+        assert ctrl.cfg == dataclasses.replace(
+            CFG, controller=dataclasses.replace(CFG.controller, cut_in=1.0))
+    else:
+        assert ctrl.cfg is CFG
     if name in registry.POLICY_CONTROLLERS:
         assert isinstance(ctrl.policy, ExactGamePolicy)
 
@@ -171,3 +177,15 @@ def test_refined_step_leaves_the_sampled_diagnostics_alone():
     assert seen["plan"].diagnostics.info == seen["info"]  # untouched
     assert "refine" not in seen["plan"].diagnostics.info
     assert out.diagnostics is not seen["plan"].diagnostics
+
+
+def test_optimised_cut_in_is_its_own_unless_none():
+    from lfgc_opt.refine.optimised import OptimisedConfig
+
+    pol = ExactGamePolicy(CFG, ROAD)
+    ctrl = registry.make_controller("optimised", CFG, ROAD, pol)
+    assert ctrl.sampled.cfg.controller.cut_in == ctrl.nlp.cfg.controller.cut_in == 1.0
+    own = registry.make_controller("optimised", CFG, ROAD, pol,
+                                   opt_cfg=OptimisedConfig(cut_in=None))
+    assert own.cfg is CFG and own.sampled.cfg.controller.cut_in is None
+    assert registry.make_controller("sampled", CFG, ROAD, pol).cfg.controller.cut_in is None

@@ -122,6 +122,13 @@ class OptimisedConfig:
     smooth plan typically scores 0.1-5 below the bang-bang library plan it refines: with
     no margin the sampled plan won 55 % of the LF-case steps); a plan that ran into the
     s-zones (dense_slow seed 0, episode 606: -157 against the sampled -44) loses.
+
+    ``cut_in`` [m/s] (*choose*: 1.0; None keeps the configuration's
+    ``ControllerConfig.cut_in``): the variant's own cut-in hypothesis (a car ahead in the
+    acceleration lane may change into the target lane, :class:`~lfgc_opt.config.ControllerConfig`),
+    set by :func:`lfgc_opt.registry.make_controller` as the merge room is. The smooth
+    plans pass slower acceleration-lane cars closer than the library's; with it, 2 of the
+    variant's 4 weaving collisions in 2000 episodes go (docs/optimised.md).
     """
 
     solver: str = "ipopt"
@@ -129,6 +136,7 @@ class OptimisedConfig:
     max_vehicles: int = 4
     objective_margin: float = 20.0
     max_loss: float | None = 10.0
+    cut_in: float | None = 1.0
     refine_cfg: RefineConfig = field(default_factory=_gap_refine_config)
 
     def __post_init__(self):
