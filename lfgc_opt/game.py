@@ -139,15 +139,21 @@ def pair_libraries(pair_states, cfg: LFGCConfig, road: MergeRoad):
     return ego, build_highway_library(ps[:, EGO_DIM:], cfg.library)
 
 
+#: Pair states whose libraries :func:`_chunked_libraries` builds in one call (~20 MB of
+#: library arrays): few calls for a controller step's rows, bounded memory for any batch.
+LIBRARY_BLOCK = 512
+
+
 def _chunked_libraries(ps, cfg, road, chunk):
-    """:func:`pair_libraries` of ``ps`` built in one pass, cut into ``chunk``-row pieces
-    (one library call per batch instead of one per chunk)."""
-    if len(ps) == 0:
-        return
-    ego, oth = pair_libraries(ps, cfg, road)
-    for i in range(0, len(ps), chunk):
-        rows = np.arange(i, min(i + chunk, len(ps)))
-        yield i, (ego.view_rows(rows), oth.view_rows(rows))
+    """:func:`pair_libraries` of ``ps`` cut into pieces of at most ``chunk`` rows,
+    ``(rows of ps, libraries)``: built ``LIBRARY_BLOCK`` rows at a time instead of once
+    per chunk."""
+    for b0 in range(0, len(ps), LIBRARY_BLOCK):
+        ego, oth = pair_libraries(ps[b0:b0 + LIBRARY_BLOCK], cfg, road)
+        n = min(LIBRARY_BLOCK, len(ps) - b0)
+        for i in range(0, n, chunk):
+            rows = np.arange(i, min(i + chunk, n))
+            yield slice(b0 + i, b0 + rows[-1] + 1), (ego.view_rows(rows), oth.view_rows(rows))
 
 
 def _argmax_first(q):
@@ -201,9 +207,8 @@ def k_choices(pair_states, role, cfg: LFGCConfig, road: MergeRoad, chunk: int = 
     r = role_index(role)
     ps = np.atleast_2d(np.asarray(pair_states, dtype=float))
     out = []
-    for i, libs in _chunked_libraries(ps, cfg, road, chunk):
-        mats = reward_matrices(ps[i:i + chunk], cfg, road, own_ego=r != FOLLOWER,
-                               libraries=libs)
+    for rows, libs in _chunked_libraries(ps, cfg, road, chunk):
+        mats = reward_matrices(ps[rows], cfg, road, own_ego=r != FOLLOWER, libraries=libs)
         out.append(_k_choice(r, *mats[:4]))
     return np.concatenate(out) if out else np.zeros(0, np.intp)
 
@@ -214,8 +219,8 @@ def k_choices_both(pair_states, cfg: LFGCConfig, road: MergeRoad, chunk: int = 1
     both games (the same values as two :func:`k_choices` calls)."""
     ps = np.atleast_2d(np.asarray(pair_states, dtype=float))
     out = []
-    for i, libs in _chunked_libraries(ps, cfg, road, chunk):
-        mats = reward_matrices(ps[i:i + chunk], cfg, road, libraries=libs)[:4]
+    for rows, libs in _chunked_libraries(ps, cfg, road, chunk):
+        mats = reward_matrices(ps[rows], cfg, road, libraries=libs)[:4]
         out.append(np.stack([_k_choice(r, *mats) for r in (LEADER, FOLLOWER)]))
     return np.concatenate(out, axis=1) if out else np.zeros((2, 0), np.intp)
 

@@ -327,3 +327,17 @@ def test_policy_rejects_nan_inf_and_bad_shape():
         pol.choose(np.zeros((2, 12)), "leader")
     with pytest.raises(ValueError, match=r"unknown role 'robot'"):
         pol.choose(pair(-10.0), "robot")
+
+
+def test_k_choices_across_library_blocks(monkeypatch):
+    """Libraries built a few rows at a time (a block that is no multiple of the chunk):
+    the same choices."""
+    ps = _batch()
+    ref = [game.k_choices(ps, r, CFG, ROAD, chunk=4) for r in (LEADER, FOLLOWER)]
+    monkeypatch.setattr(game, "LIBRARY_BLOCK", 5)
+    for chunk in (3, 4):
+        both = game.k_choices_both(ps, CFG, ROAD, chunk=chunk)
+        np.testing.assert_array_equal(both[0], ref[0])
+        np.testing.assert_array_equal(both[1], ref[1])
+        np.testing.assert_array_equal(game.k_choices(ps, FOLLOWER, CFG, ROAD, chunk=chunk),
+                                      ref[1])
