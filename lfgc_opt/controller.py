@@ -1196,12 +1196,7 @@ class SampledLFGC:
         # The environment vehicles at constant speed, and the braking hypotheses of the
         # vehicles measured braking hard (ControllerConfig.hard_braking): hard
         # constraints only (no comfort term; an interacting one has its penalty already).
-        cc = self.cfg.controller
-        hyp = braking_hypotheses(obs, cc.hard_braking,
-                                 self.road if cc.lane_end_braking else None,
-                                 g.footprint_half[0], cc.environment_braking,
-                                 self.road if cc.braking_swerve else None,
-                                 None if cc.cut_in is None else (self.road, cc.cut_in))
+        hyp = configured_hypotheses(obs, self.cfg, self.road)
         env = np.concatenate([obs.environment, hyp.rows])
         if len(env) == 0:
             return none
@@ -1557,7 +1552,8 @@ def braking_hypotheses(obs: Observation, threshold: float | None,
                        default_half_length: float = 2.5,
                        environment_threshold: float | None = None,
                        swerve_road: MergeRoad | None = None,
-                       cut_in: tuple[MergeRoad, float] | None = None) -> BrakingHypotheses:
+                       cut_in: tuple[MergeRoad, float, float] | None = None
+                       ) -> BrakingHypotheses:
     """The vehicles of ``obs`` whose measured longitudinal acceleration is below
     ``-threshold`` (``ControllerConfig.hard_braking``; None: none), each predicted to
     keep its measured deceleration until it stops (:func:`predict_environment` with
@@ -1581,17 +1577,19 @@ def braking_hypotheses(obs: Observation, threshold: float | None,
     (weaving seed 0, episode 273: it braked from 25 to 13 m/s and then cut into the
     acceleration lane beside the ego, which had turned back there to pass it).
 
-    With ``cut_in`` = (road, lateral speed) (``ControllerConfig.cut_in``), every
-    environment vehicle ahead of the ego in the acceleration lane that is not moving
-    sideways is also predicted changing into the target lane from now at that lateral
-    speed (its row with the heading asin(lateral speed / v), which
-    :func:`predict_environment` turns into the lane change; acceleration 0)."""
+    With ``cut_in`` = (road, lateral speed, lateral-speed threshold)
+    (``ControllerConfig.cut_in``), every environment vehicle ahead of the ego in the
+    acceleration lane that its prediction holds in its lane (|v sin psi| at most the
+    threshold of :func:`predict_lateral`) is also predicted changing into the target lane
+    from now at that lateral speed (its row with the heading asin(lateral speed / v),
+    which :func:`predict_environment` turns into the lane change; acceleration 0)."""
     rows, accel, which, index = [np.zeros((0, 4))], [np.zeros(0)], [], []
     env = obs.environment
     if cut_in is not None and len(env):
-        c_road, v_lat = cut_in
+        c_road, v_lat, held = cut_in
         k = np.flatnonzero((env[:, 1] < c_road.merge_boundary_y) & (env[:, 0] > obs.ego[0])
-                           & (env[:, 2] > v_lat) & (np.abs(env[:, 3]) < 1e-3))
+                           & (env[:, 2] > v_lat)
+                           & (np.abs(env[:, 2] * np.sin(env[:, 3])) <= held))
         if len(k):
             turn = env[k].copy()
             turn[:, 3] = np.arcsin(v_lat / env[k, 2])
@@ -1638,6 +1636,18 @@ def braking_hypotheses(obs: Observation, threshold: float | None,
     return BrakingHypotheses(np.concatenate(rows), np.concatenate(accel), tuple(which),
                              np.concatenate(index).astype(np.intp) if index
                              else np.zeros(0, dtype=np.intp))
+
+
+def configured_hypotheses(obs: Observation, cfg: LFGCConfig,
+                          road: MergeRoad) -> BrakingHypotheses:
+    """:func:`braking_hypotheses` with the options of ``cfg.controller`` (the sampled
+    controller's safety test and the refinement NLP read the same rows)."""
+    cc = cfg.controller
+    return braking_hypotheses(obs, cc.hard_braking, road if cc.lane_end_braking else None,
+                              cfg.geometry.footprint_half[0], cc.environment_braking,
+                              road if cc.braking_swerve else None,
+                              None if cc.cut_in is None else (
+                                  road, cc.cut_in, cfg.prediction.lateral_speed_threshold))
 
 
 def _first_time(contact: np.ndarray, times: np.ndarray) -> np.ndarray:

@@ -126,22 +126,22 @@ def make_controller(name: str, cfg: LFGCConfig | None = None, road: MergeRoad | 
         return SampledLFGC(cfg, road, policy)
     from .refine.refiner import RefineConfig
 
-    # The optimisation variants' own merge room (RefineConfig.merge_room; None keeps the
-    # configuration's: the refined variants' default; the optimised variant keeps 0 until
-    # its campaigns are re-run with the room).
+    # The optimisation variants' own settings of the controller configuration, None
+    # keeping the configuration's: the merge room (RefineConfig.merge_room; None for the
+    # refined and, since session 9, the optimised variant) and the optimised variant's
+    # cut-in hypothesis (OptimisedConfig.cut_in).
+    own = {}
     if name == "optimised":
         from .refine.optimised import OptimisedConfig
 
-        room = (opt_cfg or OptimisedConfig()).refine_cfg.merge_room
+        ocfg = opt_cfg or OptimisedConfig()
+        own["merge_room"] = ocfg.refine_cfg.merge_room
+        own["cut_in"] = ocfg.cut_in
     else:
-        room = (refine_cfg or RefineConfig()).merge_room
-    if room is not None:
-        cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller,
-                                                                      merge_room=room))
-    if name == "optimised" and (opt_cfg or OptimisedConfig()).cut_in is not None:
-        # the optimised variant's own cut-in hypothesis (OptimisedConfig.cut_in)
-        cfg = dataclasses.replace(cfg, controller=dataclasses.replace(
-            cfg.controller, cut_in=(opt_cfg or OptimisedConfig()).cut_in))
+        own["merge_room"] = (refine_cfg or RefineConfig()).merge_room
+    own = {k: v for k, v in own.items() if v is not None}
+    if own:
+        cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, **own))
     sampled = SampledLFGC(cfg, road, policy)
     if name == "optimised":
         from .refine.optimised import OptimisedConfig, OptimisedLFGC

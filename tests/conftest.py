@@ -16,3 +16,17 @@ def cfg() -> LFGCConfig:
 @pytest.fixture(scope="session")
 def road() -> MergeRoad:
     return MergeRoad()
+
+
+def import_experiment(name: str):
+    """The script ``experiments/<name>.py`` imported as a module (the benchmarks import
+    each other by bare name, so their folder is on the path while it loads)."""
+    import importlib
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    try:
+        return importlib.import_module(name)
+    finally:
+        sys.path.pop(0)

@@ -4,11 +4,10 @@ and account for the whole step."""
 from __future__ import annotations
 
 import importlib
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import import_experiment
 
 import lfgc_opt.controller as controller
 from lfgc_opt.config import LFGCConfig
@@ -21,11 +20,7 @@ CFG = LFGCConfig()
 
 @pytest.fixture(scope="module")
 def bench():
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-    try:
-        yield importlib.import_module("bench_controller")
-    finally:
-        sys.path.pop(0)
+    return import_experiment("bench_controller")
 
 
 def test_step_breakdown_restores_the_parts_and_adds_up(bench):

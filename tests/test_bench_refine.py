@@ -3,21 +3,15 @@ step time per control step of every scenario, with the outcomes."""
 
 from __future__ import annotations
 
-import importlib
 import json
-import sys
-from pathlib import Path
 
 import pytest
+from conftest import import_experiment
 
 
 @pytest.fixture(scope="module")
 def bench():
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-    try:
-        yield importlib.import_module("bench_refine")
-    finally:
-        sys.path.pop(0)
+    return import_experiment("bench_refine")
 
 
 def test_closed_loop_times_every_step_of_the_refined_controller(bench, tmp_path):

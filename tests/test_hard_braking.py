@@ -244,18 +244,23 @@ def test_cut_in_hypothesis_for_cars_ahead_in_the_acceleration_lane():
     env = np.array([[40.0, 0.0, 10.0, 0.0],     # ahead in lane 0: a hypothesis
                     [-30.0, 0.0, 25.0, 0.0],    # behind the ego: none
                     [50.0, W, 20.0, 0.0],       # in the target lane: none
-                    [70.0, 0.3, 12.0, 0.1]])    # already changing lanes: predicted as such
+                    [70.0, 0.3, 12.0, 0.1],     # already changing lanes: predicted as such
+                    [80.0, 0.0, 12.0, 0.02]])   # heading noise (0.24 m/s sideways): held,
+    #                                             so it gets one too
     obs = Observation(time=0.0, ego=initial_ego_state(0.0, 0.0, 20.0),
                       interacting=np.zeros((0, 3)), interacting_ids=(), environment=env,
-                      environment_size=np.array([[4.5, 1.8]] * 4))
+                      environment_size=np.array([[4.5, 1.8]] * 5))
     assert len(braking_hypotheses(obs, None).rows) == 0  # off by default
-    hyp = braking_hypotheses(obs, None, cut_in=(road, 1.0))
-    assert hyp.which == ("environment",) and hyp.index.tolist() == [0]
-    np.testing.assert_allclose(hyp.rows, [[40.0, 0.0, 10.0, np.arcsin(0.1)]])
-    np.testing.assert_allclose(hyp.accel, [0.0])
-    np.testing.assert_allclose(hyp.boxes(obs, (0.0, 0.0)), [[2.25, 0.9]])
+    thr = LFGCConfig().prediction.lateral_speed_threshold
+    assert 12.0 * np.sin(0.02) <= thr < 12.0 * np.sin(0.1)
+    hyp = braking_hypotheses(obs, None, cut_in=(road, 1.0, thr))
+    assert hyp.which == ("environment",) * 2 and hyp.index.tolist() == [0, 4]
+    np.testing.assert_allclose(hyp.rows, [[40.0, 0.0, 10.0, np.arcsin(0.1)],
+                                          [80.0, 0.0, 12.0, np.arcsin(1.0 / 12.0)]])
+    np.testing.assert_allclose(hyp.accel, [0.0, 0.0])
+    np.testing.assert_allclose(hyp.boxes(obs, (0.0, 0.0)), [[2.25, 0.9]] * 2)
     t = np.array([0.0, 1.0, 3.7, 4.0])
-    x, y, _ = predict_environment(hyp.rows, t, road, accel=hyp.accel)
+    x, y, _ = predict_environment(hyp.rows[:1], t, road, accel=hyp.accel[:1])
     np.testing.assert_allclose(y[0], [0.0, 1.0, W, W], atol=1e-9)
     np.testing.assert_allclose(x[0], 40.0 + 10.0 * np.cos(np.arcsin(0.1)) * t)
 
@@ -302,3 +307,18 @@ def test_cut_in_hypothesis_is_an_obstacle_of_the_refinement_nlp():
     assert rows[None].shape[0] == 1 and rows[1.0].shape[0] == 2
     np.testing.assert_allclose(rows[1.0][0], 0.0)  # the car itself, held in its lane
     assert rows[1.0][1, 0] == 0.0 and rows[1.0][1, -1] == pytest.approx(W)  # the cut-in
+
+
+@pytest.mark.parametrize("make, name", [
+    (lambda v: replace(LFGCConfig().controller, cut_in=v), "ControllerConfig.cut_in"),
+    (lambda v: __import__("lfgc_opt.refine.optimised", fromlist=["OptimisedConfig"])
+     .OptimisedConfig(cut_in=v), "OptimisedConfig.cut_in"),
+])
+@pytest.mark.parametrize("value, message", [
+    (0.0, r"must lie in \[0.05, 5.0\], got 0.0"), (9.0, r"must lie in \[0.05, 5.0\], got 9.0"),
+    (float("nan"), "must be a finite number, got nan")])
+def test_cut_in_speed_out_of_range_is_named(make, name, value, message):
+    from lfgc_opt.validation import LFGCInputError
+
+    with pytest.raises(LFGCInputError, match=rf"{name} {message}"):
+        make(value)

@@ -69,7 +69,7 @@ from ..controller import (
     lateral_plan_names,
 )
 from ..trajectories import LC_ELAPSED, STATE_FIELDS, build_ego_library
-from ..validation import LFGCInputError
+from ..validation import LFGCInputError, require_in_range
 from .refiner import _N_PATH_ROWS, RefineConfig, TrajectoryRefiner, _extents, fine_predictions
 from .solvers import solver_spec
 from .variants import FallbackCounter, fallback_reason_key
@@ -148,6 +148,8 @@ class OptimisedConfig:
                                               and self.max_loss >= 0):
             raise LFGCInputError(f"OptimisedConfig.max_loss must be a number >= 0 or None, "
                                  f"got {self.max_loss!r}")
+        if self.cut_in is not None:
+            require_in_range("OptimisedConfig.cut_in", self.cut_in, 0.05, 5.0)
         for name in ("max_gaps", "max_vehicles"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:

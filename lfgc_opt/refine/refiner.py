@@ -81,7 +81,7 @@ from ..controller import (
     Diagnostics,
     Observation,
     Plan,
-    braking_hypotheses,
+    configured_hypotheses,
     environment_in_reach,
     fine_positions,
     predict_environment,
@@ -654,13 +654,7 @@ class TrajectoryRefiner:
         t = np.arange(T) * self.dt
         # Environment vehicles at constant speed, then the braking hypotheses of the
         # vehicles measured braking hard (ControllerConfig.hard_braking), as obstacles.
-        hyp = braking_hypotheses(obs, cfg.controller.hard_braking,
-                                 road if cfg.controller.lane_end_braking else None,
-                                 cfg.geometry.footprint_half[0],
-                                 cfg.controller.environment_braking,
-                                 road if cfg.controller.braking_swerve else None,
-                                 None if cfg.controller.cut_in is None
-                                 else (road, cfg.controller.cut_in))
+        hyp = configured_hypotheses(obs, cfg, road)
         env, env_accel = self._environment_in_reach(
             np.concatenate([obs.environment, hyp.rows]), s0, ref,
             np.concatenate([np.zeros(len(obs.environment)), hyp.accel]))
