@@ -310,6 +310,13 @@ def merge_gap(ego_ctrl: np.ndarray, preds: np.ndarray, beliefs: np.ndarray,
     return np.where(any_cross, n_ahead, STAY)
 
 
+def _keeps_room(d) -> np.ndarray:
+    """``(K,)``: which candidates of the sampled step with diagnostics ``d`` keep the merge
+    room (``Diagnostics.info["keeps_room"]``; all of them when the step does not say)."""
+    room = (d.info or {}).get("keeps_room")
+    return np.ones(len(d.feasible), bool) if room is None else np.asarray(room, bool)
+
+
 class GapReference(NamedTuple):
     """The reference of one outcome (:meth:`OptimisedLFGC.gap_references`)."""
 
@@ -443,8 +450,7 @@ class OptimisedLFGC:
         y_pred = self.sampled.interacting_lateral(obs)[0][:, ::lib_cfg.substeps]
         preds = self.sampled.predict_interacting(ego_ctrl, obs.interacting, y_pred)
         gaps = merge_gap(ego_ctrl, preds, beliefs, self.road.merge_boundary_y)
-        room = (d.info or {}).get("keeps_room")
-        room = np.ones(len(d.feasible), bool) if room is None else np.asarray(room)
+        room = _keeps_room(d)
         best: dict = {}
         for j, (idx, gap) in enumerate(zip(feas, gaps)):
             ref = GapReference(int(gap), int(idx), float(d.objective[idx]), preds[:, :, j],
@@ -530,8 +536,7 @@ class OptimisedLFGC:
         # ended beside the target-lane traffic where no candidate was feasible
         # (dense_slow seed 0, episode 606: a barrier strike after two sampled fallbacks).
         if self.ocfg.max_loss is not None:
-            room = (d.info or {}).get("keeps_room")
-            sampled_room = True if room is None else bool(room[d.chosen])
+            sampled_room = bool(_keeps_room(d)[d.chosen])
             loss = float(d.objective[d.chosen]) - best[0].objective
             if (sampled_room and not best[0].keeps_room) or loss > self.ocfg.max_loss:
                 return self._fallback(plan, info, "optimised: sampled plan scores higher",
