@@ -490,6 +490,17 @@ class ControllerConfig:
     Off: with ``terminal_waiting`` the paper's IDM cases (b) and (c) no longer merge;
     without it, no gain on dense_slow and one more weaving collision (measured numbers in
     docs/design.md).
+
+    ``hold_speed_ahead`` (default False, an option): every interacting vehicle ahead of
+    the ego in a main lane is also predicted holding its measured speed
+    (:func:`~lfgc_opt.controller.braking_hypotheses`; a hard constraint, no comfort
+    term). Why: both role-conditioned predictions of a game driver accelerate towards the
+    speed limit, while a car ahead may simply hold its speed (the campaigns' constant-
+    speed drivers, an IDM driver behind its own leader); a plan that follows such a car
+    closely is then feasible only under the game's prediction (optimised variant with
+    the terminal condition, dense_slow seed 0, episode 787: merged 3.2 m/s faster than
+    the car 8.5 m ahead, which held 11 m/s, and rear-ended it). Off for the sampled
+    controller; the optimised variant sets its own (``OptimisedConfig.hold_speed_ahead``).
     """
 
     epsilon: float = 0.1
@@ -509,6 +520,7 @@ class ControllerConfig:
     cut_in: float | None = None
     terminal_lane_change: bool = False
     terminal_waiting: bool = False
+    hold_speed_ahead: bool = False
 
     def __post_init__(self):
         require_in_range("ControllerConfig.epsilon", self.epsilon, 0.0, 1.0)
@@ -532,6 +544,7 @@ class ControllerConfig:
             require_in_range("ControllerConfig.cut_in", self.cut_in, 0.05, 5.0)
         require_bool("ControllerConfig.terminal_lane_change", self.terminal_lane_change)
         require_bool("ControllerConfig.terminal_waiting", self.terminal_waiting)
+        require_bool("ControllerConfig.hold_speed_ahead", self.hold_speed_ahead)
 
 
 @dataclass(frozen=True)

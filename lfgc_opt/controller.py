@@ -749,6 +749,8 @@ class SampledLFGC:
             plan_states = np.stack([traj[name] for name in STATE_FIELDS], axis=-1)
         names = lateral_plan_names(obs.ego, cfg, road)
         objective, safety_prob, feasible = sc.diagnostics_arrays()
+        if sc.ready is not None:  # the chosen plan ends ready to merge (terminal condition)
+            info["ready"] = bool(sc.ready[cv])
         if sc.keeps_room is not None:
             # which candidates keep the merge room (the optimised variant's gap references)
             info["keeps_room"] = _scatter(sc.vi, sc.keeps_room, sc.K, False)
@@ -1552,8 +1554,8 @@ def braking_hypotheses(obs: Observation, threshold: float | None,
                        default_half_length: float = 2.5,
                        environment_threshold: float | None = None,
                        swerve_road: MergeRoad | None = None,
-                       cut_in: tuple[MergeRoad, float, float] | None = None
-                       ) -> BrakingHypotheses:
+                       cut_in: tuple[MergeRoad, float, float] | None = None,
+                       hold_ahead: MergeRoad | None = None) -> BrakingHypotheses:
     """The vehicles of ``obs`` whose measured longitudinal acceleration is below
     ``-threshold`` (``ControllerConfig.hard_braking``; None: none), each predicted to
     keep its measured deceleration until it stops (:func:`predict_environment` with
@@ -1582,9 +1584,22 @@ def braking_hypotheses(obs: Observation, threshold: float | None,
     acceleration lane that its prediction holds in its lane (|v sin psi| at most the
     threshold of :func:`predict_lateral`) is also predicted changing into the target lane
     from now at that lateral speed (its row with the heading asin(lateral speed / v),
-    which :func:`predict_environment` turns into the lane change; acceleration 0)."""
+    which :func:`predict_environment` turns into the lane change; acceleration 0).
+
+    With ``hold_ahead`` (a road; ``ControllerConfig.hold_speed_ahead``), every interacting
+    vehicle ahead of the ego's centre in a main lane (its centre past the merge boundary)
+    is also predicted holding its measured speed and heading (acceleration 0)."""
     rows, accel, which, index = [np.zeros((0, 4))], [np.zeros(0)], [], []
     env = obs.environment
+    inter = obs.interacting
+    if hold_ahead is not None and len(inter):
+        k = np.flatnonzero((inter[:, 0] > obs.ego[0])
+                           & (inter[:, 1] >= hold_ahead.merge_boundary_y))
+        if len(k):
+            rows.append(np.column_stack([inter[k], obs.interacting_heading[k]]))
+            accel.append(np.zeros(len(k)))
+            which += ["interacting"] * len(k)
+            index.append(k)
     if cut_in is not None and len(env):
         c_road, v_lat, held = cut_in
         k = np.flatnonzero((env[:, 1] < c_road.merge_boundary_y) & (env[:, 0] > obs.ego[0])
@@ -1647,7 +1662,8 @@ def configured_hypotheses(obs: Observation, cfg: LFGCConfig,
                               cfg.geometry.footprint_half[0], cc.environment_braking,
                               road if cc.braking_swerve else None,
                               None if cc.cut_in is None else (
-                                  road, cc.cut_in, cfg.prediction.lateral_speed_threshold))
+                                  road, cc.cut_in, cfg.prediction.lateral_speed_threshold),
+                              road if cc.hold_speed_ahead else None)
 
 
 def _first_time(contact: np.ndarray, times: np.ndarray) -> np.ndarray:

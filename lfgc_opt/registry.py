@@ -137,6 +137,9 @@ def make_controller(name: str, cfg: LFGCConfig | None = None, road: MergeRoad | 
         ocfg = opt_cfg or OptimisedConfig()
         own["merge_room"] = ocfg.refine_cfg.merge_room
         own["cut_in"] = ocfg.cut_in
+        own["hold_speed_ahead"] = ocfg.hold_speed_ahead
+        if ocfg.terminal is not None:
+            own["terminal_lane_change"] = own["terminal_waiting"] = ocfg.terminal
     else:
         own["merge_room"] = (refine_cfg or RefineConfig()).merge_room
     own = {k: v for k, v in own.items() if v is not None}

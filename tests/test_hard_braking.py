@@ -265,6 +265,58 @@ def test_cut_in_hypothesis_for_cars_ahead_in_the_acceleration_lane():
     np.testing.assert_allclose(x[0], 40.0 + 10.0 * np.cos(np.arcsin(0.1)) * t)
 
 
+def test_hold_speed_hypothesis_for_interacting_cars_ahead_in_a_main_lane():
+    """ControllerConfig.hold_speed_ahead: an interacting car ahead of the ego's centre in a
+    main lane is also predicted at its measured speed and heading (acceleration 0, a
+    hard constraint); cars behind the ego or in the acceleration lane get none."""
+    road = MergeRoad()
+    inter = np.array([[12.0, W, 11.0],    # ahead in the target lane: a hypothesis
+                      [-15.0, W, 13.0],   # behind the ego: none
+                      [30.0, 0.0, 9.0],   # ahead in the acceleration lane: none
+                      [40.0, 2.0, 14.0]])  # ahead, its centre past the marking: one
+    obs = Observation(time=0.0, ego=initial_ego_state(0.0, W, 14.0, lane=1),
+                      interacting=inter, interacting_ids=(1, 2, 3, 4),
+                      interacting_heading=np.array([0.0, 0.0, 0.0, 0.05]))
+    assert len(braking_hypotheses(obs, None).rows) == 0  # off by default
+    assert not LFGCConfig().controller.hold_speed_ahead
+    hyp = braking_hypotheses(obs, None, hold_ahead=road)
+    assert hyp.which == ("interacting",) * 2 and hyp.index.tolist() == [0, 3]
+    np.testing.assert_allclose(hyp.rows, [[12.0, W, 11.0, 0.0], [40.0, 2.0, 14.0, 0.05]])
+    np.testing.assert_allclose(hyp.accel, [0.0, 0.0])
+    x, _, _ = predict_environment(hyp.rows[:1], [0.0, 1.0, 4.0], road, accel=hyp.accel[:1])
+    np.testing.assert_allclose(x[0], [12.0, 23.0, 56.0])  # 11 m/s held
+
+
+def test_hold_speed_hypothesis_forbids_closing_on_the_car_ahead():
+    """The merged ego at 14 m/s, 18 m behind an interacting car at 11 m/s believed a leader
+    (the shape of the collision of the optimised variant with the terminal condition,
+    dense_slow seed 0, episode 787: the car held 11 m/s). The game's leader accelerates
+    towards the speed limit, so plans that close on the car are feasible; with the
+    hypothesis no feasible plan's c-zone reaches the car's c-zone held at 11 m/s at any
+    0.1 s sample, and fewer plans are feasible."""
+    from lfgc_opt.policies import ExactGamePolicy
+    from lfgc_opt.trajectories import build_ego_library
+
+    road = MergeRoad()
+    obs = Observation(time=0.0, ego=initial_ego_state(0.0, W, 14.0, lane=1),
+                      interacting=np.array([[18.0, W, 11.0]]), interacting_ids=(1,))
+    closest = {}
+    for hold in (False, True):
+        cfg = LFGCConfig()
+        cfg = replace(cfg, controller=replace(cfg.controller, hold_speed_ahead=hold),
+                      estimator=replace(cfg.estimator, prior_leader=1.0))
+        d = SampledLFGC(cfg, road, ExactGamePolicy(cfg, road)).step(obs).diagnostics
+        assert not d.fallback and d.beliefs[1] > 0.99
+        fine = build_ego_library(obs.ego, cfg.library, road, dt=cfg.library.dt_fine)
+        x_car = 18.0 + 11.0 * fine.times
+        gap = (x_car - fine.x[0])[np.asarray(d.feasible)]  # (feasible, T) centre distances
+        closest[hold] = (int(np.sum(d.feasible)), float(gap.min()))
+    reach = 2.0 * LFGCConfig().geometry.c_half[0]  # the two c-zones' half lengths
+    assert closest[False][1] < reach  # some feasible plan closes in on the held car
+    assert closest[True][1] >= reach
+    assert closest[True][0] < closest[False][0]
+
+
 def _plans_with_and_without_cut_in(obs):
     """(cfg, plan) of the sampled step on ``obs`` with ``cut_in`` None and 1.0 m/s."""
     from lfgc_opt.policies import ExactGamePolicy

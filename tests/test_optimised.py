@@ -244,6 +244,43 @@ def test_optimised_falls_back_instead_of_an_unsafe_plan(monkeypatch):
     assert ctrl.fallback_stats()["reasons"] == {"optimised: unsafe": len(rec.log)}
 
 
+@pytest.mark.parametrize("nlp_ready, applied", [(True, True), (False, False)])
+def test_a_sampled_plan_ready_to_merge_beats_an_nlp_plan_that_is_not(monkeypatch, nlp_ready,
+                                                                     applied):
+    """OptimisedConfig.terminal: every solved plan scores 5 above the sampled one; the
+    sampled plan ends ready to merge (``info["ready"]``). An NLP plan that also ends ready
+    is applied; one that does not loses to the sampled plan."""
+    ctrl = _optimised()
+    assert ctrl.cfg.controller.terminal_waiting  # the variant's own terminal condition
+    rec = Recorder(ctrl)
+    score = ctrl.score_plan
+    sampled_objective = {}
+    real_sampled_step = ctrl.sampled.step
+
+    def sampled_step(obs):
+        p = real_sampled_step(obs)
+        p.diagnostics.info["ready"] = True
+        sampled_objective["v"] = float(p.diagnostics.objective[p.diagnostics.chosen])
+        return p
+
+    def scored(*args, **kwargs):
+        s = score(*args, **kwargs)
+        return dataclasses.replace(s, objective=sampled_objective["v"] + 5.0, ready=nlp_ready)
+
+    monkeypatch.setattr(ctrl.sampled, "step", sampled_step)
+    monkeypatch.setattr(ctrl, "score_plan", scored)
+    sc = dataclasses.replace(leader_follower_scenario("b"), duration=1.5)
+    run_episode(sc, rec, driver_policy=POLICY)
+    assert rec.log
+    for _, sampled, out in rec.log:
+        info = out.diagnostics.info["optimised"]
+        assert [e for e in info["gaps"] if e["objective"] is not None]
+        if applied:
+            assert out is not sampled and not info["fallback"]
+        else:
+            assert out is sampled and info["reason"] == "optimised: sampled plan scores higher"
+
+
 @pytest.mark.parametrize("loss, applied", [(9.0, True), (11.0, False)])
 def test_the_sampled_plan_competes_within_max_loss(monkeypatch, loss, applied):
     """The best NLP plan is applied unless the sampled plan scores more than
@@ -261,9 +298,9 @@ def test_the_sampled_plan_competes_within_max_loss(monkeypatch, loss, applied):
         sampled_objective["v"] = float(p.diagnostics.objective[p.diagnostics.chosen])
         return p
 
-    def lowered(*args, **kwargs):
+    def lowered(*args, **kwargs):  # (ready: the terminal condition does not decide here)
         s = score(*args, **kwargs)
-        return dataclasses.replace(s, objective=sampled_objective["v"] - loss)
+        return dataclasses.replace(s, objective=sampled_objective["v"] - loss, ready=True)
 
     monkeypatch.setattr(ctrl.sampled, "step", sampled_step)
     monkeypatch.setattr(ctrl, "score_plan", lowered)

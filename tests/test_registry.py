@@ -49,10 +49,14 @@ def test_every_name_builds_a_controller_named_so(name):
     assert ctrl.road is ROAD
     # the configuration given (RefineConfig.merge_room None keeps the configuration's
     # room, for the refined and, since session 9, the optimised variant); the optimised
-    # variant adds its own cut-in hypothesis (OptimisedConfig.cut_in, session 10)
+    # variant adds its own cut-in hypothesis (OptimisedConfig.cut_in, session 10), its
+    # terminal condition and the hold-speed hypothesis (OptimisedConfig.terminal,
+    # .hold_speed_ahead, session 11)
     if name == "optimised":
         assert ctrl.cfg == dataclasses.replace(
-            CFG, controller=dataclasses.replace(CFG.controller, cut_in=1.0))
+            CFG, controller=dataclasses.replace(
+                CFG.controller, cut_in=1.0, terminal_lane_change=True,
+                terminal_waiting=True, hold_speed_ahead=True))
     else:
         assert ctrl.cfg is CFG
     if name in registry.POLICY_CONTROLLERS:
@@ -186,6 +190,35 @@ def test_optimised_cut_in_is_its_own_unless_none():
     ctrl = registry.make_controller("optimised", CFG, ROAD, pol)
     assert ctrl.sampled.cfg.controller.cut_in == ctrl.nlp.cfg.controller.cut_in == 1.0
     own = registry.make_controller("optimised", CFG, ROAD, pol,
-                                   opt_cfg=OptimisedConfig(cut_in=None))
+                                   opt_cfg=OptimisedConfig(cut_in=None, terminal=None,
+                                                           hold_speed_ahead=None))
     assert own.cfg is CFG and own.sampled.cfg.controller.cut_in is None
     assert registry.make_controller("sampled", CFG, ROAD, pol).cfg.controller.cut_in is None
+
+
+def test_optimised_terminal_and_hold_speed_are_its_own_unless_none():
+    """OptimisedConfig.terminal / .hold_speed_ahead set the variant's controller options
+    (True / False), None keeps the configuration's; the sampled controller keeps them off."""
+    from lfgc_opt.refine.optimised import OptimisedConfig
+
+    pol = ExactGamePolicy(CFG, ROAD)
+    cc = registry.make_controller("optimised", CFG, ROAD, pol).sampled.cfg.controller
+    assert cc.terminal_lane_change and cc.terminal_waiting and cc.hold_speed_ahead
+    off = registry.make_controller("optimised", CFG, ROAD, pol, opt_cfg=OptimisedConfig(
+        terminal=False, hold_speed_ahead=False)).sampled.cfg.controller
+    assert not (off.terminal_lane_change or off.terminal_waiting or off.hold_speed_ahead)
+    keep = registry.make_controller("optimised", CFG, ROAD, pol, opt_cfg=OptimisedConfig(
+        cut_in=None, terminal=None, hold_speed_ahead=None))
+    assert keep.cfg is CFG
+    sc = registry.make_controller("sampled", CFG, ROAD, pol).cfg.controller
+    assert not (sc.terminal_lane_change or sc.terminal_waiting or sc.hold_speed_ahead)
+
+
+@pytest.mark.parametrize("name", ["terminal", "hold_speed_ahead"])
+def test_optimised_flags_must_be_bool_or_none(name):
+    from lfgc_opt.refine.optimised import OptimisedConfig
+    from lfgc_opt.validation import LFGCInputError
+
+    with pytest.raises(LFGCInputError, match=rf"OptimisedConfig.{name} must be True, False "
+                                             r"or None, got 'yes'"):
+        OptimisedConfig(**{name: "yes"})

@@ -129,6 +129,21 @@ class OptimisedConfig:
     set by :func:`lfgc_opt.registry.make_controller` as the merge room is. The smooth
     plans pass slower acceleration-lane cars closer than the library's; with it, 2 of the
     variant's 4 weaving collisions in 2000 episodes go (docs/optimised.md).
+
+    ``terminal`` (*choose*: True; None keeps the configuration's): the terminal
+    condition of the MPC (``ControllerConfig.terminal_lane_change`` and
+    ``terminal_waiting``, :func:`~lfgc_opt.controller.lane_change_completable`) for this
+    variant, and a preference of its own ranking: a solved plan that ends the horizon
+    ready to merge beats one that does not (after the merge room), and the sampled plan
+    wins the competition if it is ready and the best NLP plan is not. Why: the smooth
+    plans of eq. (22) `eq:opt_expect_reward` are myopic in a way the library's are less
+    often -- a "stay" plan that accelerates past a slower car alongside scores higher
+    over the 4 s horizon than slowing down behind it, and leaves the ego beside the
+    target-lane traffic near the end (dense_slow seed 0, episode 8: the ego stopped
+    20 m before the end with a yielding car stopped 7 m behind it). ``hold_speed_ahead`` (*choose*: True; None keeps the
+    configuration's): ``ControllerConfig.hold_speed_ahead`` for this variant (a car
+    ahead in a main lane may hold its speed instead of accelerating as the game
+    predicts). Measured in docs/optimised.md.
     """
 
     solver: str = "ipopt"
@@ -137,6 +152,8 @@ class OptimisedConfig:
     objective_margin: float = 20.0
     max_loss: float | None = 10.0
     cut_in: float | None = 1.0
+    terminal: bool | None = True
+    hold_speed_ahead: bool | None = True
     refine_cfg: RefineConfig = field(default_factory=_gap_refine_config)
 
     def __post_init__(self):
@@ -150,6 +167,11 @@ class OptimisedConfig:
                                  f"got {self.max_loss!r}")
         if self.cut_in is not None:
             require_in_range("OptimisedConfig.cut_in", self.cut_in, 0.05, 5.0)
+        for name in ("terminal", "hold_speed_ahead"):
+            v = getattr(self, name)
+            if v is not None and not isinstance(v, bool):
+                raise LFGCInputError(f"OptimisedConfig.{name} must be True, False or None, "
+                                     f"got {v!r}")
         for name in ("max_gaps", "max_vehicles"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
@@ -338,6 +360,7 @@ class PlanScore:
     safe: bool
     predictions: np.ndarray  # (m, 2, N+1, 2)
     keeps_room: bool = True  # the merge room kept (ControllerConfig.merge_room)
+    ready: bool = True  # ends the horizon ready to merge (ControllerConfig.terminal_*)
 
 
 class OptimisedLFGC:
@@ -409,7 +432,8 @@ class OptimisedLFGC:
                          safety_probability=float(t["safety_prob"][0]), road_safe=road_safe,
                          env_safe=bool(t["env_safe"][0]), safe=bool(t["feasible"][0]),
                          predictions=t["preds"][:, :, 0],
-                         keeps_room=True if room is None else bool(room[0]))
+                         keeps_room=True if room is None else bool(room[0]),
+                         ready=True if t["ready"] is None else bool(t["ready"][0]))
 
     def handover_can_stop(self, plan_states) -> bool:
         """Whether the state a plan hands over at the next control sample leaves the
@@ -522,8 +546,8 @@ class OptimisedLFGC:
                 entry["reason"] = (f"unsafe: road {sc.road_safe}, environment {sc.env_safe}, "
                                    f"safety probability {sc.safety_probability:.3f}")
                 continue
-            if best is None or ((sc.keeps_room, sc.objective)
-                                > (best[0].keeps_room, best[0].objective)):
+            if best is None or ((sc.keeps_room, sc.ready, sc.objective)
+                                > (best[0].keeps_room, best[0].ready, best[0].objective)):
                 best = (sc, gap, res, self.nlp.snapshot())
         if best is None:
             reasons = [fallback_reason_key(e["reason"]) for e in info["gaps"]]
@@ -535,10 +559,14 @@ class OptimisedLFGC:
         # sampled -44) was applied because it was the only solved outcome, and the ego
         # ended beside the target-lane traffic where no candidate was feasible
         # (dense_slow seed 0, episode 606: a barrier strike after two sampled fallbacks).
+        # With the terminal condition (OptimisedConfig.terminal) a sampled plan that ends
+        # ready to merge also beats an NLP plan that does not.
         if self.ocfg.max_loss is not None:
             sampled_room = bool(_keeps_room(d)[d.chosen])
+            sampled_ready = bool(d.info.get("ready", True))
             loss = float(d.objective[d.chosen]) - best[0].objective
-            if (sampled_room and not best[0].keeps_room) or loss > self.ocfg.max_loss:
+            if ((sampled_room and not best[0].keeps_room) or loss > self.ocfg.max_loss
+                    or (sampled_ready and not best[0].ready)):
                 return self._fallback(plan, info, "optimised: sampled plan scores higher",
                                       t0, False)
         sc, gap, res, snap = best
