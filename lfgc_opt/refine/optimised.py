@@ -140,8 +140,10 @@ class OptimisedConfig:
     often -- a "stay" plan that accelerates past a slower car alongside scores higher
     over the 4 s horizon than slowing down behind it, and leaves the ego beside the
     target-lane traffic near the end (dense_slow seed 0, episode 8: the ego stopped
-    20 m before the end with a yielding car stopped 7 m behind it). ``hold_speed_ahead`` (*choose*: True; None keeps the
-    configuration's): ``ControllerConfig.hold_speed_ahead`` for this variant (a car
+    20 m before the end with a yielding car stopped 7 m behind it).
+
+    ``hold_speed_ahead`` (*choose*: True; None keeps the configuration's):
+    ``ControllerConfig.hold_speed_ahead`` for this variant (a car
     ahead in a main lane may hold its speed instead of accelerating as the game
     predicts). Measured in docs/optimised.md.
     """
