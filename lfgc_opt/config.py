@@ -489,7 +489,8 @@ class ControllerConfig:
     dense_slow seed 0, episode 32 rode beside a car for 12 s and stopped at the lane end).
     Off: with ``terminal_waiting`` the paper's IDM cases (b) and (c) no longer merge;
     without it, no gain on dense_slow and one more weaving collision (measured numbers in
-    docs/design.md).
+    docs/design.md). The optimised variant sets both on for itself
+    (``OptimisedConfig.terminal``, session 11; docs/optimised.md).
 
     ``hold_speed_ahead`` (default False, an option): every interacting vehicle ahead of
     the ego in a main lane is also predicted holding its measured speed
