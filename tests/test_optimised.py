@@ -244,14 +244,11 @@ def test_optimised_falls_back_instead_of_an_unsafe_plan(monkeypatch):
     assert ctrl.fallback_stats()["reasons"] == {"optimised: unsafe": len(rec.log)}
 
 
-@pytest.mark.parametrize("nlp_ready, applied", [(True, True), (False, False)])
-def test_a_sampled_plan_ready_to_merge_beats_an_nlp_plan_that_is_not(monkeypatch, nlp_ready,
-                                                                     applied):
-    """OptimisedConfig.terminal: every solved plan scores 5 above the sampled one; the
-    sampled plan ends ready to merge (``info["ready"]``). An NLP plan that also ends ready
-    is applied; one that does not loses to the sampled plan."""
+def _competition_run(monkeypatch, rescore, mark_ready: bool = False):
+    """The optimised controller on LF case (b) for 1.5 s with every solved plan's score
+    replaced by ``rescore(score, sampled objective)`` (and, with ``mark_ready``, the
+    sampled plan marked as ending ready to merge): ``(controller, recorded steps)``."""
     ctrl = _optimised()
-    assert ctrl.cfg.controller.terminal_waiting  # the variant's own terminal condition
     rec = Recorder(ctrl)
     score = ctrl.score_plan
     sampled_objective = {}
@@ -259,22 +256,36 @@ def test_a_sampled_plan_ready_to_merge_beats_an_nlp_plan_that_is_not(monkeypatch
 
     def sampled_step(obs):
         p = real_sampled_step(obs)
-        p.diagnostics.info["ready"] = True
+        if mark_ready:
+            p.diagnostics.info["ready"] = True
         sampled_objective["v"] = float(p.diagnostics.objective[p.diagnostics.chosen])
         return p
 
-    def scored(*args, **kwargs):
-        s = score(*args, **kwargs)
-        return dataclasses.replace(s, objective=sampled_objective["v"] + 5.0, ready=nlp_ready)
+    def rescored(*args, **kwargs):
+        return rescore(score(*args, **kwargs), sampled_objective["v"])
 
     monkeypatch.setattr(ctrl.sampled, "step", sampled_step)
-    monkeypatch.setattr(ctrl, "score_plan", scored)
+    monkeypatch.setattr(ctrl, "score_plan", rescored)
     sc = dataclasses.replace(leader_follower_scenario("b"), duration=1.5)
     run_episode(sc, rec, driver_policy=POLICY)
     assert rec.log
-    for _, sampled, out in rec.log:
+    for _, _, out in rec.log:  # the NLPs themselves succeeded
         info = out.diagnostics.info["optimised"]
         assert [e for e in info["gaps"] if e["objective"] is not None]
+    return ctrl, rec.log
+
+
+@pytest.mark.parametrize("nlp_ready, applied", [(True, True), (False, False)])
+def test_a_sampled_plan_ready_to_merge_beats_an_nlp_plan_that_is_not(monkeypatch, nlp_ready,
+                                                                     applied):
+    """OptimisedConfig.terminal: every solved plan scores 5 above the sampled one; the
+    sampled plan ends ready to merge (``info["ready"]``). An NLP plan that also ends ready
+    is applied; one that does not loses to the sampled plan."""
+    assert _optimised().cfg.controller.terminal_waiting  # the variant's own condition
+    _, log = _competition_run(monkeypatch, lambda s, ref: dataclasses.replace(
+        s, objective=ref + 5.0, ready=nlp_ready), mark_ready=True)
+    for _, sampled, out in log:
+        info = out.diagnostics.info["optimised"]
         if applied:
             assert out is not sampled and not info["fallback"]
         else:
@@ -285,32 +296,13 @@ def test_a_sampled_plan_ready_to_merge_beats_an_nlp_plan_that_is_not(monkeypatch
 def test_the_sampled_plan_competes_within_max_loss(monkeypatch, loss, applied):
     """The best NLP plan is applied unless the sampled plan scores more than
     ``OptimisedConfig.max_loss`` (10) above it: here every solved plan's re-scored
-    objective is set to the sampled one minus ``loss``. 9 below: the NLP plan; 11 below:
-    the sampled plan, reason ``optimised: sampled plan scores higher``."""
-    ctrl = _optimised()
-    rec = Recorder(ctrl)
-    score = ctrl.score_plan
-    sampled_objective = {}
-    real_sampled_step = ctrl.sampled.step
-
-    def sampled_step(obs):
-        p = real_sampled_step(obs)
-        sampled_objective["v"] = float(p.diagnostics.objective[p.diagnostics.chosen])
-        return p
-
-    def lowered(*args, **kwargs):  # (ready: the terminal condition does not decide here)
-        s = score(*args, **kwargs)
-        return dataclasses.replace(s, objective=sampled_objective["v"] - loss, ready=True)
-
-    monkeypatch.setattr(ctrl.sampled, "step", sampled_step)
-    monkeypatch.setattr(ctrl, "score_plan", lowered)
-    sc = dataclasses.replace(leader_follower_scenario("b"), duration=1.5)
-    run_episode(sc, rec, driver_policy=POLICY)
-    assert rec.log
-    for _, sampled, out in rec.log:
+    objective is set to the sampled one minus ``loss`` (and marked ready to merge, so
+    that the terminal condition does not decide). 9 below: the NLP plan; 11 below: the
+    sampled plan, reason ``optimised: sampled plan scores higher``."""
+    ctrl, log = _competition_run(monkeypatch, lambda s, ref: dataclasses.replace(
+        s, objective=ref - loss, ready=True))
+    for _, sampled, out in log:
         info = out.diagnostics.info["optimised"]
-        solved = [e for e in info["gaps"] if e["objective"] is not None]
-        assert solved  # the NLPs themselves succeeded
         d = sampled.diagnostics
         if applied:
             assert out is not sampled and not info["fallback"]
@@ -320,7 +312,7 @@ def test_the_sampled_plan_competes_within_max_loss(monkeypatch, loss, applied):
             assert info["reason"] == "optimised: sampled plan scores higher"
     if not applied:
         assert ctrl.fallback_stats()["reasons"] == {
-            "optimised: sampled plan scores higher": len(rec.log)}
+            "optimised: sampled plan scores higher": len(log)}
 
 
 def _hand_gap_first_step() -> Recorder:
