@@ -129,7 +129,8 @@ def make_controller(name: str, cfg: LFGCConfig | None = None, road: MergeRoad | 
     # The optimisation variants' own settings of the controller configuration, None
     # keeping the configuration's: the merge room (RefineConfig.merge_room; None for the
     # refined and, since session 9, the optimised variant) and the optimised variant's
-    # cut-in hypothesis (OptimisedConfig.cut_in).
+    # cut-in hypothesis, terminal condition and hold-speed hypothesis
+    # (OptimisedConfig.cut_in, .terminal, .hold_speed_ahead).
     own = {}
     if name == "optimised":
         from .refine.optimised import OptimisedConfig
@@ -138,8 +139,7 @@ def make_controller(name: str, cfg: LFGCConfig | None = None, road: MergeRoad | 
         own["merge_room"] = ocfg.refine_cfg.merge_room
         own["cut_in"] = ocfg.cut_in
         own["hold_speed_ahead"] = ocfg.hold_speed_ahead
-        if ocfg.terminal is not None:
-            own["terminal_lane_change"] = own["terminal_waiting"] = ocfg.terminal
+        own["terminal_lane_change"] = own["terminal_waiting"] = ocfg.terminal
     else:
         own["merge_room"] = (refine_cfg or RefineConfig()).merge_room
     own = {k: v for k, v in own.items() if v is not None}

@@ -287,6 +287,14 @@ def test_hold_speed_hypothesis_for_interacting_cars_ahead_in_a_main_lane():
     np.testing.assert_allclose(x[0], [12.0, 23.0, 56.0])  # 11 m/s held
 
 
+def test_hold_speed_flag_must_be_a_bool():
+    from lfgc_opt.validation import LFGCInputError
+
+    with pytest.raises(LFGCInputError,
+                       match="ControllerConfig.hold_speed_ahead must be True or False"):
+        replace(LFGCConfig().controller, hold_speed_ahead="yes")
+
+
 def test_hold_speed_hypothesis_forbids_closing_on_the_car_ahead():
     """The merged ego at 14 m/s, 18 m behind an interacting car at 11 m/s believed a leader
     (the shape of the collision of the optimised variant with the terminal condition,
