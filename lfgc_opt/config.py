@@ -502,6 +502,26 @@ class ControllerConfig:
     the terminal condition, dense_slow seed 0, episode 787: merged 3.2 m/s faster than
     the car 8.5 m ahead, which held 11 m/s, and rear-ended it). Off for the sampled
     controller; the optimised variant sets its own (``OptimisedConfig.hold_speed_ahead``).
+
+    ``abort_from_target_lane`` (default True, the paper's choice): whether an abort of a
+    lane change under way may be chosen like any other feasible candidate when it would
+    begin with the ego's footprint wholly in the target lane (its centre at least the
+    footprint's half width past the marking at t = j dT for ``abort@j``,
+    :meth:`~lfgc_opt.controller.SampledLFGC.late_aborts`). Such an "abort" is a whole
+    lane change back into the dead-end acceleration lane, and its bookkeeping counts the
+    ego in the acceleration lane again from there on, so the next plan starts with a
+    settle back down. Off: such an abort is chosen only if no other feasible candidate
+    exists (``SampledLFGC._choosable``); it stays a candidate, because at a crawl an
+    abort (tied to the travelled distance) is the only way to stop mid lane change
+    without driving sideways -- as a hard exclusion the optimised variant's weaving
+    seed 0, episode 100 ended in an infeasible (sideways) motion. Measured (optimised
+    variant, weaving seed 1, episode 899): every continuation was infeasible behind a car
+    braking hard ahead, the escape ``abort@1`` began at y = 3.72 m, the next plan turned
+    the ego back down to y = 2.19 m beside that car as it cut into the acceleration lane,
+    and they collided; with the rule the step takes ``abort@0`` (y = 2.11 m, the
+    footprint still over the marking) and the ego merges at 9.7 s. On for the sampled and
+    refined controllers (their campaigns were validated with it); the optimised variant
+    sets its own (``OptimisedConfig.abort_from_target_lane`` = False).
     """
 
     epsilon: float = 0.1
@@ -522,6 +542,7 @@ class ControllerConfig:
     terminal_lane_change: bool = False
     terminal_waiting: bool = False
     hold_speed_ahead: bool = False
+    abort_from_target_lane: bool = True
 
     def __post_init__(self):
         require_in_range("ControllerConfig.epsilon", self.epsilon, 0.0, 1.0)
@@ -546,6 +567,7 @@ class ControllerConfig:
         require_bool("ControllerConfig.terminal_lane_change", self.terminal_lane_change)
         require_bool("ControllerConfig.terminal_waiting", self.terminal_waiting)
         require_bool("ControllerConfig.hold_speed_ahead", self.hold_speed_ahead)
+        require_bool("ControllerConfig.abort_from_target_lane", self.abort_from_target_lane)
 
 
 @dataclass(frozen=True)

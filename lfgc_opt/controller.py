@@ -809,6 +809,16 @@ class SampledLFGC:
             # cost US-101 12:296 for refined-ipopt and -sqp: session 5, reverted.)
             cont = feasible & (sc.vi < sc.lib.n_profiles)
             choosable = cont if cont.any() else feasible
+        if not self.cfg.controller.abort_from_target_lane and ego[LC_ELAPSED] >= 0:
+            # An abort that begins with the footprint wholly in the target lane is a whole
+            # lane change back, after which the bookkeeping counts the ego in the
+            # acceleration lane again (ControllerConfig.abort_from_target_lane): the
+            # escape of last resort. At a crawl it is also the only way to stop mid lane
+            # change without driving sideways (aborts follow the travelled distance), so
+            # it stays a candidate (optimised, weaving seed 0, episode 100).
+            kept = choosable & ~self.late_aborts(ego, sc.lib)[sc.vi]
+            if kept.any():
+                choosable = kept
         if sc.ready is not None:
             # The terminal condition (ControllerConfig.terminal_lane_change, off) is a
             # preference among the feasible candidates, never a reason to fall back: as
@@ -928,6 +938,26 @@ class SampledLFGC:
                                       lib.heading[0, rows], lib.speed[0, rows], lib.times,
                                       fine_poses)
         return _Scores(lib=lib, fine=fine, vi=vi, K=K, **terms)
+
+    def late_aborts(self, ego, lib: EgoLibrary) -> np.ndarray:
+        """Mask ``(K,)`` of the aborts of a lane change under way (``ego`` mid lane change)
+        that begin with the ego's footprint wholly in the target lane: ``abort@j`` (slot
+        1 + j, :func:`lateral_plan_names`) whose centre at t = j dT is at least the
+        footprint's half width past the merge boundary
+        (``ControllerConfig.abort_from_target_lane``; :meth:`_choosable` takes them only
+        if nothing else is feasible). ``lib``: one planning state's library on any grid of
+        the horizon. All False outside a lane change."""
+        K = lib.valid.shape[1]
+        if ego[LC_ELAPSED] < 0:
+            return np.zeros(K, bool)
+        N, P = self.cfg.library.N, lib.n_profiles
+        slot = np.arange(K) // P
+        aborts = (slot >= 1) & (slot <= N)
+        per_period = (len(lib.times) - 1) // N  # samples per control period
+        start = np.clip(slot - 1, 0, N - 1) * per_period  # abort@j begins at t = j dT
+        y_start = lib.y[0, np.arange(K), start]
+        inside = y_start - self.cfg.geometry.footprint_half[1] >= self.road.merge_boundary_y
+        return aborts & inside
 
     def score_candidates(self, obs: Observation, beliefs, ego_ctrl, heading, speed, times,
                          fine=None) -> dict:

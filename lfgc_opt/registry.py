@@ -130,7 +130,8 @@ def make_controller(name: str, cfg: LFGCConfig | None = None, road: MergeRoad | 
     # keeping the configuration's: the merge room (RefineConfig.merge_room; None for the
     # refined and, since session 9, the optimised variant) and the optimised variant's
     # cut-in hypothesis, terminal condition and hold-speed hypothesis
-    # (OptimisedConfig.cut_in, .terminal, .hold_speed_ahead).
+    # (OptimisedConfig.cut_in, .terminal, .hold_speed_ahead) and its rule against aborts
+    # from the target lane (OptimisedConfig.abort_from_target_lane).
     own = {}
     if name == "optimised":
         from .refine.optimised import OptimisedConfig
@@ -139,6 +140,7 @@ def make_controller(name: str, cfg: LFGCConfig | None = None, road: MergeRoad | 
         own["merge_room"] = ocfg.refine_cfg.merge_room
         own["cut_in"] = ocfg.cut_in
         own["hold_speed_ahead"] = ocfg.hold_speed_ahead
+        own["abort_from_target_lane"] = ocfg.abort_from_target_lane
         own["terminal_lane_change"] = own["terminal_waiting"] = ocfg.terminal
     else:
         own["merge_room"] = (refine_cfg or RefineConfig()).merge_room

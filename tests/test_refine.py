@@ -357,13 +357,13 @@ def test_make_controller_names():
         # the configuration given (RefineConfig.merge_room None keeps the configuration's
         # room, for the refined and, since session 9, the optimised variant; the
         # optimised variant adds its cut-in hypothesis, OptimisedConfig.cut_in, its
-        # terminal condition and the hold-speed hypothesis)
+        # terminal condition, the hold-speed hypothesis and no aborts from the target lane)
         assert hasattr(c, "step") and hasattr(c, "reset")
         if name == "optimised":
             assert c.cfg.controller.cut_in == 1.0
             assert c.cfg == replace(CFG, controller=replace(
                 CFG.controller, cut_in=1.0, terminal_lane_change=True, terminal_waiting=True,
-                hold_speed_ahead=True))
+                hold_speed_ahead=True, abort_from_target_lane=False))
         else:
             assert c.cfg is CFG
     assert isinstance(make_controller("refined-sqp", CFG, ROAD), RefinedLFGC)

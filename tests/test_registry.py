@@ -51,12 +51,13 @@ def test_every_name_builds_a_controller_named_so(name):
     # room, for the refined and, since session 9, the optimised variant); the optimised
     # variant adds its own cut-in hypothesis (OptimisedConfig.cut_in, session 10), its
     # terminal condition and the hold-speed hypothesis (OptimisedConfig.terminal,
-    # .hold_speed_ahead, session 11)
+    # .hold_speed_ahead, session 11) and no aborts from the target lane
+    # (OptimisedConfig.abort_from_target_lane, session 12)
     if name == "optimised":
         assert ctrl.cfg == dataclasses.replace(
             CFG, controller=dataclasses.replace(
                 CFG.controller, cut_in=1.0, terminal_lane_change=True,
-                terminal_waiting=True, hold_speed_ahead=True))
+                terminal_waiting=True, hold_speed_ahead=True, abort_from_target_lane=False))
     else:
         assert ctrl.cfg is CFG
     if name in registry.POLICY_CONTROLLERS:
@@ -191,7 +192,8 @@ def test_optimised_cut_in_is_its_own_unless_none():
     assert ctrl.sampled.cfg.controller.cut_in == ctrl.nlp.cfg.controller.cut_in == 1.0
     own = registry.make_controller("optimised", CFG, ROAD, pol,
                                    opt_cfg=OptimisedConfig(cut_in=None, terminal=None,
-                                                           hold_speed_ahead=None))
+                                                           hold_speed_ahead=None,
+                                                           abort_from_target_lane=None))
     assert own.cfg is CFG and own.sampled.cfg.controller.cut_in is None
     assert registry.make_controller("sampled", CFG, ROAD, pol).cfg.controller.cut_in is None
 
@@ -208,13 +210,30 @@ def test_optimised_terminal_and_hold_speed_are_its_own_unless_none():
         terminal=False, hold_speed_ahead=False)).sampled.cfg.controller
     assert not (off.terminal_lane_change or off.terminal_waiting or off.hold_speed_ahead)
     keep = registry.make_controller("optimised", CFG, ROAD, pol, opt_cfg=OptimisedConfig(
-        cut_in=None, terminal=None, hold_speed_ahead=None))
+        cut_in=None, terminal=None, hold_speed_ahead=None, abort_from_target_lane=None))
     assert keep.cfg is CFG
     sc = registry.make_controller("sampled", CFG, ROAD, pol).cfg.controller
     assert not (sc.terminal_lane_change or sc.terminal_waiting or sc.hold_speed_ahead)
 
 
-@pytest.mark.parametrize("name", ["terminal", "hold_speed_ahead"])
+def test_optimised_abort_from_target_lane_is_its_own_unless_none():
+    """OptimisedConfig.abort_from_target_lane (False) turns the late aborts off for the
+    variant's sampled step; True / None keep them, as the other controllers do."""
+    from lfgc_opt.refine.optimised import OptimisedConfig
+
+    pol = ExactGamePolicy(CFG, ROAD)
+    ctrl = registry.make_controller("optimised", CFG, ROAD, pol)
+    assert not ctrl.sampled.cfg.controller.abort_from_target_lane
+    for value in (True, None):
+        on = registry.make_controller("optimised", CFG, ROAD, pol, opt_cfg=OptimisedConfig(
+            abort_from_target_lane=value))
+        assert on.sampled.cfg.controller.abort_from_target_lane
+    for name in ("sampled", "refined-ipopt"):
+        assert registry.make_controller(name, CFG, ROAD, pol).cfg.controller \
+            .abort_from_target_lane
+
+
+@pytest.mark.parametrize("name", ["terminal", "hold_speed_ahead", "abort_from_target_lane"])
 def test_optimised_flags_must_be_bool_or_none(name):
     from lfgc_opt.refine.optimised import OptimisedConfig
     from lfgc_opt.validation import LFGCInputError

@@ -341,3 +341,130 @@ def test_terminal_readiness_lane_change_part_only():
     got = lane_change_completable(ends, obs, np.zeros((0, 2)), np.zeros((0, 2, 2, 5, 2)),
                                   np.zeros(0), cfg, road, waiting=False)
     assert got.tolist() == [True, False]
+
+
+# ---------------------------------------------------------------- aborts from the target lane
+def _mid_change(y, vy, elapsed, v=25.0):
+    return np.array([0.0, y, v, vy, 0.0, 0.0, elapsed, 0.0])
+
+
+def test_late_aborts_by_hand():
+    """``SampledLFGC.late_aborts``: abort@j is "late" when the ego's centre at t = j dT is
+    at least the footprint's half width (1.0 m) past the marking (1.85 m), i.e. y >= 2.85.
+    From y = 2.11 m (1.6 s into the 3 s lane change, vy = 2.38 m/s) the continuation
+    (the quintic to rest at 3.7 m in the remaining 1.4 s) is at 3.644 m at t = 1 s: abort@1
+    and later are late, abort@0 (begins now, footprint over the marking) is not. From
+    y = 0.78 m (1.0 s in, vy = 1.83) it is at 2.812 m at t = 1 s, 4 cm short: only abort@2
+    and abort@3 are late. Outside a lane change nothing is."""
+    from lfgc_opt.controller import SampledLFGC, lateral_plan_names
+    from lfgc_opt.policies import ExactGamePolicy
+
+    cfg, road = LFGCConfig(), MergeRoad()
+    ctrl = SampledLFGC(cfg, road, ExactGamePolicy(cfg, road))
+    for ego, late_slots in ((_mid_change(2.11, 2.38, 1.6), {"abort@1", "abort@2", "abort@3"}),
+                            (_mid_change(0.78, 1.83, 1.0), {"abort@2", "abort@3"})):
+        y1 = eval_quintic(solve_quintic(ego[[1, 3, 5]], [3.7, 0.0, 0.0], 3.0 - ego[6]), 1.0)[0]
+        lib = build_ego_library(ego, cfg.library, road)
+        assert lib.y[0, 0, 1] == pytest.approx(y1, abs=1e-9)
+        names = lateral_plan_names(ego, cfg, road)
+        late = ctrl.late_aborts(ego, lib)
+        got = {names[k // lib.n_profiles] for k in np.flatnonzero(late)}
+        assert got == late_slots
+        # every profile of a late slot, and the same answer on the 0.1 s grid
+        assert late.sum() == lib.n_profiles * len(late_slots)
+        fine = build_ego_library(ego, cfg.library, road, dt=cfg.library.dt_fine)
+        np.testing.assert_array_equal(ctrl.late_aborts(ego, fine), late)
+    assert float(eval_quintic(solve_quintic([2.11, 2.38, 0.0], [3.7, 0.0, 0.0], 1.4), 1.0)[0]) \
+        == pytest.approx(3.644, abs=5e-4)
+    keeping = np.array([0.0, 3.6, 25.0, 0.0, 0.0, 0.0, -1.0, 0.0])
+    assert not ctrl.late_aborts(keeping, build_ego_library(keeping, cfg.library, road)).any()
+
+
+def _scores_mid_change(ego, allow: bool):
+    from lfgc_opt.controller import SampledLFGC
+    from lfgc_opt.policies import ExactGamePolicy
+
+    cfg, road = LFGCConfig(), MergeRoad()
+    cfg = replace(cfg, controller=replace(cfg.controller, abort_from_target_lane=allow))
+    ctrl = SampledLFGC(cfg, road, ExactGamePolicy(cfg, road))
+    fine = build_ego_library(ego, cfg.library, road, dt=cfg.library.dt_fine)
+    lib = fine.precompute("heading", "speed").subsample(cfg.library.substeps)
+    obs = Observation(time=0.0, ego=ego)
+    return ctrl, ctrl._score(obs, np.zeros((0, 2)), lib, fine)
+
+
+def test_late_aborts_are_the_last_resort_when_off():
+    """``abort_from_target_lane`` off: with every continuation infeasible (as behind the
+    car braking hard in weaving seed 1, episode 899) the step chooses among the aborts
+    that begin with the footprint still over the marking (abort@0 from y = 2.11 m); only
+    if nothing else is feasible a late abort (the stop at a crawl). On: any feasible
+    abort, late ones included."""
+    from lfgc_opt.controller import lateral_plan_names
+
+    ego = _mid_change(2.11, 2.38, 1.6)
+    names = lateral_plan_names(ego, LFGCConfig(), MergeRoad())
+    chosen = {}
+    for allow in (True, False):
+        ctrl, sc = _scores_mid_change(ego, allow)
+        slot = sc.vi // sc.lib.n_profiles
+        late = ctrl.late_aborts(ego, sc.lib)[sc.vi]
+        assert (sc.feasible & (slot == 0)).any() and (sc.feasible & late).any()
+        sc.feasible = sc.feasible & (slot != 0)  # every continuation infeasible
+        chosen[allow] = {names[k] for k in slot[ctrl._choosable(sc, ego)]}
+        sc.feasible = sc.feasible & late  # only late aborts feasible: still chosen
+        assert ctrl._choosable(sc, ego).any() and (ctrl._choosable(sc, ego) <= late).all()
+    assert chosen[True] == {"abort@0", "abort@1"}
+    assert chosen[False] == {"abort@0"}
+
+
+def test_abort_from_target_lane_flag_must_be_a_bool():
+    assert LFGCConfig().controller.abort_from_target_lane
+    with pytest.raises(LFGCInputError,
+                       match="ControllerConfig.abort_from_target_lane must be True or False"):
+        replace(LFGCConfig().controller, abort_from_target_lane=1)
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_weaving_899_optimised_no_abort_from_the_target_lane():
+    """Optimised, weaving seed 1, episode 899 (session 11's one collision): at t = 2.6 s
+    every continuation is infeasible behind a car braking hard ahead and the sampled step
+    escaped with abort@1, which began at y = 3.72 m; the next plan turned the ego back down
+    beside that car as it cut into the acceleration lane. Without late aborts (the
+    variant's default) it merges; with them (``abort_from_target_lane=None`` keeps the
+    configuration's True) it collides again."""
+    from lfgc_opt.experiments.campaign_episode import get_policy
+    from lfgc_opt.refine.optimised import OptimisedConfig
+    from lfgc_opt.registry import make_controller
+    from lfgc_opt.sim.generator import ScenarioRanges, generate_scenario
+    from lfgc_opt.sim.simulator import run_episode
+
+    cfg = LFGCConfig()
+    sc = generate_scenario(3114917206348465193, ScenarioRanges.preset("weaving"), cfg=cfg)
+    out = {}
+    for late in (False, None):
+        ctrl = make_controller("optimised", cfg, sc.road, get_policy("auto", cfg, sc.road),
+                               nlp_time_budget=10.0,
+                               opt_cfg=OptimisedConfig(abort_from_target_lane=late))
+        out[late] = run_episode(sc, ctrl, cfg, driver_policy=get_policy("exact", cfg, sc.road))
+    assert out[False].outcome == "success", out[False].info
+    assert out[None].outcome == "collision"
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
+def test_weaving_100_optimised_late_abort_stays_the_stop_at_a_crawl():
+    """Optimised, weaving seed 0, episode 100: at t = 21.5 s the ego crawls (2 m/s) mid
+    lane change at y = 3.39 m and nothing is feasible; the fallback's abort (tied to the
+    travelled distance) stops it there. With the late aborts excluded outright instead
+    of last, the fallback continued the lane change sideways at 1.2 m/s (infeasible
+    motion); with the rule the episode ends as before (success, no physics failure)."""
+    from lfgc_opt.experiments.campaign_episode import get_policy
+    from lfgc_opt.registry import make_controller
+    from lfgc_opt.sim.generator import ScenarioRanges, generate_scenario
+    from lfgc_opt.sim.simulator import run_episode
+
+    cfg = LFGCConfig()
+    sc = generate_scenario(4365363327859400582, ScenarioRanges.preset("weaving"), cfg=cfg)
+    ctrl = make_controller("optimised", cfg, sc.road, get_policy("auto", cfg, sc.road),
+                           nlp_time_budget=10.0)
+    res = run_episode(sc, ctrl, cfg, driver_policy=get_policy("exact", cfg, sc.road))
+    assert res.outcome == "success", res.info

@@ -146,6 +146,12 @@ class OptimisedConfig:
     ``ControllerConfig.hold_speed_ahead`` for this variant (a car
     ahead in a main lane may hold its speed instead of accelerating as the game
     predicts). Measured in docs/optimised.md.
+
+    ``abort_from_target_lane`` (*choose*: False; None keeps the configuration's):
+    ``ControllerConfig.abort_from_target_lane`` for this variant's sampled step: an abort
+    that would begin with the footprint wholly in the target lane is chosen only if
+    nothing else is feasible (weaving seed 1, episode 899 collided after such an escape;
+    docs/optimised.md).
     """
 
     solver: str = "ipopt"
@@ -156,6 +162,7 @@ class OptimisedConfig:
     cut_in: float | None = 1.0
     terminal: bool | None = True
     hold_speed_ahead: bool | None = True
+    abort_from_target_lane: bool | None = False
     refine_cfg: RefineConfig = field(default_factory=_gap_refine_config)
 
     def __post_init__(self):
@@ -169,7 +176,7 @@ class OptimisedConfig:
                                  f"got {self.max_loss!r}")
         if self.cut_in is not None:
             require_in_range("OptimisedConfig.cut_in", self.cut_in, 0.05, 5.0)
-        for name in ("terminal", "hold_speed_ahead"):
+        for name in ("terminal", "hold_speed_ahead", "abort_from_target_lane"):
             v = getattr(self, name)
             if v is not None and not isinstance(v, bool):
                 raise LFGCInputError(f"OptimisedConfig.{name} must be True, False or None, "
@@ -472,6 +479,12 @@ class OptimisedLFGC:
         feas = np.flatnonzero(np.asarray(d.feasible) & np.isfinite(d.objective))
         if len(feas) == 0:
             return fine, []
+        if not self.cfg.controller.abort_from_target_lane:
+            # the sampled step's preference (SampledLFGC._choosable): an abort that begins
+            # with the footprint in the target lane only as the last resort
+            late = self.sampled.late_aborts(obs.ego, lib)[feas]
+            if not late.all():
+                feas = feas[~late]
         ego_ctrl = lib.plan_states()[0, feas]
         y_pred = self.sampled.interacting_lateral(obs)[0][:, ::lib_cfg.substeps]
         preds = self.sampled.predict_interacting(ego_ctrl, obs.interacting, y_pred)
