@@ -520,8 +520,10 @@ class ControllerConfig:
     the ego back down to y = 2.19 m beside that car as it cut into the acceleration lane,
     and they collided; with the rule the step takes ``abort@0`` (y = 2.11 m, the
     footprint still over the marking) and the ego merges at 9.7 s. On for the sampled and
-    refined controllers (their campaigns were validated with it); the optimised variant
-    sets its own (``OptimisedConfig.abort_from_target_lane`` = False).
+    refined controllers (their campaigns, replays and SUMO runs were validated with it;
+    off, their 20 stress / default campaigns of session 12 gave the same success counts
+    or one more, 0 collisions, and US-101 36/36, docs/optimised.md "Session 12"); the
+    optimised variant sets its own (``OptimisedConfig.abort_from_target_lane`` = False).
     """
 
     epsilon: float = 0.1
