@@ -503,7 +503,7 @@ class ControllerConfig:
     the car 8.5 m ahead, which held 11 m/s, and rear-ended it). Off for the sampled
     controller; the optimised variant sets its own (``OptimisedConfig.hold_speed_ahead``).
 
-    ``abort_from_target_lane`` (default True, the paper's choice): whether an abort of a
+    ``abort_from_target_lane`` (default True, the paper's aborts): whether an abort of a
     lane change under way may be chosen like any other feasible candidate when it would
     begin with the ego's footprint wholly in the target lane (its centre at least the
     footprint's half width past the marking at t = j dT for ``abort@j``,
@@ -516,7 +516,7 @@ class ControllerConfig:
     without driving sideways -- as a hard exclusion the optimised variant's weaving
     seed 0, episode 100 ended in an infeasible (sideways) motion. Measured (optimised
     variant, weaving seed 1, episode 899): every continuation was infeasible behind a car
-    braking hard ahead, the escape ``abort@1`` began at y = 3.72 m, the next plan turned
+    braking hard ahead, the escape ``abort@1`` began at y = 3.64 m, the next plan turned
     the ego back down to y = 2.19 m beside that car as it cut into the acceleration lane,
     and they collided; with the rule the step takes ``abort@0`` (y = 2.11 m, the
     footprint still over the marking) and the ego merges at 9.7 s. On for the sampled and

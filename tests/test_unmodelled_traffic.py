@@ -428,7 +428,7 @@ def test_abort_from_target_lane_flag_must_be_a_bool():
 def test_weaving_899_optimised_no_abort_from_the_target_lane():
     """Optimised, weaving seed 1, episode 899 (session 11's one collision): at t = 2.6 s
     every continuation is infeasible behind a car braking hard ahead and the sampled step
-    escaped with abort@1, which began at y = 3.72 m; the next plan turned the ego back down
+    escaped with abort@1, which began at y = 3.64 m; the next plan turned the ego back down
     beside that car as it cut into the acceleration lane. Without late aborts (the
     variant's default) it merges; with them (``abort_from_target_lane=None`` keeps the
     configuration's True) it collides again."""
