@@ -420,3 +420,37 @@ def test_config_is_unchanged_by_setup(cfg):
     before = LFGCConfig()
     replay_setup(synthetic_replay(), cfg)
     assert cfg == before
+
+
+def test_refine_fallback_counts_exclude_sampled_fallbacks():
+    """Issue 15's measure: a refinement fallback on a step whose sampled plan is itself a
+    fallback is not counted in the second number; no refinement at all -> (None, None)."""
+    from lfgc_opt.experiments.replay_experiment import refine_fallback_counts
+
+    steps = [{"fallback": True, "refine": {"fallback": True}},    # sampled fallback: excluded
+             {"fallback": False, "refine": {"fallback": True}},   # the refiner's own
+             {"fallback": False, "refine": {"fallback": False}},  # refined
+             {"fallback": True, "refine": {"fallback": False}},   # refined a sampled fallback
+             {"fallback": False}]                                # no refinement record
+    assert refine_fallback_counts(steps) == (2, 1)
+    assert refine_fallback_counts([{"fallback": False}, {"fallback": True}]) == (None, None)
+    assert refine_fallback_counts([]) == (None, None)
+
+
+def test_statistics_total_the_refinement_fallbacks():
+    """Per controller: refinement fallbacks summed over its merges, and the rate over the
+    steps whose sampled plan is not a fallback (here 1 + 0 of (10 - 2) + (5 - 1))."""
+    from lfgc_opt.experiments.replay_experiment import _statistics
+
+    def row(c, steps, sampled_fb, fb, own):
+        return {"controller": c, "outcome": "success", "period": "US-101", "steps": steps,
+                "fallback_steps": sampled_fb, "refine_fallback_steps": fb,
+                "refine_fallback_steps_excl_sampled": own}
+
+    rows = [row("refined-ipopt", 10, 2, 3, 1), row("refined-ipopt", 5, 1, 0, 0),
+            row("sampled", 7, 0, None, None)]
+    stats = _statistics(rows, ["refined-ipopt", "sampled"])
+    assert stats["refined-ipopt"]["refinement_fallbacks"] == {
+        "steps": 15, "sampled_fallback_steps": 3, "fallbacks": 3,
+        "fallbacks_excl_sampled": 1, "rate_excl_sampled": 1 / 12}
+    assert "refinement_fallbacks" not in stats["sampled"]

@@ -241,6 +241,18 @@ def _step_records(result: EpisodeResult) -> list[dict]:
     return recs
 
 
+def refine_fallback_counts(steps: list[dict]) -> tuple[int | None, int | None]:
+    """Refinement fallbacks of a replay's step records (:func:`_step_records`): ``(all,
+    excluding the steps whose sampled plan is itself a fallback)`` -- the second is issue
+    15's measure (the refiner only smooths a sampled fallback). ``(None, None)`` for a
+    controller without refinement."""
+    refined = [r for r in steps if "refine" in r]
+    if not refined:
+        return None, None
+    failed = [r for r in refined if r["refine"].get("fallback")]
+    return len(failed), sum(not r.get("fallback") for r in failed)
+
+
 def _round_or_none(value, digits: int):
     return None if value is None else round(float(value), digits)
 
@@ -339,6 +351,7 @@ def run_replay(rs: ReplayScenario, controller: str = "sampled", policy="auto",
     st = result.step_times
     st_median, st_p90 = median_p90(st, 1e3)
     steps = _step_records(result)
+    refine_fallbacks = refine_fallback_counts(steps)
     gap_detail = _min_gap_detail(result, setup)
     th = setup.human_merge_time
     row.update(
@@ -362,9 +375,8 @@ def run_replay(rs: ReplayScenario, controller: str = "sampled", policy="auto",
         step_ms_max=float(np.max(st) * 1e3) if len(st) else None,
         wall_s=wall,
         fallback_steps=int(result.fallback_steps),
-        refine_fallback_steps=sum(bool(r["refine"].get("fallback")) for r in steps
-                                  if "refine" in r) if any("refine" in r for r in steps)
-        else None,
+        refine_fallback_steps=refine_fallbacks[0],
+        refine_fallback_steps_excl_sampled=refine_fallbacks[1],
         collided_with=[v if isinstance(v, str) else int(v)
                        for v in result.info.get("collided_with", [])],
         final_beliefs={str(k): float(v[-1]) for k, v in result.beliefs.items() if len(v)},
@@ -415,6 +427,7 @@ TABLE_COLUMNS = [
     ("step_ms_p90", "step p90 [ms]"),
     ("fallback_steps", "fallbacks"),
     ("refine_fallback_steps", "refine fb"),
+    ("refine_fallback_steps_excl_sampled", "refine fb excl."),
     ("desired_speed", "v_des med [m/s]"),
 ]
 
@@ -422,7 +435,8 @@ CSV_COLUMNS = [
     "scenario", "file", "vehicle_id", "controller", "policy", "period", "outcome",
     "sim_outcome", "t_cross", "t_human", "dt_vs_human", "t_merge", "merge_slot", "min_gap",
     "min_gap_vehicle", "min_gap_t", "human_min_gap", "min_ttc", "steps", "step_ms_median",
-    "step_ms_p90", "step_ms_max", "fallback_steps", "refine_fallback_steps", "collided_with",
+    "step_ms_p90", "step_ms_max", "fallback_steps", "refine_fallback_steps",
+    "refine_fallback_steps_excl_sampled", "collided_with",
     "desired_speed", "desired_speed_range",
     "s_zone_length", "start_mid_lane_change",
     "start_lc_elapsed", "lead_time_s", "duration", "accel_lane_end", "ego_x_end",
@@ -479,6 +493,16 @@ def _statistics(rows: list[dict], controllers: Iterable[str]) -> dict:
             "run": len(mine),
             "success_rate_all": sum(r["outcome"] == "success" for r in mine) / len(mine),
         }
+        refined = [r for r in mine if r.get("refine_fallback_steps") is not None]
+        if refined:
+            steps = sum(r["steps"] for r in refined)
+            sampled_fb = sum(r["fallback_steps"] for r in refined)
+            own = sum(r["refine_fallback_steps_excl_sampled"] for r in refined)
+            stats[c]["refinement_fallbacks"] = {
+                "steps": steps, "sampled_fallback_steps": sampled_fb,
+                "fallbacks": sum(r["refine_fallback_steps"] for r in refined),
+                "fallbacks_excl_sampled": own,
+                "rate_excl_sampled": own / max(steps - sampled_fb, 1)}
     return stats
 
 
@@ -498,6 +522,12 @@ def _table_text(rows: list[dict], stats: dict, load_errors: list[dict],
         lines.append(f"Not run (error): {s['error']}")
         lines.append(f"Success over all {s['run']} replayed merges: "
                      f"{100 * s['success_rate_all']:.1f}%")
+        fb = s.get("refinement_fallbacks")
+        if fb:
+            lines.append(f"Refinement fallbacks: {fb['fallbacks']} of {fb['steps']} steps; "
+                         f"{fb['fallbacks_excl_sampled']} of the "
+                         f"{fb['steps'] - fb['sampled_fallback_steps']} whose sampled plan is "
+                         f"not a fallback ({100 * fb['rate_excl_sampled']:.1f}%)")
         lines.append("")
     for c, status in controllers_status.items():
         if status != "available":
