@@ -363,6 +363,7 @@ class _Scores:
     lib_cfg: LibraryConfig | None = None  # None: the controller's own library
     ready: np.ndarray | None = None  # ends the horizon ready to merge (terminal_lane_change)
     keeps_room: np.ndarray | None = None  # waiting states keep the merge room (None: no room)
+    room_excess: np.ndarray | None = None  # max over the waiting states of excess + room [m]
 
     def with_room(self) -> np.ndarray:
         """The feasible candidates that keep the merge room, or all feasible candidates if
@@ -407,7 +408,14 @@ class _Scores:
         stop 7 m behind a car standing at the lane end overlaps its c-zone like driving
         into it does, and only the footprints tell the two apart. Then the probability
         of no c-zone contact; the stop-before-the-end violation (smaller is better:
-        stopping in the lane beats driving on towards the end); the time of the earliest
+        stopping in the lane beats driving on towards the end); the merge room lost by
+        the waiting states (``room_excess`` above 0, smaller is better: the room is a
+        preference among feasible plans and a key here, so that with every plan
+        infeasible and able to stop, the one that stops soonest beats the objective's
+        faster one -- highway-env, 30 veh/km/lane, seeds 9, 79, 84, 94 and 143: the
+        objective's plans accelerated at a crawl after a swerve, into the barrier (9, 84)
+        or into traffic (79, 94, 143); with the room inside the stop rule, as in session
+        7, the hardest braking ranked first); the time of the earliest
         predicted contact (footprints first, then c-zones) with any vehicle under any
         hypothesis of positive probability (later is better: the contact a braking plan
         postpones may be avoided by the next plans, e.g. behind a car that brakes harder
@@ -426,8 +434,12 @@ class _Scores:
             no_touch_ahead, no_contact_ahead = no_touch, no_contact
         else:
             no_touch_ahead, no_contact_ahead = (a.no_contact() for a in ahead)
-        return (motion, no_touch_ahead, no_contact_ahead, -self.overshoot, no_touch,
-                no_contact, first_touch, first, self.edges_ok.astype(float), self.objective)
+        # (0 for a plan that keeps the room; the stop-rule margins are in room_excess)
+        room_loss = (np.zeros(n) if self.room_excess is None
+                     else -np.maximum(self.room_excess, 0.0))
+        return (motion, no_touch_ahead, no_contact_ahead, -self.overshoot, room_loss,
+                no_touch, no_contact, first_touch, first, self.edges_ok.astype(float),
+                self.objective)
 
     def collision_binds(self) -> bool:
         """Every candidate has a predicted contact with some vehicle (of positive
@@ -704,7 +716,7 @@ class SampledLFGC:
                 if c.feasible.any():  # meets every constraint (with the room: level 2)
                     ok = self._choosable(c, obs.ego) if j == 0 else c.with_room()
                     level = 2 if c.keeps_room_any() else 1
-                    key = (level, 1.0, 1.0, 1.0, 0.0, 1.0, 1.0, np.inf, np.inf, 1,
+                    key = (level, 1.0, 1.0, 1.0, 0.0, 0.0, 1.0, 1.0, np.inf, np.inf, 1,
                            float(np.max(np.where(ok, c.objective, -np.inf))))
                     i = int(np.argmax(np.where(ok, c.objective, -np.inf)))
                 else:
@@ -1015,7 +1027,7 @@ class SampledLFGC:
         # the waiting states (stop_margins) is a preference among the feasible
         # candidates (keeps_room, _choosable): it serves the merge, not safety, and must
         # never leave the ego without a feasible plan (weaving seed 0, episode 119).
-        keeps_room = None
+        keeps_room = room_excess = None
         if cfg.controller.stop_before_end:
             cc = cfg.controller
             body = (0.0, 0.0) if cc.lane_end_commit == "centre" else g.footprint_half
@@ -1024,7 +1036,8 @@ class SampledLFGC:
                                          g.c_half, max_margin=float(np.max(margin)))
             overshoot = np.maximum(excess.max(axis=1) + cc.stop_margin, 0.0)
             if np.ndim(margin):
-                keeps_room = (excess + margin).max(axis=1) <= 0.0
+                room_excess = (excess + margin).max(axis=1)
+                keeps_room = room_excess <= 0.0
         else:
             overshoot = np.zeros(len(edges_ok))
         road_safe = edges_ok & barrier_clear & (overshoot <= 0.0)
@@ -1054,7 +1067,7 @@ class SampledLFGC:
                     edges_ok=edges_ok, barrier_clear=barrier_clear, overshoot=overshoot,
                     safety_prob=safety_prob, feasible=feasible, preds=preds,
                     desired_speed=v_des, first_conflict=np.minimum(first_pair, first_env),
-                    motion_ok=heading_ok, keeps_room=keeps_room)
+                    motion_ok=heading_ok, keeps_room=keeps_room, room_excess=room_excess)
 
     def _probe_roles(self, obs, beliefs, preds, objective, feasible, cv):
         """Role ambiguity (:class:`~lfgc_opt.config.RoleProbeConfig`): if a vehicle

@@ -140,3 +140,28 @@ def test_doc_example_merges_when_drivers_are_not_predicted_to_accelerate():
     assert res.outcome == "success" and res.collided_with == []
     assert H.MERGE_START_X <= res.merge_x < H.OBSTACLE_X - 1.0
     assert not res.left_ramp_early and res.min_gap > 0
+
+
+@pytest.mark.parametrize("seed", [9, 79])
+def test_a_swerve_at_a_crawl_ends_stopped_not_in_the_barrier_or_traffic(seed):
+    """30 veh/km/lane (session 14). Seed 9: at t = 11.4 s the tracker has turned the ego
+    0.36 rad at 1.8 m/s just after a lane change began, and no candidate is drivable;
+    seed 79: the same at t = 13.3 s (0.58 m/s sideways at 1.4 m/s). The fallback took the
+    objective's accelerating plans, and the ego crept into the barrier at 15.3 s (9) or
+    changed lanes at 3-5 m/s into a car (79, 15.7 s). With the merge room lost ranked
+    before the objective (`_Scores.fallback_keys`) it brakes, stops in the merge lane and
+    waits: no collision."""
+    res = H.run_episode(H.EpisodeSpec(seed=seed, density=30.0), "lfgc", H.make_controller())
+    assert res.outcome in ("success", "fail_to_merge"), res.outcome
+    assert res.collided_with == []
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "known limitation (docs/design.md, 'Known limitations', session 14): a stale 'lane "
+    "change under way' state creeps towards the end, a room-relaxed abort@0 accelerates to "
+    "4 m/s, the tracker swerves, every emergency stop is undrivable and the drivable "
+    "plans strike the barrier (seed 57 at 29.4 s, seed 147 at 20.2 s)"))
+@pytest.mark.parametrize("seed", [57, 147])
+def test_creeping_in_a_stale_lane_change_ends_stopped_not_in_the_barrier(seed):
+    res = H.run_episode(H.EpisodeSpec(seed=seed, density=30.0), "lfgc", H.make_controller())
+    assert res.collided_with == []

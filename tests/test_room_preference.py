@@ -84,7 +84,26 @@ def test_the_fallback_ranks_the_contacts_the_ego_causes_first():
     assert best(c.fallback_keys(physical, ahead)) == 0  # now: the stop in the lane
     # with no car behind, the keys rank as before (the first keys are the same arrays)
     k = c.fallback_keys(physical)
-    assert k[1] is k[4] and k[2] is k[5]
+    assert k[1] is k[5] and k[2] is k[6]
+
+
+def test_the_fallback_ranks_the_merge_room_lost_before_the_objective():
+    """Two infeasible candidates that tie on drivability, contacts and the stop rule: the
+    one whose waiting states lose less of the merge room ranks first, whatever the
+    objective (0: accelerates, 3 m of room lost; 1: brakes, 0.5 m); a candidate that keeps
+    the room (excess <= 0) loses nothing; without a room the objective decides."""
+    def best(s):
+        return int(np.lexsort(s.fallback_keys()[::-1])[-1])
+
+    kw = dict(objective=np.array([-48.0, -182.0]), feasible=np.zeros(2, bool),
+              motion_ok=np.zeros(2, bool), edges_ok=np.zeros(2, bool))
+    s = _scores(2, room_excess=np.array([3.0, 0.5]), **kw)
+    np.testing.assert_array_equal(s.fallback_keys()[4], [-3.0, -0.5])
+    assert best(s) == 1
+    np.testing.assert_array_equal(
+        _scores(2, room_excess=np.array([-2.0, 0.5]), **kw).fallback_keys()[4], [0.0, -0.5])
+    assert best(_scores(2, room_excess=np.array([-2.0, 0.5]), **kw)) == 0
+    assert best(_scores(2, **kw)) == 0  # no room configured: the objective
 
 
 def test_rear_in_lane_by_hand():
@@ -162,3 +181,35 @@ def test_a_step_without_the_room_is_a_feasible_plan_not_a_fallback(monkeypatch):
     monkeypatch.setattr(controller.SampledLFGC, "score_candidates", room_as_constraint)
     _, old = _episode("weaving", seed, "lfgc")
     assert [round(d.time, 1) for d in old.diagnostics if d.fallback] == [10.8]
+
+
+def test_an_undrivable_state_at_a_crawl_brakes_instead_of_accelerating():
+    """highway-env merge-v0, 30 veh/km/lane, seed 9, t = 11.4 s (measured, session 14): the
+    tracker has turned the ego 0.36 rad to the right at 1.8 m/s, 15 m before the barrier,
+    just after a lane change began; no library or emergency candidate is drivable or on
+    the road, every one can stop before the end and they tie on the contact keys. The
+    fallback took the library's best objective, abort@0 accelerating at +1.74 m/s^2, and
+    the ego crept into the barrier at t = 15.3 s. With the merge room lost as a key
+    before the objective it takes the emergency stop (-5.75 m/s^2) and stops at
+    x = 295.9 m (tests/test_highway_env.py replays the episode when highway-env is
+    installed)."""
+    from lfgc_opt.refine.variants import default_policy
+
+    road = MergeRoad(lane_width=4.0, n_main_lanes=2, accel_lane_end=309.0,
+                     merge_start_x=230.0)
+    ego = np.array([294.1704, -0.0758, 1.8237, -0.6864, -3.7451, 0.3765, 0.1577, 0.0])
+    inter = np.array([[266.0719, 4.0, 15.045], [230.9592, 4.0, 15.1049],
+                      [195.9988, 4.0, 14.6909]])
+    env = np.array([[291.2996, 8.0, 18.7717, 0.0], [300.984, 4.0, 14.8816, 0.0],
+                    [241.8212, 8.0, 19.704, 0.0], [336.0256, 4.0, 14.8589, 0.0]])
+    size = np.array([[5.0, 2.0]])
+    obs = Observation(11.4, ego, inter, (20, 21, 22), env,
+                      interacting_size=np.repeat(size, 3, axis=0),
+                      environment_size=np.repeat(size, 4, axis=0))
+    pol, _ = default_policy(CFG, road, "learned")
+    plan = SampledLFGC(CFG, road, pol).step(obs)
+    d = plan.diagnostics
+    assert d.fallback and not np.any(d.feasible)
+    assert d.info.get("emergency") is True
+    assert plan.first_control[0] < -5.0  # brakes (was +1.74)
+    assert plan.trajectory["x"][-1] - ego[0] < 1.0  # stops within a metre (was 8.7 m)
