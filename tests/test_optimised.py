@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from lfgc_opt.config import LFGCConfig
-from lfgc_opt.controller import SampledLFGC
+from lfgc_opt.controller import SampledLFGC, lateral_plan_names
 from lfgc_opt.experiments.campaign_episode import fallback_row, fallback_table
 from lfgc_opt.policies import Policy
 from lfgc_opt.refine.optimised import (
@@ -76,8 +76,8 @@ class Recorder:
         return out
 
 
-def _optimised(road=ROAD):
-    return make_controller("optimised", CFG, road, POLICY, opt_cfg=OCFG)
+def _optimised(road=ROAD, opt_cfg=OCFG):
+    return make_controller("optimised", CFG, road, POLICY, opt_cfg=opt_cfg)
 
 
 def _beliefs(obs, plan):
@@ -179,28 +179,37 @@ def test_score_plan_reproduces_the_sampled_objective():
 
 
 # ------------------------------------------------------------------- episodes
+@pytest.mark.parametrize("over", [False, True])
 @pytest.mark.parametrize("case", ["b", "d"])
-def test_optimised_lf_case_success(case):
+def test_optimised_lf_case_success(case, over):
     """The paper's LF cases: success in the expected slot, no collision, the optimised
     plan applied at most steps, and every applied optimised plan passes the sampled
-    controller's safety test and keeps clear of the simulated vehicles."""
-    rec = Recorder(_optimised())
+    controller's safety test and keeps clear of the simulated vehicles. Besides at most
+    one other fallback, the sampled plan is applied only where it merges and out-scores
+    a STAY plan, with ``OptimisedConfig.merge_over_stay`` (an option, off by default;
+    with it case (b) applies the sampled merge at 3 of 7 steps and merges at 4.7 s
+    instead of 5.4 s, in the same slot). Run both ways."""
+    rec = Recorder(_optimised(opt_cfg=dataclasses.replace(OCFG, merge_over_stay=over)))
     sc = leader_follower_scenario(case)
     res = run_episode(sc, rec, driver_policy=POLICY, keep_diagnostics=True)
     assert res.outcome == "success"
     assert res.merge_slot == LF_CASES[case][1]
-    applied = 0
+    applied = merge_wins = 0
     for obs, sampled, out in rec.log:
         info = out.diagnostics.info["optimised"]
         if info["fallback"]:
             assert out is sampled
+            if info.get("margin") == 0.0:  # a STAY plan lost to a sampled merge
+                assert rec.ctrl.sampled_merges(sampled)
+                assert info["reason"] == "optimised: sampled plan scores higher"
+                merge_wins += 1
             continue
         applied += 1
         assert out is not sampled
         s = rec.ctrl.score_plan(obs, _beliefs(obs, sampled), out.plan_states,
                                 out.trajectory["psi"], out.trajectory["v"])
         assert s.safe and s.objective == pytest.approx(info["objective"])
-    assert applied >= len(rec.log) - 1
+    assert applied >= len(rec.log) - 1 - merge_wins
     h = CFG.geometry.footprint_half
     for i in range(len(res.t)):
         x, y, _, psi = res.ego[i]
@@ -315,15 +324,133 @@ def test_the_sampled_plan_competes_within_max_loss(monkeypatch, loss, applied):
             "optimised: sampled plan scores higher": len(log)}
 
 
-def _hand_gap_first_step() -> Recorder:
+def test_competition_margin_by_hand():
+    """``OptimisedLFGC.competition_margin`` (``OptimisedConfig.merge_over_stay``): a
+    sampled plan merges when its centre is at or past the merge boundary (LF road:
+    y = 1.85 m) at a control sample (t = 0, 1, ..., 4 s; the samples of
+    :func:`merge_gap`). A STAY NLP plan gets no margin against such a plan (0); a merge
+    plan, or any plan against a sampled plan that stays, gets ``max_loss`` (10)."""
+    from types import SimpleNamespace
+
+    ctrl = make_controller("optimised", CFG, ROAD, POLICY,
+                           opt_cfg=dataclasses.replace(OCFG, merge_over_stay=True))
+    sub = CFG.library.substeps
+    T = CFG.library.N * sub + 1
+    b = ROAD.merge_boundary_y
+    assert b == pytest.approx(1.85)
+
+    def plan(y_ctrl, y_between=None):
+        ps = np.zeros((T, 8))
+        ps[:, 1] = np.interp(np.arange(T), np.arange(0, T, sub), y_ctrl)
+        if y_between is not None:  # one fine sample between two control samples
+            ps[sub + sub // 2, 1] = y_between
+        return SimpleNamespace(plan_states=ps)
+
+    merges = plan([0.0, 0.5, 1.2, b, 3.7])  # reaches the boundary at t = 3 s
+    late = plan([0.0, 0.0, 0.0, 0.3, 1.84])  # 1 cm short at t = 4 s: a stay
+    spike = plan([0.0] * 5, y_between=2.0)  # past it only between control samples
+    assert ctrl.sampled_merges(merges) and not ctrl.sampled_merges(late)
+    assert not ctrl.sampled_merges(spike)
+    assert ctrl.competition_margin(merges, STAY) == 0.0
+    assert ctrl.competition_margin(merges, 1) == 10.0
+    assert ctrl.competition_margin(late, STAY) == 10.0
+    off = make_controller("optimised", CFG, ROAD, POLICY,
+                          opt_cfg=dataclasses.replace(OCFG, merge_over_stay=False))
+    assert off.competition_margin(merges, STAY) == 10.0
+    with pytest.raises(LFGCInputError, match="merge_over_stay"):
+        OptimisedConfig(merge_over_stay=1)
+    with pytest.raises(LFGCInputError, match="ready_references"):
+        OptimisedConfig(ready_references="yes")
+
+
+@pytest.mark.parametrize("merges", [True, False])
+def test_a_stay_plan_gets_no_margin_against_a_sampled_merge(monkeypatch, merges):
+    """Every solved plan re-scores 5 below the sampled plan (within ``max_loss``) and
+    ready. If the sampled plan merges (``sampled_merges`` forced True), a step whose best
+    NLP plan is a STAY applies the sampled plan (reason ``optimised: sampled plan scores
+    higher``, margin 0) and a step whose best plan merges applies it; if it does not
+    merge, every step applies the NLP plan (margin 10)."""
+    ctrl = make_controller("optimised", CFG, ROAD, POLICY,
+                           opt_cfg=dataclasses.replace(OCFG, merge_over_stay=True))
+    monkeypatch.setattr(ctrl, "sampled_merges", lambda plan: merges)
+    rec = Recorder(ctrl)
+    score = ctrl.score_plan
+    sampled_objective = {}
+    real = ctrl.sampled.step
+
+    def sampled_step(obs):
+        p = real(obs)
+        p.diagnostics.info["ready"] = True
+        sampled_objective["v"] = float(p.diagnostics.objective[p.diagnostics.chosen])
+        return p
+
+    def rescored(*args, **kwargs):
+        return dataclasses.replace(score(*args, **kwargs), keeps_room=True, ready=True,
+                                   objective=sampled_objective["v"] - 5.0)
+
+    monkeypatch.setattr(ctrl.sampled, "step", sampled_step)
+    monkeypatch.setattr(ctrl, "score_plan", rescored)
+    sc = dataclasses.replace(leader_follower_scenario("b"), duration=3.0)
+    run_episode(sc, rec, driver_policy=POLICY)
+    seen = set()
+    for _, sampled, out in rec.log:
+        info = out.diagnostics.info["optimised"]
+        solved = [e for e in info["gaps"] if e["objective"] is not None]
+        assert solved
+        best_gap = solved[0]["gap"]  # all tie: the first solved (best reference) wins
+        seen.add(best_gap == STAY)
+        if merges and best_gap == STAY:
+            assert out is sampled and info["margin"] == 0.0
+            assert info["reason"] == "optimised: sampled plan scores higher"
+        else:
+            assert out is not sampled and not info["fallback"] and info["margin"] == 10.0
+    assert True in seen  # a STAY plan was the best somewhere
+
+
+def test_gap_references_prefer_plans_ready_to_merge():
+    """``OptimisedConfig.ready_references``: dense_slow seed 0, episode 8, first step
+    (learned predictor). The best "stay" candidate by the objective, keep #7 (-59.3), does
+    not end ready to merge; the sampled step (which prefers ready candidates) takes keep
+    #13 (-59.9). With the preference the stay outcome's reference is #13, the sampled
+    step's own choice, and every reference is ready; without it #7 (before session 14,
+    the NLP then refined a plan the sampled step had rejected). The variant's readiness
+    of the sampled step's choice agrees with the sampled step's own."""
+    from lfgc_opt.experiments.campaign_episode import get_policy
+    from lfgc_opt.sim.generator import ScenarioRanges, generate_scenario
+
+    cfg = LFGCConfig()
+    sc = generate_scenario(1419866236011717385, ScenarioRanges.preset("dense_slow"), cfg=cfg)
+    sc = dataclasses.replace(sc, duration=1.0)
+    policy = get_policy("auto", cfg, sc.road)
+    refs = {}
+    for on in (True, False):
+        ctrl = make_controller("optimised", cfg, sc.road, policy, opt_cfg=dataclasses.replace(
+            OCFG, ready_references=on))
+        rec = Recorder(ctrl)
+        run_episode(sc, rec, cfg, driver_policy=get_policy("exact", cfg, sc.road))
+        obs, sampled, _ = rec.log[0]
+        d = sampled.diagnostics
+        refs[on] = {r.gap: r for r in ctrl.gap_references(obs, sampled,
+                                                          _beliefs(obs, sampled))[1]}
+        assert d.chosen == 13 and d.info["ready"] is True
+    assert refs[True][STAY].index == 13 and refs[True][STAY].ready
+    assert all(r.ready for r in refs[True].values())
+    assert refs[False][STAY].index == 7
+    assert refs[False][STAY].objective > refs[True][STAY].objective
+
+
+def _hand_gap_scenario() -> Scenario:
+    return Scenario(name="hand-gap", ego_x=0.0, ego_v=23.15, road=ROAD, duration=1.0,
+                    vehicles=(VehicleSpec(1, x=-1.02, v=21.17, lane=1, driver="leader"),
+                              VehicleSpec(2, x=29.69, v=22.75, lane=2, driver="constant",
+                                          interacting=False)))
+
+
+def _hand_gap_first_step(opt_cfg=OCFG) -> Recorder:
     """The optimised controller's first step (recorded) on a hand-made merge: one
     leader-driven vehicle 1 m behind the ego, a car in the second main lane."""
-    sc = Scenario(name="hand-gap", ego_x=0.0, ego_v=23.15, road=ROAD, duration=1.0,
-                  vehicles=(VehicleSpec(1, x=-1.02, v=21.17, lane=1, driver="leader"),
-                            VehicleSpec(2, x=29.69, v=22.75, lane=2, driver="constant",
-                                        interacting=False)))
-    rec = Recorder(_optimised())
-    run_episode(sc, rec, driver_policy=POLICY)
+    rec = Recorder(make_controller("optimised", CFG, ROAD, POLICY, opt_cfg=opt_cfg))
+    run_episode(_hand_gap_scenario(), rec, driver_policy=POLICY)
     return rec
 
 
@@ -333,8 +460,11 @@ def test_optimised_chooses_another_gap_than_the_sampled_decision():
     vehicle expected behind the ego at the crossing); the optimised MPC finds a better
     expected reward by staying in the acceleration lane this step (the smooth plan
     of that outcome beats its smooth merge plan). The applied plan is safe and is the
-    best of the solved outcomes."""
-    rec = _hand_gap_first_step()
+    best of the solved outcomes. That takes the ``max_loss`` margin against the sampled
+    merge (``merge_over_stay`` off): with it on the stay plan gets no
+    margin and the sampled merge, which scores higher, is applied (the option is off by
+    default)."""
+    rec = _hand_gap_first_step(dataclasses.replace(OCFG, merge_over_stay=False))
     obs, sampled, out = rec.log[0]
     info = out.diagnostics.info["optimised"]
     assert info["sampled_gap"] == 1
@@ -346,6 +476,13 @@ def test_optimised_chooses_another_gap_than_the_sampled_decision():
                             out.trajectory["psi"], out.trajectory["v"])
     assert s.safe
     assert out.plan_states[-1, 1] < ROAD.merge_boundary_y  # it did stay
+    d = sampled.diagnostics
+    assert info["objective"] < float(d.objective[d.chosen])  # within the margin only
+    on = _hand_gap_first_step(dataclasses.replace(OCFG, merge_over_stay=True))
+    _, sampled_on, out_on = on.log[0]
+    info_on = out_on.diagnostics.info["optimised"]
+    assert out_on is sampled_on and info_on["margin"] == 0.0
+    assert info_on["reason"] == "optimised: sampled plan scores higher"
 
 
 def test_gap_references_prefer_the_merge_room():
@@ -354,8 +491,9 @@ def test_gap_references_prefer_the_merge_room():
     an outcome without one takes its best candidate, marked ``room_relaxed`` so the NLP
     and its verification hold it to the plain stop margin. Checked against a brute-force
     pass over the feasible candidates with a crafted room mask (the best candidate of
-    every outcome said not to keep the room, and one outcome none at all)."""
-    rec = _hand_gap_first_step()
+    every outcome said not to keep the room, and one outcome none at all), with
+    ``OptimisedConfig.ready_references`` on (ready to merge second)."""
+    rec = _hand_gap_first_step(dataclasses.replace(OCFG, ready_references=True))
     obs, sampled, _ = rec.log[0]
     ctrl, d = rec.ctrl, sampled.diagnostics
     beliefs = _beliefs(obs, sampled)
@@ -370,6 +508,8 @@ def test_gap_references_prefer_the_merge_room():
         ego_ctrl, obs.interacting, ctrl.sampled.interacting_lateral(obs)[0][:, ::lib_cfg.substeps])
     gaps = merge_gap(ego_ctrl, preds, beliefs, ROAD.merge_boundary_y)
     assert len(set(gaps)) >= 2
+    ready = ctrl.candidates_ready(obs, beliefs, ego_ctrl, preds,
+                                  ctrl.sampled.interacting_lateral(obs)[0][:, -1])
     room = np.ones(len(d.feasible), bool)
     for g in set(gaps):  # the best of each outcome does not keep the room
         members = feas[gaps == g]
@@ -379,12 +519,15 @@ def test_gap_references_prefer_the_merge_room():
     d.info["keeps_room"] = room
     _, refs = ctrl.gap_references(obs, sampled, beliefs)
     assert {r[0] for r in refs} == set(gaps)
-    for gap, idx, obj, _, keeps in refs:
+    rank = {int(i): (bool(room[i]), bool(r), float(d.objective[i])) for i, r in zip(feas, ready)}
+    for gap, idx, obj, _, keeps, is_ready in refs:
         members = feas[gaps == gap]
         kept = members[room[members]]
-        expect = kept[np.argmax(d.objective[kept])] if len(kept) else \
-            members[np.argmax(d.objective[members])]
+        # the room first, then ready to merge (OptimisedConfig.ready_references), then
+        # the objective
+        expect = max(members, key=lambda i: rank[int(i)])
         assert idx == expect and keeps == bool(len(kept)) and obj == d.objective[idx]
+        assert is_ready == rank[int(idx)][1]
     assert [r[4] for r in refs] == sorted((r[4] for r in refs), reverse=True)
     assert not refs[-1][4] and refs[-1][0] == bare
     names = [f"n{k}" for k in range(len(d.feasible))]
@@ -416,7 +559,7 @@ def test_a_stay_outcome_keeps_its_c_zone_in_the_lane():
     nlp = ctrl.nlp
     rows = nlp.n_dyn + nlp.n_rate + _N_PATH_ROWS * np.arange(len(nlp.path_idx)) + 2
     bound = ROAD.merge_boundary_y - nlp.rc.buffer_lat
-    for gap, idx, _, preds, room in stay + merge:
+    for gap, idx, _, preds, room, _ in stay + merge:
         ref_plan = ctrl._reference_plan(fine, idx, preds, sampled, names, room, gap)
         prob = nlp.prepare(obs, ref_plan)
         ref = prob.ref[nlp.path_idx]
@@ -429,6 +572,41 @@ def test_a_stay_outcome_keeps_its_c_zone_in_the_lane():
             assert (ub < base.ubg[rows]).any()  # tighter than the road's edge
         else:
             np.testing.assert_array_equal(ub, base.ubg[rows])
+
+
+def test_a_stay_outcome_without_creep_keeps_the_reference_lateral_extent():
+    """``OptimisedConfig.stay_creep`` False: the NLP of a STAY outcome bounds the c-zone's
+    upper edge by the reference's own (y_ref + the c-zone's lateral half extent at
+    psi_ref), so it cannot creep towards the marking beyond its library plan; with it
+    (True) the bound is the marking minus ``buffer_lat`` where that is higher. A "keep"
+    reference at y = 0, psi = 0 (LF road, c-zone half sizes 4.0 x 1.25 m): 1.254 m
+    (1.25 + 4.0 x 1e-3, the NLP's smooth |sin psi|), against 1.85 - 0.05 = 1.80 m."""
+    from lfgc_opt.refine.refiner import _N_PATH_ROWS
+
+    bounds = {}
+    for creep in (True, False):
+        ctrl = make_controller("optimised", CFG, ROAD, POLICY,
+                               opt_cfg=dataclasses.replace(OCFG, stay_creep=creep))
+        rec = Recorder(ctrl)
+        run_episode(_hand_gap_scenario(), rec, driver_policy=POLICY)
+        obs, sampled, _ = rec.log[0]
+        fine, refs = ctrl.gap_references(obs, sampled, _beliefs(obs, sampled))
+        names = lateral_plan_names(obs.ego, CFG, ROAD)
+        keep = int(np.flatnonzero(np.asarray(sampled.diagnostics.feasible))[0])
+        assert names[keep // fine.n_profiles] == "keep"
+        ref_plan = ctrl._reference_plan(fine, keep, refs[0].predictions, sampled, names,
+                                        True, STAY)
+        nlp = ctrl.nlp
+        rows = nlp.n_dyn + nlp.n_rate + _N_PATH_ROWS * np.arange(len(nlp.path_idx)) + 2
+        prob = nlp.prepare(obs, ref_plan)
+        bounds[creep] = prob.ubg[rows]
+        ref = prob.ref[nlp.path_idx]
+    np.testing.assert_array_equal(ref[:, [1, 3]], 0.0)  # y = 0, psi = 0 throughout
+    # c-zone half sizes (4.0, 1.25); the NLP's smooth |sin psi| is 1e-3 at psi = 0, so
+    # the lateral half extent is 1.25 + 4.0 * 1e-3 = 1.254 m
+    assert CFG.geometry.c_half == pytest.approx((4.0, 1.25))
+    np.testing.assert_allclose(bounds[False], 1.254, atol=1e-9)
+    np.testing.assert_allclose(bounds[True], 1.80, atol=1e-9)
 
 
 def test_a_plan_must_hand_over_a_state_with_a_drivable_stop():

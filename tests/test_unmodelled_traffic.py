@@ -451,6 +451,40 @@ def test_weaving_899_optimised_no_abort_from_the_target_lane():
 
 
 @pytest.mark.filterwarnings("ignore::UserWarning")
+def test_dense_slow_969_optimised_a_stay_plan_does_not_outbid_a_sampled_merge():
+    """Optimised, dense_slow seed 1, episode 969 (scenario seed 6340231259906456643;
+    fail to merge in session 12, the sampled controller merges). From t = 2 s the sampled
+    step takes ``change@2`` (a merge behind the three target-lane cars, -39.1), its merge
+    NLP re-scores at -210 and is rejected, and the NLP "stay" plan (-48.9) won within
+    ``max_loss`` = 10 step after step (-46 to -49 against -37.7 to -39.1 until t = 7 s)
+    until the ego stopped at the lane end. With ``OptimisedConfig.merge_over_stay`` (an
+    option, off by default: it made dense_slow seed 0 worse, 11 fail to merge against
+    9) the stay plan gets no margin against a sampled plan that merges: the ego
+    merges at 7.1 s. Without it, it has not merged by 10 s (the full 40 s episode ends in
+    fail to merge). Run for 10 s to keep the test short."""
+    from dataclasses import replace as dc_replace
+
+    from lfgc_opt.experiments.campaign_episode import get_policy
+    from lfgc_opt.refine.optimised import OptimisedConfig
+    from lfgc_opt.registry import make_controller
+    from lfgc_opt.sim.generator import ScenarioRanges, generate_scenario
+    from lfgc_opt.sim.simulator import run_episode
+
+    cfg = LFGCConfig()
+    sc = generate_scenario(6340231259906456643, ScenarioRanges.preset("dense_slow"), cfg=cfg)
+    sc = dc_replace(sc, duration=10.0)
+    out = {}
+    for on in (True, False):
+        ctrl = make_controller("optimised", cfg, sc.road, get_policy("auto", cfg, sc.road),
+                               nlp_time_budget=10.0,
+                               opt_cfg=OptimisedConfig(merge_over_stay=on))
+        out[on] = run_episode(sc, ctrl, cfg, driver_policy=get_policy("exact", cfg, sc.road))
+    assert out[True].outcome == "success", out[True].info
+    assert out[True].merge_time == pytest.approx(7.1)
+    assert out[False].outcome == "fail_to_merge"
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning")
 def test_weaving_100_optimised_late_abort_stays_the_stop_at_a_crawl():
     """Optimised, weaving seed 0, episode 100: at t = 21.5 s the ego crawls (2 m/s) mid
     lane change at y = 3.39 m and nothing is feasible; the fallback's abort (tied to the

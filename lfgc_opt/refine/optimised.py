@@ -66,6 +66,7 @@ from ..controller import (
     course_within_bound,
     ego_merged,
     fill_half_sizes,
+    lane_change_completable,
     lateral_plan_names,
 )
 from ..trajectories import LC_ELAPSED, STATE_FIELDS, build_ego_library
@@ -152,6 +153,43 @@ class OptimisedConfig:
     that would begin with the footprint wholly in the target lane is chosen only if
     nothing else is feasible (weaving seed 1, episode 899 collided after such an escape;
     docs/optimised.md).
+
+    ``merge_over_stay`` (*choose*: False, an option): the ``max_loss`` margin is not given to a
+    "stay" NLP plan (outcome :data:`STAY`) against a sampled plan that merges (its centre
+    crosses the merge boundary within the horizon): the sampled plan is then applied
+    whenever it scores higher in eq. (22) `eq:opt_expect_reward`. The margin is there for
+    the smoothness of a plan against the library plan it refines, not to trade a merge
+    for a stay. Why: the NLP plan of a merge outcome can re-score far below its library
+    reference, so the merge is then represented by the sampled plan alone, and a stay
+    plan up to 10 below it won step after step until the gap was gone (dense_slow seed
+    1, episode 969: the sampled ``change@2`` at -37.7 to -39.1 lost to stay plans at
+    -45.7 to -48.9 from t = 2 s to 7 s, the merge NLP re-scored at -210 (rejected,
+    unsafe) to -309; the ego stopped at the lane end). False: the margin for every plan
+    (the default). Measured and left off (docs/optimised.md, session 14): alone it made
+    dense_slow seed 0 worse (98.9 %, 11 fail to merge, against 99.1 %); see
+    ``ready_references`` for the two together.
+
+    ``ready_references`` (*choose*: False, an option; acts with the terminal condition,
+    ``ControllerConfig.terminal_lane_change``): the reference of each outcome is its best
+    candidate by (keeps the merge room, ends ready to merge, objective), and the outcomes
+    solved are the ready ones if any is (:meth:`OptimisedLFGC.gap_references`), as the
+    sampled step prefers ready candidates (``SampledLFGC._choosable``). Without it the
+    references are often candidates the sampled step rejected as not ready (dense_slow
+    seed 0, episode 8, first step: keep #7 at -59.3, not ready, against the sampled
+    step's keep #13 at -59.9), so the NLP refines them, its plans end not ready and the
+    sampled plan wins the competition (29-40 % of the dense_slow steps). With
+    ``merge_over_stay``, dense_slow seeds 0 / 1: 99.2 / 99.3 % (8 / 7 fail to merge)
+    against 99.1 / 99.1 % (9 / 9), 0 collisions; the failing episodes mostly change
+    places (seed 0: 7 of the 9 merge, 6 others fail). Left off: with it weaving seed 1,
+    episode 614 collides (an NLP ``change@0`` at t = 9.2 s beside a car in the
+    acceleration lane 12.8 m ahead that turns into the target lane; nothing feasible at
+    10.2 s), a success without it. False: the objective alone (the default).
+
+    ``stay_creep`` (*choose*: True, as before session 14): the NLP of a "stay" outcome
+    may bring its c-zone up to the lane marking (:meth:`GapNLP._keep_in_lane`); False
+    holds it to the reference's own lateral extent (no creeping towards the target lane
+    beyond the library plan). Measured and left on: False made dense_slow seed 0 worse
+    (6 fail to merge in the first 549 episodes against 4).
     """
 
     solver: str = "ipopt"
@@ -163,6 +201,9 @@ class OptimisedConfig:
     terminal: bool | None = True
     hold_speed_ahead: bool | None = True
     abort_from_target_lane: bool | None = False
+    merge_over_stay: bool = False
+    ready_references: bool = False
+    stay_creep: bool = True
     refine_cfg: RefineConfig = field(default_factory=_gap_refine_config)
 
     def __post_init__(self):
@@ -176,11 +217,20 @@ class OptimisedConfig:
                                  f"got {self.max_loss!r}")
         if self.cut_in is not None:
             require_in_range("OptimisedConfig.cut_in", self.cut_in, 0.05, 5.0)
+        if not isinstance(self.merge_over_stay, bool):
+            raise LFGCInputError(f"OptimisedConfig.merge_over_stay must be True or False, "
+                                 f"got {self.merge_over_stay!r}")
         for name in ("terminal", "hold_speed_ahead", "abort_from_target_lane"):
             v = getattr(self, name)
             if v is not None and not isinstance(v, bool):
                 raise LFGCInputError(f"OptimisedConfig.{name} must be True, False or None, "
                                      f"got {v!r}")
+        if not isinstance(self.stay_creep, bool):
+            raise LFGCInputError(f"OptimisedConfig.stay_creep must be True or False, "
+                                 f"got {self.stay_creep!r}")
+        if not isinstance(self.ready_references, bool):
+            raise LFGCInputError(f"OptimisedConfig.ready_references must be True or False, "
+                                 f"got {self.ready_references!r}")
         for name in ("max_gaps", "max_vehicles"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
@@ -200,6 +250,7 @@ class GapNLP(TrajectoryRefiner):
     def __init__(self, cfg, road, solver: str = "sqp", refine_cfg: RefineConfig | None = None,
                  max_vehicles: int = 4):
         self.max_rows = 2 * int(max_vehicles)
+        self.stay_creep = True  # OptimisedConfig.stay_creep (set by OptimisedLFGC)
         nlpsol, qpsol = solver_spec(solver)
         super().__init__(cfg, road, solver=nlpsol, refine_cfg=refine_cfg or _gap_refine_config(),
                          qpsol=qpsol or "qrqp")
@@ -313,6 +364,8 @@ class GapNLP(TrajectoryRefiner):
         ref = prob.ref[pi]
         _, eyr = _extents(ref[:, 3], self.cfg.geometry.c_half)
         cap = np.maximum(self.road.merge_boundary_y - self.rc.buffer_lat, ref[:, 1] + eyr)
+        if not self.stay_creep:  # no higher than the reference's own c-zone
+            cap = ref[:, 1] + eyr
         rows = self.n_dyn + self.n_rate + _N_PATH_ROWS * np.arange(len(pi)) + 2
         prob.ubg[rows] = np.minimum(prob.ubg[rows], cap)
 
@@ -356,6 +409,7 @@ class GapReference(NamedTuple):
     objective: float  # the sampled objective of that candidate
     predictions: np.ndarray  # (m, 2, N+1, 2) the responses predicted to it
     keeps_room: bool  # the candidate keeps the merge room
+    ready: bool = True  # it ends the horizon ready to merge (terminal condition)
 
 
 @dataclass
@@ -391,6 +445,7 @@ class OptimisedLFGC:
         self.ocfg = opt_cfg or OptimisedConfig()
         self.nlp = GapNLP(self.cfg, self.road, solver=self.ocfg.solver,
                           refine_cfg=self.ocfg.refine_cfg, max_vehicles=self.ocfg.max_vehicles)
+        self.nlp.stay_creep = self.ocfg.stay_creep
         self.fallbacks = FallbackCounter()
         self._memory = None
         self.last_info: dict = {}
@@ -444,6 +499,23 @@ class OptimisedLFGC:
                          keeps_room=True if room is None else bool(room[0]),
                          ready=True if t["ready"] is None else bool(t["ready"][0]))
 
+    def sampled_merges(self, plan: Plan) -> bool:
+        """Whether the sampled ``plan`` merges within the horizon: its centre crosses the
+        merge boundary at a control sample (the test of :func:`merge_gap`, whose label
+        is then not :data:`STAY`)."""
+        sub = self.cfg.library.substeps
+        y = np.asarray(plan.plan_states)[::sub, 1]
+        return bool(np.any(y >= self.road.merge_boundary_y))
+
+    def competition_margin(self, plan: Plan, gap: int) -> float:
+        """The margin (units of eq. (22) `eq:opt_expect_reward`) by which the sampled
+        ``plan`` must out-score the best NLP plan, of outcome ``gap``, to be applied
+        instead: ``OptimisedConfig.max_loss``, or 0 for a :data:`STAY` plan against a
+        sampled plan that merges (``OptimisedConfig.merge_over_stay``)."""
+        if self.ocfg.merge_over_stay and gap == STAY and self.sampled_merges(plan):
+            return 0.0
+        return float(self.ocfg.max_loss)
+
     def handover_can_stop(self, plan_states) -> bool:
         """Whether the state a plan hands over at the next control sample leaves the
         sampled controller (the fallback of the next step) a drivable stop in its lane:
@@ -490,15 +562,31 @@ class OptimisedLFGC:
         preds = self.sampled.predict_interacting(ego_ctrl, obs.interacting, y_pred)
         gaps = merge_gap(ego_ctrl, preds, beliefs, self.road.merge_boundary_y)
         room = _keeps_room(d)
+        ready = self.candidates_ready(obs, beliefs, ego_ctrl, preds, y_pred[:, -1])
         best: dict = {}
         for j, (idx, gap) in enumerate(zip(feas, gaps)):
             ref = GapReference(int(gap), int(idx), float(d.objective[idx]), preds[:, :, j],
-                               bool(room[idx]))
-            if gap not in best or ((ref.keeps_room, ref.objective)
-                                   > (best[gap].keeps_room, best[gap].objective)):
+                               bool(room[idx]), bool(ready[j]))
+            if gap not in best or ((ref.keeps_room, ref.ready, ref.objective)
+                                   > (best[gap].keeps_room, best[gap].ready,
+                                      best[gap].objective)):
                 best[gap] = ref
-        refs = sorted(best.values(), key=lambda r: (not r.keeps_room, -r.objective))
+        refs = sorted(best.values(), key=lambda r: (not r.keeps_room, not r.ready,
+                                                    -r.objective))
         return fine, refs
+
+    def candidates_ready(self, obs: Observation, beliefs: np.ndarray, ego_ctrl: np.ndarray,
+                         preds: np.ndarray, y_end: np.ndarray) -> np.ndarray:
+        """``(K,)``: which candidates ``ego_ctrl`` ``(K, N+1, 8)`` (the responses ``preds``
+        predicted to them, the interacting vehicles' lateral positions ``y_end`` at
+        t = N dT) end the horizon ready to merge, the sampled step's terminal condition
+        (:func:`~lfgc_opt.controller.lane_change_completable`); all of them with
+        ``OptimisedConfig.ready_references`` off or the terminal condition off."""
+        cc = self.cfg.controller
+        if not (self.ocfg.ready_references and cc.terminal_lane_change):
+            return np.ones(len(ego_ctrl), bool)
+        return lane_change_completable(ego_ctrl[:, -1], obs, beliefs, preds, y_end,
+                                       self.cfg, self.road, waiting=cc.terminal_waiting)
 
     def _reference_plan(self, fine, idx: int, preds, plan: Plan, names,
                         keeps_room: bool = True, outcome: int | None = None) -> Plan:
@@ -539,12 +627,14 @@ class OptimisedLFGC:
         names = lateral_plan_names(obs.ego, self.cfg, self.road)
         best = None
         # the outcomes to solve: the best ones by the objective among those that keep the
-        # room if any does (the room first, as in the sampled step)
+        # room if any does (the room first, as in the sampled step), then among those the
+        # ready ones if any is (OptimisedConfig.ready_references)
         pool = [r for r in refs if r.keeps_room] or refs
+        pool = [r for r in pool if r.ready] or pool
         top = max((r.objective for r in pool), default=0.0)
         todo = [r for r in pool[: self.ocfg.max_gaps]
                 if r.objective >= top - self.ocfg.objective_margin]
-        for gap, idx, obj_ref, preds, room in todo:
+        for gap, idx, obj_ref, preds, room, _ in todo:
             ref_plan = self._reference_plan(fine, idx, preds, plan, names, room, gap)
             self.nlp.restore(self._memory)
             res = self.nlp.refine(obs, ref_plan)
@@ -576,11 +666,16 @@ class OptimisedLFGC:
         # (dense_slow seed 0, episode 606: a barrier strike after two sampled fallbacks).
         # With the terminal condition (OptimisedConfig.terminal) a sampled plan that ends
         # ready to merge also beats an NLP plan that does not.
+        # The margin max_loss is for the smoothness of a plan, not for trading a merge for
+        # a stay (OptimisedConfig.merge_over_stay): a stay plan gets none against a
+        # sampled plan that merges.
         if self.ocfg.max_loss is not None:
             sampled_room = bool(_keeps_room(d)[d.chosen])
             sampled_ready = bool(d.info.get("ready", True))
             loss = float(d.objective[d.chosen]) - best[0].objective
-            if ((sampled_room and not best[0].keeps_room) or loss > self.ocfg.max_loss
+            margin = self.competition_margin(plan, best[1])
+            info["margin"] = margin
+            if ((sampled_room and not best[0].keeps_room) or loss > margin
                     or (sampled_ready and not best[0].ready)):
                 return self._fallback(plan, info, "optimised: sampled plan scores higher",
                                       t0, False)
