@@ -253,11 +253,13 @@ def test_optimised_falls_back_instead_of_an_unsafe_plan(monkeypatch):
     assert ctrl.fallback_stats()["reasons"] == {"optimised: unsafe": len(rec.log)}
 
 
-def _competition_run(monkeypatch, rescore, mark_ready: bool = False):
-    """The optimised controller on LF case (b) for 1.5 s with every solved plan's score
-    replaced by ``rescore(score, sampled objective)`` (and, with ``mark_ready``, the
-    sampled plan marked as ending ready to merge): ``(controller, recorded steps)``."""
-    ctrl = _optimised()
+def _competition_run(monkeypatch, rescore, mark_ready: bool = False, ctrl=None,
+                     duration: float = 1.5):
+    """The optimised controller (``ctrl``, default :func:`_optimised`) on LF case (b) for
+    ``duration`` s with every solved plan's score replaced by ``rescore(score, sampled
+    objective)`` (and, with ``mark_ready``, the sampled plan marked as ending ready to
+    merge): ``(controller, recorded steps)``."""
+    ctrl = _optimised() if ctrl is None else ctrl
     rec = Recorder(ctrl)
     score = ctrl.score_plan
     sampled_objective = {}
@@ -275,7 +277,7 @@ def _competition_run(monkeypatch, rescore, mark_ready: bool = False):
 
     monkeypatch.setattr(ctrl.sampled, "step", sampled_step)
     monkeypatch.setattr(ctrl, "score_plan", rescored)
-    sc = dataclasses.replace(leader_follower_scenario("b"), duration=1.5)
+    sc = dataclasses.replace(leader_follower_scenario("b"), duration=duration)
     run_episode(sc, rec, driver_policy=POLICY)
     assert rec.log
     for _, _, out in rec.log:  # the NLPs themselves succeeded
@@ -373,30 +375,13 @@ def test_a_stay_plan_gets_no_margin_against_a_sampled_merge(monkeypatch, merges)
     ctrl = make_controller("optimised", CFG, ROAD, POLICY,
                            opt_cfg=dataclasses.replace(OCFG, merge_over_stay=True))
     monkeypatch.setattr(ctrl, "sampled_merges", lambda plan: merges)
-    rec = Recorder(ctrl)
-    score = ctrl.score_plan
-    sampled_objective = {}
-    real = ctrl.sampled.step
-
-    def sampled_step(obs):
-        p = real(obs)
-        p.diagnostics.info["ready"] = True
-        sampled_objective["v"] = float(p.diagnostics.objective[p.diagnostics.chosen])
-        return p
-
-    def rescored(*args, **kwargs):
-        return dataclasses.replace(score(*args, **kwargs), keeps_room=True, ready=True,
-                                   objective=sampled_objective["v"] - 5.0)
-
-    monkeypatch.setattr(ctrl.sampled, "step", sampled_step)
-    monkeypatch.setattr(ctrl, "score_plan", rescored)
-    sc = dataclasses.replace(leader_follower_scenario("b"), duration=3.0)
-    run_episode(sc, rec, driver_policy=POLICY)
+    _, log = _competition_run(monkeypatch, lambda s, ref: dataclasses.replace(
+        s, keeps_room=True, ready=True, objective=ref - 5.0), mark_ready=True, ctrl=ctrl,
+        duration=3.0)
     seen = set()
-    for _, sampled, out in rec.log:
+    for _, sampled, out in log:
         info = out.diagnostics.info["optimised"]
         solved = [e for e in info["gaps"] if e["objective"] is not None]
-        assert solved
         best_gap = solved[0]["gap"]  # all tie: the first solved (best reference) wins
         seen.add(best_gap == STAY)
         if merges and best_gap == STAY:

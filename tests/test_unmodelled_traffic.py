@@ -424,6 +424,25 @@ def test_abort_from_target_lane_flag_must_be_a_bool():
         replace(LFGCConfig().controller, abort_from_target_lane=1)
 
 
+def _optimised_episode(family: str, scenario_seed: int, duration: float | None = None,
+                       **opt):
+    """One episode of the optimised variant (``OptimisedConfig(**opt)``) on a scenario
+    of a stress family, exact game drivers, as in a campaign (``nlp_time_budget`` 10)."""
+    from lfgc_opt.experiments.campaign_episode import get_policy
+    from lfgc_opt.refine.optimised import OptimisedConfig
+    from lfgc_opt.registry import make_controller
+    from lfgc_opt.sim.generator import ScenarioRanges, generate_scenario
+    from lfgc_opt.sim.simulator import run_episode
+
+    cfg = LFGCConfig()
+    sc = generate_scenario(scenario_seed, ScenarioRanges.preset(family), cfg=cfg)
+    if duration is not None:
+        sc = replace(sc, duration=duration)
+    ctrl = make_controller("optimised", cfg, sc.road, get_policy("auto", cfg, sc.road),
+                           nlp_time_budget=10.0, opt_cfg=OptimisedConfig(**opt))
+    return run_episode(sc, ctrl, cfg, driver_policy=get_policy("exact", cfg, sc.road))
+
+
 @pytest.mark.filterwarnings("ignore::UserWarning")
 def test_weaving_899_optimised_no_abort_from_the_target_lane():
     """Optimised, weaving seed 1, episode 899 (session 11's one collision): at t = 2.6 s
@@ -432,20 +451,8 @@ def test_weaving_899_optimised_no_abort_from_the_target_lane():
     beside that car as it cut into the acceleration lane. Without late aborts (the
     variant's default) it merges; with them (``abort_from_target_lane=None`` keeps the
     configuration's True) it collides again."""
-    from lfgc_opt.experiments.campaign_episode import get_policy
-    from lfgc_opt.refine.optimised import OptimisedConfig
-    from lfgc_opt.registry import make_controller
-    from lfgc_opt.sim.generator import ScenarioRanges, generate_scenario
-    from lfgc_opt.sim.simulator import run_episode
-
-    cfg = LFGCConfig()
-    sc = generate_scenario(3114917206348465193, ScenarioRanges.preset("weaving"), cfg=cfg)
-    out = {}
-    for late in (False, None):
-        ctrl = make_controller("optimised", cfg, sc.road, get_policy("auto", cfg, sc.road),
-                               nlp_time_budget=10.0,
-                               opt_cfg=OptimisedConfig(abort_from_target_lane=late))
-        out[late] = run_episode(sc, ctrl, cfg, driver_policy=get_policy("exact", cfg, sc.road))
+    out = {late: _optimised_episode("weaving", 3114917206348465193,
+                                    abort_from_target_lane=late) for late in (False, None)}
     assert out[False].outcome == "success", out[False].info
     assert out[None].outcome == "collision"
 
@@ -462,23 +469,8 @@ def test_dense_slow_969_optimised_a_stay_plan_does_not_outbid_a_sampled_merge():
     9) the stay plan gets no margin against a sampled plan that merges: the ego
     merges at 7.1 s. Without it, it has not merged by 10 s (the full 40 s episode ends in
     fail to merge). Run for 10 s to keep the test short."""
-    from dataclasses import replace as dc_replace
-
-    from lfgc_opt.experiments.campaign_episode import get_policy
-    from lfgc_opt.refine.optimised import OptimisedConfig
-    from lfgc_opt.registry import make_controller
-    from lfgc_opt.sim.generator import ScenarioRanges, generate_scenario
-    from lfgc_opt.sim.simulator import run_episode
-
-    cfg = LFGCConfig()
-    sc = generate_scenario(6340231259906456643, ScenarioRanges.preset("dense_slow"), cfg=cfg)
-    sc = dc_replace(sc, duration=10.0)
-    out = {}
-    for on in (True, False):
-        ctrl = make_controller("optimised", cfg, sc.road, get_policy("auto", cfg, sc.road),
-                               nlp_time_budget=10.0,
-                               opt_cfg=OptimisedConfig(merge_over_stay=on))
-        out[on] = run_episode(sc, ctrl, cfg, driver_policy=get_policy("exact", cfg, sc.road))
+    out = {on: _optimised_episode("dense_slow", 6340231259906456643, duration=10.0,
+                                  merge_over_stay=on) for on in (True, False)}
     assert out[True].outcome == "success", out[True].info
     assert out[True].merge_time == pytest.approx(7.1)
     assert out[False].outcome == "fail_to_merge"
@@ -491,14 +483,5 @@ def test_weaving_100_optimised_late_abort_stays_the_stop_at_a_crawl():
     travelled distance) stops it there. With the late aborts excluded outright instead
     of last, the fallback continued the lane change sideways at 1.2 m/s (infeasible
     motion); with the rule the episode ends as before (success, no physics failure)."""
-    from lfgc_opt.experiments.campaign_episode import get_policy
-    from lfgc_opt.registry import make_controller
-    from lfgc_opt.sim.generator import ScenarioRanges, generate_scenario
-    from lfgc_opt.sim.simulator import run_episode
-
-    cfg = LFGCConfig()
-    sc = generate_scenario(4365363327859400582, ScenarioRanges.preset("weaving"), cfg=cfg)
-    ctrl = make_controller("optimised", cfg, sc.road, get_policy("auto", cfg, sc.road),
-                           nlp_time_budget=10.0)
-    res = run_episode(sc, ctrl, cfg, driver_policy=get_policy("exact", cfg, sc.road))
+    res = _optimised_episode("weaving", 4365363327859400582)
     assert res.outcome == "success", res.info
