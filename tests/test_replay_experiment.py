@@ -422,21 +422,6 @@ def test_config_is_unchanged_by_setup(cfg):
     assert cfg == before
 
 
-def test_refine_fallback_counts_exclude_sampled_fallbacks():
-    """Issue 15's measure: a refinement fallback on a step whose sampled plan is itself a
-    fallback is not counted in the second number; no refinement at all -> (None, None)."""
-    from lfgc_opt.experiments.replay_experiment import refine_fallback_counts
-
-    steps = [{"fallback": True, "refine": {"fallback": True}},    # sampled fallback: excluded
-             {"fallback": False, "refine": {"fallback": True}},   # the refiner's own
-             {"fallback": False, "refine": {"fallback": False}},  # refined
-             {"fallback": True, "refine": {"fallback": False}},   # refined a sampled fallback
-             {"fallback": False}]                                # no refinement record
-    assert refine_fallback_counts(steps) == (2, 1)
-    assert refine_fallback_counts([{"fallback": False}, {"fallback": True}]) == (None, None)
-    assert refine_fallback_counts([]) == (None, None)
-
-
 def test_statistics_total_the_refinement_fallbacks():
     """Per controller: refinement fallbacks summed over its merges, and the rate over the
     steps whose sampled plan is not a fallback (here 1 + 0 of (10 - 2) + (5 - 1))."""
@@ -454,3 +439,31 @@ def test_statistics_total_the_refinement_fallbacks():
         "steps": 15, "sampled_fallback_steps": 3, "fallbacks": 3,
         "fallbacks_excl_sampled": 1, "rate_excl_sampled": 1 / 12}
     assert "refinement_fallbacks" not in stats["sampled"]
+
+
+def test_replay_row_takes_the_optimisation_stage_fallback_count(cfg, monkeypatch):
+    """The row's ``refine_fallback_steps`` / ``..._excl_sampled`` are the controller's own
+    per-episode count (``fallback_stats``, :class:`lfgc_opt.refine.variants.FallbackCounter`);
+    a controller without one gives None."""
+    from lfgc_opt.experiments import replay_experiment as R
+
+    real = R.make_replay_controller
+
+    class Counted:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
+
+        def fallback_stats(self):
+            return {"steps": 8, "fallbacks": 3, "sampled_fallback_steps": 2,
+                    "fallbacks_excl_sampled": 1, "reasons": {}}
+
+    rs = synthetic_replay(gap=60.0, n=81)
+    row, _ = run_replay(rs, "sampled", "exact", cfg)
+    assert row["refine_fallback_steps"] is None
+    assert row["refine_fallback_steps_excl_sampled"] is None
+    monkeypatch.setattr(R, "make_replay_controller", lambda *a, **k: Counted(real(*a, **k)))
+    row, _ = run_replay(rs, "sampled", "exact", cfg)
+    assert (row["refine_fallback_steps"], row["refine_fallback_steps_excl_sampled"]) == (3, 1)

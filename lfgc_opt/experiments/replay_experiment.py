@@ -241,18 +241,6 @@ def _step_records(result: EpisodeResult) -> list[dict]:
     return recs
 
 
-def refine_fallback_counts(steps: list[dict]) -> tuple[int | None, int | None]:
-    """Refinement fallbacks of a replay's step records (:func:`_step_records`): ``(all,
-    excluding the steps whose sampled plan is itself a fallback)`` -- the second is issue
-    15's measure (the refiner only smooths a sampled fallback). ``(None, None)`` for a
-    controller without refinement."""
-    refined = [r for r in steps if "refine" in r]
-    if not refined:
-        return None, None
-    failed = [r for r in refined if r["refine"].get("fallback")]
-    return len(failed), sum(not r.get("fallback") for r in failed)
-
-
 def _round_or_none(value, digits: int):
     return None if value is None else round(float(value), digits)
 
@@ -351,7 +339,10 @@ def run_replay(rs: ReplayScenario, controller: str = "sampled", policy="auto",
     st = result.step_times
     st_median, st_p90 = median_p90(st, 1e3)
     steps = _step_records(result)
-    refine_fallbacks = refine_fallback_counts(steps)
+    # the optimisation stage's own per-episode count (refined and optimised variants;
+    # lfgc_opt.refine.variants.FallbackCounter), None for the others
+    stats = getattr(ctrl, "fallback_stats", None)
+    opt_fb = stats() if stats is not None else None
     gap_detail = _min_gap_detail(result, setup)
     th = setup.human_merge_time
     row.update(
@@ -375,8 +366,9 @@ def run_replay(rs: ReplayScenario, controller: str = "sampled", policy="auto",
         step_ms_max=float(np.max(st) * 1e3) if len(st) else None,
         wall_s=wall,
         fallback_steps=int(result.fallback_steps),
-        refine_fallback_steps=refine_fallbacks[0],
-        refine_fallback_steps_excl_sampled=refine_fallbacks[1],
+        refine_fallback_steps=None if opt_fb is None else opt_fb["fallbacks"],
+        refine_fallback_steps_excl_sampled=(None if opt_fb is None
+                                            else opt_fb["fallbacks_excl_sampled"]),
         collided_with=[v if isinstance(v, str) else int(v)
                        for v in result.info.get("collided_with", [])],
         final_beliefs={str(k): float(v[-1]) for k, v in result.beliefs.items() if len(v)},

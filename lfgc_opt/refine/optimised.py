@@ -542,8 +542,9 @@ class OptimisedLFGC:
         """``(fine library, [GapReference])``: the best chance-feasible library candidate
         of every outcome, best first. The merge room is a preference as in the sampled
         step: within an outcome a candidate that keeps it beats one that does not
-        (``Diagnostics.info["keeps_room"]``); outcomes are ranked by that flag, then by
-        the objective."""
+        (``Diagnostics.info["keeps_room"]``), then (``OptimisedConfig.ready_references``)
+        one that ends ready to merge; outcomes are ranked by those flags, then by the
+        objective."""
         lib_cfg = self.cfg.library
         d = plan.diagnostics
         fine = build_ego_library(obs.ego, lib_cfg, self.road, dt=lib_cfg.dt_fine)
