@@ -658,3 +658,10 @@ def test_campaign_row_reports_optimisation_fallbacks():
     assert sum(reasons.values()) == row["opt_fallbacks"]
     assert row["outcome"] in ("success", "fail_to_merge", "collision", "road_departure",
                               "infeasible_motion")
+
+
+@pytest.mark.parametrize("name", ["merge_over_stay", "ready_references", "stay_creep"])
+def test_optimised_option_flags_must_be_bools(name):
+    with pytest.raises(LFGCInputError, match=rf"OptimisedConfig.{name} must be True or False, "
+                                             r"got 1"):
+        OptimisedConfig(**{name: 1})

@@ -217,20 +217,16 @@ class OptimisedConfig:
                                  f"got {self.max_loss!r}")
         if self.cut_in is not None:
             require_in_range("OptimisedConfig.cut_in", self.cut_in, 0.05, 5.0)
-        if not isinstance(self.merge_over_stay, bool):
-            raise LFGCInputError(f"OptimisedConfig.merge_over_stay must be True or False, "
-                                 f"got {self.merge_over_stay!r}")
         for name in ("terminal", "hold_speed_ahead", "abort_from_target_lane"):
             v = getattr(self, name)
             if v is not None and not isinstance(v, bool):
                 raise LFGCInputError(f"OptimisedConfig.{name} must be True, False or None, "
                                      f"got {v!r}")
-        if not isinstance(self.stay_creep, bool):
-            raise LFGCInputError(f"OptimisedConfig.stay_creep must be True or False, "
-                                 f"got {self.stay_creep!r}")
-        if not isinstance(self.ready_references, bool):
-            raise LFGCInputError(f"OptimisedConfig.ready_references must be True or False, "
-                                 f"got {self.ready_references!r}")
+        for name in ("merge_over_stay", "ready_references", "stay_creep"):
+            v = getattr(self, name)
+            if not isinstance(v, bool):
+                raise LFGCInputError(f"OptimisedConfig.{name} must be True or False, "
+                                     f"got {v!r}")
         for name in ("max_gaps", "max_vehicles"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
